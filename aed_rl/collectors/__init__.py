@@ -1,0 +1,1 @@
+"""Envs, scripted experts, demonstration collection and evaluation rollouts."""

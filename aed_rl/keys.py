@@ -1,0 +1,138 @@
+"""Every TensorDict key aed_rl reads or writes, in one place.
+
+The observation/action keys are TorchRL's VLA schema (``torchrl.data.vla``),
+so datasets, envs and policies from TorchRL and from aed_rl agree. Everything
+else AED-specific lives under a few sub-tensordicts:
+
+- ``"history"``: what the policy has seen and done before time ``t``;
+- ``"future"``: training targets after ``t`` (video, transition features);
+- ``"aed"``: intermediate products of the Action Experience Dictionary;
+- ``"flow"``: flow-matching inputs and predictions.
+
+Shape symbols used across the package (documented once here):
+
+- ``B``: batch; ``H_h``: history length in actions (32 in the paper);
+- ``H``: predicted action chunk length (32); ``V``: history intervals / future
+  frames (8); ``k = H_h / V`` actions per interval (4);
+- ``d_f``: action degrees of freedom; ``d_s``: proprio state size;
+- ``M``: max FAST tokens per interval (32); ``N``: dictionary entries;
+- ``d_a`` / ``d_v``: action / video expert width; ``L``: memory queries;
+- ``R``: visual patch tokens per frame; ``B_z, d_z``: frozen-feature tokens
+  and their width (the MT targets).
+
+Every module and loss takes its keys as arguments (or ``set_keys``); these
+constants are only the defaults.
+"""
+from __future__ import annotations
+
+from torchrl.data.vla import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    STATE_KEY,
+)
+
+__all__ = [
+    # TorchRL VLA schema
+    "ACTION_KEY",
+    "ACTION_CHUNK_KEY",
+    "ACTION_IS_PAD_KEY",
+    "IMAGE_KEY",
+    "INSTRUCTION_KEY",
+    "STATE_KEY",
+    # dataset / env bookkeeping
+    "TASK_ID_KEY",
+    "EPISODE_ID_KEY",
+    "STEP_KEY",
+    "SUCCESS_KEY",
+    "INSTRUCTION_EMBEDDING_KEY",
+    # history
+    "HISTORY_ACTION_KEY",
+    "HISTORY_ACTION_VALID_KEY",
+    "HISTORY_IMAGE_KEY",
+    "HISTORY_LATENT_KEY",
+    # future targets
+    "FUTURE_IMAGE_KEY",
+    "FUTURE_LATENT_KEY",
+    "TRANSITION_FEATURES_KEY",
+    # AED intermediates
+    "AGGREGATED_ACTION_KEY",
+    "TOKEN_IDS_KEY",
+    "TOKEN_MASK_KEY",
+    "ACTION_EMBEDDING_KEY",
+    "VISUAL_MEMORY_KEY",
+    "CONDITIONED_EMBEDDING_KEY",
+    # flow matching
+    "NOISY_ACTION_KEY",
+    "ACTION_TAU_KEY",
+    "ACTION_VELOCITY_KEY",
+    "NOISY_LATENT_KEY",
+    "VIDEO_TAU_KEY",
+    "VIDEO_VELOCITY_KEY",
+    "ACTION_HIDDEN_KEY",
+]
+
+# -- dataset / env bookkeeping ------------------------------------------------
+#: Integer task index ``[*B]`` (into the dataset manifest's task list).
+TASK_ID_KEY = "task_id"
+#: Integer episode index ``[*B]``.
+EPISODE_ID_KEY = "episode_id"
+#: Step index within the episode ``[*B]``.
+STEP_KEY = "step"
+#: Whether the task is solved at this step ``bool [*B]``.
+SUCCESS_KEY = "success"
+#: Precomputed instruction embedding ``float [*B, T_c, d_c]`` (text tokens).
+INSTRUCTION_EMBEDDING_KEY = ("observation", "instruction_embedding")
+
+# -- history (inputs of the AED) ------------------------------------------------
+#: Past executed actions, normalised ``float [*B, H_h, d_f]`` (oldest first).
+HISTORY_ACTION_KEY = ("history", "action")
+#: Which past actions exist ``bool [*B, H_h]`` (False before the episode start).
+HISTORY_ACTION_VALID_KEY = ("history", "action_valid")
+#: History frames at ``t - V*k, ..., t`` ``uint8 [*B, V+1, C, H_img, W_img]``.
+HISTORY_IMAGE_KEY = ("history", "image")
+#: Frozen video latents of the history frames ``float [*B, V+1, R, d_v]``.
+HISTORY_LATENT_KEY = ("history", "latent")
+
+# -- future (training targets) --------------------------------------------------
+#: Future frames at ``t + k, ..., t + V*k`` ``uint8 [*B, V, C, H_img, W_img]``.
+FUTURE_IMAGE_KEY = ("future", "image")
+#: Frozen video latents of the future frames ``float [*B, V, R, d_v]``.
+FUTURE_LATENT_KEY = ("future", "latent")
+#: Frozen target-encoder features of frames ``t, t+k, ..., t+V*k``
+#: ``float [*B, V+1, B_z, d_z]`` (the MT loss's ``h``).
+TRANSITION_FEATURES_KEY = ("future", "transition_features")
+
+# -- AED intermediates (paper Sec. 3.2) ----------------------------------------
+#: Aggregated history endpoints (Eq. 1) ``float [*B, V, d_f]``;
+#: ``[*B, V, k, d_f]`` intervals in the Tok->Agg ablation.
+AGGREGATED_ACTION_KEY = ("aed", "aggregated_action")
+#: FAST ids per interval ``long [*B, V, M]`` (PAD where masked out).
+TOKEN_IDS_KEY = ("aed", "token_ids")
+#: Which ids are real ``bool [*B, V, M]``.
+TOKEN_MASK_KEY = ("aed", "token_mask")
+#: Pooled dictionary embeddings with positions, ``f_star`` ``[*B, V, d_a]``.
+ACTION_EMBEDDING_KEY = ("aed", "f_star")
+#: Compressed visual memory ``[*B, L, d_a]``.
+VISUAL_MEMORY_KEY = ("aed", "visual_memory")
+#: Visually conditioned embeddings ``e_v`` ``[*B, V, d_a]`` (the prefix).
+CONDITIONED_EMBEDDING_KEY = ("aed", "e_v")
+
+# -- flow matching (x^tau = (1 - tau) x + tau eps; tau=0 data, tau=1 noise) --
+#: Noisy action chunk ``x_a^tau`` ``[*B, H, d_f]``.
+NOISY_ACTION_KEY = ("flow", "noisy_action")
+#: Flow time of the action expert ``[*B]``.
+ACTION_TAU_KEY = ("flow", "action_tau")
+#: Predicted action velocity ``eps - x_a`` ``[*B, H, d_f]``.
+ACTION_VELOCITY_KEY = ("flow", "action_velocity")
+#: Noisy future latents ``x_v^tau`` ``[*B, V, R, d_v]``.
+NOISY_LATENT_KEY = ("flow", "noisy_latent")
+#: Flow time of the video expert ``[*B]``.
+VIDEO_TAU_KEY = ("flow", "video_tau")
+#: Predicted video velocity ``[*B, V, R, d_v]``.
+VIDEO_VELOCITY_KEY = ("flow", "video_velocity")
+#: Action expert's final hidden states of the action tokens ``[*B, H, d_a]``
+#: (the MT loss's ``u``).
+ACTION_HIDDEN_KEY = ("flow", "action_hidden")
