@@ -17,7 +17,9 @@ Shape symbols used across the package (documented once here):
 - ``d_f``: action degrees of freedom; ``d_s``: proprio state size;
 - ``M``: max FAST tokens per interval (32); ``N``: dictionary entries;
 - ``d_a`` / ``d_v``: action / video expert width; ``L``: memory queries;
-- ``R``: visual patch tokens per frame; ``B_z, d_z``: frozen-feature tokens
+- ``R``: visual patch tokens per frame, ``c_z`` their latent channels (the
+  frozen video VAE's output; the video expert embeds them to ``d_v``);
+  ``B_z, d_z``: frozen-feature tokens
   and their width (the MT targets).
 
 Every module and loss takes its keys as arguments (or ``set_keys``); these
@@ -93,13 +95,14 @@ HISTORY_ACTION_KEY = ("history", "action")
 HISTORY_ACTION_VALID_KEY = ("history", "action_valid")
 #: History frames at ``t - V*k, ..., t`` ``uint8 [*B, V+1, C, H_img, W_img]``.
 HISTORY_IMAGE_KEY = ("history", "image")
-#: Frozen video latents of the history frames ``float [*B, V+1, R, d_v]``.
+#: Frozen video latents of the history frames ``float [*B, V+1, R, c_z]``
+#: (index ``V`` is the current frame ``t``).
 HISTORY_LATENT_KEY = ("history", "latent")
 
 # -- future (training targets) --------------------------------------------------
 #: Future frames at ``t + k, ..., t + V*k`` ``uint8 [*B, V, C, H_img, W_img]``.
 FUTURE_IMAGE_KEY = ("future", "image")
-#: Frozen video latents of the future frames ``float [*B, V, R, d_v]``.
+#: Frozen video latents of the future frames ``float [*B, V, R, c_z]``.
 FUTURE_LATENT_KEY = ("future", "latent")
 #: Frozen target-encoder features of frames ``t, t+k, ..., t+V*k``
 #: ``float [*B, V+1, B_z, d_z]`` (the MT loss's ``h``).
@@ -127,11 +130,11 @@ NOISY_ACTION_KEY = ("flow", "noisy_action")
 ACTION_TAU_KEY = ("flow", "action_tau")
 #: Predicted action velocity ``eps - x_a`` ``[*B, H, d_f]``.
 ACTION_VELOCITY_KEY = ("flow", "action_velocity")
-#: Noisy future latents ``x_v^tau`` ``[*B, V, R, d_v]``.
+#: Noisy future latents ``x_v^tau`` ``[*B, V, R, c_z]``.
 NOISY_LATENT_KEY = ("flow", "noisy_latent")
 #: Flow time of the video expert ``[*B]``.
 VIDEO_TAU_KEY = ("flow", "video_tau")
-#: Predicted video velocity ``[*B, V, R, d_v]``.
+#: Predicted video velocity ``[*B, V, R, c_z]``.
 VIDEO_VELOCITY_KEY = ("flow", "video_velocity")
 #: Action expert's final hidden states of the action tokens ``[*B, H, d_a]``
 #: (the MT loss's ``u``).
