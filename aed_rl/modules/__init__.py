@@ -1,1 +1,31 @@
 """TensorDictModules of the AED world action model."""
+from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
+from aed_rl.modules.dictionary import ActionExperienceDictionary
+from aed_rl.modules.dictionary_encoder import DictionaryEncoder
+from aed_rl.modules.experts import KVCache, MixtureOfTransformers, Stream, joint_mask
+from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
+from aed_rl.modules.sampler import FlowMatchingSampler, shift_tau, tau_grid
+from aed_rl.modules.transition import TransitionPredictor
+from aed_rl.modules.visual_memory import VisualMemoryCompressor
+from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCache, ModelKeys
+
+__all__ = [
+    "ActionExperienceDictionary",
+    "AEDWorldActionModel",
+    "Attention",
+    "DictionaryEncoder",
+    "FeedForward",
+    "FlowMatchingSampler",
+    "InferenceCache",
+    "KVCache",
+    "MLPActionEncoder",
+    "MixtureOfTransformers",
+    "ModelKeys",
+    "QueryBlock",
+    "Stream",
+    "TransitionPredictor",
+    "VisualMemoryCompressor",
+    "joint_mask",
+    "shift_tau",
+    "tau_grid",
+]

@@ -1,0 +1,73 @@
+"""The Action Experience Dictionary: FAST ids -> pooled embeddings ``f*`` (paper Eqs. 2-4)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from aed_rl.modules._checks import check_shape
+
+__all__ = ["ActionExperienceDictionary"]
+
+
+class ActionExperienceDictionary(nn.Module):
+    """Learnable dictionary ``D in R^{N x d_a}`` plus a PAD row at index ``N``.
+
+    Implements ``f_j = p_j + W mean_{l valid} D(zeta_j[l])`` (paper Eq. 3 with
+    DESIGN.md's projection ``W``) and stacks ``f* = [f_1 .. f_V]`` (Eq. 4).
+    The mean runs over the *valid* ids of an interval only; an interval with
+    none pools to zeros (then ``f_j = W(0) + p_j``), never NaN. The PAD row is
+    ``nn.Embedding``'s ``padding_idx`` and is masked out, so it gets no gradient.
+
+    The Tok->Agg ablation (App. D.2) needs nothing different: it feeds ids of
+    jointly tokenized ``k``-action intervals with the same shapes.
+
+    Use it in a TensorDict pipeline as
+    ``TensorDictModule(dictionary, in_keys=[TOKEN_IDS_KEY, TOKEN_MASK_KEY],
+    out_keys=[ACTION_EMBEDDING_KEY])``.
+
+    Args:
+        num_entries: valid entries ``N`` (the tokenizer's ``vocab_size``).
+        dim: embedding width ``d_a``.
+        intervals: history intervals ``V`` (rows of the positional table ``p``).
+
+    Examples:
+        >>> import torch
+        >>> aed = ActionExperienceDictionary(num_entries=64, dim=32, intervals=4)
+        >>> ids = torch.randint(0, 64, (2, 4, 8))
+        >>> mask = torch.rand(2, 4, 8) > 0.3
+        >>> aed(ids, mask).shape
+        torch.Size([2, 4, 32])
+    """
+
+    def __init__(self, num_entries: int, dim: int, intervals: int) -> None:
+        super().__init__()
+        self.num_entries, self.dim, self.intervals = num_entries, dim, intervals
+        self.table = nn.Embedding(num_entries + 1, dim, padding_idx=num_entries)
+        nn.init.normal_(self.table.weight, std=dim**-0.5)
+        with torch.no_grad():
+            self.table.weight[num_entries].zero_()
+        self.proj = nn.Linear(dim, dim)
+        self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
+
+    @property
+    def pad_id(self) -> int:
+        """Index of the PAD row (``N``)."""
+        return self.num_entries
+
+    def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``ids: long [*B, V, M]``, ``mask: bool [*B, V, M]`` -> ``f_star: [*B, V, d_a]``."""
+        if ids.dtype not in (torch.int64, torch.int32):
+            raise TypeError(f"token ids: expected an integer tensor, got {ids.dtype}")
+        check_shape("token ids", ids, (*ids.shape[:-2], self.intervals, None))
+        check_shape("token mask", mask, tuple(ids.shape))
+        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) > self.pad_id):
+            raise ValueError(
+                f"token ids: values must lie in [0, {self.num_entries}] (valid ids 0..{self.num_entries - 1}, "
+                f"PAD {self.pad_id}); got min {int(ids.min())}, max {int(ids.max())}"
+            )
+        valid = mask.bool() & (ids != self.pad_id)
+        ids = ids.long().masked_fill(~valid, self.pad_id)
+        rows = self.table(ids) * valid.unsqueeze(-1)
+        count = valid.sum(-1, keepdim=True).clamp_min(1)
+        pooled = rows.sum(-2) / count
+        return self.proj(pooled) + self.position

@@ -1,0 +1,278 @@
+"""Video and action experts as a mixture of transformers (DESIGN.md Sec. 1, Fast-WAM).
+
+Each layer: each expert computes its own Q/K/V (adaLN-modulated pre-norm,
+per-head RMS QK-norm); ONE attention runs over the concatenated
+``[video ; action]`` tokens under the group mask below; each expert then
+applies its own output projection, text cross-attention and FFN, modulated
+by its own flow time ``tau`` (adaLN-Zero style shift/scale/gate, Wan2.2).
+
+Token groups and who may attend to whom (rows: queries, columns: keys)::
+
+                 first  future  prefix  action
+    first frame    x
+    future video   x      x
+    prefix         x              x
+    action         x              x       x
+
+Video never sees actions, and the first frame (the clean current
+observation) sees only itself — so the first frame's and the prefix's keys
+and values do not depend on the noisy actions and can be cached across the
+Euler steps of inference (:class:`KVCache`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from aed_rl.modules.attention import Attention, FeedForward, attend
+
+__all__ = [
+    "FIRST_FRAME",
+    "FUTURE_VIDEO",
+    "PREFIX",
+    "ACTION",
+    "VISIBILITY",
+    "joint_mask",
+    "Stream",
+    "KVCache",
+    "TimeEmbedding",
+    "ExpertLayer",
+    "MixtureOfTransformers",
+]
+
+FIRST_FRAME, FUTURE_VIDEO, PREFIX, ACTION = 0, 1, 2, 3
+#: ``VISIBILITY[query_group, key_group]``: may a query of that group attend to that key.
+VISIBILITY = torch.tensor(
+    [
+        [1, 0, 0, 0],
+        [1, 1, 0, 0],
+        [1, 0, 1, 0],
+        [1, 0, 1, 1],
+    ],
+    dtype=torch.bool,
+)
+
+
+def joint_mask(query_groups: torch.Tensor, key_groups: torch.Tensor) -> torch.Tensor:
+    """``query_groups: long [T_q]``, ``key_groups: long [T_k]`` -> bool ``[T_q, T_k]`` (True = attend)."""
+    table = VISIBILITY.to(query_groups.device)
+    return table[query_groups[:, None], key_groups[None, :]]
+
+
+@dataclass
+class Stream:
+    """One expert's tokens, as consecutive segments that share a group and a flow time.
+
+    Attributes:
+        x: tokens ``[B, T, d]``.
+        segments: ``(group, length)`` per segment, in token order (lengths sum to ``T``).
+        mods: per segment, the expert's time modulation ``[B, 6, d]`` for its ``tau``.
+    """
+
+    x: torch.Tensor
+    segments: list[tuple[int, int]]
+    mods: list[torch.Tensor]
+
+    @property
+    def lengths(self) -> list[int]:
+        return [n for _, n in self.segments]
+
+    def groups(self) -> torch.Tensor:
+        return torch.cat([torch.full((n,), g, dtype=torch.long) for g, n in self.segments]).to(self.x.device)
+
+
+@dataclass
+class KVCache:
+    """Per-layer keys/values ``[B, heads, T_c, head_dim]`` of cached tokens and their groups ``long [T_c]``."""
+
+    keys: list[torch.Tensor] = field(default_factory=list)
+    values: list[torch.Tensor] = field(default_factory=list)
+    groups: torch.Tensor | None = None
+
+
+class TimeEmbedding(nn.Module):
+    """Sinusoidal ``tau`` embedding -> MLP -> (``t_emb [B, d]``, adaLN modulation ``[B, 6, d]``).
+
+    Shared by all layers of one expert; each layer adds its own learned offset (Wan2.2).
+    """
+
+    def __init__(self, dim: int, frequencies: int = 256) -> None:
+        super().__init__()
+        self.frequencies = frequencies
+        self.mlp = nn.Sequential(nn.Linear(frequencies, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.to_mod = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+
+    def forward(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``tau: [B]`` in ``[0, 1]`` -> ``([B, d], [B, 6, d])``."""
+        half = self.frequencies // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
+        args = 1000.0 * tau.float()[:, None] * freqs[None]
+        emb = self.mlp(torch.cat([args.cos(), args.sin()], dim=-1))
+        return emb, self.to_mod(emb).unflatten(-1, (6, -1))
+
+
+class ExpertLayer(nn.Module):
+    """One expert's half of a mixture-of-transformers layer (its own parameters only).
+
+    Args:
+        dim: expert width (``d_v`` or ``d_a``).
+        heads, head_dim: joint-attention heads (shared by both experts).
+        context_dim: width of the text/state conditioning tokens.
+
+    Keyword Args:
+        mlp_ratio: FFN expansion.
+        injection_dim: if set, a residual cross-attention to injected tokens of
+            this width (the cross-attention ablation of App. D.5).
+    """
+
+    def __init__(self, dim: int, heads: int, head_dim: int, context_dim: int, *, mlp_ratio: float = 4.0, injection_dim: int | None = None) -> None:
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        inner = heads * head_dim
+        self.modulation = nn.Parameter(torch.randn(6, dim) / dim**0.5)
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.qkv = nn.Linear(dim, 3 * inner)
+        self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)
+        self.k_norm = nn.RMSNorm(head_dim, eps=1e-6)
+        self.out = nn.Linear(inner, dim)
+        self.context_norm = nn.LayerNorm(dim, eps=1e-6)
+        self.context_attn = Attention(dim, heads, kv_dim=context_dim, head_dim=head_dim)
+        if injection_dim is not None:
+            self.injection_norm = nn.LayerNorm(dim, eps=1e-6)
+            self.injection_attn = Attention(dim, heads, kv_dim=injection_dim, head_dim=head_dim)
+        else:
+            self.injection_attn = None
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.ffn = FeedForward(dim, mlp_ratio)
+
+    def _modulate(self, x: torch.Tensor, stream: Stream, shift: int, scale: int) -> torch.Tensor:
+        parts = x.split(stream.lengths, dim=1)
+        out = []
+        for part, mod in zip(parts, stream.mods):
+            m = mod + self.modulation
+            out.append(part * (1 + m[:, scale, None]) + m[:, shift, None])
+        return torch.cat(out, dim=1)
+
+    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, gate: int) -> torch.Tensor:
+        parts = y.split(stream.lengths, dim=1)
+        return x + torch.cat([p * (mod + self.modulation)[:, gate, None] for p, mod in zip(parts, stream.mods)], dim=1)
+
+    def project(self, stream: Stream) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Q, K, V ``[B, heads, T, head_dim]`` of the stream's tokens."""
+        h = self._modulate(self.norm1(stream.x), stream, 0, 1)
+        q, k, v = (t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2) for t in self.qkv(h).chunk(3, -1))
+        return self.q_norm(q), self.k_norm(k), v
+
+    def finish(self, stream: Stream, attn: torch.Tensor, context: torch.Tensor, injected: torch.Tensor | None) -> torch.Tensor:
+        """Residual update of ``stream.x`` from the joint attention output ``[B, heads, T, head_dim]``."""
+        x = self._gated(stream.x, self.out(attn.transpose(1, 2).flatten(2)), stream, 2)
+        if self.injection_attn is not None:
+            x = x + self.injection_attn(self.injection_norm(x), injected)
+        x = x + self.context_attn(self.context_norm(x), context)
+        h = self._modulate(self.norm2(x), stream, 3, 4)
+        return self._gated(x, self.ffn(h), stream, 5)
+
+
+class MixtureOfTransformers(nn.Module):
+    """``layers`` joint layers of a video expert and an action expert.
+
+    Args:
+        video_dim: ``d_v``.
+        action_dim: ``d_a``.
+        layers: depth of both experts.
+        heads, head_dim: joint attention (each expert projects to ``heads * head_dim``).
+        context_dim: text/state conditioning width ``d_c``.
+
+    Keyword Args:
+        mlp_ratio: FFN expansion.
+        injection_dim: width of tokens injected into the action expert by
+            residual cross-attention (``None``: no such modules).
+
+    Examples:
+        >>> import torch
+        >>> mot = MixtureOfTransformers(32, 16, layers=2, heads=2, head_dim=8, context_dim=12)
+        >>> tv, ta = mot.video_time(torch.zeros(2))[1], mot.action_time(torch.rand(2))[1]
+        >>> video = Stream(torch.randn(2, 6, 32), [(FIRST_FRAME, 6)], [tv])
+        >>> action = Stream(torch.randn(2, 4, 16), [(ACTION, 4)], [ta])
+        >>> xv, xa, _ = mot(video, action, torch.randn(2, 3, 12))
+        >>> xv.shape, xa.shape
+        (torch.Size([2, 6, 32]), torch.Size([2, 4, 16]))
+    """
+
+    def __init__(
+        self,
+        video_dim: int,
+        action_dim: int,
+        *,
+        layers: int,
+        heads: int,
+        head_dim: int,
+        context_dim: int,
+        mlp_ratio: float = 4.0,
+        injection_dim: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.video_time = TimeEmbedding(video_dim)
+        self.action_time = TimeEmbedding(action_dim)
+        self.video_layers = nn.ModuleList(
+            ExpertLayer(video_dim, heads, head_dim, context_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
+        )
+        self.action_layers = nn.ModuleList(
+            ExpertLayer(action_dim, heads, head_dim, context_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
+            for _ in range(layers)
+        )
+
+    def forward(
+        self,
+        video: Stream | None,
+        action: Stream | None,
+        context: torch.Tensor,
+        *,
+        injected: torch.Tensor | None = None,
+        past: KVCache | None = None,
+        return_cache: bool = False,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, KVCache | None]:
+        """Run all layers.
+
+        Args:
+            video, action: the streams (either may be ``None``).
+            context: ``[B, T_c, d_c]`` text + state tokens, seen by both experts.
+            injected: ``[B, V, d_a]`` for the cross-attention injection ablation.
+            past: cached keys/values prepended to every layer's keys (queries
+                come only from the given streams).
+            return_cache: also return this call's keys/values per layer.
+
+        Returns:
+            final video tokens, final action tokens, the cache (or ``None``).
+        """
+        # Copies, so the caller's streams keep their input tokens.
+        video = None if video is None else Stream(video.x, video.segments, video.mods)
+        action = None if action is None else Stream(action.x, action.segments, action.mods)
+        streams = [s for s in (video, action) if s is not None]
+        q_groups = torch.cat([s.groups() for s in streams])
+        k_groups = q_groups if past is None else torch.cat([past.groups, q_groups])
+        mask = joint_mask(q_groups, k_groups)
+        cache = KVCache(groups=q_groups) if return_cache else None
+        for i, (v_layer, a_layer) in enumerate(zip(self.video_layers, self.action_layers)):
+            pairs = [(s, layer) for s, layer in ((video, v_layer), (action, a_layer)) if s is not None]
+            qkv = [layer.project(s) for s, layer in pairs]
+            q = torch.cat([t[0] for t in qkv], dim=2)
+            k = torch.cat([t[1] for t in qkv], dim=2)
+            v = torch.cat([t[2] for t in qkv], dim=2)
+            if cache is not None:
+                cache.keys.append(k)
+                cache.values.append(v)
+            if past is not None:
+                k = torch.cat([past.keys[i], k], dim=2)
+                v = torch.cat([past.values[i], v], dim=2)
+            out = attend(q, k, v, mask).split([s.x.shape[1] for s, _ in pairs], dim=2)
+            for (s, layer), o in zip(pairs, out):
+                s.x = layer.finish(s, o, context, injected if layer is a_layer else None)
+        return (
+            video.x if video is not None else None,
+            action.x if action is not None else None,
+            cache,
+        )

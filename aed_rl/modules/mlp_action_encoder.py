@@ -1,0 +1,39 @@
+"""The MLP action-encoding ablation (paper App. D.2): continuous endpoints -> ``f*``."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from aed_rl.modules._checks import check_shape
+
+__all__ = ["MLPActionEncoder"]
+
+
+class MLPActionEncoder(nn.Module):
+    """Encode aggregated actions with an MLP instead of the dictionary.
+
+    ``f_j = p_j + MLP(a_hat^h[j])`` — the same output as
+    :class:`ActionExperienceDictionary`, so it drops into the same place.
+
+    Args:
+        action_dim: ``d_f``.
+        dim: ``d_a``.
+        intervals: ``V``.
+
+    Examples:
+        >>> import torch
+        >>> enc = MLPActionEncoder(action_dim=4, dim=32, intervals=4)
+        >>> enc(torch.randn(2, 4, 4)).shape
+        torch.Size([2, 4, 32])
+    """
+
+    def __init__(self, action_dim: int, dim: int, intervals: int) -> None:
+        super().__init__()
+        self.action_dim, self.intervals = action_dim, intervals
+        self.mlp = nn.Sequential(nn.Linear(action_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
+        self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
+
+    def forward(self, aggregated: torch.Tensor) -> torch.Tensor:
+        """``aggregated: [*B, V, d_f]`` -> ``f_star: [*B, V, d_a]``."""
+        check_shape("aggregated actions", aggregated, (*aggregated.shape[:-2], self.intervals, self.action_dim))
+        return self.mlp(aggregated) + self.position

@@ -1,0 +1,91 @@
+"""Flow-matching sampler: K Euler steps from tau=1 (noise) to tau=0 (data) (DESIGN.md Sec. 1)."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from aed_rl.keys import ACTION_CHUNK_KEY
+from aed_rl.modules.world_action_model import AEDWorldActionModel
+
+__all__ = ["FlowMatchingSampler", "shift_tau", "tau_grid"]
+
+
+def shift_tau(u: torch.Tensor, shift: float) -> torch.Tensor:
+    """Shifted flow time ``tau = s u / (1 + (s - 1) u)`` (``u`` in ``[0, 1]``)."""
+    return shift * u / (1 + (shift - 1) * u)
+
+
+def tau_grid(steps: int, shift: float) -> torch.Tensor:
+    """``[K+1]`` flow times from 1 down to 0: the shifted image of a uniform grid."""
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"tau_grid: steps must be a positive int, got {steps!r}")
+    return shift_tau(torch.linspace(1.0, 0.0, steps + 1), shift)
+
+
+class FlowMatchingSampler(TensorDictModuleBase):
+    """Sample an action chunk with K Euler steps of ``dx/dtau = v(x, tau)``.
+
+    ``x_{i+1} = x_i + (tau_{i+1} - tau_i) v(x_i, tau_i)``, ``x_0 ~ N(0, I)``,
+    ``tau`` on the shifted grid of :func:`tau_grid`. Video is never denoised:
+    with ``cached=True`` the video expert runs once on the clean current
+    frame and the K steps reuse its per-layer keys/values and the prefix's
+    (:meth:`AEDWorldActionModel.prefill`); ``cached=False`` recomputes
+    everything each step (the reference; same result to float tolerance).
+
+    Args:
+        model: the world action model.
+
+    Keyword Args:
+        steps: ``K``. shift: ``s``. cached: use the K/V cache.
+        out_key: where the chunk ``[B, H, d_f]`` (normalised actions) goes.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from aed_rl import keys as K
+        >>> from aed_rl.config import get_preset
+        >>> model = AEDWorldActionModel.from_config(get_preset("tiny"), action_dim=4, state_dim=5,
+        ...     latent_channels=8, latent_tokens=6, vocab_size=64, text_dim=12)
+        >>> td = TensorDict({K.HISTORY_LATENT_KEY: torch.randn(2, 5, 6, 8), K.STATE_KEY: torch.randn(2, 5),
+        ...     K.INSTRUCTION_EMBEDDING_KEY: torch.randn(2, 3, 12),
+        ...     K.TOKEN_IDS_KEY: torch.randint(0, 64, (2, 4, 8)),
+        ...     K.TOKEN_MASK_KEY: torch.ones(2, 4, 8, dtype=torch.bool)}, batch_size=[2])
+        >>> FlowMatchingSampler(model, steps=4)(td)[K.ACTION_CHUNK_KEY].shape
+        torch.Size([2, 8, 4])
+    """
+
+    def __init__(self, model: AEDWorldActionModel, *, steps: int = 10, shift: float = 5.0, cached: bool = True,
+                 out_key: NestedKey = ACTION_CHUNK_KEY) -> None:
+        super().__init__()
+        self.model = model
+        self.steps, self.shift, self.cached = steps, shift, cached
+        self.register_buffer("taus", tau_grid(steps, shift), persistent=False)
+        self.in_keys = list(model.condition_keys)
+        self.out_keys = [out_key]
+
+    @torch.no_grad()
+    def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``."""
+        model = self.model
+        batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
+        shape = (batch, model.horizon, model.action_dim)
+        if noise is None:
+            noise = torch.randn(shape, device=self.taus.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
+        x = noise
+        cache = model.prefill(tensordict) if self.cached else None
+        for i in range(self.steps):
+            tau = self.taus[i].expand(batch)
+            if cache is not None:
+                v = model.cached_action_velocity(cache, x, tau)
+            else:
+                v = model.action_velocity(tensordict, x, tau)
+            x = x + (self.taus[i + 1] - self.taus[i]) * v
+        return x
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.sample(tensordict))
+        return tensordict

@@ -1,0 +1,346 @@
+"""The assembled AED world action model (paper Sec. 3, Alg. 1; DESIGN.md Sec. 1)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from aed_rl import keys as K
+from aed_rl.config import ModelConfig
+from aed_rl.modules._checks import get_input
+from aed_rl.modules.dictionary import ActionExperienceDictionary
+from aed_rl.modules.dictionary_encoder import DictionaryEncoder
+from aed_rl.modules.experts import ACTION, FIRST_FRAME, FUTURE_VIDEO, PREFIX, KVCache, MixtureOfTransformers, Stream
+from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
+from aed_rl.modules.transition import TransitionPredictor
+from aed_rl.modules.visual_memory import VisualMemoryCompressor
+
+__all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache", "PREFIX_MODES", "INJECTION_MODES", "ACTION_ENCODINGS"]
+
+#: ``aed``: the paper (dictionary + visual conditioning); ``action_only``: f*
+#: directly, no visual conditioning (-VC); ``vision_only``: learned queries
+#: conditioned on the visual memory, no dictionary; ``none``: no prefix (-AED).
+PREFIX_MODES = ("aed", "action_only", "vision_only", "none")
+#: ``prefix``: prepend the V tokens; ``cross_attention``: residual cross-attention in every action layer.
+INJECTION_MODES = ("prefix", "cross_attention")
+#: ``tokens``: FAST ids -> dictionary (Agg->Tok, Tok->Agg); ``mlp``: aggregated actions -> MLP.
+ACTION_ENCODINGS = ("tokens", "mlp")
+
+
+@dataclass
+class ModelKeys:
+    """TensorDict keys of :class:`AEDWorldActionModel` (defaults from :mod:`aed_rl.keys`)."""
+
+    history_latent: NestedKey = K.HISTORY_LATENT_KEY
+    noisy_latent: NestedKey = K.NOISY_LATENT_KEY
+    video_tau: NestedKey = K.VIDEO_TAU_KEY
+    noisy_action: NestedKey = K.NOISY_ACTION_KEY
+    action_tau: NestedKey = K.ACTION_TAU_KEY
+    state: NestedKey = K.STATE_KEY
+    instruction_embedding: NestedKey = K.INSTRUCTION_EMBEDDING_KEY
+    token_ids: NestedKey = K.TOKEN_IDS_KEY
+    token_mask: NestedKey = K.TOKEN_MASK_KEY
+    aggregated_action: NestedKey = K.AGGREGATED_ACTION_KEY
+    action_velocity: NestedKey = K.ACTION_VELOCITY_KEY
+    video_velocity: NestedKey = K.VIDEO_VELOCITY_KEY
+    action_hidden: NestedKey = K.ACTION_HIDDEN_KEY
+    prefix: NestedKey = K.CONDITIONED_EMBEDDING_KEY
+
+
+@dataclass
+class InferenceCache:
+    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and prefix, the conditioning."""
+
+    kv: KVCache
+    context: torch.Tensor
+    injected: torch.Tensor | None
+
+
+class OutputHead(nn.Module):
+    """adaLN-modulated final norm + linear read-out (Wan2.2 head)."""
+
+    def __init__(self, dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.modulation = nn.Parameter(torch.randn(2, dim) / dim**0.5)
+        self.linear = nn.Linear(dim, out_dim)
+
+    def forward(self, x: torch.Tensor, t_emb: torch.Tensor) -> torch.Tensor:
+        shift, scale = (self.modulation + t_emb[:, None]).unbind(1)
+        return self.linear(self.norm(x) * (1 + scale[:, None]) + shift[:, None])
+
+
+class AEDWorldActionModel(TensorDictModuleBase):
+    """Video expert + action expert (mixture of transformers) with the AED prefix.
+
+    Training forward (one call = both flow-matching predictions):
+
+    - reads ``history_latent [B, V+1, R, c_z]`` (index ``V`` = current frame
+      ``t``, the clean first-frame video tokens; all ``V+1`` frames feed the
+      visual memory), ``noisy_latent [B, V, R, c_z]``, ``video_tau [B]``,
+      ``noisy_action [B, H, d_f]``, ``action_tau [B]``, ``state [B, d_s]``,
+      ``instruction_embedding [B, T_c, d_c]``, and ``token_ids``/``token_mask``
+      ``[B, V, M]`` (``aggregated_action [B, V, d_f]`` with ``action_encoding="mlp"``);
+    - writes ``action_velocity [B, H, d_f]``, ``video_velocity [B, V, R, c_z]``,
+      ``action_hidden [B, H, d_a]`` (final hidden states of the action tokens,
+      the MT loss's ``u``) and, with a prefix, ``prefix`` = ``e_v [B, V, d_a]``.
+
+    Inference (:class:`~aed_rl.modules.FlowMatchingSampler`) uses
+    :meth:`prefill` once per chunk and :meth:`cached_action_velocity` per Euler step.
+
+    Keyword Args:
+        action_dim: ``d_f``. state_dim: ``d_s``. latent_channels: ``c_z``.
+        latent_tokens: ``R``. vocab_size: dictionary entries ``N`` (tokenizer's
+        ``vocab_size``). text_dim: ``d_c``. transition_dim: ``d_z`` of the MT
+        targets (builds ``transition_predictor``; ``None``: none).
+        model_dim: ``d_a``. video_dim: ``d_v``. layers, heads, head_dim: experts.
+        aed_heads: ``psi``. memory_queries: ``L``. memory_blocks, encoder_blocks,
+        transition_blocks: block counts. intervals: ``V``. horizon: ``H``.
+        mlp_ratio: FFN expansion.
+        prefix: one of :data:`PREFIX_MODES`. injection: one of :data:`INJECTION_MODES`.
+        action_encoding: one of :data:`ACTION_ENCODINGS`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from aed_rl import keys as K
+        >>> from aed_rl.config import get_preset
+        >>> cfg = get_preset("tiny")
+        >>> model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=5, latent_channels=8,
+        ...     latent_tokens=6, vocab_size=64, text_dim=12, transition_dim=16)
+        >>> B, V, H = 2, cfg.intervals, cfg.horizon
+        >>> td = TensorDict({K.HISTORY_LATENT_KEY: torch.randn(B, V + 1, 6, 8),
+        ...     K.NOISY_LATENT_KEY: torch.randn(B, V, 6, 8), K.VIDEO_TAU_KEY: torch.rand(B),
+        ...     K.NOISY_ACTION_KEY: torch.randn(B, H, 4), K.ACTION_TAU_KEY: torch.rand(B),
+        ...     K.STATE_KEY: torch.randn(B, 5), K.INSTRUCTION_EMBEDDING_KEY: torch.randn(B, 3, 12),
+        ...     K.TOKEN_IDS_KEY: torch.randint(0, 64, (B, V, 8)),
+        ...     K.TOKEN_MASK_KEY: torch.ones(B, V, 8, dtype=torch.bool)}, batch_size=[B])
+        >>> model(td)[K.ACTION_VELOCITY_KEY].shape
+        torch.Size([2, 8, 4])
+    """
+
+    def __init__(
+        self,
+        *,
+        action_dim: int,
+        state_dim: int,
+        latent_channels: int,
+        latent_tokens: int,
+        vocab_size: int,
+        text_dim: int,
+        transition_dim: int | None,
+        model_dim: int,
+        video_dim: int,
+        layers: int,
+        heads: int,
+        head_dim: int,
+        aed_heads: int,
+        memory_queries: int,
+        memory_blocks: int = 2,
+        encoder_blocks: int = 1,
+        transition_blocks: int = 3,
+        intervals: int = 8,
+        horizon: int = 32,
+        mlp_ratio: float = 4.0,
+        prefix: str = "aed",
+        injection: str = "prefix",
+        action_encoding: str = "tokens",
+    ) -> None:
+        super().__init__()
+        for name, value, allowed in (
+            ("prefix", prefix, PREFIX_MODES),
+            ("injection", injection, INJECTION_MODES),
+            ("action_encoding", action_encoding, ACTION_ENCODINGS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"AEDWorldActionModel: {name}={value!r}; expected one of {allowed}")
+        if model_dim % aed_heads:
+            raise ValueError(f"AEDWorldActionModel: model_dim={model_dim} must be divisible by aed_heads={aed_heads}")
+        self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
+        self.latent_channels, self.latent_tokens = latent_channels, latent_tokens
+        self.model_dim, self.video_dim = model_dim, video_dim
+        self.intervals, self.horizon = intervals, horizon
+        self.prefix_mode, self.injection, self.action_encoding = prefix, injection, action_encoding
+        self.keys = ModelKeys()
+
+        # Embeddings: latents -> d_v with spatial + frame positions (history 0..V, future V+1..2V).
+        self.video_embed = nn.Linear(latent_channels, video_dim)
+        self.spatial_pos = nn.Parameter(torch.randn(latent_tokens, video_dim) * 0.02)
+        self.frame_pos = nn.Parameter(torch.randn(2 * intervals + 1, video_dim) * 0.02)
+        self.action_embed = nn.Linear(action_dim, model_dim)
+        self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
+        self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
+
+        uses_actions = prefix in ("aed", "action_only")
+        uses_vision = prefix in ("aed", "vision_only")
+        self.action_encoder: nn.Module | None = None
+        if uses_actions and action_encoding == "tokens":
+            self.action_encoder = ActionExperienceDictionary(vocab_size, model_dim, intervals)
+        elif uses_actions:
+            self.action_encoder = MLPActionEncoder(action_dim, model_dim, intervals)
+        self.vision_queries = nn.Parameter(torch.randn(intervals, model_dim) * 0.02) if prefix == "vision_only" else None
+        self.visual_memory = (
+            VisualMemoryCompressor(model_dim, video_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio)
+            if uses_vision else None
+        )
+        self.dictionary_encoder = (
+            DictionaryEncoder(model_dim, aed_heads, encoder_blocks, mlp_ratio=mlp_ratio) if uses_vision else None
+        )
+        cross = prefix != "none" and injection == "cross_attention"
+        self.mot = MixtureOfTransformers(
+            video_dim, model_dim, layers=layers, heads=heads, head_dim=head_dim, context_dim=text_dim,
+            mlp_ratio=mlp_ratio, injection_dim=model_dim if cross else None,
+        )
+        self.video_head = OutputHead(video_dim, latent_channels)
+        self.action_head = OutputHead(model_dim, action_dim)
+        self.transition_predictor = (
+            TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim, heads=aed_heads, blocks=transition_blocks)
+            if transition_dim is not None else None
+        )
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, *, action_dim: int, state_dim: int, latent_channels: int,
+                    latent_tokens: int, text_dim: int, vocab_size: int | None = None,
+                    transition_dim: int | None = None, **switches) -> "AEDWorldActionModel":
+        """Build from a preset; data-dependent sizes come as arguments (``vocab_size`` defaults to ``cfg.dictionary_size``)."""
+        return cls(
+            action_dim=action_dim, state_dim=state_dim, latent_channels=latent_channels, latent_tokens=latent_tokens,
+            vocab_size=cfg.dictionary_size if vocab_size is None else vocab_size, text_dim=text_dim,
+            transition_dim=transition_dim, model_dim=cfg.action_dim, video_dim=cfg.video_dim, layers=cfg.layers,
+            heads=cfg.heads, head_dim=cfg.head_dim, aed_heads=cfg.aed_heads, memory_queries=cfg.memory_queries,
+            memory_blocks=cfg.memory_blocks, encoder_blocks=cfg.encoder_blocks,
+            transition_blocks=cfg.transition_blocks, intervals=cfg.intervals, horizon=cfg.horizon,
+            mlp_ratio=cfg.mlp_ratio, **switches,
+        )
+
+    # -- keys ------------------------------------------------------------------------------------
+    def set_keys(self, **changes: NestedKey) -> "AEDWorldActionModel":
+        """Rename input/output keys (fields of :class:`ModelKeys`)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(ModelKeys)}
+        if unknown:
+            raise ValueError(f"set_keys: unknown keys {sorted(unknown)}; expected fields of ModelKeys")
+        self.keys = dataclasses.replace(self.keys, **changes)
+        return self
+
+    @property
+    def condition_keys(self) -> list[NestedKey]:
+        """Inputs needed to condition the action expert (inference inputs)."""
+        k = self.keys
+        out = [k.history_latent, k.state, k.instruction_embedding]
+        if self.action_encoder is not None:
+            out += [k.aggregated_action] if self.action_encoding == "mlp" else [k.token_ids, k.token_mask]
+        return out
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.keys
+        return self.condition_keys + [k.noisy_latent, k.video_tau, k.noisy_action, k.action_tau]
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        k = self.keys
+        out = [k.action_velocity, k.video_velocity, k.action_hidden]
+        return out + ([k.prefix] if self.prefix_mode != "none" else [])
+
+    # -- building blocks ----------------------------------------------------------------------
+    def _embed_video(self, latents: torch.Tensor, first_frame: int) -> torch.Tensor:
+        """``latents [B, F, R, c_z]`` -> ``[B, F, R, d_v]`` with positions of frames ``first_frame..``."""
+        frames = self.frame_pos[first_frame : first_frame + latents.shape[1]]
+        return self.video_embed(latents) + self.spatial_pos + frames[:, None]
+
+    def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or ``None``)."""
+        k, V, R = self.keys, self.intervals, self.latent_tokens
+        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels))
+        B = history.shape[0]
+        state = get_input(td, k.state, (B, self.state_dim))
+        text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim))
+        context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
+        history_tokens = self._embed_video(history, 0)
+        first = history_tokens[:, V]
+        prefix = None
+        if self.action_encoder is not None:
+            if self.action_encoding == "mlp":
+                prefix = self.action_encoder(get_input(td, k.aggregated_action, (B, V, self.action_dim)))
+            else:
+                ids = get_input(td, k.token_ids, (B, V, "M"))
+                prefix = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
+        if self.visual_memory is not None:
+            memory = self.visual_memory(history_tokens.flatten(1, 2))
+            queries = self.vision_queries.expand(B, -1, -1) if prefix is None else prefix
+            prefix = self.dictionary_encoder(queries, memory)
+        return first, context, prefix
+
+    def _action_stream(self, noisy_action: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor | None) -> Stream:
+        x = self.action_embed(noisy_action) + self.action_pos
+        mod = self.mot.action_time(tau)[1]
+        if prefix is not None and self.injection == "prefix":
+            zero = self.mot.action_time(torch.zeros_like(tau))[1]  # prefix tokens are clean: tau = 0
+            return Stream(torch.cat([prefix, x], 1), [(PREFIX, self.intervals), (ACTION, self.horizon)], [zero, mod])
+        return Stream(x, [(ACTION, self.horizon)], [mod])
+
+    def _injected(self, prefix: torch.Tensor | None) -> torch.Tensor | None:
+        return prefix if self.injection == "cross_attention" else None
+
+    # -- training ---------------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Joint flow-matching predictions; see the class docstring for keys and shapes."""
+        k, V, R, H = self.keys, self.intervals, self.latent_tokens, self.horizon
+        first, context, prefix = self._conditioning(tensordict)
+        B = first.shape[0]
+        noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels))
+        video_tau = get_input(tensordict, k.video_tau, (B,))
+        noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim))
+        action_tau = get_input(tensordict, k.action_tau, (B,))
+
+        future = self._embed_video(noisy_latent, V + 1).flatten(1, 2)
+        v_emb, v_mod = self.mot.video_time(video_tau)
+        v_zero = self.mot.video_time(torch.zeros_like(video_tau))[1]  # the clean first frame: tau = 0
+        video = Stream(torch.cat([first, future], 1), [(FIRST_FRAME, R), (FUTURE_VIDEO, V * R)], [v_zero, v_mod])
+        action = self._action_stream(noisy_action, action_tau, prefix)
+        xv, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
+
+        hidden = xa[:, -H:]
+        a_emb = self.mot.action_time(action_tau)[0]
+        tensordict.set(k.action_velocity, self.action_head(hidden, a_emb))
+        tensordict.set(k.video_velocity, self.video_head(xv[:, R:], v_emb).unflatten(1, (V, R)))
+        tensordict.set(k.action_hidden, hidden)
+        if prefix is not None:
+            tensordict.set(k.prefix, prefix)
+        return tensordict
+
+    # -- inference --------------------------------------------------------------------------------
+    def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
+        """Run the video expert once on the clean current frame (and the prefix); cache their per-layer K/V."""
+        first, context, prefix = self._conditioning(tensordict)
+        B = first.shape[0]
+        v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
+        video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
+        action = None
+        if prefix is not None and self.injection == "prefix":
+            a_zero = self.mot.action_time(torch.zeros(B, device=first.device))[1]
+            action = Stream(prefix, [(PREFIX, self.intervals)], [a_zero])
+        _, _, kv = self.mot(video, action, context, return_cache=True)
+        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix))
+
+    def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache."""
+        emb, mod = self.mot.action_time(tau)
+        stream = Stream(self.action_embed(noisy_action) + self.action_pos, [(ACTION, self.horizon)], [mod])
+        _, xa, _ = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv)
+        return self.action_head(xa, emb)
+
+    def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""
+        first, context, prefix = self._conditioning(tensordict)
+        B = first.shape[0]
+        v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
+        video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
+        action = self._action_stream(noisy_action, tau, prefix)
+        _, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
+        return self.action_head(xa[:, -self.horizon:], self.mot.action_time(tau)[0])
