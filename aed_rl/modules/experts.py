@@ -120,7 +120,7 @@ class ExpertLayer(nn.Module):
     Args:
         dim: expert width (``d_v`` or ``d_a``).
         heads, head_dim: joint-attention heads (shared by both experts).
-        context_dim: width of the text/state conditioning tokens.
+        context_dim: width of the conditioning tokens its cross-attention reads.
 
     Keyword Args:
         mlp_ratio: FFN expansion.
@@ -176,6 +176,10 @@ class ExpertLayer(nn.Module):
         return self._gated(x, self.ffn(h), stream, 5)
 
 
+def _context_embedding(context_dim: int, dim: int) -> nn.Module:
+    return nn.Sequential(nn.Linear(context_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
+
+
 class MixtureOfTransformers(nn.Module):
     """``layers`` joint layers of a video expert and an action expert.
 
@@ -217,11 +221,15 @@ class MixtureOfTransformers(nn.Module):
         super().__init__()
         self.video_time = TimeEmbedding(video_dim)
         self.action_time = TimeEmbedding(action_dim)
+        # Each expert embeds the conditioning once (Wan2.2's text embedding), so its
+        # layers' cross-attention reads expert-width tokens, not d_c-wide ones.
+        self.video_context = _context_embedding(context_dim, video_dim)
+        self.action_context = _context_embedding(context_dim, action_dim)
         self.video_layers = nn.ModuleList(
-            ExpertLayer(video_dim, heads, head_dim, context_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
+            ExpertLayer(video_dim, heads, head_dim, video_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
         )
         self.action_layers = nn.ModuleList(
-            ExpertLayer(action_dim, heads, head_dim, context_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
+            ExpertLayer(action_dim, heads, head_dim, action_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
             for _ in range(layers)
         )
 
@@ -252,13 +260,17 @@ class MixtureOfTransformers(nn.Module):
         video = None if video is None else Stream(video.x, video.segments, video.mods)
         action = None if action is None else Stream(action.x, action.segments, action.mods)
         streams = [s for s in (video, action) if s is not None]
+        contexts = (
+            None if video is None else self.video_context(context),
+            None if action is None else self.action_context(context),
+        )
         q_groups = torch.cat([s.groups() for s in streams])
         k_groups = q_groups if past is None else torch.cat([past.groups, q_groups])
         mask = joint_mask(q_groups, k_groups)
         cache = KVCache(groups=q_groups) if return_cache else None
         for i, (v_layer, a_layer) in enumerate(zip(self.video_layers, self.action_layers)):
-            pairs = [(s, layer) for s, layer in ((video, v_layer), (action, a_layer)) if s is not None]
-            qkv = [layer.project(s) for s, layer in pairs]
+            pairs = [(s, layer, c) for s, layer, c in zip((video, action), (v_layer, a_layer), contexts) if s is not None]
+            qkv = [layer.project(s) for s, layer, _ in pairs]
             q = torch.cat([t[0] for t in qkv], dim=2)
             k = torch.cat([t[1] for t in qkv], dim=2)
             v = torch.cat([t[2] for t in qkv], dim=2)
@@ -268,9 +280,9 @@ class MixtureOfTransformers(nn.Module):
             if past is not None:
                 k = torch.cat([past.keys[i], k], dim=2)
                 v = torch.cat([past.values[i], v], dim=2)
-            out = attend(q, k, v, mask).split([s.x.shape[1] for s, _ in pairs], dim=2)
-            for (s, layer), o in zip(pairs, out):
-                s.x = layer.finish(s, o, context, injected if layer is a_layer else None)
+            out = attend(q, k, v, mask).split([s.x.shape[1] for s, _, _ in pairs], dim=2)
+            for (s, layer, c), o in zip(pairs, out):
+                s.x = layer.finish(s, o, c, injected if layer is a_layer else None)
         return (
             video.x if video is not None else None,
             action.x if action is not None else None,

@@ -1,0 +1,64 @@
+import pytest
+import torch
+
+from aed_rl.modules import ActionExperienceDictionary, MLPActionEncoder
+
+
+def _make_dictionary(n=16, dim=8, intervals=3):
+    torch.manual_seed(0)
+    return ActionExperienceDictionary(num_entries=n, dim=dim, intervals=intervals)
+
+
+class TestActionExperienceDictionary:
+    def test_gradient_reaches_exactly_the_retrieved_rows(self):
+        aed = _make_dictionary()
+        ids = torch.tensor([[[1, 5, 16, 16], [5, 7, 2, 16], [16, 16, 16, 16]]])
+        mask = ids != 16
+        ids[0, 0, 3] = 9  # a real id whose mask is False: must not be retrieved
+        mask[0, 0, 3] = False
+        aed(ids, mask).square().sum().backward()
+        grad_rows = set(torch.nonzero(aed.table.weight.grad.abs().sum(-1)).flatten().tolist())
+        assert grad_rows == {1, 2, 5, 7}
+        assert aed.pad_id not in grad_rows
+
+    def test_masked_mean_and_empty_interval(self):
+        aed = _make_dictionary()
+        ids = torch.tensor([[[3, 4, 16], [16, 16, 16], [6, 6, 6]]])
+        mask = ids != 16
+        f = aed(ids, mask)
+        table = aed.table.weight
+        expected = aed.proj((table[3] + table[4]) / 2) + aed.position[0]
+        torch.testing.assert_close(f[0, 0], expected)
+        # an interval with no valid id pools to zeros: f = proj(0) + p, never NaN
+        torch.testing.assert_close(f[0, 1], aed.proj.bias + aed.position[1])
+        assert torch.isfinite(f).all()
+
+    def test_positions_order_intervals(self):
+        aed = _make_dictionary()
+        ids = torch.full((1, 3, 2), 4)
+        f = aed(ids, torch.ones_like(ids, dtype=torch.bool))
+        assert not torch.allclose(f[0, 0], f[0, 1])
+
+    @pytest.mark.parametrize("bad", [-1, 17])
+    def test_ids_out_of_range(self, bad):
+        aed = _make_dictionary()
+        ids = torch.zeros(1, 3, 2, dtype=torch.long)
+        ids[0, 1, 1] = bad
+        with pytest.raises(ValueError, match=r"token ids: values must lie in \[0, 16\]"):
+            aed(ids, torch.ones_like(ids, dtype=torch.bool))
+
+    def test_bad_shapes(self):
+        aed = _make_dictionary()
+        with pytest.raises(ValueError, match=r"token ids: expected shape \[1, 3, \*\]"):
+            aed(torch.zeros(1, 4, 2, dtype=torch.long), torch.ones(1, 4, 2, dtype=torch.bool))
+        with pytest.raises(ValueError, match="token mask"):
+            aed(torch.zeros(1, 3, 2, dtype=torch.long), torch.ones(1, 3, 3, dtype=torch.bool))
+        with pytest.raises(TypeError, match="integer"):
+            aed(torch.zeros(1, 3, 2), torch.ones(1, 3, 2, dtype=torch.bool))
+
+
+def test_mlp_encoder_matches_dictionary_interface():
+    enc = MLPActionEncoder(action_dim=4, dim=8, intervals=3)
+    assert enc(torch.randn(2, 3, 4)).shape == (2, 3, 8)
+    with pytest.raises(ValueError, match=r"aggregated actions: expected shape \[2, 3, 4\]"):
+        enc(torch.randn(2, 3, 5))

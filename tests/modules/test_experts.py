@@ -1,0 +1,94 @@
+import torch
+
+from aed_rl.modules.experts import (
+    ACTION,
+    FIRST_FRAME,
+    FUTURE_VIDEO,
+    PREFIX,
+    MixtureOfTransformers,
+    Stream,
+    joint_mask,
+)
+
+R, FU, P, H = 3, 6, 2, 4
+
+
+def _make_mot():
+    torch.manual_seed(0)
+    return MixtureOfTransformers(24, 16, layers=2, heads=2, head_dim=8, context_dim=12)
+
+
+def _run(mot, video_x, action_x):
+    B = video_x.shape[0]
+    tv = mot.video_time(torch.full((B,), 0.3))[1]
+    ta = mot.action_time(torch.full((B,), 0.7))[1]
+    v0, a0 = mot.video_time(torch.zeros(B))[1], mot.action_time(torch.zeros(B))[1]
+    video = Stream(video_x, [(FIRST_FRAME, R), (FUTURE_VIDEO, FU)], [v0, tv])
+    action = Stream(action_x, [(PREFIX, P), (ACTION, H)], [a0, ta])
+    context = torch.ones(B, 2, 12)
+    xv, xa, _ = mot(video, action, context)
+    return xv, xa
+
+
+# Perturbations are random, not constant: a per-token LayerNorm erases a constant shift.
+def _inputs():
+    g = torch.Generator().manual_seed(1)
+    return torch.randn(2, R + FU, 24, generator=g), torch.randn(2, P + H, 16, generator=g)
+
+
+def test_visibility_table():
+    groups = torch.tensor([FIRST_FRAME, FUTURE_VIDEO, PREFIX, ACTION])
+    m = joint_mask(groups, groups)
+    assert m.tolist() == [
+        [True, False, False, False],
+        [True, True, False, False],
+        [True, False, True, False],
+        [True, False, True, True],
+    ]
+
+
+def test_video_never_sees_actions():
+    mot = _make_mot()
+    xv, xa = _inputs()
+    ref_v, ref_a = _run(mot, xv, xa)
+    bumped = xa.clone()
+    bumped[:, P:] += torch.randn_like(bumped[:, :1]) * 3.0  # perturb the noisy action tokens
+    out_v, out_a = _run(mot, xv, bumped)
+    torch.testing.assert_close(out_v, ref_v)
+    torch.testing.assert_close(out_a[:, :P], ref_a[:, :P])  # the prefix does not see actions either
+    assert not torch.allclose(out_a[:, P:], ref_a[:, P:])
+
+
+def test_first_frame_does_not_see_future_and_actions_do_not_see_future():
+    mot = _make_mot()
+    xv, xa = _inputs()
+    ref_v, ref_a = _run(mot, xv, xa)
+    bumped = xv.clone()
+    bumped[:, R:] += torch.randn_like(bumped[:, :1]) * 3.0  # perturb the future (noisy) video tokens
+    out_v, out_a = _run(mot, bumped, xa)
+    torch.testing.assert_close(out_v[:, :R], ref_v[:, :R])
+    torch.testing.assert_close(out_a, ref_a)
+    assert not torch.allclose(out_v[:, R:], ref_v[:, R:])
+
+
+def test_first_frame_reaches_everyone():
+    mot = _make_mot()
+    xv, xa = _inputs()
+    ref_v, ref_a = _run(mot, xv, xa)
+    bumped = xv.clone()
+    bumped[:, :R] += torch.randn_like(bumped[:, :1]) * 3.0
+    out_v, out_a = _run(mot, bumped, xa)
+    assert not torch.allclose(out_v[:, R:], ref_v[:, R:])
+    assert not torch.allclose(out_a[:, :P], ref_a[:, :P])
+    assert not torch.allclose(out_a[:, P:], ref_a[:, P:])
+
+
+def test_prefix_does_not_reach_video():
+    mot = _make_mot()
+    xv, xa = _inputs()
+    ref_v, ref_a = _run(mot, xv, xa)
+    bumped = xa.clone()
+    bumped[:, :P] += torch.randn_like(bumped[:, :1]) * 3.0
+    out_v, out_a = _run(mot, xv, bumped)
+    torch.testing.assert_close(out_v, ref_v)
+    assert not torch.allclose(out_a[:, P:], ref_a[:, P:])

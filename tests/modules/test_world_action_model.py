@@ -1,0 +1,159 @@
+import pytest
+import torch
+
+from aed_rl import keys as K
+from aed_rl.config import get_preset
+from aed_rl.modules import AEDWorldActionModel, FlowMatchingSampler, tau_grid
+
+from conftest import DIMS
+
+
+def _param_names(model, prefix):
+    return {n for n, _ in model.named_parameters() if n.startswith(prefix)}
+
+
+class TestTrainingForward:
+    def test_contract_shapes(self, make_model, make_batch):
+        model, td = make_model(), make_batch()
+        cfg = get_preset("tiny")
+        out = model(td)
+        B, V, H = 2, cfg.intervals, cfg.horizon
+        assert out[K.ACTION_VELOCITY_KEY].shape == (B, H, DIMS["action_dim"])
+        assert out[K.VIDEO_VELOCITY_KEY].shape == (B, V, DIMS["latent_tokens"], DIMS["latent_channels"])
+        assert out[K.ACTION_HIDDEN_KEY].shape == (B, H, cfg.action_dim)
+        assert out[K.CONDITIONED_EMBEDDING_KEY].shape == (B, V, cfg.action_dim)
+        assert set(model.out_keys) <= set(out.keys(include_nested=True))
+
+    def test_everything_trainable_gets_gradient(self, make_model, make_batch):
+        model = make_model()
+        out = model(make_batch())
+        (out[K.ACTION_VELOCITY_KEY].square().mean() + out[K.VIDEO_VELOCITY_KEY].square().mean()).backward()
+        no_grad = [n for n, p in model.named_parameters()
+                   if p.grad is None and not n.startswith("transition_predictor")]
+        assert no_grad == []
+
+    def test_transition_predictor_submodule(self, make_model, make_batch):
+        model = make_model(transition_dim=16)
+        u = model(make_batch())[K.ACTION_HIDDEN_KEY]
+        h = torch.randn(2, 5, 16)
+        assert model.transition_predictor(h, u, torch.ones(2, 8, dtype=torch.bool)).shape == (2, 5, 16)
+        assert make_model(transition_dim=None).transition_predictor is None
+
+    def test_set_keys(self, make_model, make_batch):
+        model = make_model().set_keys(action_velocity="v_a", state=("obs", "s"))
+        td = make_batch()
+        td["obs", "s"] = td.pop(K.STATE_KEY)
+        assert "v_a" in model(td).keys()
+        with pytest.raises(ValueError, match="unknown keys"):
+            model.set_keys(nope="x")
+
+
+class TestAblations:
+    def test_parameter_sets(self, make_model):
+        full = make_model()
+        assert _param_names(full, "action_encoder.table")
+        assert _param_names(full, "visual_memory") and _param_names(full, "dictionary_encoder")
+        none = make_model(prefix="none")
+        for part in ("action_encoder", "visual_memory", "dictionary_encoder", "vision_queries"):
+            assert not _param_names(none, part)
+        no_vc = make_model(prefix="action_only")
+        assert _param_names(no_vc, "action_encoder") and not _param_names(no_vc, "visual_memory")
+        vision = make_model(prefix="vision_only")
+        assert not _param_names(vision, "action_encoder") and _param_names(vision, "vision_queries")
+        mlp = make_model(action_encoding="mlp")
+        assert _param_names(mlp, "action_encoder.mlp") and not _param_names(mlp, "action_encoder.table")
+        cross = make_model(injection="cross_attention")
+        assert _param_names(cross, "mot.action_layers.0.injection_attn")
+        assert not _param_names(full, "mot.action_layers.0.injection_attn")
+
+    def test_memory_query_count(self):
+        cfg = get_preset("tiny", memory_queries=7)
+        model = AEDWorldActionModel.from_config(cfg, **DIMS)
+        assert model.visual_memory.queries.shape == (7, cfg.action_dim)
+
+    @pytest.mark.parametrize(
+        "switches",
+        [dict(prefix="none"), dict(prefix="action_only"), dict(prefix="vision_only"),
+         dict(injection="cross_attention"), dict(action_encoding="mlp")],
+    )
+    def test_every_ablation_runs_and_samples(self, make_model, make_batch, switches):
+        model = make_model(**switches)
+        td = make_batch()
+        assert model(td.clone())[K.ACTION_VELOCITY_KEY].shape == (2, 8, 4)
+        noise = torch.randn(2, 8, 4)
+        cached = FlowMatchingSampler(model, steps=3, cached=True).sample(td, noise)
+        uncached = FlowMatchingSampler(model, steps=3, cached=False).sample(td, noise)
+        torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-5)
+
+
+class TestInference:
+    def test_tau_grid(self):
+        grid = tau_grid(4, 5.0)
+        assert grid[0] == 1 and grid[-1] == 0 and (grid[1:] < grid[:-1]).all()
+        torch.testing.assert_close(grid[2], torch.tensor(5 * 0.5 / (1 + 4 * 0.5)))
+
+    def test_cached_equals_uncached(self, make_model, make_batch):
+        model, td = make_model(), make_batch(batch=3)
+        noise = torch.randn(3, 8, 4)
+        cached = FlowMatchingSampler(model, steps=4, cached=True).sample(td, noise)
+        uncached = FlowMatchingSampler(model, steps=4, cached=False).sample(td, noise)
+        torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-5)
+
+    def test_cached_velocity_equals_training_forward(self, make_model, make_batch):
+        # the training forward also runs the future video tokens; actions must not care
+        model, td = make_model(), make_batch()
+        ref = model(td.clone())[K.ACTION_VELOCITY_KEY]
+        v = model.cached_action_velocity(model.prefill(td), td[K.NOISY_ACTION_KEY], td[K.ACTION_TAU_KEY])
+        torch.testing.assert_close(v, ref, rtol=1e-4, atol=1e-5)
+
+    def test_sampler_module_keys(self, make_model, make_batch):
+        model = make_model()
+        sampler = FlowMatchingSampler(model, steps=2)
+        assert K.TOKEN_IDS_KEY in sampler.in_keys and sampler.out_keys == [K.ACTION_CHUNK_KEY]
+        assert sampler(make_batch())[K.ACTION_CHUNK_KEY].shape == (2, 8, 4)
+
+
+class TestBadInput:
+    def test_missing_key(self, make_model, make_batch):
+        td = make_batch()
+        del td[K.STATE_KEY]
+        with pytest.raises(ValueError, match=r"missing input key \('observation', 'state'\) \(expected shape \[2, 5\]\)"):
+            make_model()(td)
+
+    def test_wrong_shapes(self, make_model, make_batch):
+        model = make_model()
+        td = make_batch()
+        td[K.NOISY_ACTION_KEY] = torch.randn(2, 7, 4)
+        with pytest.raises(ValueError, match=r"\('flow', 'noisy_action'\): expected shape \[2, 8, 4\], got \[2, 7, 4\]"):
+            model(td)
+        td = make_batch()
+        td[K.HISTORY_LATENT_KEY] = torch.randn(2, 4, 6, 8)
+        with pytest.raises(ValueError, match=r"\('history', 'latent'\): expected shape \[B, 5, 6, 8\]"):
+            model(td)
+
+    def test_ids_out_of_range(self, make_model, make_batch):
+        td = make_batch()
+        td[K.TOKEN_IDS_KEY][0, 0, 0] = 65
+        with pytest.raises(ValueError, match=r"token ids: values must lie in \[0, 64\]"):
+            make_model()(td)
+
+    def test_bad_preset_and_switches(self):
+        with pytest.raises(ValueError, match="divisible by aed_heads"):
+            get_preset("tiny", aed_heads=5)
+        with pytest.raises(ValueError, match="prefix='oops'"):
+            AEDWorldActionModel.from_config(get_preset("tiny"), prefix="oops", **DIMS)
+        with pytest.raises(ValueError, match="unknown preset"):
+            get_preset("huge")
+
+
+def test_paper_preset_builds_on_meta():
+    cfg = get_preset("paper")
+    with torch.device("meta"):
+        model = AEDWorldActionModel.from_config(cfg, action_dim=7, state_dim=8, latent_channels=48,
+                                                latent_tokens=392, vocab_size=2048, text_dim=4096,
+                                                transition_dim=1024)
+    video = sum(p.numel() for n, p in model.named_parameters() if "video" in n)
+    action = sum(p.numel() for n, p in model.named_parameters() if n.startswith("mot.action"))
+    assert 3.5e9 < video < 6e9  # Wan2.2-TI2V-5B-sized video expert
+    assert 0.5e9 < action < 1.5e9  # d_a=1024 attending with 24 x 128 heads
+    assert model.action_encoder.table.weight.shape == (2049, 1024)
