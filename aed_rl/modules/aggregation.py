@@ -81,8 +81,8 @@ def aggregate_history(actions: torch.Tensor, arm_mask: torch.Tensor | Sequence[b
         >>> import torch
         >>> a = torch.tensor([[1., 0.], [2., 1.], [3., -1.], [4., 1.]])  # (x, gripper)
         >>> aggregate_history(a, arm_mask=[True, False], intervals=2)
-        tensor([[ 3.,  1.],
-                [ 7.,  1.]])
+        tensor([[3., 1.],
+                [7., 1.]])
     """
     arm_mask = torch.as_tensor(arm_mask, dtype=torch.bool, device=getattr(actions, "device", None))
     _check(actions, arm_mask, intervals)
