@@ -1,4 +1,7 @@
 """TensorDictModules of the AED world action model."""
+from aed_rl.modules.action_tokenizer import ActionTokenizerModule
+from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator, aggregate_history, split_intervals
+from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
@@ -10,6 +13,12 @@ from aed_rl.modules.visual_memory import VisualMemoryCompressor
 from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCache, ModelKeys
 
 __all__ = [
+    "AggregationMode",
+    "HistoryActionAggregator",
+    "aggregate_history",
+    "split_intervals",
+    "FASTActionTokenizer",
+    "ActionTokenizerModule",
     "ActionExperienceDictionary",
     "AEDWorldActionModel",
     "Attention",
