@@ -5,10 +5,17 @@ from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
+from aed_rl.modules.instruction import (
+    HashingInstructionEncoder,
+    InstructionEncoder,
+    SentenceTransformerInstructionEncoder,
+)
 from aed_rl.modules.experts import KVCache, MixtureOfTransformers, Stream, joint_mask
 from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
 from aed_rl.modules.sampler import FlowMatchingSampler, shift_tau, tau_grid
+from aed_rl.modules.target_encoder import ConvTargetEncoder, FrozenImageEncoder, VAETargetEncoder
 from aed_rl.modules.transition import TransitionPredictor
+from aed_rl.modules.video_vae import ConvVideoVAE
 from aed_rl.modules.visual_memory import VisualMemoryCompressor
 from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCache, ModelKeys
 
@@ -20,6 +27,13 @@ __all__ = [
     "FASTActionTokenizer",
     "ActionTokenizerModule",
     "ActionExperienceDictionary",
+    "ConvTargetEncoder",
+    "ConvVideoVAE",
+    "FrozenImageEncoder",
+    "HashingInstructionEncoder",
+    "InstructionEncoder",
+    "SentenceTransformerInstructionEncoder",
+    "VAETargetEncoder",
     "AEDWorldActionModel",
     "Attention",
     "DictionaryEncoder",
@@ -35,6 +49,7 @@ __all__ = [
     "TransitionPredictor",
     "VisualMemoryCompressor",
     "joint_mask",
+    # HFVisionEncoder lives in aed_rl.modules.hf_vision (needs the [hf] extra).
     "shift_tau",
     "tau_grid",
 ]
