@@ -74,6 +74,8 @@ __all__ = [
     "VIDEO_TAU_KEY",
     "VIDEO_VELOCITY_KEY",
     "ACTION_HIDDEN_KEY",
+    # policy bookkeeping
+    "PLAN_STEP_KEY",
 ]
 
 # -- dataset / env bookkeeping ------------------------------------------------
@@ -139,3 +141,8 @@ VIDEO_VELOCITY_KEY = ("flow", "video_velocity")
 #: Action expert's final hidden states of the action tokens ``[*B, H, d_a]``
 #: (the MT loss's ``u``).
 ACTION_HIDDEN_KEY = ("flow", "action_hidden")
+
+# -- policy bookkeeping (written by AEDPolicy into rollouts) ---------------------
+#: Index of the executed action within the current chunk ``long [*B]``
+#: (0 = the chunk was just (re)planned).
+PLAN_STEP_KEY = ("aed", "plan_step")

@@ -12,6 +12,7 @@ from aed_rl.modules.instruction import (
 )
 from aed_rl.modules.experts import KVCache, MixtureOfTransformers, Stream, joint_mask
 from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
+from aed_rl.modules.policy import AEDPolicy
 from aed_rl.modules.sampler import FlowMatchingSampler, shift_tau, tau_grid
 from aed_rl.modules.target_encoder import ConvTargetEncoder, FrozenImageEncoder, VAETargetEncoder
 from aed_rl.modules.transition import TransitionPredictor
@@ -26,6 +27,7 @@ __all__ = [
     "split_intervals",
     "FASTActionTokenizer",
     "ActionTokenizerModule",
+    "AEDPolicy",
     "ActionExperienceDictionary",
     "ConvTargetEncoder",
     "ConvVideoVAE",

@@ -1,0 +1,156 @@
+"""AEDPolicy inside real TorchRL rollouts, on a small batched pixel env written here."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+
+from aed_rl import keys as K
+from aed_rl.config import get_preset
+from aed_rl.modules import (
+    AEDPolicy,
+    AEDWorldActionModel,
+    ConvVideoVAE,
+    FASTActionTokenizer,
+    HashingInstructionEncoder,
+    HistoryActionAggregator,
+)
+
+S, D_F, D_S = 16, 4, 5
+LOW, HIGH = torch.tensor([-2.0, -1.0, 0.0, -1.0]), torch.tensor([2.0, 1.0, 1.0, 1.0])
+
+
+class PointPixelEnv(EnvBase):
+    """A batched point-mass env: two 16x16 views side by side, state, instruction; env b ends after lengths[b] steps."""
+
+    def __init__(self, lengths=(5, 8)):
+        super().__init__(batch_size=torch.Size([len(lengths)]))
+        self.lengths = torch.tensor(lengths)
+        B = self.batch_size
+        self.observation_spec = Composite(
+            observation=Composite(
+                image=Bounded(0, 255, shape=(*B, 3, S, 2 * S), dtype=torch.uint8),
+                state=Unbounded(shape=(*B, D_S)),
+                shape=B,
+            ),
+            language_instruction=NonTensor(shape=B, example_data="reach the goal"),
+            shape=B,
+        )
+        self.action_spec = Bounded(LOW.expand(*B, D_F), HIGH.expand(*B, D_F), shape=(*B, D_F))
+        self.reward_spec = Unbounded(shape=(*B, 1))
+        self.pos = torch.zeros(*B, D_S)
+        self.t = torch.zeros(*B, dtype=torch.long)
+
+    def _obs(self):
+        image = torch.zeros(*self.batch_size, 3, S, 2 * S, dtype=torch.uint8)
+        xy = ((self.pos[:, :2].clamp(-1, 1) + 1) * (S - 1) / 2).long()
+        for b in range(self.batch_size[0]):
+            image[b, :, xy[b, 0], xy[b, 1]] = 255
+            image[b, :, xy[b, 1], S + xy[b, 0]] = 255
+        return {
+            ("observation", "image"): image,
+            ("observation", "state"): self.pos.clone(),
+            "language_instruction": ["reach the goal", "push the block"][: self.batch_size[0]],
+        }
+
+    def _reset(self, tensordict):
+        mask = torch.ones(self.batch_size, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(self.batch_size)
+        self.pos[mask] = 0.0
+        self.t[mask] = 0
+        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict({**self._obs(), "done": done, "terminated": done.clone()}, self.batch_size)
+
+    def _step(self, tensordict):
+        action = tensordict["action"]
+        self.pos[:, :D_F] += 0.05 * action
+        self.t += 1
+        done = (self.t >= self.lengths)[:, None]
+        return TensorDict(
+            {**self._obs(), "reward": -self.pos.norm(dim=-1, keepdim=True), "done": done, "terminated": done.clone()},
+            self.batch_size,
+        )
+
+    def _set_seed(self, seed):
+        torch.manual_seed(seed)
+
+
+def _make_policy(execute_steps=3, **switches):
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    vae = ConvVideoVAE(S, latent_channels=8, width=16, stages=2)
+    tokenizer = FASTActionTokenizer.fit(torch.rand(400, D_F) * 2 - 1, vocab_size=64, max_tokens=cfg.max_tokens)
+    model = AEDWorldActionModel.from_config(cfg, action_dim=D_F, state_dim=D_S, latent_channels=8,
+                                            latent_tokens=vae.latent_tokens(), vocab_size=tokenizer.vocab_size,
+                                            text_dim=16, **switches)
+    return AEDPolicy(
+        model, vae=vae, tokenizer=tokenizer, aggregator=HistoryActionAggregator([True, True, True, False], cfg.intervals),
+        instruction_encoder=HashingInstructionEncoder(embed_dim=16), history=cfg.history,
+        execute_steps=execute_steps, steps=2, action_low=LOW, action_high=HIGH,
+    )
+
+
+def _expected_plan_steps(length, total, n):
+    out, t = [], 0
+    for _ in range(total):
+        out.append(t % n)
+        t = t + 1 if t + 1 < length else 0  # the env resets after `length` steps
+    return out
+
+
+def test_rollout_replans_every_n_and_resets_at_episode_boundaries():
+    env = TransformedEnv(PointPixelEnv(lengths=(5, 8)), InitTracker())
+    policy = _make_policy(execute_steps=3)
+    rollout = env.rollout(14, policy, break_when_any_done=False)
+    assert rollout.batch_size == (2, 14)
+    plan_step = rollout[K.PLAN_STEP_KEY]
+    for b, length in enumerate((5, 8)):
+        assert plan_step[b].tolist() == _expected_plan_steps(length, 14, 3)
+    # env actions stay inside the bounds; the recorded history is the executed actions, normalised
+    action = rollout["action"]
+    assert ((action >= LOW - 1e-6) & (action <= HIGH + 1e-6)).all()
+    normalised = (action - LOW) / (HIGH - LOW) * 2 - 1
+    history = rollout[K.HISTORY_ACTION_KEY]
+    is_init = rollout["is_init"].squeeze(-1)
+    H_h = history.shape[-2]
+    for b in range(2):
+        start = 0
+        for t in range(14):
+            if is_init[b, t]:
+                start = t
+            assert (history[b, t] == 0).sum() >= (H_h - (t - start)) * D_F  # zero-padded at episode start
+            seen = t - start
+            if seen:
+                torch.testing.assert_close(history[b, t, H_h - seen:], normalised[b, start:t], atol=1e-5, rtol=1e-5)
+    assert is_init[0].nonzero().flatten().tolist() == [0, 5, 10]
+
+
+def test_history_frames_at_episode_start_repeat_the_current_frame():
+    env = TransformedEnv(PointPixelEnv(lengths=(4, 4)), InitTracker())
+    policy = _make_policy(execute_steps=2)
+    td = env.reset()
+    policy(td)
+    latent = policy.vae.encode(td["observation", "image"])
+    torch.testing.assert_close(policy._latents, latent[:, None].expand_as(policy._latents))
+
+
+def test_unbatched_env_and_precomputed_instruction_embedding():
+    policy = _make_policy(execute_steps=2)
+    td = PointPixelEnv(lengths=(3,)).reset()[0]
+    td.set(K.INSTRUCTION_EMBEDDING_KEY, torch.randn(4, 16))
+    out = policy(td)
+    assert out["action"].shape == (D_F,) and out[K.PLAN_STEP_KEY].shape == ()
+
+
+def test_bad_construction():
+    policy = _make_policy()
+    with pytest.raises(ValueError, match="tokenizer is required"):
+        AEDPolicy(policy.model, vae=policy.vae, aggregator=policy.aggregator, action_low=LOW, action_high=HIGH,
+                  instruction_encoder=policy.instruction_encoder, history=8)
+    with pytest.raises(ValueError, match=r"action_low/action_high: expected shape \[4\]"):
+        AEDPolicy(policy.model, vae=policy.vae, aggregator=policy.aggregator, tokenizer=policy.tokenizer,
+                  action_low=LOW[:3], action_high=HIGH, instruction_encoder=policy.instruction_encoder, history=8,
+                  execute_steps=2)
+    with pytest.raises(ValueError, match="missing image key"):
+        policy(TensorDict({}, []))
