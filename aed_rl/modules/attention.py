@@ -22,7 +22,7 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
     if mask is None:
         return F.scaled_dot_product_attention(q, k, v)
     empty = ~mask.any(-1, keepdim=True)
-    if bool(empty.any()):
+    if mask.device.type != "meta" and bool(empty.any()):  # meta tensors (FLOP counting) hold no values
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask | empty)
         return out.masked_fill(empty, 0.0)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
@@ -66,18 +66,23 @@ class Attention(nn.Module):
         """``[B, T, h*d_h] -> [B, h, T, d_h]``."""
         return x.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)
 
+    def keys_values(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``context: [B, T_k, kv_dim]`` -> K, V ``[B, h, T_k, d_h]`` (cacheable when the context is fixed)."""
+        k, v = self.to_kv(context).chunk(2, dim=-1)
+        return self.split_heads(k), self.split_heads(v)
+
     def forward(
         self,
         x: torch.Tensor,
         context: torch.Tensor | None = None,
         *,
         key_valid: torch.Tensor | None = None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """``x: [B, T_q, dim]``, ``context: [B, T_k, kv_dim]`` (``x`` if ``None``),
-        ``key_valid: bool [B, T_k]`` -> ``[B, T_q, dim]``."""
-        context = x if context is None else context
+        ``key_valid: bool [B, T_k]``, ``kv``: precomputed :meth:`keys_values` -> ``[B, T_q, dim]``."""
         q = self.split_heads(self.to_q(x))
-        k, v = (self.split_heads(t) for t in self.to_kv(context).chunk(2, dim=-1))
+        k, v = kv if kv is not None else self.keys_values(x if context is None else context)
         mask = None if key_valid is None else key_valid[:, None, None, :]
         out = attend(q, k, v, mask)
         return self.to_out(out.transpose(1, 2).flatten(2))
@@ -88,7 +93,7 @@ class FeedForward(nn.Sequential):
 
     def __init__(self, dim: int, mlp_ratio: float = 4.0) -> None:
         hidden = int(dim * mlp_ratio)
-        super().__init__(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+        super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
 
 class QueryBlock(nn.Module):

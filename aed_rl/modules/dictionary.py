@@ -60,7 +60,7 @@ class ActionExperienceDictionary(nn.Module):
             raise TypeError(f"token ids: expected an integer tensor, got {ids.dtype}")
         check_shape("token ids", ids, (*ids.shape[:-2], self.intervals, None))
         check_shape("token mask", mask, tuple(ids.shape))
-        if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) > self.pad_id):
+        if ids.device.type != "meta" and ids.numel() and (int(ids.min()) < 0 or int(ids.max()) > self.pad_id):
             raise ValueError(
                 f"token ids: values must lie in [0, {self.num_entries}] (valid ids 0..{self.num_entries - 1}, "
                 f"PAD {self.pad_id}); got min {int(ids.min())}, max {int(ids.max())}"

@@ -25,9 +25,10 @@ import math
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from aed_rl.modules.attention import Attention, FeedForward, attend
+from aed_rl.modules.attention import Attention, FeedForward
 
 __all__ = [
     "FIRST_FRAME",
@@ -91,6 +92,8 @@ class KVCache:
     keys: list[torch.Tensor] = field(default_factory=list)
     values: list[torch.Tensor] = field(default_factory=list)
     groups: torch.Tensor | None = None
+    #: the action expert's per-layer text/state cross-attention K/V (fixed for a chunk)
+    action_context: list[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=list)
 
 
 class TimeEmbedding(nn.Module):
@@ -135,7 +138,7 @@ class ExpertLayer(nn.Module):
         self.modulation = nn.Parameter(torch.randn(6, dim) / dim**0.5)
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.qkv = nn.Linear(dim, 3 * inner)
-        self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)
+        self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)  # per-head QK-norm
         self.k_norm = nn.RMSNorm(head_dim, eps=1e-6)
         self.out = nn.Linear(inner, dim)
         self.context_norm = nn.LayerNorm(dim, eps=1e-6)
@@ -148,36 +151,43 @@ class ExpertLayer(nn.Module):
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.ffn = FeedForward(dim, mlp_ratio)
 
-    def _modulate(self, x: torch.Tensor, stream: Stream, shift: int, scale: int) -> torch.Tensor:
-        parts = x.split(stream.lengths, dim=1)
-        out = []
-        for part, mod in zip(parts, stream.mods):
-            m = mod + self.modulation
-            out.append(part * (1 + m[:, scale, None]) + m[:, shift, None])
-        return torch.cat(out, dim=1)
+    def _segments(self, x: torch.Tensor, stream: Stream) -> list[torch.Tensor]:
+        return [x] if len(stream.mods) == 1 else list(x.split(stream.lengths, dim=1))
 
-    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, gate: int) -> torch.Tensor:
-        parts = y.split(stream.lengths, dim=1)
-        return x + torch.cat([p * (mod + self.modulation)[:, gate, None] for p, mod in zip(parts, stream.mods)], dim=1)
+    def _modulate(self, x: torch.Tensor, stream: Stream, mods: list[torch.Tensor], shift: int, scale: int) -> torch.Tensor:
+        out = [p * (1 + m[:, scale, None]) + m[:, shift, None] for p, m in zip(self._segments(x, stream), mods)]
+        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
-    def project(self, stream: Stream) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, mods: list[torch.Tensor], gate: int) -> torch.Tensor:
+        out = [p * m[:, gate, None] for p, m in zip(self._segments(y, stream), mods)]
+        return x + (out[0] if len(out) == 1 else torch.cat(out, dim=1))
+
+    def layer_mods(self, stream: Stream) -> list[torch.Tensor]:
+        """The stream's time modulation plus this layer's learned offset, per segment ``[B, 6, d]``."""
+        return [mod + self.modulation for mod in stream.mods]
+
+    def project(self, stream: Stream, mods: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Q, K, V ``[B, heads, T, head_dim]`` of the stream's tokens."""
-        h = self._modulate(self.norm1(stream.x), stream, 0, 1)
-        q, k, v = (t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2) for t in self.qkv(h).chunk(3, -1))
-        return self.q_norm(q), self.k_norm(k), v
+        h = self._modulate(self.norm1(stream.x), stream, mods, 0, 1)
+        q, k, v = self.qkv(h).unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4).unbind(0)
+        # F.rms_norm directly: nn.RMSNorm's dispatch costs ~3x on these small CPU tensors
+        q = F.rms_norm(q, (self.head_dim,), self.q_norm.weight, self.q_norm.eps)
+        k = F.rms_norm(k, (self.head_dim,), self.k_norm.weight, self.k_norm.eps)
+        return q, k, v
 
-    def finish(self, stream: Stream, attn: torch.Tensor, context: torch.Tensor, injected: torch.Tensor | None) -> torch.Tensor:
+    def finish(self, stream: Stream, mods: list[torch.Tensor], attn: torch.Tensor,
+               context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None) -> torch.Tensor:
         """Residual update of ``stream.x`` from the joint attention output ``[B, heads, T, head_dim]``."""
-        x = self._gated(stream.x, self.out(attn.transpose(1, 2).flatten(2)), stream, 2)
+        x = self._gated(stream.x, self.out(attn.transpose(1, 2).flatten(2)), stream, mods, 2)
         if self.injection_attn is not None:
             x = x + self.injection_attn(self.injection_norm(x), injected)
-        x = x + self.context_attn(self.context_norm(x), context)
-        h = self._modulate(self.norm2(x), stream, 3, 4)
-        return self._gated(x, self.ffn(h), stream, 5)
+        x = x + self.context_attn(self.context_norm(x), kv=context_kv)
+        h = self._modulate(self.norm2(x), stream, mods, 3, 4)
+        return self._gated(x, self.ffn(h), stream, mods, 5)
 
 
 def _context_embedding(context_dim: int, dim: int) -> nn.Module:
-    return nn.Sequential(nn.Linear(context_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
+    return nn.Sequential(nn.Linear(context_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
 
 class MixtureOfTransformers(nn.Module):
@@ -233,6 +243,14 @@ class MixtureOfTransformers(nn.Module):
             for _ in range(layers)
         )
 
+    def context_keys_values(self, context: torch.Tensor, expert: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per-layer text/state cross-attention K/V of ``expert`` (``"video"`` or ``"action"``)."""
+        embed, layers = (
+            (self.video_context, self.video_layers) if expert == "video" else (self.action_context, self.action_layers)
+        )
+        tokens = embed(context)
+        return [layer.context_attn.keys_values(tokens) for layer in layers]
+
     def forward(
         self,
         video: Stream | None,
@@ -260,29 +278,36 @@ class MixtureOfTransformers(nn.Module):
         video = None if video is None else Stream(video.x, video.segments, video.mods)
         action = None if action is None else Stream(action.x, action.segments, action.mods)
         streams = [s for s in (video, action) if s is not None]
-        contexts = (
-            None if video is None else self.video_context(context),
-            None if action is None else self.action_context(context),
-        )
         q_groups = torch.cat([s.groups() for s in streams])
         k_groups = q_groups if past is None else torch.cat([past.groups, q_groups])
-        mask = joint_mask(q_groups, k_groups)
-        cache = KVCache(groups=q_groups) if return_cache else None
+        mask = joint_mask(q_groups, k_groups)  # no empty rows: every group sees itself
+        context_kv = {
+            "video": None if video is None else self.context_keys_values(context, "video"),
+            "action": None if action is None else (
+                past.action_context if past is not None and past.action_context
+                else self.context_keys_values(context, "action")
+            ),
+        }
+        cache = None
+        if return_cache:
+            action_context = context_kv["action"] or self.context_keys_values(context, "action")
+            cache = KVCache(groups=q_groups, action_context=action_context)
         for i, (v_layer, a_layer) in enumerate(zip(self.video_layers, self.action_layers)):
-            pairs = [(s, layer, c) for s, layer, c in zip((video, action), (v_layer, a_layer), contexts) if s is not None]
-            qkv = [layer.project(s) for s, layer, _ in pairs]
-            q = torch.cat([t[0] for t in qkv], dim=2)
-            k = torch.cat([t[1] for t in qkv], dim=2)
-            v = torch.cat([t[2] for t in qkv], dim=2)
+            pairs = [(s, layer, name) for s, layer, name in ((video, v_layer, "video"), (action, a_layer, "action"))
+                     if s is not None]
+            mods = [layer.layer_mods(s) for s, layer, _ in pairs]
+            qkv = [layer.project(s, m) for (s, layer, _), m in zip(pairs, mods)]
+            q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
             if cache is not None:
                 cache.keys.append(k)
                 cache.values.append(v)
             if past is not None:
                 k = torch.cat([past.keys[i], k], dim=2)
                 v = torch.cat([past.values[i], v], dim=2)
-            out = attend(q, k, v, mask).split([s.x.shape[1] for s, _, _ in pairs], dim=2)
-            for (s, layer, c), o in zip(pairs, out):
-                s.x = layer.finish(s, o, c, injected if layer is a_layer else None)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            out = out.split([s.x.shape[1] for s, _, _ in pairs], dim=2)
+            for (s, layer, name), m, o in zip(pairs, mods, out):
+                s.x = layer.finish(s, m, o, context_kv[name][i], injected if name == "action" else None)
         return (
             video.x if video is not None else None,
             action.x if action is not None else None,

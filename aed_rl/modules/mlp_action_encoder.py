@@ -30,7 +30,7 @@ class MLPActionEncoder(nn.Module):
     def __init__(self, action_dim: int, dim: int, intervals: int) -> None:
         super().__init__()
         self.action_dim, self.intervals = action_dim, intervals
-        self.mlp = nn.Sequential(nn.Linear(action_dim, dim), nn.GELU(approximate="tanh"), nn.Linear(dim, dim))
+        self.mlp = nn.Sequential(nn.Linear(action_dim, dim), nn.GELU(), nn.Linear(dim, dim))
         self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
 
     def forward(self, aggregated: torch.Tensor) -> torch.Tensor:

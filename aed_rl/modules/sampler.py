@@ -77,10 +77,13 @@ class FlowMatchingSampler(TensorDictModuleBase):
             raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
         x = noise
         cache = model.prefill(tensordict) if self.cached else None
+        if cache is not None:
+            emb, mod = model.mot.action_time(self.taus[:-1])  # the whole grid in one call
         for i in range(self.steps):
             tau = self.taus[i].expand(batch)
             if cache is not None:
-                v = model.cached_action_velocity(cache, x, tau)
+                time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
+                v = model.cached_action_velocity(cache, x, tau, time=time)
             else:
                 v = model.action_velocity(tensordict, x, tau)
             x = x + (self.taus[i + 1] - self.taus[i]) * v

@@ -20,7 +20,15 @@ from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
 from aed_rl.modules.transition import TransitionPredictor
 from aed_rl.modules.visual_memory import VisualMemoryCompressor
 
-__all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache", "PREFIX_MODES", "INJECTION_MODES", "ACTION_ENCODINGS"]
+__all__ = [
+    "AEDWorldActionModel",
+    "ModelKeys",
+    "InferenceCache",
+    "PREFIX_MODES",
+    "INJECTION_MODES",
+    "ACTION_ENCODINGS",
+    "MEMORY_SOURCES",
+]
 
 #: ``aed``: the paper (dictionary + visual conditioning); ``action_only``: f*
 #: directly, no visual conditioning (-VC); ``vision_only``: learned queries
@@ -30,6 +38,11 @@ PREFIX_MODES = ("aed", "action_only", "vision_only", "none")
 INJECTION_MODES = ("prefix", "cross_attention")
 #: ``tokens``: FAST ids -> dictionary (Agg->Tok, Tok->Agg); ``mlp``: aggregated actions -> MLP.
 ACTION_ENCODINGS = ("tokens", "mlp")
+#: What the visual memory compresses: ``latent``: the VAE latents plus learned
+#: frame/patch positions (App. C.1: "historical visual features are extracted
+#: by the VAE"); ``video_tokens``: the video expert's embedded ``d_v`` tokens
+#: (Eq. 5's ``z_v^h in R^{R x d_v}``), ~``d_v / c_z`` times costlier.
+MEMORY_SOURCES = ("latent", "video_tokens")
 
 
 @dataclass
@@ -103,7 +116,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         transition_blocks: block counts. intervals: ``V``. horizon: ``H``.
         mlp_ratio: FFN expansion.
         prefix: one of :data:`PREFIX_MODES`. injection: one of :data:`INJECTION_MODES`.
-        action_encoding: one of :data:`ACTION_ENCODINGS`.
+        action_encoding: one of :data:`ACTION_ENCODINGS`. memory_source: one of :data:`MEMORY_SOURCES`.
 
     Examples:
         >>> import torch
@@ -150,12 +163,14 @@ class AEDWorldActionModel(TensorDictModuleBase):
         prefix: str = "aed",
         injection: str = "prefix",
         action_encoding: str = "tokens",
+        memory_source: str = "latent",
     ) -> None:
         super().__init__()
         for name, value, allowed in (
             ("prefix", prefix, PREFIX_MODES),
             ("injection", injection, INJECTION_MODES),
             ("action_encoding", action_encoding, ACTION_ENCODINGS),
+            ("memory_source", memory_source, MEMORY_SOURCES),
         ):
             if value not in allowed:
                 raise ValueError(f"AEDWorldActionModel: {name}={value!r}; expected one of {allowed}")
@@ -166,12 +181,15 @@ class AEDWorldActionModel(TensorDictModuleBase):
         self.model_dim, self.video_dim = model_dim, video_dim
         self.intervals, self.horizon = intervals, horizon
         self.prefix_mode, self.injection, self.action_encoding = prefix, injection, action_encoding
+        self.memory_source = memory_source
         self.keys = ModelKeys()
 
-        # Embeddings: latents -> d_v with spatial + frame positions (history 0..V, future V+1..2V).
+        # Embeddings: latents -> d_v with spatial + frame positions: current frame, then the V
+        # future ones; the V past frames come first when they too are video tokens.
         self.video_embed = nn.Linear(latent_channels, video_dim)
         self.spatial_pos = nn.Parameter(torch.randn(latent_tokens, video_dim) * 0.02)
-        self.frame_pos = nn.Parameter(torch.randn(2 * intervals + 1, video_dim) * 0.02)
+        self._current = intervals if memory_source == "video_tokens" else 0
+        self.frame_pos = nn.Parameter(torch.randn(self._current + intervals + 1, video_dim) * 0.02)
         self.action_embed = nn.Linear(action_dim, model_dim)
         self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
@@ -184,10 +202,14 @@ class AEDWorldActionModel(TensorDictModuleBase):
         elif uses_actions:
             self.action_encoder = MLPActionEncoder(action_dim, model_dim, intervals)
         self.vision_queries = nn.Parameter(torch.randn(intervals, model_dim) * 0.02) if prefix == "vision_only" else None
-        self.visual_memory = (
-            VisualMemoryCompressor(model_dim, video_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio)
-            if uses_vision else None
-        )
+        self.visual_memory = self.memory_pos = None
+        if uses_vision:
+            token_dim = latent_channels if memory_source == "latent" else video_dim
+            self.visual_memory = VisualMemoryCompressor(
+                model_dim, token_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio
+            )
+            if memory_source == "latent":  # frame and patch positions in latent space
+                self.memory_pos = nn.Parameter(torch.randn(intervals + 1, latent_tokens, latent_channels) * 0.02)
         self.dictionary_encoder = (
             DictionaryEncoder(model_dim, aed_heads, encoder_blocks, mlp_ratio=mlp_ratio) if uses_vision else None
         )
@@ -261,8 +283,9 @@ class AEDWorldActionModel(TensorDictModuleBase):
         state = get_input(td, k.state, (B, self.state_dim))
         text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim))
         context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
-        history_tokens = self._embed_video(history, 0)
-        first = history_tokens[:, V]
+        # only the current frame enters the video expert; the rest feed the memory
+        history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
+        first = history_tokens[:, V] if history_tokens is not None else self._embed_video(history[:, V:], 0)[:, 0]
         prefix = None
         if self.action_encoder is not None:
             if self.action_encoding == "mlp":
@@ -271,7 +294,8 @@ class AEDWorldActionModel(TensorDictModuleBase):
                 ids = get_input(td, k.token_ids, (B, V, "M"))
                 prefix = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
         if self.visual_memory is not None:
-            memory = self.visual_memory(history_tokens.flatten(1, 2))
+            source = history + self.memory_pos if self.memory_source == "latent" else history_tokens
+            memory = self.visual_memory(source.flatten(1, 2))
             queries = self.vision_queries.expand(B, -1, -1) if prefix is None else prefix
             prefix = self.dictionary_encoder(queries, memory)
         return first, context, prefix
@@ -298,7 +322,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim))
         action_tau = get_input(tensordict, k.action_tau, (B,))
 
-        future = self._embed_video(noisy_latent, V + 1).flatten(1, 2)
+        future = self._embed_video(noisy_latent, self._current + 1).flatten(1, 2)
         v_emb, v_mod = self.mot.video_time(video_tau)
         v_zero = self.mot.video_time(torch.zeros_like(video_tau))[1]  # the clean first frame: tau = 0
         video = Stream(torch.cat([first, future], 1), [(FIRST_FRAME, R), (FUTURE_VIDEO, V * R)], [v_zero, v_mod])
@@ -328,9 +352,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
         _, _, kv = self.mot(video, action, context, return_cache=True)
         return InferenceCache(kv=kv, context=context, injected=self._injected(prefix))
 
-    def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache."""
-        emb, mod = self.mot.action_time(tau)
+    def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
+                               time: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache.
+
+        ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once).
+        """
+        emb, mod = self.mot.action_time(tau) if time is None else time
         stream = Stream(self.action_embed(noisy_action) + self.action_pos, [(ACTION, self.horizon)], [mod])
         _, xa, _ = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv)
         return self.action_head(xa, emb)

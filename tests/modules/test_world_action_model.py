@@ -66,6 +66,11 @@ class TestAblations:
         assert _param_names(cross, "mot.action_layers.0.injection_attn")
         assert not _param_names(full, "mot.action_layers.0.injection_attn")
 
+    def test_memory_source(self, make_model):
+        latent, video = make_model(), make_model(memory_source="video_tokens")
+        assert latent.visual_memory.token_dim == DIMS["latent_channels"] and latent.memory_pos is not None
+        assert video.visual_memory.token_dim == get_preset("tiny").video_dim and video.memory_pos is None
+
     def test_memory_query_count(self):
         cfg = get_preset("tiny", memory_queries=7)
         model = AEDWorldActionModel.from_config(cfg, **DIMS)
@@ -74,7 +79,7 @@ class TestAblations:
     @pytest.mark.parametrize(
         "switches",
         [dict(prefix="none"), dict(prefix="action_only"), dict(prefix="vision_only"),
-         dict(injection="cross_attention"), dict(action_encoding="mlp")],
+         dict(injection="cross_attention"), dict(action_encoding="mlp"), dict(memory_source="video_tokens")],
     )
     def test_every_ablation_runs_and_samples(self, make_model, make_batch, switches):
         model = make_model(**switches)
