@@ -65,7 +65,7 @@ class FlowMatchingSampler(TensorDictModuleBase):
         self.in_keys = list(model.condition_keys)
         self.out_keys = [out_key]
 
-    @torch.no_grad()
+    @torch.inference_mode()  # cheaper per op than no_grad: no version counters
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``."""
         model = self.model

@@ -62,3 +62,25 @@ def test_mlp_encoder_matches_dictionary_interface():
     assert enc(torch.randn(2, 3, 4)).shape == (2, 3, 8)
     with pytest.raises(ValueError, match=r"aggregated actions: expected shape \[2, 3, 4\]"):
         enc(torch.randn(2, 3, 5))
+
+
+def test_dictionary_as_tensordict_module_with_tok_agg_ids():
+    # Tok->Agg (App. D.2): each interval's k raw actions are tokenized jointly; same ids/mask shapes
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    from aed_rl import keys as K
+    from aed_rl.modules import ActionTokenizerModule, FASTActionTokenizer, HistoryActionAggregator
+
+    torch.manual_seed(0)
+    tok = FASTActionTokenizer.fit(torch.rand(300, 4, 4) * 2 - 1, vocab_size=128, max_tokens=24)
+    aed = ActionExperienceDictionary(num_entries=tok.vocab_size, dim=8, intervals=4)
+    pipeline = TensorDictSequential(
+        HistoryActionAggregator([True, True, True, False], intervals=4, mode="tok_agg"),
+        ActionTokenizerModule(tok),
+        TensorDictModule(aed, in_keys=[K.TOKEN_IDS_KEY, K.TOKEN_MASK_KEY], out_keys=[K.ACTION_EMBEDDING_KEY]),
+    )
+    td = pipeline(TensorDict({K.HISTORY_ACTION_KEY: torch.rand(3, 16, 4) * 2 - 1}, batch_size=[3]))
+    assert td[K.AGGREGATED_ACTION_KEY].shape == (3, 4, 4, 4)
+    assert td[K.TOKEN_IDS_KEY].shape == (3, 4, 24)
+    assert td[K.ACTION_EMBEDDING_KEY].shape == (3, 4, 8) and torch.isfinite(td[K.ACTION_EMBEDDING_KEY]).all()

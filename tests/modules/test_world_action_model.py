@@ -5,7 +5,8 @@ from aed_rl import keys as K
 from aed_rl.config import get_preset
 from aed_rl.modules import AEDWorldActionModel, FlowMatchingSampler, tau_grid
 
-from conftest import DIMS
+# the same data-dependent sizes as conftest's factories
+DIMS = dict(action_dim=4, state_dim=5, latent_channels=8, latent_tokens=6, vocab_size=64, text_dim=12)
 
 
 def _param_names(model, prefix):
