@@ -135,7 +135,11 @@ class ExpertLayer(nn.Module):
         super().__init__()
         self.heads, self.head_dim = heads, head_dim
         inner = heads * head_dim
-        self.modulation = nn.Parameter(torch.randn(6, dim) / dim**0.5)
+        # rows: shift, scale, gate (attention), shift, scale, gate (FFN); scales act as
+        # ``x * scale`` (not ``1 + scale``), so they start near 1
+        init = torch.randn(6, dim) / dim**0.5
+        init[[1, 4]] += 1.0
+        self.modulation = nn.Parameter(init)
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.qkv = nn.Linear(dim, 3 * inner)
         self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)  # per-head QK-norm
@@ -154,17 +158,19 @@ class ExpertLayer(nn.Module):
     def _segments(self, x: torch.Tensor, stream: Stream) -> list[torch.Tensor]:
         return [x] if len(stream.mods) == 1 else list(x.split(stream.lengths, dim=1))
 
-    def _modulate(self, x: torch.Tensor, stream: Stream, mods: list[torch.Tensor], shift: int, scale: int) -> torch.Tensor:
-        out = [p * (1 + m[:, scale, None]) + m[:, shift, None] for p, m in zip(self._segments(x, stream), mods)]
+    def _modulate(self, x: torch.Tensor, stream: Stream, mods: list[tuple[torch.Tensor, ...]], shift: int, scale: int) -> torch.Tensor:
+        out = [torch.addcmul(m[shift], p, m[scale]) for p, m in zip(self._segments(x, stream), mods)]
         return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
-    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, mods: list[torch.Tensor], gate: int) -> torch.Tensor:
-        out = [p * m[:, gate, None] for p, m in zip(self._segments(y, stream), mods)]
-        return x + (out[0] if len(out) == 1 else torch.cat(out, dim=1))
+    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, mods: list[tuple[torch.Tensor, ...]], gate: int) -> torch.Tensor:
+        if len(mods) == 1:
+            return torch.addcmul(x, y, mods[0][gate])
+        return x + torch.cat([p * m[gate] for p, m in zip(self._segments(y, stream), mods)], dim=1)
 
-    def layer_mods(self, stream: Stream) -> list[torch.Tensor]:
-        """The stream's time modulation plus this layer's learned offset, per segment ``[B, 6, d]``."""
-        return [mod + self.modulation for mod in stream.mods]
+    def layer_mods(self, stream: Stream) -> list[tuple[torch.Tensor, ...]]:
+        """Per segment, ``(shift, scale, gate)`` of attention then FFN, each ``[B, 1, d]``:
+        the stream's time modulation plus this layer's learned offset."""
+        return [(mod + self.modulation).unsqueeze(2).unbind(1) for mod in stream.mods]
 
     def project(self, stream: Stream, mods: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Q, K, V ``[B, heads, T, head_dim]`` of the stream's tokens."""

@@ -67,11 +67,18 @@ class ModelKeys:
 
 @dataclass
 class InferenceCache:
-    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and prefix, the conditioning."""
+    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and prefix, the conditioning.
+
+    The prefix rides along the first Euler step (it never sees the actions, so
+    its K/V are the same either way) and is cached there: one pass through
+    the action layers fewer per chunk.
+    """
 
     kv: KVCache
     context: torch.Tensor
     injected: torch.Tensor | None
+    #: ``(e_v [B, V, d_a], its tau=0 modulation)`` until the first step has cached its K/V
+    pending_prefix: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 class OutputHead(nn.Module):
@@ -340,28 +347,42 @@ class AEDWorldActionModel(TensorDictModuleBase):
 
     # -- inference --------------------------------------------------------------------------------
     def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
-        """Run the video expert once on the clean current frame (and the prefix); cache their per-layer K/V."""
+        """Run the video expert once on the clean current frame and cache its per-layer K/V (and the conditioning)."""
         first, context, prefix = self._conditioning(tensordict)
         B = first.shape[0]
         v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
         video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
-        action = None
+        _, _, kv = self.mot(video, None, context, return_cache=True)
+        pending = None
         if prefix is not None and self.injection == "prefix":
-            a_zero = self.mot.action_time(torch.zeros(B, device=first.device))[1]
-            action = Stream(prefix, [(PREFIX, self.intervals)], [a_zero])
-        _, _, kv = self.mot(video, action, context, return_cache=True)
-        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix))
+            pending = (prefix, self.mot.action_time(torch.zeros(B, device=first.device))[1])
+        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix), pending_prefix=pending)
 
     def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
                                time: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache.
 
+        The first call also caches the prefix's K/V (``cache`` is updated in place).
         ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once).
         """
         emb, mod = self.mot.action_time(tau) if time is None else time
-        stream = Stream(self.action_embed(noisy_action) + self.action_pos, [(ACTION, self.horizon)], [mod])
-        _, xa, _ = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv)
-        return self.action_head(xa, emb)
+        x = self.action_embed(noisy_action) + self.action_pos
+        if cache.pending_prefix is None:
+            stream = Stream(x, [(ACTION, self.horizon)], [mod])
+            _, xa, _ = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv)
+            return self.action_head(xa, emb)
+        prefix, zero = cache.pending_prefix
+        V = self.intervals
+        stream = Stream(torch.cat([prefix, x], 1), [(PREFIX, V), (ACTION, self.horizon)], [zero, mod])
+        _, xa, new = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv, return_cache=True)
+        cache.kv = KVCache(
+            keys=[torch.cat([old, k[:, :, :V]], 2) for old, k in zip(cache.kv.keys, new.keys)],
+            values=[torch.cat([old, v[:, :, :V]], 2) for old, v in zip(cache.kv.values, new.values)],
+            groups=torch.cat([cache.kv.groups, new.groups[:V]]),
+            action_context=cache.kv.action_context,
+        )
+        cache.pending_prefix = None
+        return self.action_head(xa[:, V:], emb)
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""
