@@ -154,3 +154,23 @@ def test_bad_construction():
                   execute_steps=2)
     with pytest.raises(ValueError, match="missing image key"):
         policy(TensorDict({}, []))
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # TorchRL's own weight-updater deprecations
+def test_collector_batches_keep_replanning_across_resets():
+    from torchrl.collectors import Collector
+
+    policy = _make_policy(execute_steps=3)
+    collector = Collector(lambda: TransformedEnv(PointPixelEnv(lengths=(5, 8)), InitTracker()), policy,
+                          frames_per_batch=20, total_frames=40)
+    try:
+        for batch in collector:
+            plan_step, is_init = batch[K.PLAN_STEP_KEY], batch["is_init"].squeeze(-1)
+            assert (plan_step[is_init] == 0).all()
+            # between episode starts the chunk index cycles 0, 1, 2, 0, ...
+            for b in range(2):
+                for t in range(1, batch.shape[1]):
+                    if not is_init[b, t]:
+                        assert plan_step[b, t] == (plan_step[b, t - 1] + 1) % 3
+    finally:
+        collector.shutdown()
