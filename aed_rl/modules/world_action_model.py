@@ -98,6 +98,11 @@ class OutputHead(nn.Module):
 class AEDWorldActionModel(TensorDictModuleBase):
     """Video expert + action expert (mixture of transformers) with the AED prefix.
 
+    Alg. 1 steps 1-2: ``f* = AED(ids)`` (Eqs. 2-4), ``e_v = E(f*, memory(z_v^h))``
+    (Eqs. 5-6), ``a* = [e_v ; a_n]`` into the action expert (Eq. 6), prefix
+    tokens modulated at ``tau = 0``; both experts predict the flow velocity
+    ``eps - x`` of Eq. 2.
+
     Training forward (one call = both flow-matching predictions):
 
     - reads ``history_latent [B, V+1, R, c_z]`` (index ``V`` = current frame
