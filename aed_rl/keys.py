@@ -50,6 +50,7 @@ __all__ = [
     "STEP_KEY",
     "SUCCESS_KEY",
     "INSTRUCTION_EMBEDDING_KEY",
+    "SIMULATOR_STATE_KEY",
     # history
     "HISTORY_ACTION_KEY",
     "HISTORY_ACTION_VALID_KEY",
@@ -139,3 +140,9 @@ VIDEO_VELOCITY_KEY = ("flow", "video_velocity")
 #: Action expert's final hidden states of the action tokens ``[*B, H, d_a]``
 #: (the MT loss's ``u``).
 ACTION_HIDDEN_KEY = ("flow", "action_hidden")
+
+# -- simulator access (collectors only; never stored in datasets) -------------
+#: The simulator's full observation vector ``float [*B, d_sim]`` that the
+#: scripted experts read (Meta-World's 39-D observation; dm_control's
+#: concatenated proprio for its controllers).
+SIMULATOR_STATE_KEY = ("observation", "simulator_state")

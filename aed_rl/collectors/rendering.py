@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 
-__all__ = ["RenderingUnavailableError", "select_mujoco_gl", "CANDIDATE_BACKENDS"]
+__all__ = ["RenderingUnavailableError", "select_mujoco_gl", "rendering_unavailable", "CANDIDATE_BACKENDS"]
 
 CANDIDATE_BACKENDS = ("egl", "osmesa")
 
@@ -41,6 +41,11 @@ _HELP = (
 
 class RenderingUnavailableError(RuntimeError):
     """No OpenGL backend can render MuJoCo scenes in this environment."""
+
+
+def rendering_unavailable(error: BaseException | str) -> RenderingUnavailableError:
+    """The error to raise when creating a renderer with the current ``MUJOCO_GL`` failed."""
+    return RenderingUnavailableError(_HELP.format(tried=os.environ.get("MUJOCO_GL", "(unset)"), error=error))
 
 
 def _probe(backend: str) -> str | None:

@@ -1,0 +1,65 @@
+"""Natural-language instructions, one per task (Meta-World v3 and dm_control)."""
+from __future__ import annotations
+
+__all__ = ["METAWORLD_INSTRUCTIONS", "DM_CONTROL_INSTRUCTIONS"]
+
+#: Every Meta-World v3 task name -> the instruction given to the policy.
+METAWORLD_INSTRUCTIONS: dict[str, str] = {
+    "assembly-v3": "Pick up the ring by its handle and place it over the peg.",
+    "basketball-v3": "Pick up the ball and dunk it into the basketball hoop.",
+    "bin-picking-v3": "Pick up the cube from the left bin and place it in the right bin.",
+    "box-close-v3": "Pick up the lid and place it on top of the box to close it.",
+    "button-press-topdown-v3": "Press the button down from the top.",
+    "button-press-topdown-wall-v3": "Reach over the wall and press the button down from the top.",
+    "button-press-v3": "Press the button on the wall in front of you.",
+    "button-press-wall-v3": "Reach around the short wall and press the button.",
+    "coffee-button-v3": "Press the button on the coffee machine.",
+    "coffee-pull-v3": "Pull the coffee mug away from the coffee machine to the target.",
+    "coffee-push-v3": "Push the coffee mug under the coffee machine.",
+    "dial-turn-v3": "Turn the dial to rotate it.",
+    "disassemble-v3": "Grasp the ring by its handle and lift it off the peg.",
+    "door-close-v3": "Push the door closed.",
+    "door-lock-v3": "Turn the lock on the door to lock it.",
+    "door-open-v3": "Grasp the door handle and pull the door open.",
+    "door-unlock-v3": "Turn the lock on the door to unlock it.",
+    "hand-insert-v3": "Move the hand into the hole in the table.",
+    "drawer-close-v3": "Push the drawer closed.",
+    "drawer-open-v3": "Grasp the drawer handle and pull the drawer open.",
+    "faucet-open-v3": "Rotate the faucet handle to turn the faucet on.",
+    "faucet-close-v3": "Rotate the faucet handle to turn the faucet off.",
+    "hammer-v3": "Pick up the hammer and hammer the nail into the wall.",
+    "handle-press-side-v3": "Press the handle down from the side.",
+    "handle-press-v3": "Press the handle down.",
+    "handle-pull-side-v3": "Pull the handle up from the side.",
+    "handle-pull-v3": "Pull the handle up.",
+    "lever-pull-v3": "Pull the lever up.",
+    "pick-place-wall-v3": "Pick up the puck, lift it over the wall and place it at the goal.",
+    "pick-out-of-hole-v3": "Pick the peg up out of the hole.",
+    "pick-place-v3": "Pick up the puck and place it at the goal.",
+    "plate-slide-v3": "Slide the plate forward into the cabinet.",
+    "plate-slide-side-v3": "Slide the plate sideways into the cabinet.",
+    "plate-slide-back-v3": "Slide the plate back out of the cabinet.",
+    "plate-slide-back-side-v3": "Slide the plate sideways out of the cabinet.",
+    "peg-insert-side-v3": "Pick up the peg and insert it sideways into the hole.",
+    "peg-unplug-side-v3": "Unplug the peg sideways from the hole.",
+    "soccer-v3": "Push the ball into the goal.",
+    "stick-push-v3": "Grasp the stick and use it to push the thermos to the goal.",
+    "stick-pull-v3": "Grasp the stick and use it to pull the thermos to the goal.",
+    "push-v3": "Push the puck to the goal.",
+    "push-wall-v3": "Push the puck around the wall to the goal.",
+    "push-back-v3": "Pull the puck back to the goal.",
+    "reach-v3": "Reach the goal position with the gripper.",
+    "reach-wall-v3": "Reach over the wall to the goal position.",
+    "shelf-place-v3": "Pick up the puck and place it on the shelf.",
+    "sweep-into-v3": "Sweep the puck into the hole.",
+    "sweep-v3": "Sweep the puck off the edge of the table.",
+    "window-open-v3": "Slide the window open.",
+    "window-close-v3": "Slide the window closed.",
+}
+
+#: dm_control ``domain-task`` name -> instruction.
+DM_CONTROL_INSTRUCTIONS: dict[str, str] = {
+    "reacher-easy": "Move the tip of the arm onto the large target.",
+    "reacher-hard": "Move the tip of the arm onto the small target.",
+    "point_mass-easy": "Push the point mass to the target in the centre.",
+}

@@ -1,0 +1,175 @@
+"""Meta-World v3 tasks as TorchRL envs with two rendered camera views."""
+from __future__ import annotations
+
+import torch
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
+from aed_rl.collectors.rendering import select_mujoco_gl
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, INSTRUCTION_KEY, SIMULATOR_STATE_KEY, STATE_KEY, SUCCESS_KEY
+
+__all__ = ["MetaWorldEnv", "MT10_TASKS", "METAWORLD_TASKS", "METAWORLD_CAMERAS"]
+
+#: The MT10 benchmark's tasks, in the benchmark's order.
+MT10_TASKS: tuple[str, ...] = (
+    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
+)
+#: Every Meta-World v3 task name.
+METAWORLD_TASKS: tuple[str, ...] = tuple(sorted(METAWORLD_INSTRUCTIONS))
+#: Default views: a third-person camera and the camera riding on the gripper.
+METAWORLD_CAMERAS: tuple[str, ...] = ("corner", "gripperPOV")
+#: Cameras the Meta-World model renders upside down.
+_UPSIDE_DOWN = ("corner",)
+#: Proprio picked from the 39-D observation: hand xyz, gripper opening, goal xyz.
+_STATE_SLICES = (slice(0, 4), slice(36, 39))
+STATE_DIM = 7
+
+
+class MetaWorldEnv(EnvBase):
+    """A Meta-World v3 task with pixels, proprio and an instruction.
+
+    Each reset draws one of the benchmark's 50 task variations (object and
+    goal positions of ``metaworld.MT1(task, seed=task_set_seed)``) with the
+    env's seeded generator: Meta-World itself ignores ``reset(seed=...)``.
+
+    Args:
+        task: a Meta-World v3 task name (:data:`METAWORLD_TASKS`, e.g. ``"reach-v3"``).
+
+    Keyword Args:
+        image_size: side ``S`` of each square camera view (default 64).
+        cameras: camera names, concatenated left to right (default
+            :data:`METAWORLD_CAMERAS`).
+        max_steps: step limit; the episode is truncated there (default 500,
+            Meta-World's own limit).
+        post_success_steps: steps still taken after the first success before
+            ``terminated`` (0 = stop at success; demonstrations use a few so
+            they show the final approach).
+        task_set_seed: seed of the benchmark's variation set (use another one
+            to evaluate on unseen variations).
+        seed: seed of the per-reset variation choice.
+
+    Observation keys: ``IMAGE_KEY`` ``uint8 (3, S, n_cam*S)``; ``STATE_KEY``
+    ``float32 (7,)`` (hand xyz, gripper opening, goal xyz);
+    ``SIMULATOR_STATE_KEY`` ``float32 (39,)`` (for the scripted experts);
+    ``INSTRUCTION_KEY`` (str); ``SUCCESS_KEY`` ``bool ()``.
+    Action: ``float32 (4,)`` in [-1, 1] (xyz hand target delta, gripper effort).
+
+    Examples:
+        >>> env = MetaWorldEnv("reach-v3", image_size=16, max_steps=5, seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "observation", "image"].shape
+        torch.Size([3, 3, 16, 32])
+        >>> td[0]["language_instruction"]
+        'Reach the goal position with the gripper.'
+        >>> env.close()
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        image_size: int = 64,
+        cameras: tuple[str, ...] = METAWORLD_CAMERAS,
+        max_steps: int = 500,
+        post_success_steps: int = 0,
+        task_set_seed: int = 0,
+        seed: int | None = None,
+    ) -> None:
+        if task not in METAWORLD_INSTRUCTIONS:
+            raise ValueError(f"MetaWorldEnv: unknown task {task!r}; valid Meta-World v3 tasks: {list(METAWORLD_TASKS)}")
+        for name, value in (("max_steps", max_steps), ("post_success_steps", post_success_steps + 1)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"MetaWorldEnv: {name} must be a positive int, got {value!r}")
+        super().__init__(batch_size=torch.Size([]))
+        select_mujoco_gl()  # before the first `import mujoco`
+        import metaworld
+
+        from aed_rl.collectors.cameras import CameraRig
+
+        self.task = task
+        self.instruction = METAWORLD_INSTRUCTIONS[task]
+        self.max_steps = max_steps
+        self.post_success_steps = post_success_steps
+        benchmark = metaworld.MT1(task, seed=task_set_seed)
+        self._variations = benchmark.train_tasks
+        self._sim = benchmark.train_classes[task]()
+        self._sim.set_task(self._variations[0])
+        self._sim.max_path_length = max_steps + 1  # truncation is ours; never let Meta-World raise
+        self._rig = CameraRig(self._sim.model, cameras, image_size, flip=_UPSIDE_DOWN)
+        self._rng = torch.Generator()
+        self._rng.manual_seed(torch.seed() if seed is None else seed)
+        self._steps = 0
+        self._since_success: int | None = None
+        self._make_specs(image_size, len(cameras))
+
+    def _make_specs(self, size: int, n_cameras: int) -> None:
+        self.observation_spec = Composite(
+            observation=Composite(
+                image=Bounded(0, 255, shape=(3, size, n_cameras * size), dtype=torch.uint8),
+                state=Unbounded(shape=(STATE_DIM,), dtype=torch.float32),
+                simulator_state=Unbounded(shape=(39,), dtype=torch.float32),
+            ),
+            **{INSTRUCTION_KEY: NonTensor(shape=(), example_data=self.instruction)},
+            **{SUCCESS_KEY: Categorical(2, shape=(), dtype=torch.bool)},
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
+        flag = Categorical(2, shape=(1,), dtype=torch.bool)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
+
+    def _observation(self, obs, success: bool) -> TensorDictBase:
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        return TensorDict(
+            {
+                IMAGE_KEY: self._rig.render(self._sim.data),
+                STATE_KEY: torch.cat([obs[s] for s in _STATE_SLICES]),
+                SIMULATOR_STATE_KEY: obs,
+                INSTRUCTION_KEY: NonTensorData(self.instruction),
+                SUCCESS_KEY: torch.tensor(success),
+            },
+            batch_size=[],
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        choice = int(torch.randint(len(self._variations), (1,), generator=self._rng))
+        self._sim.set_task(self._variations[choice])
+        obs, _ = self._sim.reset()
+        self._steps = 0
+        self._since_success = None
+        out = self._observation(obs, False)
+        false = torch.zeros(1, dtype=torch.bool)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(ACTION_KEY).detach().to(torch.float32).clamp(-1, 1).numpy()
+        obs, reward, _, _, info = self._sim.step(action)
+        self._steps += 1
+        success = bool(info["success"])
+        if success and self._since_success is None:
+            self._since_success = 0
+        elif self._since_success is not None:
+            self._since_success += 1
+        terminated = self._since_success is not None and self._since_success >= self.post_success_steps
+        truncated = self._steps >= self.max_steps
+        out = self._observation(obs, success)
+        out.update(
+            {
+                "reward": torch.tensor([reward], dtype=torch.float32),
+                "terminated": torch.tensor([terminated]),
+                "truncated": torch.tensor([truncated]),
+                "done": torch.tensor([terminated or truncated]),
+            }
+        )
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng.manual_seed(torch.seed() if seed is None else seed)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self._rig.close()
+        self._sim.close()
+        super().close(raise_if_closed=raise_if_closed)
