@@ -172,6 +172,11 @@ class DMControlTaskEnv(DMControlWrapper):
         truncated = truncated or self._steps >= self.max_steps
         return obs, reward, terminated, truncated, terminated or truncated, info
 
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Camera names, left to right in ``IMAGE_KEY``."""
+        return self._rig.cameras
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         self._rig.close()
         super().close(raise_if_closed=raise_if_closed)

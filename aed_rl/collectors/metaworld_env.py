@@ -169,6 +169,11 @@ class MetaWorldEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng.manual_seed(torch.seed() if seed is None else seed)
 
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Camera names, left to right in ``IMAGE_KEY``."""
+        return self._rig.cameras
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         self._rig.close()
         self._sim.close()

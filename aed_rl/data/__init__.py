@@ -1,0 +1,18 @@
+"""On-disk demonstration datasets, training windows and normalisation statistics."""
+from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
+from aed_rl.data.manifest import FORMAT_VERSION, MANIFEST_NAME, DatasetManifest
+from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
+from aed_rl.data.windows import WindowSampler, WindowTransform
+
+__all__ = [
+    "DatasetManifest",
+    "DatasetWriter",
+    "DemonstrationDataset",
+    "DEFAULT_SCALE_FLOOR",
+    "FORMAT_VERSION",
+    "MANIFEST_NAME",
+    "MinMaxNormalizer",
+    "WindowSampler",
+    "WindowTransform",
+    "step_schema",
+]

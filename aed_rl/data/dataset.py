@@ -1,0 +1,233 @@
+"""Demonstration datasets on disk: a memmapped step TensorDict plus a JSON manifest.
+
+Layout of a dataset directory::
+
+    manifest.json          DatasetManifest, written last and atomically
+    steps/                 TorchRL ``LazyMemmapStorage`` (tensordict memmap: meta.json + .memmap files)
+
+One row per step ``t`` of every kept episode, episodes back to back:
+
+===================  ==============================  =========================================
+key                  dtype / shape                   meaning
+===================  ==============================  =========================================
+``IMAGE_KEY``        ``uint8 (3, S, n_cam*S)``       frame observed at ``t``
+``STATE_KEY``        ``float32 (d_s,)``              proprio at ``t``
+``ACTION_KEY``       ``float32 (d_f,)``              raw action taken at ``t``
+``EPISODE_ID_KEY``   ``int64 ()``                    episode index (manifest ``episodes``)
+``TASK_ID_KEY``      ``int64 ()``                    index into the manifest's ``tasks``
+``STEP_KEY``         ``int64 ()``                    ``t`` within the episode
+``SUCCESS_KEY``      ``bool ()``                     task solved in the observation at ``t``
+===================  ==============================  =========================================
+
+No pickle anywhere: tensordict's memmap format is JSON metadata + raw arrays.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorStorage
+
+from aed_rl.data.manifest import MANIFEST_NAME, DatasetManifest
+from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
+from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
+
+__all__ = ["DatasetWriter", "DemonstrationDataset", "step_schema"]
+
+#: What an episode handed to :meth:`DatasetWriter.add_episode` must hold.
+EPISODE_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
+
+
+def step_schema(manifest: DatasetManifest) -> dict:
+    """Per-step key -> ``(dtype, shape)`` of a dataset with this manifest."""
+    scalar = ()
+    return {
+        IMAGE_KEY: (torch.uint8, manifest.image_shape),
+        STATE_KEY: (torch.float32, (manifest.state_dim,)),
+        ACTION_KEY: (torch.float32, (manifest.action_dim,)),
+        EPISODE_ID_KEY: (torch.int64, scalar),
+        TASK_ID_KEY: (torch.int64, scalar),
+        STEP_KEY: (torch.int64, scalar),
+        SUCCESS_KEY: (torch.bool, scalar),
+    }
+
+
+class DatasetWriter:
+    """Appends episodes to a new dataset directory; :meth:`close` makes it loadable.
+
+    Rows go into a ``LazyMemmapStorage`` of ``capacity`` rows (its files are
+    sparse: unused capacity costs no disk). The manifest, with the min–max
+    action statistics of everything written, is written by :meth:`close`
+    only, so an interrupted collection leaves a directory that is refused.
+
+    Args:
+        path: the dataset directory (must not hold a dataset yet).
+
+    Keyword Args:
+        tasks, instructions, cameras, image_size, action_dim, state_dim,
+        arm_mask: see :class:`~aed_rl.data.manifest.DatasetManifest`.
+        capacity: the most rows the dataset may get.
+        scale_floor: floor on ``max - min`` of the action scaling.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> root = tempfile.mkdtemp()
+        >>> writer = DatasetWriter(root + "/ds", tasks=["reach-v3"], instructions=["Reach."],
+        ...     cameras=["a", "b"], image_size=4, action_dim=2, state_dim=3, arm_mask=[True, False],
+        ...     capacity=100)
+        >>> T = 5
+        >>> episode = TensorDict({("observation", "image"): torch.zeros(T, 3, 4, 8, dtype=torch.uint8),
+        ...     ("observation", "state"): torch.zeros(T, 3), "action": torch.rand(T, 2),
+        ...     "success": torch.zeros(T, dtype=torch.bool)}, [T])
+        >>> writer.add_episode(episode, task_id=0)
+        >>> writer.close().num_steps
+        5
+        >>> len(DemonstrationDataset(root + "/ds"))
+        5
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        tasks: Sequence[str],
+        instructions: Sequence[str],
+        cameras: Sequence[str],
+        image_size: int,
+        action_dim: int,
+        state_dim: int,
+        arm_mask: Sequence[bool],
+        capacity: int,
+        scale_floor: float = DEFAULT_SCALE_FLOOR,
+    ) -> None:
+        self.path = Path(path)
+        if (self.path / MANIFEST_NAME).exists() or (self.path / "steps").exists():
+            raise ValueError(f"DatasetWriter: {self.path} already holds a dataset; choose a new directory")
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"DatasetWriter: capacity must be a positive int, got {capacity!r}")
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.manifest = DatasetManifest(
+            tasks=list(tasks), instructions=list(instructions), cameras=list(cameras), image_size=image_size,
+            action_dim=action_dim, state_dim=state_dim, arm_mask=[bool(m) for m in arm_mask],
+            action_min=[0.0] * action_dim, action_max=[0.0] * action_dim, action_scale_floor=scale_floor,
+            episodes=[], num_steps=0,
+        )
+        self._schema = step_schema(self.manifest)
+        self._storage = LazyMemmapStorage(capacity, scratch_dir=self.path / self.manifest.storage)
+        self._action_min = torch.full((action_dim,), float("inf"))
+        self._action_max = torch.full((action_dim,), float("-inf"))
+        self.capacity = capacity
+
+    def add_episode(self, episode: TensorDictBase, task_id: int) -> None:
+        """Appends one episode.
+
+        Args:
+            episode: a ``[T]`` TensorDict with ``IMAGE_KEY``, ``STATE_KEY``,
+                ``ACTION_KEY`` and ``SUCCESS_KEY`` (shapes and dtypes as in the
+                module table; the ids are filled in here).
+            task_id: index into ``tasks``.
+        """
+        if episode.batch_dims != 1 or episode.shape[0] < 1:
+            raise ValueError(f"DatasetWriter.add_episode: expected a [T] TensorDict with T >= 1, got {episode.shape}")
+        if not 0 <= task_id < len(self.manifest.tasks):
+            raise ValueError(f"DatasetWriter.add_episode: task_id={task_id} not in [0, {len(self.manifest.tasks)})")
+        T, n = episode.shape[0], self.manifest.num_steps
+        if n + T > self.capacity:
+            raise ValueError(f"DatasetWriter.add_episode: {n} + {T} rows exceed capacity={self.capacity}")
+        rows = TensorDict(batch_size=[T])
+        for key in EPISODE_KEYS:
+            dtype, shape = self._schema[key]
+            value = episode.get(key, None)
+            if value is None or tuple(value.shape[1:]) != tuple(shape):
+                found = None if value is None else tuple(value.shape)
+                raise ValueError(f"DatasetWriter.add_episode: {key!r} must be ({T}, *{tuple(shape)}) {dtype}, got {found}")
+            rows.set(key, value.to(dtype))
+        episode_id = len(self.manifest.episodes)
+        rows.set(EPISODE_ID_KEY, torch.full((T,), episode_id, dtype=torch.int64))
+        rows.set(TASK_ID_KEY, torch.full((T,), task_id, dtype=torch.int64))
+        rows.set(STEP_KEY, torch.arange(T))
+        self._storage.set(torch.arange(n, n + T), rows)
+        actions = rows.get(ACTION_KEY)
+        self._action_min = torch.minimum(self._action_min, actions.amin(0))
+        self._action_max = torch.maximum(self._action_max, actions.amax(0))
+        self.manifest.episodes.append({"task_id": task_id, "start": n, "length": T})
+        self.manifest.num_steps = n + T
+
+    def close(self, expert_success: dict[str, dict[str, int]] | None = None) -> DatasetManifest:
+        """Writes the manifest (atomically, last): the dataset becomes loadable."""
+        if not self.manifest.episodes:
+            raise ValueError(f"DatasetWriter.close: no episodes were added to {self.path}; nothing to save")
+        self.manifest.action_min = self._action_min.tolist()
+        self.manifest.action_max = self._action_max.tolist()
+        self.manifest.expert_success = dict(expert_success or {})
+        self.manifest.write(self.path)
+        return self.manifest
+
+
+class DemonstrationDataset:
+    """A demonstration dataset loaded from disk (memmapped: nothing is read up front).
+
+    Args:
+        path: a directory written by :class:`DatasetWriter`.
+
+    Raises:
+        ValueError: naming the file and what was expected, when the manifest
+            is missing (interrupted collection) or foreign, or the step storage
+            does not match it.
+
+    Attributes:
+        manifest: the :class:`~aed_rl.data.manifest.DatasetManifest`.
+        steps: the memmapped step TensorDict ``[N]`` (see the module table).
+        normalizer: the :class:`MinMaxNormalizer` of the actions.
+
+    Examples:
+        >>> from torchrl.data import TensorDictReplayBuffer  # doctest: +SKIP
+        >>> ds = DemonstrationDataset("demos/mt10")  # doctest: +SKIP
+        >>> rb = TensorDictReplayBuffer(storage=ds.storage(), batch_size=64)  # doctest: +SKIP
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.manifest = DatasetManifest.read(self.path)
+        storage_dir = self.path / self.manifest.storage
+        try:
+            steps = TensorDict.load_memmap(storage_dir)
+        except Exception as err:  # tensordict raises several types for missing/short files
+            raise ValueError(f"{storage_dir}: cannot load the step storage ({type(err).__name__}: {err})") from err
+        n = self.manifest.num_steps
+        if steps.batch_dims != 1 or steps.shape[0] < n:
+            raise ValueError(f"{storage_dir}: holds {tuple(steps.shape)} rows, manifest expects at least {n}")
+        for key, (dtype, shape) in step_schema(self.manifest).items():
+            value = steps.get(key, None)
+            if value is None or value.dtype != dtype or tuple(value.shape[1:]) != tuple(shape):
+                found = None if value is None else (value.dtype, tuple(value.shape[1:]))
+                raise ValueError(f"{storage_dir}: {key!r} is {found}, manifest expects {(dtype, tuple(shape))}")
+        self.steps = steps[:n]
+        lengths = torch.tensor([ep["length"] for ep in self.manifest.episodes])
+        expected = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+        if not torch.equal(self.steps.get(EPISODE_ID_KEY), expected):
+            raise ValueError(f"{storage_dir}: episode ids do not match the manifest's episode index")
+        self.normalizer = MinMaxNormalizer(
+            self.manifest.action_min, self.manifest.action_max, scale_floor=self.manifest.action_scale_floor
+        )
+
+    def __len__(self) -> int:
+        return self.manifest.num_steps
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.manifest.episodes)
+
+    def episode(self, index: int) -> TensorDictBase:
+        """The rows ``[T]`` of episode ``index``."""
+        if not 0 <= index < self.num_episodes:
+            raise ValueError(f"DemonstrationDataset.episode: index {index} not in [0, {self.num_episodes})")
+        ep = self.manifest.episodes[index]
+        return self.steps[ep["start"]:ep["start"] + ep["length"]]
+
+    def storage(self) -> TensorStorage:
+        """A TorchRL storage over the steps (no copy), for ``TensorDictReplayBuffer``."""
+        return TensorStorage(self.steps)
