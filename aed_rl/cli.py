@@ -41,8 +41,21 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors.collection import add_collect_arguments
+
+    add_collect_arguments(parser)
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from aed_rl.collectors.collection import run_collect
+
+    return run_collect(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
+    "collect": (_collect_args, _collect),
 }
 
 

@@ -1,0 +1,251 @@
+"""Scripted-expert demonstrations -> an on-disk dataset (and the ``aed-rl collect`` command).
+
+Experts run through the TorchRL envs with ``env.rollout``; only successful
+episodes are kept, each recorded a few steps past its first success (so the
+final approach is in the data, DESIGN.md Sec. 7). Episodes are collected in
+worker processes with one torch thread each (two 2-thread processes on two
+cores thrash) and written by the parent through the public
+:class:`aed_rl.data.DatasetWriter`: collectors know the writer's API, never
+the storage format.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
+from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_tasks
+from aed_rl.data import DatasetManifest, DatasetWriter
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+
+__all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect"]
+
+_ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    task_id: int
+    episodes: tuple[int, ...]
+    seed: int
+    image_size: int
+    max_steps: int | None
+    post_success_steps: int
+
+
+@dataclass
+class CollectionReport:
+    """What a collection produced.
+
+    Attributes:
+        manifest: the written dataset's manifest.
+        attempted / succeeded: expert episodes per task.
+        env_steps: env steps taken, failed episodes included.
+        seconds: wall-clock time of the collection.
+    """
+
+    manifest: DatasetManifest
+    attempted: dict[str, int] = field(default_factory=dict)
+    succeeded: dict[str, int] = field(default_factory=dict)
+    env_steps: int = 0
+    seconds: float = 0.0
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.env_steps / max(self.seconds, 1e-9)
+
+    def table(self) -> str:
+        """Per-task expert success, one line each, then the totals."""
+        lines = [f"{task:28s} {self.succeeded[task]:4d}/{self.attempted[task]:<4d} "
+                 f"({100 * self.succeeded[task] / max(self.attempted[task], 1):5.1f} %)" for task in self.attempted]
+        total_ok, total = sum(self.succeeded.values()), sum(self.attempted.values())
+        lines.append(f"{'all':28s} {total_ok:4d}/{total:<4d} ({100 * total_ok / max(total, 1):5.1f} %)   "
+                     f"{self.env_steps} env steps in {self.seconds:.1f} s = {self.steps_per_second:.0f} steps/s "
+                     f"(with rendering), {self.manifest.num_steps} steps kept")
+        return "\n".join(lines)
+
+
+def _episode_seed(seed: int, task_id: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, task_id, episode]).generate_state(1)[0])
+
+
+# One env per worker process, reused while consecutive jobs share a task.
+_worker_env: tuple[tuple, object] | None = None
+
+
+def _env_for(job: _Job):
+    global _worker_env
+    key = (job.task, job.image_size, job.max_steps, job.post_success_steps)
+    if _worker_env is None or _worker_env[0] != key:
+        _close_worker_env()
+        _worker_env = (key, (make_env(job.task, image_size=job.image_size, max_steps=job.max_steps,
+                                      post_success_steps=job.post_success_steps), make_expert(job.task)))
+    return _worker_env[1]
+
+
+def _close_worker_env() -> None:
+    global _worker_env
+    if _worker_env is not None:
+        _worker_env[1][0].close()
+        _worker_env = None
+
+
+def _run_job(job: _Job) -> list[tuple[int, dict[str, np.ndarray] | None]]:
+    """Rolls out the job's episodes; per episode ``(steps, rows or None if failed)``."""
+    env, expert = _env_for(job)
+    out = []
+    for episode in job.episodes:
+        env.set_seed(_episode_seed(job.seed, job.task_id, episode))
+        with torch.no_grad():
+            rollout = env.rollout(env.max_steps + job.post_success_steps, expert, break_when_any_done=True)
+        ok = bool(rollout.get(("next", SUCCESS_KEY)).any())
+        rows = {str(key): rollout.get(key).numpy() for key in _ROW_KEYS} if ok else None
+        out.append((rollout.shape[0], rows))
+    return out
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def _probe_dims(task: str, image_size: int) -> dict:
+    env = make_env(task, image_size=image_size, max_steps=1)
+    dims = dict(action_dim=env.action_spec.shape[-1], state_dim=env.observation_spec[STATE_KEY].shape[-1],
+                cameras=list(env.cameras), instruction=env.instruction)
+    env.close()
+    return dims
+
+
+def collect_demonstrations(
+    tasks: str | Sequence[str],
+    episodes_per_task: int,
+    path: str | Path,
+    *,
+    image_size: int = 64,
+    max_steps: int | None = None,
+    post_success_steps: int = 5,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: bool = True,
+) -> CollectionReport:
+    """Runs the scripted experts and writes their successful episodes to ``path``.
+
+    Args:
+        tasks: task names or groups (``"mt10"``, ``"reach-v3,push-v3"``, a list;
+            see :func:`~aed_rl.collectors.registry.resolve_tasks`). All tasks
+            must share action and state sizes (one suite per dataset).
+        episodes_per_task: expert episodes attempted per task (each with its
+            own seeded task variation); the failed ones are dropped.
+        path: a new dataset directory.
+
+    Keyword Args:
+        image_size: side of each camera view (default 64).
+        max_steps: env step limit (``None``: the env's default).
+        post_success_steps: steps recorded after the first success (default 5).
+        seed: collection seed (episode ``e`` of task ``i`` uses a seed derived from ``(seed, i, e)``).
+        workers: processes (default: ``min(cpu_count, jobs)``; 1 runs in this process).
+        progress: show a tqdm progress bar.
+
+    Returns:
+        a :class:`CollectionReport` (per-task expert success, throughput).
+
+    Examples:
+        >>> import tempfile
+        >>> report = collect_demonstrations("point_mass-easy", 2, tempfile.mkdtemp() + "/pm",
+        ...                                 image_size=16, workers=1, progress=False)
+        >>> report.attempted
+        {'point_mass-easy': 2}
+    """
+    tasks = resolve_tasks(tasks)
+    if not isinstance(episodes_per_task, int) or episodes_per_task < 1:
+        raise ValueError(f"collect_demonstrations: episodes_per_task must be a positive int, got {episodes_per_task!r}")
+    start = time.perf_counter()
+    # Every Meta-World task has the same sizes and cameras: build one env for them all.
+    first_mw = next((t for t in tasks if t in METAWORLD_INSTRUCTIONS), None)
+    mw_dims = _probe_dims(first_mw, image_size) if first_mw else None
+    dims = [dict(mw_dims, instruction=METAWORLD_INSTRUCTIONS[t]) if t in METAWORLD_INSTRUCTIONS
+            else _probe_dims(t, image_size) for t in tasks]
+    for task, d in zip(tasks, dims):
+        if (d["action_dim"], d["state_dim"]) != (dims[0]["action_dim"], dims[0]["state_dim"]):
+            raise ValueError(f"collect_demonstrations: {task!r} has action/state dims {d['action_dim']}/{d['state_dim']}"
+                             f" but {tasks[0]!r} has {dims[0]['action_dim']}/{dims[0]['state_dim']}; "
+                             "collect one suite per dataset")
+    chunk = min(episodes_per_task, 5)
+    jobs = [_Job(task, i, tuple(range(e, min(e + chunk, episodes_per_task))), seed, image_size, max_steps,
+                 post_success_steps) for i, task in enumerate(tasks) for e in range(0, episodes_per_task, chunk)]
+    workers = min(os.cpu_count() or 1, len(jobs)) if workers is None else workers
+    if workers < 1:
+        raise ValueError(f"collect_demonstrations: workers must be >= 1, got {workers}")
+    limit = (max_steps or 500) + post_success_steps
+    writer = DatasetWriter(path, tasks=tasks, instructions=[d["instruction"] for d in dims],
+                           cameras=dims[0]["cameras"], image_size=image_size, action_dim=dims[0]["action_dim"],
+                           state_dim=dims[0]["state_dim"], arm_mask=arm_mask(tasks[0], dims[0]["action_dim"]),
+                           capacity=len(tasks) * episodes_per_task * limit)
+    report = CollectionReport(manifest=writer.manifest, attempted=dict.fromkeys(tasks, 0),
+                              succeeded=dict.fromkeys(tasks, 0))
+    bar = tqdm(total=len(tasks) * episodes_per_task, desc="collect", unit="ep", disable=not progress)
+    if workers == 1:
+        results = map(_run_job, jobs)
+        pool = None
+    else:
+        pool = torch.multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
+        results = pool.imap(_run_job, jobs)  # ordered: the dataset does not depend on timing
+    try:
+        for job, episodes in zip(jobs, results):
+            for steps, rows in episodes:
+                report.attempted[job.task] += 1
+                report.env_steps += steps
+                if rows is not None:
+                    report.succeeded[job.task] += 1
+                    episode = TensorDict({key: torch.from_numpy(rows[str(key)]) for key in _ROW_KEYS},
+                                         batch_size=[steps])
+                    writer.add_episode(episode, job.task_id)
+            bar.update(len(episodes))
+            bar.set_postfix(kept=sum(report.succeeded.values()))
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+        else:
+            _close_worker_env()
+    if not writer.manifest.episodes:
+        raise RuntimeError(f"collect_demonstrations: the experts solved none of {report.attempted}; nothing saved")
+    report.manifest = writer.close(
+        {t: {"attempted": report.attempted[t], "succeeded": report.succeeded[t]} for t in tasks}
+    )
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", default="mt10", help="task names or groups, comma separated (default: mt10)")
+    parser.add_argument("--episodes", type=int, default=10, help="expert episodes attempted per task")
+    parser.add_argument("--out", required=True, help="a new dataset directory")
+    parser.add_argument("--image-size", type=int, default=64, help="side of each camera view")
+    parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
+    parser.add_argument("--post-success-steps", type=int, default=5, help="steps recorded after success")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    report = collect_demonstrations(
+        args.tasks, args.episodes, args.out, image_size=args.image_size, max_steps=args.max_steps,
+        post_success_steps=args.post_success_steps, seed=args.seed, workers=args.workers,
+        progress=not args.no_progress,
+    )
+    print(report.table())
+    print(f"dataset: {args.out}")
+    return 0
