@@ -1,0 +1,147 @@
+"""Typed configs from TOML files plus ``key=value`` command-line overrides.
+
+Experiment configs are (nested) frozen dataclasses validated on construction;
+an experiment file under ``configs/`` is TOML whose tables mirror the
+dataclass nesting, and ``section.field=value`` overrides go on top:
+
+    aed-rl train --config configs/mt10_cpu.toml optim.lr=3e-4 steps=2000
+
+Values are parsed as TOML literals (``3e-4``, ``true``, ``"pick-place"``,
+``["reach", "push"]``); a bare word that is not a TOML literal is taken as a
+string, so ``tasks=["reach"]`` and ``preset=cpu`` both work. Every value is
+coerced to the field's declared type, and an unknown key is an error that lists
+the valid ones.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, Sequence, TypeVar
+
+__all__ = ["load_config", "apply_overrides", "config_to_dict"]
+
+C = TypeVar("C")
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected a table for {annotation.__name__}, got {value!r}")
+        return _build(annotation, value, where)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(annotation)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in (o for o in options if o is not type(None)):
+            try:
+                return _coerce(value, option, where)
+            except (TypeError, ValueError) as err:
+                errors.append(str(err))
+        raise TypeError(f"{where}: {value!r} fits none of {annotation}: {errors}")
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{where}: expected a list, got {value!r}")
+        args = typing.get_args(annotation)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise TypeError(f"{where}: expected {len(args)} items, got {len(value)}")
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+        item = args[0] if args else Any
+        return origin(_coerce(v, item, where) for v in value)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise TypeError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise TypeError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls: type[C], values: dict, where: str) -> C:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ValueError(f"{where or cls.__name__}: unknown key(s) {unknown}; valid: {sorted(fields)}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()}
+    return cls(**kwargs)
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A dataclass config as plain nested dicts/lists (JSON/TOML/checkpoint friendly)."""
+    return dataclasses.asdict(cfg)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(cfg: C, overrides: Sequence[str]) -> C:
+    """A new config with ``section.field=value`` overrides applied (and validated).
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> @dataclass(frozen=True)
+        ... class Train:
+        ...     steps: int = 10
+        ...     lr: float = 1e-4
+        >>> apply_overrides(Train(), ["steps=20", "lr=3e-4"])
+        Train(steps=20, lr=0.0003)
+    """
+    values = config_to_dict(cfg)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r} must look like section.field=value")
+        *path, leaf = key.strip().split(".")
+        node = values
+        for part in path:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"override {item!r}: {part!r} is not a config section")
+            node = node[part]
+        node[leaf] = _parse_value(text.strip())
+    return _build(type(cfg), values, "")
+
+
+def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequence[str] = ()) -> C:
+    """``cls`` defaults, then the TOML file at ``path`` (if any), then ``overrides``."""
+    cfg = cls()
+    if path is not None:
+        path = Path(path)
+        try:
+            values = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"config file {path} not found") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{path}: not valid TOML ({err})") from err
+        merged = _deep_merge(config_to_dict(cfg), values)
+        cfg = _build(cls, merged, "")
+    return apply_overrides(cfg, overrides)
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
