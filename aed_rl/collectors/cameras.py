@@ -11,6 +11,8 @@ frame (DESIGN.md Sec. 5: 166 ms -> 11-15 ms for two views).
 """
 from __future__ import annotations
 
+import atexit
+import weakref
 from collections.abc import Sequence
 
 import numpy as np
@@ -74,6 +76,8 @@ class CameraRig:
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        # A renderer garbage-collected after EGL shut down at exit raises noisy errors.
+        atexit.register(_close_if_alive, weakref.ref(self))
         self._buffer = np.empty((size, size * len(self.cameras), 3), dtype=np.uint8)
 
     def render(self, data) -> torch.Tensor:
@@ -92,3 +96,9 @@ class CameraRig:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def _close_if_alive(ref: "weakref.ref[CameraRig]") -> None:
+    rig = ref()
+    if rig is not None:
+        rig.close()

@@ -155,10 +155,11 @@ class DMControlTaskEnv(DMControlWrapper):
         return super().read_action(action).astype(np.float64)
 
     def _reset_output_transform(self, reset_data):
+        out = super()._reset_output_transform(reset_data)  # runs _output_transform: reset the counters after
         self._steps = 0
         self._since_success = None
         self._success = False
-        return super()._reset_output_transform(reset_data)
+        return out
 
     def _output_transform(self, timestep_tuple):
         obs, reward, terminated, truncated, done, info = super()._output_transform(timestep_tuple)

@@ -2,6 +2,7 @@
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.data.manifest import FORMAT_VERSION, MANIFEST_NAME, DatasetManifest
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
+from aed_rl.data.synthetic import write_synthetic_dataset
 from aed_rl.data.windows import WindowSampler, WindowTransform
 
 __all__ = [
@@ -15,4 +16,5 @@ __all__ = [
     "WindowSampler",
     "WindowTransform",
     "step_schema",
+    "write_synthetic_dataset",
 ]

@@ -184,9 +184,17 @@ class DemonstrationDataset:
         normalizer: the :class:`MinMaxNormalizer` of the actions.
 
     Examples:
-        >>> from torchrl.data import TensorDictReplayBuffer  # doctest: +SKIP
-        >>> ds = DemonstrationDataset("demos/mt10")  # doctest: +SKIP
-        >>> rb = TensorDictReplayBuffer(storage=ds.storage(), batch_size=64)  # doctest: +SKIP
+        >>> import tempfile
+        >>> from torchrl.data import TensorDictReplayBuffer
+        >>> from aed_rl.data.synthetic import write_synthetic_dataset
+        >>> root = tempfile.mkdtemp() + "/ds"
+        >>> _ = write_synthetic_dataset(root)
+        >>> ds = DemonstrationDataset(root)
+        >>> ds.episode(1)["step"].tolist()
+        [0, 1, 2, 3, 4, 5, 6]
+        >>> rb = TensorDictReplayBuffer(storage=ds.storage(), batch_size=8)
+        >>> rb.sample()["observation", "image"].shape
+        torch.Size([8, 3, 16, 32])
     """
 
     def __init__(self, path: str | Path) -> None:

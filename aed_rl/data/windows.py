@@ -63,10 +63,14 @@ class WindowSampler:
         with_instruction: add the instruction strings (default True).
 
     Examples:
-        >>> sampler = WindowSampler(dataset, history=8, intervals=4, horizon=8)  # doctest: +SKIP
-        >>> batch = sampler.sample(64)  # doctest: +SKIP
-        >>> batch["history", "image"].shape  # doctest: +SKIP
-        torch.Size([64, 5, 3, 16, 32])
+        >>> import tempfile
+        >>> from aed_rl.data.synthetic import write_synthetic_dataset
+        >>> dataset = write_synthetic_dataset(tempfile.mkdtemp() + "/ds")
+        >>> sampler = WindowSampler(dataset, history=8, intervals=4, horizon=8)
+        >>> batch = sampler.sample(64)
+        >>> batch["history", "image"].shape, batch["vla_action", "chunk"].shape
+        (torch.Size([64, 5, 3, 16, 32]), torch.Size([64, 8, 4]))
+        >>> raw = dataset.normalizer.unnormalize(batch["vla_action", "chunk"])
     """
 
     def __init__(
@@ -169,11 +173,14 @@ class WindowTransform(Transform):
         sampler: the :class:`WindowSampler` of the dataset the buffer reads.
 
     Examples:
-        >>> from torchrl.data import TensorDictReplayBuffer  # doctest: +SKIP
-        >>> rb = TensorDictReplayBuffer(storage=dataset.storage(), batch_size=64,  # doctest: +SKIP
+        >>> import tempfile
+        >>> from torchrl.data import TensorDictReplayBuffer
+        >>> from aed_rl.data.synthetic import write_synthetic_dataset
+        >>> dataset = write_synthetic_dataset(tempfile.mkdtemp() + "/ds")
+        >>> rb = TensorDictReplayBuffer(storage=dataset.storage(), batch_size=16,
         ...     transform=WindowTransform(WindowSampler(dataset)))
-        >>> rb.sample()[("vla_action", "chunk")].shape  # doctest: +SKIP
-        torch.Size([64, 32, 4])
+        >>> rb.sample()["vla_action", "chunk"].shape
+        torch.Size([16, 32, 4])
     """
 
     def __init__(self, sampler: WindowSampler) -> None:
