@@ -1,31 +1,42 @@
-"""Envs, scripted experts, demonstration collection and evaluation rollouts."""
-from aed_rl.collectors.cameras import CameraRig
-from aed_rl.collectors.collection import CollectionReport, collect_demonstrations
-from aed_rl.collectors.dm_control_env import DM_CONTROL_TASKS, DMControlTaskEnv
-from aed_rl.collectors.experts import MetaWorldExpert, PointMassExpert, ReacherExpert
-from aed_rl.collectors.instructions import DM_CONTROL_INSTRUCTIONS, METAWORLD_INSTRUCTIONS
-from aed_rl.collectors.metaworld_env import METAWORLD_CAMERAS, METAWORLD_TASKS, MT10_TASKS, MetaWorldEnv
-from aed_rl.collectors.registry import EXPERT_TASKS, TASK_GROUPS, arm_mask, make_env, make_expert, resolve_tasks
+"""Envs, scripted experts, demonstration collection and evaluation rollouts.
 
-__all__ = [
-    "CameraRig",
-    "CollectionReport",
-    "collect_demonstrations",
-    "DMControlTaskEnv",
-    "DM_CONTROL_TASKS",
-    "DM_CONTROL_INSTRUCTIONS",
-    "EXPERT_TASKS",
-    "MetaWorldEnv",
-    "MetaWorldExpert",
-    "METAWORLD_CAMERAS",
-    "METAWORLD_INSTRUCTIONS",
-    "METAWORLD_TASKS",
-    "MT10_TASKS",
-    "PointMassExpert",
-    "ReacherExpert",
-    "TASK_GROUPS",
-    "arm_mask",
-    "make_env",
-    "make_expert",
-    "resolve_tasks",
-]
+Names are imported lazily: importing ``aed_rl.collectors.rendering`` must not
+import MuJoCo (TorchRL's envs do), so that ``select_mujoco_gl`` can still
+choose the OpenGL backend.
+"""
+from importlib import import_module
+
+_EXPORTS = {
+    "CameraRig": "cameras",
+    "CollectionReport": "collection",
+    "collect_demonstrations": "collection",
+    "DMControlTaskEnv": "dm_control_env",
+    "DM_CONTROL_TASKS": "dm_control_env",
+    "DM_CONTROL_INSTRUCTIONS": "instructions",
+    "METAWORLD_INSTRUCTIONS": "instructions",
+    "MetaWorldEnv": "metaworld_env",
+    "METAWORLD_CAMERAS": "metaworld_env",
+    "METAWORLD_TASKS": "metaworld_env",
+    "MT10_TASKS": "metaworld_env",
+    "MetaWorldExpert": "experts",
+    "PointMassExpert": "experts",
+    "ReacherExpert": "experts",
+    "EXPERT_TASKS": "registry",
+    "TASK_GROUPS": "registry",
+    "arm_mask": "registry",
+    "make_env": "registry",
+    "make_expert": "registry",
+    "resolve_tasks": "registry",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'aed_rl.collectors' has no attribute {name!r}")
+    return getattr(import_module(f"aed_rl.collectors.{_EXPORTS[name]}"), name)
+
+
+def __dir__():
+    return __all__

@@ -1,0 +1,94 @@
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from aed_rl.collectors import MetaWorldEnv, MetaWorldExpert, METAWORLD_INSTRUCTIONS, METAWORLD_TASKS, MT10_TASKS
+from aed_rl.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
+
+pytestmark = pytest.mark.render
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = MetaWorldEnv("drawer-open-v3", image_size=16, max_steps=8, seed=0)
+    yield env
+    env.close()
+
+
+def test_specs_and_keys(env):
+    check_env_specs(env)
+    td = env.reset()
+    assert td[IMAGE_KEY].shape == (3, 16, 32) and td[IMAGE_KEY].dtype == torch.uint8
+    assert td[STATE_KEY].shape == (7,)
+    assert td[INSTRUCTION_KEY] == METAWORLD_INSTRUCTIONS["drawer-open-v3"]
+    assert td[SUCCESS_KEY].dtype == torch.bool and not td[SUCCESS_KEY]
+
+
+def test_two_cameras_differ_and_are_not_black(env):
+    image = env.reset()[IMAGE_KEY]
+    left, right = image[..., :16], image[..., 16:]
+    assert left.float().mean() > 20 and right.float().mean() > 20
+    assert (left.float() - right.float()).abs().mean() > 10
+
+
+def test_corner_view_is_flipped_right_side_up():
+    from aed_rl.collectors import CameraRig
+
+    env = MetaWorldEnv("reach-v3", image_size=16, cameras=("corner",), seed=0)
+    image = env.reset()[IMAGE_KEY]
+    model, data = env._sim.model, env._sim.data
+    # MuJoCo's image "up" is the camera frame's y axis: Meta-World mounts `corner` with it pointing down.
+    assert data.cam_xmat[model.camera("corner").id].reshape(3, 3)[2, 1] < 0
+    raw = CameraRig(model, ["corner"], 16)
+    upside_down = raw.render(data)
+    raw.close()
+    env.close()
+    assert torch.equal(image, upside_down.flip(1, 2)) and not torch.equal(image, upside_down)
+
+
+def test_two_envs_in_one_process_render_their_own_scenes():
+    a = MetaWorldEnv("reach-v3", image_size=16, seed=0)
+    frame_a = a.reset()[IMAGE_KEY]
+    b = MetaWorldEnv("window-close-v3", image_size=16, seed=0)
+    frame_b = b.reset()[IMAGE_KEY]
+    again_a = a._rig.render(a._sim.data)  # same state as frame_a, drawn after b's context was created
+    a.close()
+    b.close()
+    assert torch.equal(again_a, frame_a)
+    assert not torch.equal(frame_a, frame_b)
+
+
+def test_seeded_variations():
+    def goals(seed):
+        env = MetaWorldEnv("reach-v3", image_size=8, seed=seed)
+        out = [env.reset()[STATE_KEY][4:].clone() for _ in range(3)]
+        env.close()
+        return torch.stack(out)
+
+    first, same, other = goals(1), goals(1), goals(2)
+    assert torch.equal(first, same)
+    assert not torch.equal(first, other)
+    assert not torch.equal(first[0], first[1])  # a new variation per reset
+
+
+def test_expert_succeeds_and_done_comes_after_post_success_steps():
+    env = MetaWorldEnv("reach-v3", image_size=8, post_success_steps=3, seed=0)
+    td = env.rollout(500, MetaWorldExpert("reach-v3"), break_when_any_done=True)
+    env.close()
+    success = td["next", SUCCESS_KEY]
+    first = int(success.float().argmax())
+    assert success.any() and td.shape[0] == first + 4
+    assert td["next", "terminated"][-1].item() and not td["next", "done"][:-1].any()
+
+
+def test_unknown_task_lists_valid_ones():
+    with pytest.raises(ValueError, match=r"unknown task 'reach'.*'reach-v3'"):
+        MetaWorldEnv("reach")
+
+
+def test_every_task_has_an_instruction_and_mt10_is_included():
+    import metaworld
+
+    assert set(METAWORLD_TASKS) == set(metaworld.ALL_V3_ENVIRONMENTS)
+    assert set(MT10_TASKS) <= set(METAWORLD_TASKS) and len(MT10_TASKS) == 10
+    assert all(len(METAWORLD_INSTRUCTIONS[t]) > 10 for t in METAWORLD_TASKS)
