@@ -12,6 +12,7 @@ frame (DESIGN.md Sec. 5: 166 ms -> 11-15 ms for two views).
 from __future__ import annotations
 
 import atexit
+import os
 import weakref
 from collections.abc import Sequence
 
@@ -68,6 +69,7 @@ class CameraRig:
         self._flip = {c: c in set(flip) for c in self.cameras}
         # Must be set before the renderer builds its GL context from the model.
         model.vis.quality.offsamples = 0
+        _check_backend(mujoco)
         try:
             self._renderer = mujoco.Renderer(model, height=size, width=size)
         except Exception as err:  # mujoco raises FatalError/RuntimeError/ImportError by backend
@@ -96,6 +98,19 @@ class CameraRig:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def _check_backend(mujoco) -> None:
+    """MuJoCo binds its GL backend at import: catch an import that came before ``MUJOCO_GL`` was set."""
+    from mujoco import gl_context
+
+    wanted = os.environ.get("MUJOCO_GL")
+    bound = getattr(gl_context.GLContext, "__module__", "").rsplit(".", 1)[-1]
+    if wanted in ("egl", "osmesa") and bound != wanted:
+        raise rendering_unavailable(
+            f"mujoco was imported before MUJOCO_GL={wanted} was chosen and is bound to {bound or 'no backend'}; "
+            "import aed_rl (or set MUJOCO_GL) before importing mujoco"
+        )
 
 
 def _close_if_alive(ref: "weakref.ref[CameraRig]") -> None:
