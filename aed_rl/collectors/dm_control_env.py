@@ -152,6 +152,7 @@ class DMControlTaskEnv(DMControlWrapper):
         return out
 
     def read_action(self, action):
+        # dm_control checks actions against its float64 spec.
         return super().read_action(action).astype(np.float64)
 
     def _reset_output_transform(self, reset_data):
