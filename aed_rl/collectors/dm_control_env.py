@@ -98,9 +98,10 @@ class DMControlTaskEnv(DMControlWrapper):
     ) -> None:
         if task not in _TASKS:
             raise ValueError(f"DMControlTaskEnv: unknown task {task!r}; valid dm_control tasks: {list(DM_CONTROL_TASKS)}")
-        for name, value in (("max_steps", max_steps), ("post_success_steps", post_success_steps + 1)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"DMControlTaskEnv: {name} must be a positive int, got {value!r}")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"DMControlTaskEnv: max_steps must be a positive int, got {max_steps!r}")
+        if not isinstance(post_success_steps, int) or post_success_steps < 0:
+            raise ValueError(f"DMControlTaskEnv: post_success_steps must be an int >= 0, got {post_success_steps!r}")
         select_mujoco_gl()
         from dm_control import suite
 

@@ -80,9 +80,10 @@ class MetaWorldEnv(EnvBase):
     ) -> None:
         if task not in METAWORLD_INSTRUCTIONS:
             raise ValueError(f"MetaWorldEnv: unknown task {task!r}; valid Meta-World v3 tasks: {list(METAWORLD_TASKS)}")
-        for name, value in (("max_steps", max_steps), ("post_success_steps", post_success_steps + 1)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"MetaWorldEnv: {name} must be a positive int, got {value!r}")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"MetaWorldEnv: max_steps must be a positive int, got {max_steps!r}")
+        if not isinstance(post_success_steps, int) or post_success_steps < 0:
+            raise ValueError(f"MetaWorldEnv: post_success_steps must be an int >= 0, got {post_success_steps!r}")
         super().__init__(batch_size=torch.Size([]))
         select_mujoco_gl()  # before the first `import mujoco`
         import metaworld

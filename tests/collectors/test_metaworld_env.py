@@ -92,3 +92,15 @@ def test_every_task_has_an_instruction_and_mt10_is_included():
     assert set(METAWORLD_TASKS) == set(metaworld.ALL_V3_ENVIRONMENTS)
     assert set(MT10_TASKS) <= set(METAWORLD_TASKS) and len(MT10_TASKS) == 10
     assert all(len(METAWORLD_INSTRUCTIONS[t]) > 10 for t in METAWORLD_TASKS)
+
+
+def test_mujoco_imported_before_the_backend_choice_gives_an_actionable_error():
+    import os
+    import subprocess
+    import sys
+
+    code = "import mujoco\nfrom aed_rl.collectors import MetaWorldEnv\nMetaWorldEnv('reach-v3')\n"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode != 0
+    assert "RenderingUnavailableError" in out.stderr and "import aed_rl (or set MUJOCO_GL)" in out.stderr
