@@ -101,7 +101,7 @@ class MetaWorldEnv(EnvBase):
         self._sim.max_path_length = max_steps + 1  # truncation is ours; never let Meta-World raise
         self._rig = CameraRig(self._sim.model, cameras, image_size, flip=_UPSIDE_DOWN)
         self._rng = torch.Generator()
-        self._rng.manual_seed(torch.seed() if seed is None else seed)
+        self._set_seed(seed)
         self._steps = 0
         self._since_success: int | None = None
         self._make_specs(image_size, len(cameras))
@@ -168,7 +168,10 @@ class MetaWorldEnv(EnvBase):
         return out
 
     def _set_seed(self, seed: int | None) -> None:
-        self._rng.manual_seed(torch.seed() if seed is None else seed)
+        if seed is None:
+            self._rng.seed()  # non-deterministic, and leaves torch's global RNG alone
+        else:
+            self._rng.manual_seed(seed)
 
     @property
     def cameras(self) -> tuple[str, ...]:
