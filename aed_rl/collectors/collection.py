@@ -31,6 +31,8 @@ from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 __all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect"]
 
 _ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
+#: Below this many episodes in all, ``workers=None`` collects in this process.
+_MIN_EPISODES_FOR_WORKERS = 20
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,8 @@ def collect_demonstrations(
         max_steps: env step limit (``None``: the env's default).
         post_success_steps: steps recorded after the first success (default 5).
         seed: collection seed (episode ``e`` of task ``i`` uses a seed derived from ``(seed, i, e)``).
-        workers: processes (default: ``min(cpu_count, jobs)``; 1 runs in this process).
+        workers: processes (default: one per core, or this process alone for
+            fewer than 20 episodes in all; 1 runs in this process).
         progress: show a tqdm progress bar.
 
     Returns:
@@ -184,7 +187,10 @@ def collect_demonstrations(
     chunk = min(episodes_per_task, 5)
     jobs = [_Job(task, i, tuple(range(e, min(e + chunk, episodes_per_task))), seed, image_size, max_steps,
                  post_success_steps) for i, task in enumerate(tasks) for e in range(0, episodes_per_task, chunk)]
-    workers = min(os.cpu_count() or 1, len(jobs)) if workers is None else workers
+    if workers is None:
+        # A spawned worker costs seconds of start-up (imports, GL context): small jobs run here.
+        few = len(tasks) * episodes_per_task < _MIN_EPISODES_FOR_WORKERS
+        workers = 1 if few else min(os.cpu_count() or 1, len(jobs))
     if workers < 1:
         raise ValueError(f"collect_demonstrations: workers must be >= 1, got {workers}")
     limit = (max_steps or 500) + post_success_steps
@@ -236,7 +242,7 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
     parser.add_argument("--post-success-steps", type=int, default=5, help="steps recorded after success")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core; in-process below 20 episodes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
