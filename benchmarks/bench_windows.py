@@ -61,11 +61,12 @@ def main() -> None:
         print(f"preset {args.preset}: H_h={cfg.history} V={cfg.intervals} H={cfg.horizon} "
               f"frames {dataset.manifest.image_shape}, {len(dataset)} steps, batch {args.batch}, 1 thread")
         full = WindowSampler(dataset, **sizes)
-        print(f"WindowSampler.sample, frames + instruction: {rate(lambda: full.sample(args.batch), args.batch, args.seconds):8.0f} windows/s")
         bare = WindowSampler(dataset, **sizes, with_instruction=False)
-        print(f"WindowSampler.sample, frames only:          {rate(lambda: bare.sample(args.batch), args.batch, args.seconds):8.0f} windows/s")
         rb = TensorDictReplayBuffer(storage=dataset.storage(), batch_size=args.batch, transform=WindowTransform(full))
-        print(f"TensorDictReplayBuffer + WindowTransform:   {rate(rb.sample, args.batch, args.seconds):8.0f} windows/s")
+        for name, fn in (("WindowSampler.sample, frames + instruction", lambda: full.sample(args.batch)),
+                         ("WindowSampler.sample, frames only", lambda: bare.sample(args.batch)),
+                         ("TensorDictReplayBuffer + WindowTransform", rb.sample)):
+            print(f"{name:44s} {rate(fn, args.batch, args.seconds):8.0f} windows/s")
 
 
 if __name__ == "__main__":

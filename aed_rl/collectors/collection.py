@@ -181,7 +181,8 @@ def collect_demonstrations(
             else _probe_dims(t, image_size) for t in tasks]
     for task, d in zip(tasks, dims):
         if (d["action_dim"], d["state_dim"]) != (dims[0]["action_dim"], dims[0]["state_dim"]):
-            raise ValueError(f"collect_demonstrations: {task!r} has action/state dims {d['action_dim']}/{d['state_dim']}"
+            raise ValueError(f"collect_demonstrations: {task!r} has action/state dims "
+                             f"{d['action_dim']}/{d['state_dim']}"
                              f" but {tasks[0]!r} has {dims[0]['action_dim']}/{dims[0]['state_dim']}; "
                              "collect one suite per dataset")
     chunk = min(episodes_per_task, 5)
@@ -242,7 +243,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
     parser.add_argument("--post-success-steps", type=int, default=5, help="steps recorded after success")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per core; in-process below 20 episodes)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes (default: one per core; in-process below 20 episodes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -97,7 +97,9 @@ class DMControlTaskEnv(DMControlWrapper):
         seed: int | None = None,
     ) -> None:
         if task not in _TASKS:
-            raise ValueError(f"DMControlTaskEnv: unknown task {task!r}; valid dm_control tasks: {list(DM_CONTROL_TASKS)}")
+            raise ValueError(
+                f"DMControlTaskEnv: unknown task {task!r}; valid dm_control tasks: {list(DM_CONTROL_TASKS)}"
+            )
         if not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"DMControlTaskEnv: max_steps must be a positive int, got {max_steps!r}")
         if not isinstance(post_success_steps, int) or post_success_steps < 0:

@@ -143,7 +143,9 @@ class DatasetWriter:
             value = episode.get(key, None)
             if value is None or tuple(value.shape[1:]) != tuple(shape):
                 found = None if value is None else tuple(value.shape)
-                raise ValueError(f"DatasetWriter.add_episode: {key!r} must be ({T}, *{tuple(shape)}) {dtype}, got {found}")
+                raise ValueError(
+                    f"DatasetWriter.add_episode: {key!r} must be ({T}, *{tuple(shape)}) {dtype}, got {found}"
+                )
             rows.set(key, value.to(dtype))
         episode_id = len(self.manifest.episodes)
         rows.set(EPISODE_ID_KEY, torch.full((T,), episode_id, dtype=torch.int64))
