@@ -50,10 +50,12 @@ def resolve_tasks(names: str | Sequence[str]) -> list[str]:
 
 
 def make_env(task: str, *, image_size: int = 64, max_steps: int | None = None,
-             post_success_steps: int = 0, seed: int | None = None) -> EnvBase:
+             post_success_steps: int = 0, seed: int | None = None, task_set_seed: int = 0) -> EnvBase:
     """The TorchRL env of ``task`` (:class:`MetaWorldEnv` or :class:`DMControlTaskEnv`).
 
     ``max_steps=None`` keeps the env's default limit (Meta-World 500, dm_control 200).
+    ``task_set_seed`` picks Meta-World's set of 50 task variations (collection
+    uses 0; evaluate on unseen variations with another); dm_control ignores it.
     """
     kwargs = dict(image_size=image_size, post_success_steps=post_success_steps, seed=seed)
     if max_steps is not None:
@@ -61,7 +63,7 @@ def make_env(task: str, *, image_size: int = 64, max_steps: int | None = None,
     if task in METAWORLD_TASKS:
         from aed_rl.collectors.metaworld_env import MetaWorldEnv
 
-        return MetaWorldEnv(task, **kwargs)
+        return MetaWorldEnv(task, task_set_seed=task_set_seed, **kwargs)
     if task in DM_CONTROL_TASKS:
         from aed_rl.collectors.dm_control_env import DMControlTaskEnv
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from aed_rl.collectors import MetaWorldEnv, MetaWorldExpert, METAWORLD_INSTRUCTIONS, METAWORLD_TASKS, MT10_TASKS
+from aed_rl.collectors import make_env, MetaWorldEnv, MetaWorldExpert, METAWORLD_INSTRUCTIONS, METAWORLD_TASKS, MT10_TASKS
 from aed_rl.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
 
 pytestmark = pytest.mark.render
@@ -66,6 +66,9 @@ def test_seeded_variations():
         return torch.stack(out)
 
     first, same, other = goals(1), goals(1), goals(2)
+    unseen = make_env("reach-v3", image_size=8, seed=1, task_set_seed=7)
+    assert not torch.equal(unseen.reset()[STATE_KEY][4:], first[0])  # another variation set
+    unseen.close()
     assert torch.equal(first, same)
     assert not torch.equal(first, other)
     assert not torch.equal(first[0], first[1])  # a new variation per reset
