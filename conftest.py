@@ -1,0 +1,14 @@
+"""Repository-wide pytest set-up."""
+import importlib.util
+
+
+def _installed(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ValueError:  # a module entry without a spec
+        return False
+
+
+# The [hf] extra's doctests need transformers; without it, skip that module's
+# doctests (its tests in tests/modules/test_encoders.py skip themselves).
+collect_ignore = [] if _installed("transformers") else ["aed_rl/modules/hf_vision.py"]
