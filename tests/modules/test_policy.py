@@ -174,3 +174,13 @@ def test_collector_batches_keep_replanning_across_resets():
                         assert plan_step[b, t] == (plan_step[b, t - 1] + 1) % 3
     finally:
         collector.shutdown()
+
+
+@pytest.mark.parametrize("switches", [dict(prefix="none"), dict(action_encoding="mlp"), dict(prefix="vision_only"),
+                                      dict(injection="cross_attention")])
+def test_ablated_models_roll_out(switches):
+    policy = _make_policy(execute_steps=2, **switches)
+    if policy.model.action_encoder is None or policy.model.action_encoding == "mlp":
+        policy.tokenizer = None  # not needed: no dictionary lookup
+    rollout = TransformedEnv(PointPixelEnv(lengths=(3, 4)), InitTracker()).rollout(6, policy, break_when_any_done=False)
+    assert rollout["action"].shape == (2, 6, D_F) and torch.isfinite(rollout["action"]).all()
