@@ -4,7 +4,8 @@ Each layer: each expert computes its own Q/K/V (adaLN-modulated pre-norm,
 per-head RMS QK-norm); ONE attention runs over the concatenated
 ``[video ; action]`` tokens under the group mask below; each expert then
 applies its own output projection, text cross-attention and FFN, modulated
-by its own flow time ``tau`` (adaLN-Zero style shift/scale/gate, Wan2.2).
+by its own flow time ``tau`` (adaLN shift/scale/gate as in Wan2.2). Positions
+are learned absolute embeddings added by the caller, not RoPE.
 
 Token groups and who may attend to whom (rows: queries, columns: keys)::
 
@@ -172,7 +173,7 @@ class ExpertLayer(nn.Module):
         the stream's time modulation plus this layer's learned offset."""
         return [(mod + self.modulation).unsqueeze(2).unbind(1) for mod in stream.mods]
 
-    def project(self, stream: Stream, mods: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def project(self, stream: Stream, mods: list[tuple[torch.Tensor, ...]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Q, K, V ``[B, heads, T, head_dim]`` of the stream's tokens."""
         h = self._modulate(self.norm1(stream.x), stream, mods, 0, 1)
         q, k, v = self.qkv(h).unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4).unbind(0)
@@ -181,7 +182,7 @@ class ExpertLayer(nn.Module):
         k = F.rms_norm(k, (self.head_dim,), self.k_norm.weight, self.k_norm.eps)
         return q, k, v
 
-    def finish(self, stream: Stream, mods: list[torch.Tensor], attn: torch.Tensor,
+    def finish(self, stream: Stream, mods: list[tuple[torch.Tensor, ...]], attn: torch.Tensor,
                context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None) -> torch.Tensor:
         """Residual update of ``stream.x`` from the joint attention output ``[B, heads, T, head_dim]``."""
         x = self._gated(stream.x, self.out(attn.transpose(1, 2).flatten(2)), stream, mods, 2)
