@@ -75,6 +75,8 @@ __all__ = [
     "VIDEO_TAU_KEY",
     "VIDEO_VELOCITY_KEY",
     "ACTION_HIDDEN_KEY",
+    # policy bookkeeping
+    "PLAN_STEP_KEY",
 ]
 
 # -- dataset / env bookkeeping ------------------------------------------------
@@ -146,3 +148,8 @@ ACTION_HIDDEN_KEY = ("flow", "action_hidden")
 #: scripted experts read (Meta-World's 39-D observation; dm_control's
 #: concatenated proprio for its controllers).
 SIMULATOR_STATE_KEY = ("observation", "simulator_state")
+
+# -- policy bookkeeping (written by AEDPolicy into rollouts) ---------------------
+#: Index of the executed action within the current chunk ``long [*B]``
+#: (0 = the chunk was just (re)planned).
+PLAN_STEP_KEY = ("aed", "plan_step")
