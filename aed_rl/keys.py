@@ -59,6 +59,7 @@ __all__ = [
     "FUTURE_IMAGE_KEY",
     "FUTURE_LATENT_KEY",
     "TRANSITION_FEATURES_KEY",
+    "FUTURE_IS_PAD_KEY",
     # AED intermediates
     "AGGREGATED_ACTION_KEY",
     "TOKEN_IDS_KEY",
@@ -107,6 +108,13 @@ FUTURE_LATENT_KEY = ("future", "latent")
 #: Frozen target-encoder features of frames ``t, t+k, ..., t+V*k``
 #: ``float [*B, V+1, B_z, d_z]`` (the MT loss's ``h``).
 TRANSITION_FEATURES_KEY = ("future", "transition_features")
+
+# -- future padding (added with the losses) -------------------------------------
+#: Which future frames ``t + k, ..., t + V*k`` lie past the episode end
+#: ``bool [*B, V]`` (True = padded). The flow-matching loss drops padded
+#: frames from the video term; the MT loss samples intervals only among the
+#: leading unpadded frames. Absent = no frame is padded.
+FUTURE_IS_PAD_KEY = ("future", "is_pad")
 
 # -- AED intermediates (paper Sec. 3.2) ----------------------------------------
 #: Aggregated history endpoints (Eq. 1) ``float [*B, V, d_f]``;

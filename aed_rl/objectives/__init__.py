@@ -1,0 +1,44 @@
+"""Training objectives of the AED world action model (TorchRL ``LossModule``s).
+
+- :class:`FlowMatchingLoss`: paper Eq. 1, video and action experts;
+- :class:`MotionAwareTransitionLoss` and its interval samplers: Sec. 3.2;
+- :class:`AEDLoss`, :func:`total_loss`, :class:`LossConfig`,
+  :func:`make_aed_loss`: the full objective and its ablations (Sec. 3.3).
+"""
+from aed_rl.objectives.composite import AEDLoss, total_loss
+from aed_rl.objectives.config import ABLATIONS, LossConfig, ablation_loss_config, make_aed_loss
+from aed_rl.objectives.flow_matching import FlowMatchingLoss
+from aed_rl.objectives.flow_time import GaussianTimeWeight, sample_flow_time, shift_time
+from aed_rl.objectives.interval_samplers import (
+    INTERVAL_SAMPLERS,
+    FixedWindowSampler,
+    IntervalSampler,
+    NoIntervalSampler,
+    SpanStartSampler,
+    StartSpanSampler,
+    interval_distribution,
+    make_interval_sampler,
+)
+from aed_rl.objectives.transition import MotionAwareTransitionLoss
+
+__all__ = [
+    "FlowMatchingLoss",
+    "MotionAwareTransitionLoss",
+    "AEDLoss",
+    "total_loss",
+    "LossConfig",
+    "ABLATIONS",
+    "ablation_loss_config",
+    "make_aed_loss",
+    "GaussianTimeWeight",
+    "sample_flow_time",
+    "shift_time",
+    "IntervalSampler",
+    "StartSpanSampler",
+    "SpanStartSampler",
+    "FixedWindowSampler",
+    "NoIntervalSampler",
+    "interval_distribution",
+    "make_interval_sampler",
+    "INTERVAL_SAMPLERS",
+]

@@ -1,0 +1,107 @@
+"""Flow time: the shifted-uniform schedule and an optional per-time loss weight.
+
+One time convention throughout (paper Eq. 1): ``x^tau = (1 - tau) x + tau eps``,
+so ``tau = 0`` is data and ``tau = 1`` is noise.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["shift_time", "sample_flow_time", "GaussianTimeWeight"]
+
+
+def shift_time(u: torch.Tensor, shift: float) -> torch.Tensor:
+    """Map uniform ``u`` in [0, 1] to ``tau = s u / (1 + (s - 1) u)``.
+
+    ``shift > 1`` pushes ``tau`` towards 1 (noise): with ``s = 5`` half of the
+    draws land above ``tau = 0.83``. ``shift = 1`` is the identity.
+    """
+    if shift <= 0:
+        raise ValueError(f"shift must be > 0, got {shift}")
+    return shift * u / (1 + (shift - 1) * u)
+
+
+def sample_flow_time(
+    shape: torch.Size | tuple[int, ...],
+    *,
+    shift: float = 5.0,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Draw flow times ``tau`` of ``shape`` from the shifted-uniform schedule.
+
+    Args:
+        shape: output shape, e.g. the batch shape ``(B,)``.
+
+    Keyword Args:
+        shift: schedule shift ``s`` (Fast-WAM: 5); ``1.0`` is plain U(0, 1).
+        device, dtype: of the output.
+        generator: optional random generator.
+
+    Returns:
+        ``tau`` of ``shape``, in [0, 1).
+
+    Examples:
+        >>> import torch
+        >>> tau = sample_flow_time((10_000,), shift=5.0, generator=torch.Generator().manual_seed(0))
+        >>> bool((tau.median() - 5 * 0.5 / 3).abs() < 0.02)  # median = s/2 / (1 + (s-1)/2)
+        True
+    """
+    u = torch.rand(shape, device=device, dtype=dtype, generator=generator)
+    return shift_time(u, shift)
+
+
+class GaussianTimeWeight(nn.Module):
+    """Per-time loss weight ``w(tau)``: a Gaussian bump with mean 1 under the schedule.
+
+    ``w(tau) = exp(-(tau - c)^2 / (2 sigma^2)) / Z`` with
+    ``Z = E_{tau ~ schedule}[exp(-(tau - c)^2 / (2 sigma^2))]``, so weighting
+    rescales the loss across flow times without changing its overall scale
+    (``E[w(tau)] = 1``). ``Z`` is a midpoint rule over the uniform variable
+    ``u`` of the shifted schedule, exact to ~1e-7 at the default resolution.
+
+    Args:
+        center: ``c``, the flow time with the largest weight.
+        width: ``sigma``.
+
+    Keyword Args:
+        shift: the schedule's shift ``s`` (must match the loss's sampler).
+        quadrature_points: midpoint-rule resolution of ``Z``.
+
+    Examples:
+        >>> import torch
+        >>> weight = GaussianTimeWeight(center=0.5, width=0.25, shift=5.0)
+        >>> tau = sample_flow_time((200_000,), shift=5.0, generator=torch.Generator().manual_seed(0))
+        >>> bool((weight(tau).mean() - 1).abs() < 0.01)
+        True
+        >>> bool(weight(torch.tensor(0.5)) > weight(torch.tensor(0.95)))
+        True
+    """
+
+    def __init__(
+        self, center: float = 0.5, width: float = 0.5, *, shift: float = 5.0, quadrature_points: int = 4096
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= center <= 1.0:
+            raise ValueError(f"GaussianTimeWeight: center must be in [0, 1], got {center}")
+        if width <= 0 or not math.isfinite(width):
+            raise ValueError(f"GaussianTimeWeight: width must be a positive finite float, got {width}")
+        self.center = float(center)
+        self.width = float(width)
+        self.shift = float(shift)
+        u = (torch.arange(quadrature_points, dtype=torch.float64) + 0.5) / quadrature_points
+        self.normaliser = float(self._bump(shift_time(u, self.shift)).mean())
+
+    def _bump(self, tau: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-((tau - self.center) ** 2) / (2 * self.width**2))
+
+    def forward(self, tau: torch.Tensor) -> torch.Tensor:
+        """Weights of the same shape as ``tau``."""
+        return self._bump(tau) / self.normaliser
+
+    def extra_repr(self) -> str:
+        return f"center={self.center}, width={self.width}, shift={self.shift}"
