@@ -8,7 +8,7 @@
 from aed_rl.objectives.composite import AEDLoss, total_loss
 from aed_rl.objectives.config import ABLATIONS, LossConfig, ablation_loss_config, make_aed_loss
 from aed_rl.objectives.flow_matching import FlowMatchingLoss
-from aed_rl.objectives.flow_time import GaussianTimeWeight, sample_flow_time, shift_time
+from aed_rl.objectives.flow_time import GaussianTimeWeight, sample_flow_time
 from aed_rl.objectives.interval_samplers import (
     INTERVAL_SAMPLERS,
     FixedWindowSampler,
@@ -32,7 +32,6 @@ __all__ = [
     "make_aed_loss",
     "GaussianTimeWeight",
     "sample_flow_time",
-    "shift_time",
     "IntervalSampler",
     "StartSpanSampler",
     "SpanStartSampler",

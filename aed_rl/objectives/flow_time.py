@@ -10,18 +10,9 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["shift_time", "sample_flow_time", "GaussianTimeWeight"]
+from aed_rl.modules.sampler import shift_tau  # the one definition, shared with inference
 
-
-def shift_time(u: torch.Tensor, shift: float) -> torch.Tensor:
-    """Map uniform ``u`` in [0, 1] to ``tau = s u / (1 + (s - 1) u)``.
-
-    ``shift > 1`` pushes ``tau`` towards 1 (noise): with ``s = 5`` half of the
-    draws land above ``tau = 0.83``. ``shift = 1`` is the identity.
-    """
-    if shift <= 0:
-        raise ValueError(f"shift must be > 0, got {shift}")
-    return shift * u / (1 + (shift - 1) * u)
+__all__ = ["sample_flow_time", "GaussianTimeWeight"]
 
 
 def sample_flow_time(
@@ -38,7 +29,8 @@ def sample_flow_time(
         shape: output shape, e.g. the batch shape ``(B,)``.
 
     Keyword Args:
-        shift: schedule shift ``s`` (Fast-WAM: 5); ``1.0`` is plain U(0, 1).
+        shift: schedule shift ``s`` (Fast-WAM: 5): ``tau = s u / (1 + (s - 1) u)``
+            with ``u ~ U(0, 1)``; ``s > 1`` favours noisy times, ``1.0`` is plain U(0, 1).
         device, dtype: of the output.
         generator: optional random generator.
 
@@ -51,8 +43,10 @@ def sample_flow_time(
         >>> bool((tau.median() - 5 * 0.5 / 3).abs() < 0.02)  # median = s/2 / (1 + (s-1)/2)
         True
     """
+    if shift <= 0:
+        raise ValueError(f"sample_flow_time: shift must be > 0, got {shift}")
     u = torch.rand(shape, device=device, dtype=dtype, generator=generator)
-    return shift_time(u, shift)
+    return shift_tau(u, shift)
 
 
 class GaussianTimeWeight(nn.Module):
@@ -90,11 +84,13 @@ class GaussianTimeWeight(nn.Module):
             raise ValueError(f"GaussianTimeWeight: center must be in [0, 1], got {center}")
         if width <= 0 or not math.isfinite(width):
             raise ValueError(f"GaussianTimeWeight: width must be a positive finite float, got {width}")
+        if shift <= 0:
+            raise ValueError(f"GaussianTimeWeight: shift must be > 0, got {shift}")
         self.center = float(center)
         self.width = float(width)
         self.shift = float(shift)
         u = (torch.arange(quadrature_points, dtype=torch.float64) + 0.5) / quadrature_points
-        self.normaliser = float(self._bump(shift_time(u, self.shift)).mean())
+        self.normaliser = float(self._bump(shift_tau(u, self.shift)).mean())
 
     def _bump(self, tau: torch.Tensor) -> torch.Tensor:
         return torch.exp(-((tau - self.center) ** 2) / (2 * self.width**2))

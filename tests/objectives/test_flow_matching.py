@@ -9,7 +9,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from aed_rl import keys
-from aed_rl.objectives import FlowMatchingLoss, GaussianTimeWeight, sample_flow_time, shift_time
+from aed_rl.modules import shift_tau
+from aed_rl.objectives import FlowMatchingLoss, GaussianTimeWeight, sample_flow_time
 
 B, H, D_F, V, R, C_Z = 4, 8, 3, 2, 6, 5
 
@@ -99,7 +100,7 @@ class TestFlowMatchingLoss:
         data = _make_data(batch=20_000)
         FlowMatchingLoss(_make_zero_model(), tau_shift=1.0)(data)
         assert stats.kstest(data[keys.ACTION_TAU_KEY].numpy(), "uniform").pvalue > 1e-3
-        torch.testing.assert_close(shift_time(torch.tensor([0.0, 0.5, 1.0]), 5.0), torch.tensor([0.0, 5 / 6, 1.0]))
+        torch.testing.assert_close(shift_tau(torch.tensor([0.0, 0.5, 1.0]), 5.0), torch.tensor([0.0, 5 / 6, 1.0]))
 
     @pytest.mark.parametrize("which", ["action", "video"])
     def test_padded_steps_do_not_change_the_loss(self, which):
