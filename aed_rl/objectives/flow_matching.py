@@ -141,6 +141,12 @@ class FlowMatchingLoss(LossModule):
                 raise ValueError(f"FlowMatchingLoss: {name} must be >= 0, got {value}")
         if tau_shift <= 0:
             raise ValueError(f"FlowMatchingLoss: tau_shift must be > 0, got {tau_shift}")
+        # the weight's mean-1 normalisation is computed under its own schedule
+        if time_weight is not None and getattr(time_weight, "shift", tau_shift) != tau_shift:
+            raise ValueError(
+                f"FlowMatchingLoss: time_weight was normalised for shift={time_weight.shift}, "
+                f"but tau_shift={tau_shift}"
+            )
         super().__init__()
         self.convert_to_functional(world_model, "world_model")
         self.action_weight = float(action_weight)

@@ -153,6 +153,8 @@ class TestFlowMatchingLoss:
         assert weight(torch.tensor(0.6)) > weight(torch.tensor(0.2))
         with pytest.raises(ValueError, match="width"):
             GaussianTimeWeight(width=0.0)
+        with pytest.raises(ValueError, match="normalised for shift"):
+            FlowMatchingLoss(_make_zero_model(), tau_shift=1.0, time_weight=weight)
 
     def test_action_only_skips_the_video_term(self):
         class ActionOnly(nn.Module):
