@@ -119,7 +119,12 @@ ABLATIONS = ("full", "-MT", "-VC", "-AED")
 
 
 def ablation_loss_config(name: str, base: LossConfig | None = None) -> LossConfig:
-    """The loss side of ablation ``name`` (see the module docstring for the model side)."""
+    """The loss side of ablation ``name`` (see the module docstring for the model side).
+
+    Examples:
+        >>> ablation_loss_config("-VC").interval_sampler
+        'none'
+    """
     if name not in ABLATIONS:
         raise ValueError(f"unknown ablation {name!r}; expected one of {ABLATIONS}")
     base = LossConfig() if base is None else base
@@ -136,6 +141,16 @@ def make_aed_loss(
         config: which losses run and their weights.
         transition_predictor: ``G``; defaults to ``world_model.transition_predictor``
             (searched on the TensorDictModule, then on its ``.module``).
+
+    Examples:
+        >>> from aed_rl.config import get_preset
+        >>> from aed_rl.modules import AEDWorldActionModel
+        >>> model = AEDWorldActionModel.from_config(get_preset("tiny"), action_dim=4, state_dim=5,
+        ...     latent_channels=8, latent_tokens=6, text_dim=12, transition_dim=16)
+        >>> make_aed_loss(model, LossConfig()).transition.transition_predictor is model.transition_predictor
+        True
+        >>> make_aed_loss(model, ablation_loss_config("-MT")).transition is None
+        True
     """
     time_weight = (
         GaussianTimeWeight(config.time_weight_center, config.time_weight_width, shift=config.tau_shift)

@@ -40,6 +40,13 @@ class IntervalSampler:
     """Base class: draws ``(start, span)`` per sample.
 
     Subclasses implement :meth:`from_uniform` and :meth:`distribution`.
+
+    Examples:
+        >>> import torch
+        >>> from aed_rl.objectives import StartSpanSampler
+        >>> sampler = StartSpanSampler()  # r = 1 + floor(u1 (n - 1)), Delta = 1 + floor(u2 (n - r))
+        >>> sampler.from_uniform(torch.tensor([0.0, 0.99]), torch.tensor([0.99, 0.0]), torch.tensor([8, 8]))
+        (tensor([1, 7]), tensor([7, 1]))
     """
 
     def from_uniform(
@@ -242,6 +249,10 @@ def make_interval_sampler(name: str, **kwargs) -> IntervalSampler:
     """Build a sampler by name (``start_span``, ``span_start``, ``fixed``, ``none``).
 
     ``kwargs`` go to the sampler (only ``fixed`` takes any: ``start``, ``span``).
+
+    Examples:
+        >>> make_interval_sampler("fixed", start=2, span=3)
+        FixedWindowSampler(start=2, span=3)
     """
     if name not in INTERVAL_SAMPLERS:
         raise ValueError(f"unknown interval sampler {name!r}; expected one of {sorted(INTERVAL_SAMPLERS)}")
