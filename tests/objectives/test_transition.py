@@ -247,6 +247,57 @@ class TestTheorem1:
         assert composition.mean() > 0.01 * risk.mean()  # a real test: the predictors do not compose
 
 
+class _LookupPredictor(nn.Module):
+    """Reads the interval ``(a, b)`` off ``u`` (whose channel 0 is the step index) and
+    outputs the true change of the linear features ``h_f = f e`` plus a chosen residual."""
+
+    def __init__(self, direction: torch.Tensor, residuals: dict[tuple[int, int], torch.Tensor]):
+        super().__init__()
+        self.direction, self.residuals = direction, residuals
+
+    def forward(self, h, u, u_valid):
+        a = (u[:, 0, 0] / K).round().long()
+        b = a + u_valid.sum(-1) // K
+        zero = torch.zeros_like(self.direction)
+        return torch.stack([
+            (int(b_) - int(a_)) * self.direction + self.residuals.get((int(a_), int(b_)), zero)
+            for a_, b_ in zip(a, b)
+        ])
+
+
+def test_composition_bound_is_attained():
+    """Equality case of the weighted Cauchy-Schwarz step: the constant (V-1)(3V-4) is exact.
+
+    Residuals ``r_{1:2} = s / p_{1:2}``, ``r_{2:V} = s / p_{2:V}``, ``r_{1:V} = -s / p_{1:V}``
+    (zero elsewhere) give ``C = (V-1)(3V-4) R`` — so this fails if the loss's
+    normalisation, the sampler's ``p`` or the gathered interval is off by anything.
+    """
+    intervals = 6
+    g = torch.Generator().manual_seed(0)
+    direction = torch.randn(B_Z, D_Z, generator=g, dtype=torch.float64)
+    s = torch.randn(B_Z, D_Z, generator=g, dtype=torch.float64)
+    joint, _ = interval_distribution(StartSpanSampler(), intervals)
+    p = {(a, a + d): float(q) for (a, d), q in joint.items()}
+    residuals = {(1, 2): s / p[(1, 2)], (2, intervals): s / p[(2, intervals)], (1, intervals): -s / p[(1, intervals)]}
+    data = _make_data(batch=1, intervals=intervals)
+    data[keys.TRANSITION_FEATURES_KEY] = (torch.arange(intervals + 1.0, dtype=torch.float64)[:, None, None]
+                                          * direction)[None]
+    data[keys.ACTION_HIDDEN_KEY] = torch.arange(intervals * K, dtype=torch.float64)[None, :, None].expand(
+        1, intervals * K, D_A).clone()
+    loss = MotionAwareTransitionLoss(_LookupPredictor(direction, residuals))
+    one = torch.ones(1, dtype=torch.long)
+    risk, predictions = 0.0, {}
+    for (a, b), q in p.items():
+        losses, _ = loss.sample_losses(data, a * one, (b - a) * one)
+        risk += q * losses.item()
+        predictions[(a, b)] = loss.predict_change(data, a * one, (b - a) * one)[0][0]
+    composition = max(
+        (predictions[(a, b)] + predictions[(b, c)] - predictions[(a, c)]).pow(2).mean().item()
+        for a, b, c in itertools.combinations(range(1, intervals + 1), 3)
+    )
+    assert composition / risk == pytest.approx((intervals - 1) * (3 * intervals - 4), rel=1e-9)
+
+
 class TestKeysAndErrors:
     def test_set_keys_reroutes_reads(self):
         data = _make_data()
