@@ -4,6 +4,11 @@
 - :class:`MotionAwareTransitionLoss` and its interval samplers: Sec. 3.2;
 - :class:`AEDLoss`, :func:`total_loss`, :class:`LossConfig`,
   :func:`make_aed_loss`: the full objective and its ablations (Sec. 3.3).
+
+One model forward per step: :class:`FlowMatchingLoss` writes the noisy
+inputs and the model's outputs (velocities, ``ACTION_HIDDEN_KEY``) into the
+input tensordict; :class:`MotionAwareTransitionLoss` reads the hidden states
+from that same tensordict. :class:`AEDLoss` runs them in this order.
 """
 from aed_rl.objectives.composite import AEDLoss, total_loss
 from aed_rl.objectives.config import ABLATIONS, LossConfig, ablation_loss_config, make_aed_loss
