@@ -65,7 +65,7 @@ class FlowMatchingSampler(TensorDictModuleBase):
         self.in_keys = list(model.condition_keys)
         self.out_keys = [out_key]
 
-    @torch.no_grad()
+    @torch.inference_mode()  # cheaper per op than no_grad: no version counters
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``."""
         model = self.model
@@ -77,10 +77,13 @@ class FlowMatchingSampler(TensorDictModuleBase):
             raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
         x = noise
         cache = model.prefill(tensordict) if self.cached else None
+        if cache is not None:
+            emb, mod = model.mot.action_time(self.taus[:-1])  # the whole grid in one call
         for i in range(self.steps):
             tau = self.taus[i].expand(batch)
             if cache is not None:
-                v = model.cached_action_velocity(cache, x, tau)
+                time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
+                v = model.cached_action_velocity(cache, x, tau, time=time)
             else:
                 v = model.action_velocity(tensordict, x, tau)
             x = x + (self.taus[i + 1] - self.taus[i]) * v
