@@ -2,21 +2,33 @@
 
 At a preset (default ``cpu``), batch 1, for K Euler steps in {1, 4, 10, 15},
 with and without the AED prefix (``prefix="aed"`` vs ``"none"``, i.e. the
-Fast-WAM baseline), with and without the K/V cache. Each configuration runs
-in a fresh subprocess so its peak RSS (``ru_maxrss``) is its own; memory is
-reported as the peak above the process's RSS after building the model.
-Latency is the best (and the median) of ``--repeats`` chunks after a warm-up;
-FLOPs are counted with ``torch.utils.flop_counter``, also at the ``paper``
-preset on the ``meta`` device. Also times
-the AED's CPU-side preprocessing (Eq. 1 aggregation + FAST tokenization of
-one history). Prints a Markdown table:
+Fast-WAM baseline), with and without the K/V cache.
+
+Latency: all configurations live in ONE process and are timed in rounds;
+within a round every configuration runs one chunk, AED and no-AED back to
+back (which goes first alternates between rounds), so a change of load on a
+shared machine hits both sides of a ratio alike. The ratios the targets are
+about (AED / no AED at the same K; K=15 / K=1) are taken per round and
+summarised by their median and inter-quartile range; per-configuration
+times by their median. Both wall time and the thread's CPU time
+(``time.thread_time``) are recorded: with one thread and other jobs on the
+machine, CPU time leaves out the time the process waits for a core, which is
+the other jobs' doing, not the model's. Memory: each configuration once more in
+a fresh subprocess, so its peak RSS (``ru_maxrss``) is its own, reported as
+the peak above the process's RSS after building the model. FLOPs come from
+``torch.utils.flop_counter``, also at the ``paper`` preset on the ``meta``
+device. Also times the AED's CPU-side preprocessing (Eq. 1 aggregation +
+FAST tokenization of one history). Prints Markdown tables:
 
     PYTHONPATH=. python benchmarks/bench_inference.py --threads 1
+    PYTHONPATH=. python benchmarks/bench_inference.py --threads 1 --latent-tokens 128 32
 """
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
+import os
 import resource
 import statistics
 import time
@@ -30,6 +42,7 @@ from aed_rl.config import get_preset
 from aed_rl.modules import AEDWorldActionModel, FASTActionTokenizer, FlowMatchingSampler, aggregate_history
 
 D_F, D_S, C_Z, TEXT = 4, 39, 16, 384  # Meta-World actions/state, VAE channels, MiniLM width
+PREFIXES = ("aed", "none")
 
 
 def _inputs(cfg, latent_tokens: int, vocab: int, *, c_z: int = C_Z, d_f: int = D_F, d_s: int = D_S) -> TensorDict:
@@ -48,39 +61,66 @@ def _inputs(cfg, latent_tokens: int, vocab: int, *, c_z: int = C_Z, d_f: int = D
     )
 
 
+def _model(cfg, prefix: str, latent_tokens: int) -> AEDWorldActionModel:
+    torch.manual_seed(0)
+    model = AEDWorldActionModel.from_config(cfg, action_dim=D_F, state_dim=D_S, latent_channels=C_Z,
+                                            latent_tokens=latent_tokens, vocab_size=cfg.dictionary_size,
+                                            text_dim=TEXT, prefix=prefix).eval()
+    return model.requires_grad_(False)
+
+
 def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
-def _worker(args: dict, queue) -> None:
-    torch.set_num_threads(args["threads"])
-    cfg = get_preset(args["preset"])
-    torch.manual_seed(0)
-    model = AEDWorldActionModel.from_config(cfg, action_dim=D_F, state_dim=D_S, latent_channels=C_Z,
-                                            latent_tokens=args["latent_tokens"], vocab_size=cfg.dictionary_size,
-                                            text_dim=TEXT, prefix=args["prefix"]).eval()
-    model.requires_grad_(False)
-    sampler = FlowMatchingSampler(model, steps=args["steps"], shift=cfg.tau_shift, cached=args["cached"])
-    td = _inputs(cfg, args["latent_tokens"], cfg.dictionary_size).expand(args["batch"]).clone()
+def _quartiles(xs: list[float]) -> tuple[float, float, float]:
+    q = statistics.quantiles(xs, n=4) if len(xs) > 1 else [xs[0]] * 3
+    return q[0], statistics.median(xs), q[2]
+
+
+def latency(args) -> dict:
+    """Per-round (wall, thread CPU) chunk times in ms of every (cached, K, prefix), in this process, interleaved."""
+    torch.set_num_threads(args.threads)
+    cfg = get_preset(args.preset)
+    models = {p: _model(cfg, p, args.latent_tokens) for p in PREFIXES}
+    td = _inputs(cfg, args.latent_tokens, cfg.dictionary_size).expand(args.batch).clone()
+    samplers = {
+        (cached, steps, p): FlowMatchingSampler(models[p], steps=steps, shift=cfg.tau_shift, cached=cached)
+        for cached in (True, False) for steps in args.steps for p in PREFIXES
+    }
+    for sampler in samplers.values():
+        sampler.sample(td)  # warm-up
+    times = {key: [] for key in samplers}
+    for r in range(args.repeats):
+        for cached in (True, False):
+            for steps in args.steps:
+                for p in PREFIXES if r % 2 == 0 else PREFIXES[::-1]:
+                    wall, cpu = time.perf_counter(), time.thread_time()
+                    samplers[cached, steps, p].sample(td)
+                    times[cached, steps, p].append(((time.perf_counter() - wall) * 1e3, (time.thread_time() - cpu) * 1e3))
+    return times
+
+
+def _memory_worker(config: dict, queue) -> None:
+    torch.set_num_threads(config["threads"])
+    cfg = get_preset(config["preset"])
+    model = _model(cfg, config["prefix"], config["latent_tokens"])
+    sampler = FlowMatchingSampler(model, steps=config["steps"], shift=cfg.tau_shift, cached=config["cached"])
+    td = _inputs(cfg, config["latent_tokens"], cfg.dictionary_size).expand(config["batch"]).clone()
     sampler.sample(td)  # warm-up
     before = _rss_mib()
-    times = []
-    for _ in range(args["repeats"]):
-        start = time.perf_counter()
+    for _ in range(3):
         sampler.sample(td)
-        times.append(time.perf_counter() - start)
     with FlopCounterMode(display=False) as flops:
         sampler.sample(td)
-    # best of N: the machine is shared, and other jobs only ever add time
-    queue.put((min(times) * 1e3, statistics.median(times) * 1e3, max(_rss_mib() - before, 0.0), before,
-               flops.get_total_flops() / 1e9))
+    queue.put((max(_rss_mib() - before, 0.0), before, flops.get_total_flops() / 1e9))
 
 
-def run(config: dict) -> tuple[float, float, float, float, float]:
-    """(best ms, median ms, peak +MiB, RSS after build MiB, GFLOP) of one configuration, in a fresh process."""
+def memory_and_flops(config: dict) -> tuple[float, float, float]:
+    """(peak +MiB, RSS after build MiB, GFLOP) of one configuration, in a fresh process."""
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_worker, args=(config, queue))
+    proc = ctx.Process(target=_memory_worker, args=(config, queue))
     proc.start()
     out = queue.get()
     proc.join()
@@ -90,7 +130,7 @@ def run(config: dict) -> tuple[float, float, float, float, float]:
 def paper_flops(steps: int = 10) -> dict[str, float]:
     """GFLOP of one chunk at the ``paper`` preset, AED vs none, counted on the ``meta`` device."""
     cfg, out = get_preset("paper"), {}
-    for prefix in ("aed", "none"):
+    for prefix in PREFIXES:
         with torch.device("meta"):
             model = AEDWorldActionModel.from_config(cfg, action_dim=7, state_dim=8, latent_channels=48,
                                                     latent_tokens=392, vocab_size=cfg.dictionary_size,
@@ -115,45 +155,75 @@ def tokenization_ms(cfg, threads: int) -> float:
     return statistics.median(times) * 1e3
 
 
+def report(args, times: dict, mem: dict) -> dict:
+    """Print the tables for one R; return the summary (for ``--json``)."""
+    def mode(cached: bool) -> str:
+        return "cached" if cached else "uncached"
+
+    summary = {"R": args.latent_tokens, "load": os.getloadavg(), "rows": [], "ratios": []}
+    print(f"\npreset={args.preset} R={args.latent_tokens} threads={args.threads} batch={args.batch}; "
+          f"{args.repeats} interleaved rounds; load average {os.getloadavg()[0]:.2f}")
+    print("| cache | K | AED ms CPU (wall) | no AED ms CPU (wall) | AED overhead, CPU [IQR] | AED overhead, wall [IQR] "
+          "| AED GFLOP | no AED GFLOP | FLOP overhead | AED peak +MiB | no AED peak +MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for cached in (True, False):
+        for steps in args.steps:
+            a, n = times[cached, steps, "aed"], times[cached, steps, "none"]
+            over = [_quartiles([100 * (x[j] / y[j] - 1) for x, y in zip(a, n)]) for j in (0, 1)]
+            ma, mn = mem.get((cached, steps, "aed")), mem.get((cached, steps, "none"))
+            fl = f"{ma[2]:.3f} | {mn[2]:.3f} | {100 * (ma[2] / mn[2] - 1):+.1f} % | {ma[0]:.1f} | {mn[0]:.1f}" \
+                if ma and mn else "— | — | — | — | —"
+            med = {name: [statistics.median(t[j] for t in ts) for j in (0, 1)] for name, ts in (("a", a), ("n", n))}
+            print(f"| {mode(cached)} | {steps} | {med['a'][1]:.1f} ({med['a'][0]:.1f}) | {med['n'][1]:.1f} ({med['n'][0]:.1f}) "
+                  f"| **{over[1][1]:+.1f} %** [{over[1][0]:+.1f}, {over[1][2]:+.1f}] "
+                  f"| {over[0][1]:+.1f} % [{over[0][0]:+.1f}, {over[0][2]:+.1f}] | {fl} |")
+            summary["rows"].append(dict(cached=cached, K=steps, aed_ms=med["a"], none_ms=med["n"],
+                                        overhead_cpu=over[1], overhead_wall=over[0]))
+    first, last = min(args.steps), max(args.steps)
+    for cached in (True, False):
+        for p in PREFIXES:
+            r = [_quartiles([x[j] / y[j] for x, y in zip(times[cached, last, p], times[cached, first, p])]) for j in (0, 1)]
+            print(f"{mode(cached)} {p}: latency(K={last}) / latency(K={first}) = **{r[1][1]:.2f}** CPU "
+                  f"[IQR {r[1][0]:.2f}, {r[1][2]:.2f}], {r[0][1]:.2f} wall [IQR {r[0][0]:.2f}, {r[0][2]:.2f}]")
+            summary["ratios"].append(dict(cached=cached, prefix=p, ratio_cpu=r[1], ratio_wall=r[0]))
+    if mem:
+        print(f"RSS after build (AED, cached, K={first}): {mem[True, first, 'aed'][1]:.0f} MiB")
+    return summary
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--latent-tokens", type=int, default=128, help="R: 8 x 16 latents of a 64 x 128 frame")
+    parser.add_argument("--latent-tokens", type=int, nargs="+", default=[128],
+                        help="R per frame: 128 = 8 x 16 latents of a 64 x 128 frame (default 3-stage VAE); "
+                             "32 with a 4-stage VAE")
     parser.add_argument("--steps", type=int, nargs="+", default=[1, 4, 10, 15])
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=30, help="interleaved rounds")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--no-memory", action="store_true", help="skip the per-configuration memory/FLOP processes")
+    parser.add_argument("--json", help="also write the summary here")
     args = parser.parse_args()
     cfg = get_preset(args.preset)
-    base = dict(preset=args.preset, latent_tokens=args.latent_tokens, repeats=args.repeats, threads=args.threads,
-                batch=args.batch)
-    results = {}
-    for cached in (True, False):
-        for steps in args.steps:
-            for prefix in ("aed", "none"):
-                results[cached, prefix, steps] = run({**base, "cached": cached, "prefix": prefix, "steps": steps})
-
-    print(f"preset={args.preset} R={args.latent_tokens} threads={args.threads} batch={args.batch} "
-          f"best of {args.repeats} (median in brackets)")
-    print("| cache | K | AED ms | no AED ms | AED overhead (best) | AED GFLOP | no AED GFLOP | FLOP overhead "
-          "| AED peak +MiB | no AED peak +MiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for cached in (True, False):
-        for steps in args.steps:
-            a, n = results[cached, "aed", steps], results[cached, "none", steps]
-            print(f"| {'cached' if cached else 'uncached'} | {steps} | {a[0]:.1f} ({a[1]:.1f}) | {n[0]:.1f} ({n[1]:.1f}) "
-                  f"| {100 * (a[0] / n[0] - 1):+.1f} % | {a[4]:.3f} | {n[4]:.3f} | {100 * (a[4] / n[4] - 1):+.1f} % "
-                  f"| {a[2]:.1f} | {n[2]:.1f} |")
-    first, last = min(args.steps), max(args.steps)
-    for cached in (True, False):
-        for prefix in ("aed", "none"):
-            ratio = results[cached, prefix, last][0] / results[cached, prefix, first][0]
-            print(f"{'cached' if cached else 'uncached'} {prefix}: latency(K={last}) / latency(K={first}) = {ratio:.2f}")
-    print(f"RSS after build (AED, cached, K={first}): {results[True, 'aed', first][3]:.0f} MiB")
-    print(f"AED preprocessing (aggregate + FAST encode, one history): {tokenization_ms(cfg, args.threads):.2f} ms")
-    flops = paper_flops()
-    print(f"paper preset, K=10, cached: AED {flops['aed']:.0f} GFLOP vs none {flops['none']:.0f} GFLOP "
-          f"({100 * (flops['aed'] / flops['none'] - 1):+.2f} %)")
+    summaries = []
+    for latent_tokens in args.latent_tokens:
+        run = argparse.Namespace(**{**vars(args), "latent_tokens": latent_tokens})
+        times = latency(run)
+        mem = {} if args.no_memory else {
+            (cached, steps, p): memory_and_flops(dict(preset=args.preset, latent_tokens=latent_tokens,
+                                                      threads=args.threads, batch=args.batch, cached=cached,
+                                                      steps=steps, prefix=p))
+            for cached in (True, False) for steps in args.steps for p in PREFIXES
+        }
+        summaries.append(report(run, times, mem))
+    print(f"\nAED preprocessing (aggregate + FAST encode, one history): {tokenization_ms(cfg, args.threads):.2f} ms")
+    if not args.no_memory:
+        flops = paper_flops()
+        print(f"paper preset, K=10, cached: AED {flops['aed']:.0f} GFLOP vs none {flops['none']:.0f} GFLOP "
+              f"({100 * (flops['aed'] / flops['none'] - 1):+.2f} %)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summaries, f)
 
 
 if __name__ == "__main__":

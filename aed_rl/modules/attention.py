@@ -71,6 +71,25 @@ class Attention(nn.Module):
         k, v = self.to_kv(context).chunk(2, dim=-1)
         return self.split_heads(k), self.split_heads(v)
 
+    def absorbed(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """The same attention as :meth:`forward` (to float tolerance) without projecting ``context`` to K/V.
+
+        ``q_i k_j^T = (q_i W_k,h) z_j^T + q_i b_k,h`` per head: the bias term is the same for every key
+        and cancels in the softmax, so the heads' queries, mapped into ``kv_dim``, attend to the raw
+        ``z`` (one head of width ``kv_dim``, shared by all); since softmax rows sum to 1,
+        ``softmax(.) (z W_v,h + b_v,h) = (softmax(.) z) W_v,h + b_v,h``. Cheaper when
+        ``kv_dim < heads * head_dim`` and the context is long (the visual memory reads ``(V+1) R`` latents
+        of ``c_z = 16`` channels). ``x: [B, T_q, dim]``, ``context: [B, T_k, kv_dim]`` -> ``[B, T_q, dim]``.
+        """
+        B, T, _ = x.shape
+        h, d, c = self.heads, self.head_dim, self.to_kv.in_features
+        w_k, w_v = self.to_kv.weight.view(2, h, d, c).unbind(0)
+        q = self.split_heads(self.to_q(x)) @ w_k  # [B, h, T_q, c]
+        z = context.unsqueeze(1)
+        out = F.scaled_dot_product_attention(q.reshape(B, 1, h * T, c), z, z, scale=d**-0.5)
+        out = out.view(B, h, T, c) @ w_v.transpose(1, 2)  # [B, h, T_q, d]
+        return self.to_out(out.transpose(1, 2).flatten(2) + self.to_kv.bias[h * d :])
+
     def forward(
         self,
         x: torch.Tensor,
@@ -125,6 +144,8 @@ class QueryBlock(nn.Module):
         self.cross_norm = nn.LayerNorm(dim)
         self.context_norm = nn.LayerNorm(kv_dim)
         self.cross_attn = Attention(dim, heads, kv_dim=kv_dim)
+        # narrow context (e.g. c_z-wide latents): under inference_mode, attend through Attention.absorbed
+        self.absorb = kv_dim < dim
         self.ffn_norm = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, mlp_ratio)
 
@@ -132,5 +153,9 @@ class QueryBlock(nn.Module):
         """``x: [B, T_q, dim]``, ``context: [B, T_k, kv_dim]`` -> ``[B, T_q, dim]``."""
         if self.self_attn is not None:
             x = x + self.self_attn(self.self_norm(x))
-        x = x + self.cross_attn(self.cross_norm(x), self.context_norm(context), key_valid=key_valid)
+        if key_valid is None and self.absorb and torch.is_inference_mode_enabled():
+            # inference only (training keeps the plain path's numerics): same maths, fewer FLOPs
+            x = x + self.cross_attn.absorbed(self.cross_norm(x), self.context_norm(context))
+        else:
+            x = x + self.cross_attn(self.cross_norm(x), self.context_norm(context), key_valid=key_valid)
         return x + self.ffn(self.ffn_norm(x))

@@ -193,6 +193,38 @@ class ExpertLayer(nn.Module):
         return self._gated(x, self.ffn(h), stream, mods, 5)
 
 
+    def cached_step(self, x: torch.Tensor, mods: tuple[torch.Tensor, ...], past_k: torch.Tensor, past_v: torch.Tensor,
+                    context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None, *,
+                    mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Inference: :meth:`project`, the joint attention and :meth:`finish` in fewer ops (the Euler steps).
+
+        ``x [B, T, d]`` attends to the cached ``past_k``/``past_v`` ``[B, heads, T_c, head_dim]`` and to itself,
+        under ``mask`` (additive float or bool, ``[T, T_c + T]``; ``None``: every key visible). ``mods``: the
+        six ``(shift, scale, gate) x 2`` modulations, each broadcastable to ``x`` (per token when ``x`` holds
+        segments at different taus). Returns the new ``x`` and this layer's K, V of ``x``.
+        """
+        # functional calls on the modules' own parameters: the same ops as their forward, minus module dispatch
+        shift1, scale1, gate1, shift2, scale2, gate2 = mods
+        d, n1, n2, cn = x.shape[-1:], self.norm1, self.norm2, self.context_norm
+        h = torch.addcmul(shift1, F.layer_norm(x, d, eps=n1.eps), scale1)
+        qkv = F.linear(h, self.qkv.weight, self.qkv.bias)
+        q, k, v = qkv.unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4).unbind(0)
+        q = F.rms_norm(q, (self.head_dim,), self.q_norm.weight, self.q_norm.eps)
+        k = F.rms_norm(k, (self.head_dim,), self.k_norm.weight, self.k_norm.eps)
+        attn = F.scaled_dot_product_attention(q, torch.cat([past_k, k], 2), torch.cat([past_v, v], 2), attn_mask=mask)
+        x = torch.addcmul(x, F.linear(attn.transpose(1, 2).flatten(2), self.out.weight, self.out.bias), gate1)
+        if self.injection_attn is not None:
+            x = x + self.injection_attn(self.injection_norm(x), injected)
+        ca = self.context_attn
+        q = ca.split_heads(F.linear(F.layer_norm(x, d, cn.weight, cn.bias, cn.eps), ca.to_q.weight, ca.to_q.bias))
+        attn = F.scaled_dot_product_attention(q, *context_kv)
+        x = x + F.linear(attn.transpose(1, 2).flatten(2), ca.to_out.weight, ca.to_out.bias)
+        h = torch.addcmul(shift2, F.layer_norm(x, d, eps=n2.eps), scale2)
+        up, act, down = self.ffn
+        h = F.linear(act(F.linear(h, up.weight, up.bias)), down.weight, down.bias)
+        return torch.addcmul(x, h, gate2), k, v
+
+
 def _context_embedding(context_dim: int, dim: int) -> nn.Module:
     return nn.Sequential(nn.Linear(context_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
@@ -257,6 +289,33 @@ class MixtureOfTransformers(nn.Module):
         )
         tokens = embed(context)
         return [layer.context_attn.keys_values(tokens) for layer in layers]
+
+    def step_modulations(self, mod: torch.Tensor) -> list[torch.Tensor]:
+        """``mod [..., 6, d]`` (:attr:`action_time` of some taus) -> per action layer ``[..., 6, d]`` with the
+        layer's offset added: what :meth:`cached_action_step` reads (computed once per chunk for the tau grid)."""
+        return [mod + layer.modulation for layer in self.action_layers]
+
+    def cached_action_step(self, x: torch.Tensor, layer_mods: list[torch.Tensor], past: KVCache, *,
+                           injected: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                           return_kv: bool = False) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Inference: the action expert alone on ``x [B, T, d_a]`` against the cached keys/values ``past``.
+
+        ``layer_mods``: per action layer ``[..., 6, d_a]`` (:meth:`step_modulations`; ``[B, 6, T, d_a]``
+        for per-token modulations). ``mask``: ``[T, T_c + T]`` (see :meth:`ExpertLayer.cached_step`);
+        ``None`` when every key is visible — the noisy actions see the first frame, the prefix and each
+        other. Same result as :meth:`forward` with ``video=None`` to float tolerance, without its per-call
+        group bookkeeping: at batch 1 on a CPU an Euler step is dominated by per-op overhead.
+
+        Returns the final tokens and, with ``return_kv``, each layer's K, V of ``x``.
+        """
+        kv = []
+        for i, (layer, mod) in enumerate(zip(self.action_layers, layer_mods)):
+            mods = mod.unbind(-3) if mod.dim() == 4 else mod.unsqueeze(-2).unbind(-3)
+            x, k, v = layer.cached_step(x, mods, past.keys[i], past.values[i], past.action_context[i], injected,
+                                        mask=mask)
+            if return_kv:
+                kv.append((k, v))
+        return x, kv
 
     def forward(
         self,

@@ -77,16 +77,18 @@ class FlowMatchingSampler(TensorDictModuleBase):
             raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
         x = noise
         cache = model.prefill(tensordict) if self.cached else None
-        if cache is not None:
-            emb, mod = model.mot.action_time(self.taus[:-1])  # the whole grid in one call
+        if cache is not None:  # everything that depends only on tau, for the whole grid at once
+            emb, mod = model.mot.action_time(self.taus[:-1])
+            grid = [m.unbind(0) for m in model.mot.step_modulations(mod)]  # per layer, K x [6, d_a]
+        dts = (self.taus[1:] - self.taus[:-1]).unbind(0)
         for i in range(self.steps):
             tau = self.taus[i].expand(batch)
             if cache is not None:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
-                v = model.cached_action_velocity(cache, x, tau, time=time)
+                v = model.cached_action_velocity(cache, x, tau, time=time, layer_mods=[g[i] for g in grid])
             else:
                 v = model.action_velocity(tensordict, x, tau)
-            x = x + (self.taus[i + 1] - self.taus[i]) * v
+            x = x + dts[i] * v
         return x
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

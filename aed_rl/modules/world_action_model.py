@@ -15,7 +15,9 @@ from aed_rl.config import ModelConfig
 from aed_rl.modules._checks import get_input
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
-from aed_rl.modules.experts import ACTION, FIRST_FRAME, FUTURE_VIDEO, PREFIX, KVCache, MixtureOfTransformers, Stream
+from aed_rl.modules.experts import (
+    ACTION, FIRST_FRAME, FUTURE_VIDEO, PREFIX, KVCache, MixtureOfTransformers, Stream, joint_mask,
+)
 from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
 from aed_rl.modules.transition import TransitionPredictor
 from aed_rl.modules.visual_memory import VisualMemoryCompressor
@@ -364,26 +366,37 @@ class AEDWorldActionModel(TensorDictModuleBase):
         return InferenceCache(kv=kv, context=context, injected=self._injected(prefix), pending_prefix=pending)
 
     def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
-                               time: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+                               time: tuple[torch.Tensor, torch.Tensor] | None = None,
+                               layer_mods: list[torch.Tensor] | None = None) -> torch.Tensor:
         """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache.
 
         The first call also caches the prefix's K/V (``cache`` is updated in place).
-        ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once).
+        ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once);
+        ``layer_mods``: ``self.mot.step_modulations(time[1])`` if already computed (likewise).
         """
         emb, mod = self.mot.action_time(tau) if time is None else time
         x = self.action_embed(noisy_action) + self.action_pos
+        if layer_mods is None:
+            layer_mods = self.mot.step_modulations(mod)
         if cache.pending_prefix is None:
-            stream = Stream(x, [(ACTION, self.horizon)], [mod])
-            _, xa, _ = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv)
+            xa, _ = self.mot.cached_action_step(x, layer_mods, cache.kv, injected=cache.injected)
             return self.action_head(xa, emb)
+        # First step: the prefix rides along, modulated at tau = 0, and may not see the actions.
         prefix, zero = cache.pending_prefix
-        V = self.intervals
-        stream = Stream(torch.cat([prefix, x], 1), [(PREFIX, V), (ACTION, self.horizon)], [zero, mod])
-        _, xa, new = self.mot(None, stream, cache.context, injected=cache.injected, past=cache.kv, return_cache=True)
+        B, V, H, d = prefix.shape[0], self.intervals, self.horizon, self.model_dim
+        per_token = [
+            torch.cat([z.unsqueeze(-2).expand(B, 6, V, d), m.unsqueeze(-2).expand(B, 6, H, d)], dim=-2)
+            for z, m in zip(self.mot.step_modulations(zero), layer_mods)
+        ]
+        groups = torch.tensor([PREFIX] * V + [ACTION] * H, device=x.device)
+        allowed = joint_mask(groups, torch.cat([cache.kv.groups, groups]))
+        mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill_(~allowed, float("-inf"))
+        xa, kv = self.mot.cached_action_step(torch.cat([prefix, x], 1), per_token, cache.kv, injected=cache.injected,
+                                             mask=mask, return_kv=True)
         cache.kv = KVCache(
-            keys=[torch.cat([old, k[:, :, :V]], 2) for old, k in zip(cache.kv.keys, new.keys)],
-            values=[torch.cat([old, v[:, :, :V]], 2) for old, v in zip(cache.kv.values, new.values)],
-            groups=torch.cat([cache.kv.groups, new.groups[:V]]),
+            keys=[torch.cat([old, k[:, :, :V]], 2) for old, (k, _) in zip(cache.kv.keys, kv)],
+            values=[torch.cat([old, v[:, :, :V]], 2) for old, (_, v) in zip(cache.kv.values, kv)],
+            groups=torch.cat([cache.kv.groups, groups[:V]]),
             action_context=cache.kv.action_context,
         )
         cache.pending_prefix = None

@@ -92,3 +92,21 @@ def test_prefix_does_not_reach_video():
     out_v, out_a = _run(mot, xv, bumped)
     torch.testing.assert_close(out_v, ref_v)
     assert not torch.allclose(out_a[:, P:], ref_a[:, P:])
+
+
+def test_cached_action_step_equals_general_path():
+    mot = _make_mot()
+    g = torch.Generator().manual_seed(2)
+    B = 2
+    first, prefix, actions = torch.randn(B, R, 24, generator=g), torch.randn(B, P, 16, generator=g), torch.randn(B, H, 16, generator=g)
+    context = torch.randn(B, 2, 12, generator=g)
+    v0, a0 = mot.video_time(torch.zeros(B))[1], mot.action_time(torch.zeros(B))[1]
+    ta = mot.action_time(torch.full((B,), 0.7))[1]
+    _, _, past = mot(Stream(first, [(FIRST_FRAME, R)], [v0]), None, context, return_cache=True)
+    _, _, with_prefix = mot(None, Stream(prefix, [(PREFIX, P)], [a0]), context, past=past, return_cache=True)
+    past.keys = [torch.cat(kv, 2) for kv in zip(past.keys, with_prefix.keys)]
+    past.values = [torch.cat(kv, 2) for kv in zip(past.values, with_prefix.values)]
+    past.groups = torch.cat([past.groups, with_prefix.groups])
+    _, ref, _ = mot(None, Stream(actions, [(ACTION, H)], [ta]), context, past=past)
+    fast, _ = mot.cached_action_step(actions, mot.step_modulations(ta), past)
+    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
