@@ -21,7 +21,7 @@ device. Also times the AED's CPU-side preprocessing (Eq. 1 aggregation +
 FAST tokenization of one history). Prints Markdown tables:
 
     PYTHONPATH=. python benchmarks/bench_inference.py --threads 1
-    PYTHONPATH=. python benchmarks/bench_inference.py --threads 1 --latent-tokens 128 32
+    PYTHONPATH=. python benchmarks/bench_inference.py --threads 1 --latent-tokens 128 32 --compile
 """
 from __future__ import annotations
 
@@ -78,26 +78,31 @@ def _quartiles(xs: list[float]) -> tuple[float, float, float]:
     return q[0], statistics.median(xs), q[2]
 
 
+def _modes(args) -> list[str]:
+    return ["cached"] + (["compiled"] if args.compile else []) + ["uncached"]
+
+
 def latency(args) -> dict:
-    """Per-round (wall, thread CPU) chunk times in ms of every (cached, K, prefix), in this process, interleaved."""
+    """Per-round (wall, thread CPU) chunk times in ms of every (mode, K, prefix), in this process, interleaved."""
     torch.set_num_threads(args.threads)
     cfg = get_preset(args.preset)
     models = {p: _model(cfg, p, args.latent_tokens) for p in PREFIXES}
     td = _inputs(cfg, args.latent_tokens, cfg.dictionary_size).expand(args.batch).clone()
     samplers = {
-        (cached, steps, p): FlowMatchingSampler(models[p], steps=steps, shift=cfg.tau_shift, cached=cached)
-        for cached in (True, False) for steps in args.steps for p in PREFIXES
+        (mode, steps, p): FlowMatchingSampler(models[p], steps=steps, shift=cfg.tau_shift, cached=mode != "uncached",
+                                              **({"compile": True} if mode == "compiled" else {}))
+        for mode in _modes(args) for steps in args.steps for p in PREFIXES
     }
     for sampler in samplers.values():
         sampler.sample(td)  # warm-up
     times = {key: [] for key in samplers}
     for r in range(args.repeats):
-        for cached in (True, False):
+        for mode in _modes(args):
             for steps in args.steps:
                 for p in PREFIXES if r % 2 == 0 else PREFIXES[::-1]:
                     wall, cpu = time.perf_counter(), time.thread_time()
-                    samplers[cached, steps, p].sample(td)
-                    times[cached, steps, p].append(((time.perf_counter() - wall) * 1e3, (time.thread_time() - cpu) * 1e3))
+                    samplers[mode, steps, p].sample(td)
+                    times[mode, steps, p].append(((time.perf_counter() - wall) * 1e3, (time.thread_time() - cpu) * 1e3))
     return times
 
 
@@ -157,35 +162,34 @@ def tokenization_ms(cfg, threads: int) -> float:
 
 def report(args, times: dict, mem: dict) -> dict:
     """Print the tables for one R; return the summary (for ``--json``)."""
-    def mode(cached: bool) -> str:
-        return "cached" if cached else "uncached"
-
     summary = {"R": args.latent_tokens, "load": os.getloadavg(), "rows": [], "ratios": []}
     print(f"\npreset={args.preset} R={args.latent_tokens} threads={args.threads} batch={args.batch}; "
           f"{args.repeats} interleaved rounds; load average {os.getloadavg()[0]:.2f}")
     print("| cache | K | AED ms CPU (wall) | no AED ms CPU (wall) | AED overhead, CPU [IQR] | AED overhead, wall [IQR] "
           "| AED GFLOP | no AED GFLOP | FLOP overhead | AED peak +MiB | no AED peak +MiB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for cached in (True, False):
+    for mode in _modes(args):
+        cached = mode != "uncached"
         for steps in args.steps:
-            a, n = times[cached, steps, "aed"], times[cached, steps, "none"]
+            a, n = times[mode, steps, "aed"], times[mode, steps, "none"]
             over = [_quartiles([100 * (x[j] / y[j] - 1) for x, y in zip(a, n)]) for j in (0, 1)]
-            ma, mn = mem.get((cached, steps, "aed")), mem.get((cached, steps, "none"))
+            # memory and FLOPs are measured eagerly (a compiled chunk's FLOPs are the same)
+            ma, mn = (mem.get((cached, steps, "aed")), mem.get((cached, steps, "none"))) if mode != "compiled" else (None, None)
             fl = f"{ma[2]:.3f} | {mn[2]:.3f} | {100 * (ma[2] / mn[2] - 1):+.1f} % | {ma[0]:.1f} | {mn[0]:.1f}" \
                 if ma and mn else "— | — | — | — | —"
             med = {name: [statistics.median(t[j] for t in ts) for j in (0, 1)] for name, ts in (("a", a), ("n", n))}
-            print(f"| {mode(cached)} | {steps} | {med['a'][1]:.1f} ({med['a'][0]:.1f}) | {med['n'][1]:.1f} ({med['n'][0]:.1f}) "
+            print(f"| {mode} | {steps} | {med['a'][1]:.1f} ({med['a'][0]:.1f}) | {med['n'][1]:.1f} ({med['n'][0]:.1f}) "
                   f"| **{over[1][1]:+.1f} %** [{over[1][0]:+.1f}, {over[1][2]:+.1f}] "
                   f"| {over[0][1]:+.1f} % [{over[0][0]:+.1f}, {over[0][2]:+.1f}] | {fl} |")
-            summary["rows"].append(dict(cached=cached, K=steps, aed_ms=med["a"], none_ms=med["n"],
+            summary["rows"].append(dict(mode=mode, K=steps, aed_ms=med["a"], none_ms=med["n"],
                                         overhead_cpu=over[1], overhead_wall=over[0]))
     first, last = min(args.steps), max(args.steps)
-    for cached in (True, False):
+    for mode in _modes(args):
         for p in PREFIXES:
-            r = [_quartiles([x[j] / y[j] for x, y in zip(times[cached, last, p], times[cached, first, p])]) for j in (0, 1)]
-            print(f"{mode(cached)} {p}: latency(K={last}) / latency(K={first}) = **{r[1][1]:.2f}** CPU "
+            r = [_quartiles([x[j] / y[j] for x, y in zip(times[mode, last, p], times[mode, first, p])]) for j in (0, 1)]
+            print(f"{mode} {p}: latency(K={last}) / latency(K={first}) = **{r[1][1]:.2f}** CPU "
                   f"[IQR {r[1][0]:.2f}, {r[1][2]:.2f}], {r[0][1]:.2f} wall [IQR {r[0][0]:.2f}, {r[0][2]:.2f}]")
-            summary["ratios"].append(dict(cached=cached, prefix=p, ratio_cpu=r[1], ratio_wall=r[0]))
+            summary["ratios"].append(dict(mode=mode, prefix=p, ratio_cpu=r[1], ratio_wall=r[0]))
     if mem:
         print(f"RSS after build (AED, cached, K={first}): {mem[True, first, 'aed'][1]:.0f} MiB")
     return summary
@@ -201,6 +205,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30, help="interleaved rounds")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time FlowMatchingSampler(compile=True) (compiled before the timed rounds)")
     parser.add_argument("--no-memory", action="store_true", help="skip the per-configuration memory/FLOP processes")
     parser.add_argument("--json", help="also write the summary here")
     args = parser.parse_args()

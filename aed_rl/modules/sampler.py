@@ -7,6 +7,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from aed_rl.keys import ACTION_CHUNK_KEY
+from aed_rl.modules.experts import KVCache
 from aed_rl.modules.world_action_model import AEDWorldActionModel
 
 __all__ = ["FlowMatchingSampler", "shift_tau", "tau_grid"]
@@ -22,6 +23,16 @@ def tau_grid(steps: int, shift: float) -> torch.Tensor:
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"tau_grid: steps must be a positive int, got {steps!r}")
     return shift_tau(torch.linspace(1.0, 0.0, steps + 1), shift)
+
+
+def _cached_step(model: AEDWorldActionModel, x: torch.Tensor, time: tuple[torch.Tensor, torch.Tensor],
+                 layer_mods: list[torch.Tensor], keys: list[torch.Tensor], values: list[torch.Tensor],
+                 action_context: list[tuple[torch.Tensor, torch.Tensor]], injected: torch.Tensor | None) -> torch.Tensor:
+    """One Euler-step velocity after the first, on plain tensors (what ``compile=True`` compiles)."""
+    emb, _ = time
+    h = model.action_embed(x) + model.action_pos
+    past = KVCache(keys=keys, values=values, action_context=action_context)
+    return model.action_head(model.mot.cached_action_step(h, layer_mods, past, injected=injected)[0], emb)
 
 
 class FlowMatchingSampler(TensorDictModuleBase):
@@ -40,6 +51,10 @@ class FlowMatchingSampler(TensorDictModuleBase):
     Keyword Args:
         steps: ``K``. shift: ``s``. cached: use the K/V cache.
         out_key: where the chunk ``[B, H, d_f]`` (normalised actions) goes.
+        compile: opt-in, with ``cached=True``: run the Euler steps after the first through
+            ``torch.compile`` (compiled on the first chunk, tens of seconds on a CPU, and again for a new
+            batch size; same result to float tolerance). At batch 1 on a CPU eager PyTorch spends most
+            of a step dispatching ~100 small ops, which the compiled step fuses.
 
     Examples:
         >>> import torch
@@ -57,10 +72,11 @@ class FlowMatchingSampler(TensorDictModuleBase):
     """
 
     def __init__(self, model: AEDWorldActionModel, *, steps: int = 10, shift: float = 5.0, cached: bool = True,
-                 out_key: NestedKey = ACTION_CHUNK_KEY) -> None:
+                 out_key: NestedKey = ACTION_CHUNK_KEY, compile: bool = False) -> None:
         super().__init__()
         self.model = model
         self.steps, self.shift, self.cached = steps, shift, cached
+        self._step = torch.compile(_cached_step, dynamic=False) if compile else _cached_step
         self.register_buffer("taus", tau_grid(steps, shift), persistent=False)
         self.in_keys = list(model.condition_keys)
         self.out_keys = [out_key]
@@ -85,7 +101,12 @@ class FlowMatchingSampler(TensorDictModuleBase):
             tau = self.taus[i].expand(batch)
             if cache is not None:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
-                v = model.cached_action_velocity(cache, x, tau, time=time, layer_mods=[g[i] for g in grid])
+                layer_mods = [g[i] for g in grid]
+                if cache.pending_prefix is None:
+                    v = self._step(model, x, time, layer_mods, cache.kv.keys, cache.kv.values,
+                                   cache.kv.action_context, cache.injected)
+                else:  # the first step also caches the prefix (eager: it runs once per chunk)
+                    v = model.cached_action_velocity(cache, x, tau, time=time, layer_mods=layer_mods)
             else:
                 v = model.action_velocity(tensordict, x, tau)
             x = x + dts[i] * v

@@ -105,6 +105,14 @@ class TestInference:
         uncached = FlowMatchingSampler(model, steps=4, cached=False).sample(td, noise)
         torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-5)
 
+    def test_compiled_equals_eager(self, make_model, make_batch):
+        # opt-in torch.compile of the Euler steps after the first (tens of seconds: one test only)
+        model, td = make_model(), make_batch()
+        noise = torch.randn(2, 8, 4)
+        eager = FlowMatchingSampler(model, steps=3).sample(td, noise)
+        compiled = FlowMatchingSampler(model, steps=3, compile=True).sample(td, noise)
+        torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
+
     def test_cached_velocity_equals_training_forward(self, make_model, make_batch):
         # the training forward also runs the future video tokens; actions must not care
         model, td = make_model(), make_batch()
