@@ -238,6 +238,10 @@ class DemonstrationDataset:
         ep = self.manifest.episodes[index]
         return self.steps[ep["start"]:ep["start"] + ep["length"]]
 
-    def storage(self) -> TensorStorage:
-        """A TorchRL storage over the steps (no copy), for ``TensorDictReplayBuffer``."""
-        return TensorStorage(self.steps)
+    def storage(self, keys: Sequence | None = None) -> TensorStorage:
+        """A TorchRL storage over the steps (no copy), for ``TensorDictReplayBuffer``.
+
+        ``keys``: only these entries (e.g. ``[EPISODE_ID_KEY, STEP_KEY]``, all a
+        :class:`~aed_rl.data.WindowTransform` reads, so sampling skips the frames).
+        """
+        return TensorStorage(self.steps if keys is None else self.steps.select(*keys))

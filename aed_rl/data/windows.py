@@ -2,10 +2,16 @@
 
 Everything is index arithmetic: for a batch of rows the window indices are
 ``row + offsets`` clamped to the row's episode, then one gather per key.
+Extra per-step tensors (frozen latents, MT features, token ids, ...) ride
+along through :class:`WindowFeature`: the same indices gather them.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import torch
+from tensordict.utils import NestedKey
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from torchrl.envs import Transform
 
@@ -16,6 +22,7 @@ from aed_rl.keys import (
     ACTION_KEY,
     EPISODE_ID_KEY,
     FUTURE_IMAGE_KEY,
+    FUTURE_IS_PAD_KEY,
     HISTORY_ACTION_KEY,
     HISTORY_ACTION_VALID_KEY,
     HISTORY_IMAGE_KEY,
@@ -26,7 +33,47 @@ from aed_rl.keys import (
     TASK_ID_KEY,
 )
 
-__all__ = ["WindowSampler", "WindowTransform"]
+__all__ = ["WindowFeature", "WindowSampler", "WindowTransform", "WINDOW_SPANS"]
+
+#: Which rows a :class:`WindowFeature` gathers for a window at ``t``
+#: (``k = H_h / V``; frames are clamped to the episode like the images):
+#:
+#: - ``"step"``: row ``t`` -> ``(B, *f)``;
+#: - ``"task"``: row ``task_id`` of a per-task tensor -> ``(B, *f)``;
+#: - ``"history"``: frames ``t - V k, ..., t`` -> ``(B, V+1, *f)``;
+#: - ``"future"``: frames ``t + k, ..., t + V k`` -> ``(B, V, *f)``;
+#: - ``"transition"``: frames ``t, t + k, ..., t + V k`` -> ``(B, V+1, *f)``.
+WINDOW_SPANS = ("step", "task", "history", "future", "transition")
+
+
+@dataclass(frozen=True)
+class WindowFeature:
+    """A tensor gathered into every window under ``key``.
+
+    Args:
+        key: where the window holds it.
+        values: ``(N, *f)`` one row per dataset step (``(n_tasks, *f)`` for ``span="task"``).
+        span: one of :data:`WINDOW_SPANS`.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from aed_rl.data.synthetic import write_synthetic_dataset
+        >>> dataset = write_synthetic_dataset(tempfile.mkdtemp() + "/ds")
+        >>> latents = WindowFeature(("history", "latent"), torch.randn(len(dataset), 6, 8), "history")
+        >>> sampler = WindowSampler(dataset, history=8, intervals=4, horizon=8, features=[latents])
+        >>> sampler.sample(3)["history", "latent"].shape
+        torch.Size([3, 5, 6, 8])
+    """
+
+    key: NestedKey
+    values: torch.Tensor
+    span: str
+
+    def __post_init__(self) -> None:
+        if self.span not in WINDOW_SPANS:
+            raise ValueError(f"WindowFeature {self.key!r}: span={self.span!r}; expected one of {WINDOW_SPANS}")
+        if not isinstance(self.values, torch.Tensor) or self.values.ndim < 1:
+            raise TypeError(f"WindowFeature {self.key!r}: values must be a tensor (N, ...), got {type(self.values)}")
 
 
 class WindowSampler:
@@ -44,6 +91,8 @@ class WindowSampler:
       ``bool (B, H)`` is True;
     - ``FUTURE_IMAGE_KEY`` ``uint8 (B, V, 3, S, W)``: frames ``t+k, ..., t+V*k``
       (the last frame repeated past the end);
+    - ``FUTURE_IS_PAD_KEY`` ``bool (B, V)``: which future frames lie past the end;
+    - every :class:`WindowFeature` under its key (see :data:`WINDOW_SPANS`);
     - ``IMAGE_KEY`` ``uint8 (B, 3, S, W)``, ``STATE_KEY`` ``float (B, d_s)``,
       ``TASK_ID_KEY``, ``EPISODE_ID_KEY``, ``STEP_KEY`` ``int64 (B,)`` at ``t``;
       ``INSTRUCTION_KEY`` (B strings) when ``with_instruction``.
@@ -61,6 +110,9 @@ class WindowSampler:
         horizon: ``H`` actions in the chunk (default 32).
         with_images: gather frames (default True).
         with_instruction: add the instruction strings (default True).
+        features: extra tensors to gather (:class:`WindowFeature`); one
+            whose key is a built-in key (e.g. ``STATE_KEY`` normalised)
+            replaces it.
 
     Examples:
         >>> import tempfile
@@ -82,6 +134,7 @@ class WindowSampler:
         horizon: int = 32,
         with_images: bool = True,
         with_instruction: bool = True,
+        features: Sequence[WindowFeature] = (),
     ) -> None:
         for name, value in (("history", history), ("intervals", intervals), ("horizon", horizon)):
             if not isinstance(value, int) or value < 1:
@@ -110,6 +163,13 @@ class WindowSampler:
         self._images = steps[IMAGE_KEY]
         self._action_offsets = torch.arange(-history, horizon)
         self._frame_offsets = torch.arange(-intervals, intervals + 1) * self.interval
+        num_tasks = len(dataset.manifest.tasks)
+        for feature in features:
+            rows = num_tasks if feature.span == "task" else len(dataset)
+            if feature.values.shape[0] != rows:
+                raise ValueError(f"WindowSampler: feature {feature.key!r} has {feature.values.shape[0]} rows, "
+                                 f"expected {rows} ({'tasks' if feature.span == 'task' else 'dataset steps'})")
+        self.features = tuple(features)
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -150,10 +210,14 @@ class WindowSampler:
             },
             batch_size=index.shape,
         )
+        V = self.intervals
+        frame_wanted = rows + self._frame_offsets
+        frame_rows = frame_wanted.clamp(first, last)
+        out.set(FUTURE_IS_PAD_KEY, frame_wanted[:, V + 1:] > last)
+        for feature in self.features:
+            out.set(feature.key, self._gather(feature, index, frame_rows))
         if self.with_images:
-            frame_rows = (rows + self._frame_offsets).clamp(first, last)
             frames = self._images.index_select(0, frame_rows.flatten()).view(*frame_rows.shape, *self._images.shape[1:])
-            V = self.intervals
             out.set(HISTORY_IMAGE_KEY, frames[:, :V + 1])
             out.set(IMAGE_KEY, frames[:, V])
             out.set(FUTURE_IMAGE_KEY, frames[:, V + 1:])
@@ -161,6 +225,16 @@ class WindowSampler:
             instructions = self.dataset.manifest.instructions
             out.set(INSTRUCTION_KEY, NonTensorStack(*(instructions[i] for i in self._task_ids[index].tolist())))
         return out
+
+    def _gather(self, feature: WindowFeature, index: torch.Tensor, frame_rows: torch.Tensor) -> torch.Tensor:
+        values, V = feature.values, self.intervals
+        if feature.span == "step":
+            return values.index_select(0, index)
+        if feature.span == "task":
+            return values.index_select(0, self._task_ids[index])
+        picked = {"history": frame_rows[:, :V + 1], "future": frame_rows[:, V + 1:], "transition": frame_rows[:, V:]}
+        wanted = picked[feature.span]
+        return values.index_select(0, wanted.flatten()).view(*wanted.shape, *values.shape[1:])
 
 
 class WindowTransform(Transform):
