@@ -3,7 +3,7 @@ from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.data.manifest import FORMAT_VERSION, MANIFEST_NAME, DatasetManifest
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
 from aed_rl.data.synthetic import write_synthetic_dataset
-from aed_rl.data.windows import WindowSampler, WindowTransform
+from aed_rl.data.windows import WINDOW_SPANS, WindowFeature, WindowSampler, WindowTransform
 
 __all__ = [
     "DatasetManifest",
@@ -13,6 +13,8 @@ __all__ = [
     "FORMAT_VERSION",
     "MANIFEST_NAME",
     "MinMaxNormalizer",
+    "WINDOW_SPANS",
+    "WindowFeature",
     "WindowSampler",
     "WindowTransform",
     "step_schema",

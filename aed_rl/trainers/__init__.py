@@ -1,13 +1,37 @@
-"""Offline training: optimiser and schedule, checkpoints (the loop arrives with the training issue)."""
+"""Offline training: typed configs, cached stages, the replay-buffer-fed loop, checkpoints, DDP, policy loading."""
 from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
+from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TokenizerConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.overrides import load_config
+from aed_rl.trainers.policy_loading import load_policy
 from aed_rl.trainers.schedule import make_optimizer, warmup_cosine_schedule
+from aed_rl.trainers.stage_cache import StageCache, fingerprint
+from aed_rl.trainers.stages import PreparedStages, prepare_stages
+from aed_rl.trainers.trainer import CHECKPOINT_NAME, TrainResult, train, train_step
+from aed_rl.trainers.training_buffer import make_training_buffer, make_window_sampler
 
 __all__ = [
+    "CHECKPOINT_NAME",
     "CheckpointError",
+    "FeatureConfig",
+    "OptimConfig",
+    "PreparedStages",
+    "StageCache",
+    "TokenizerConfig",
+    "TrainConfig",
+    "TrainResult",
+    "VAEConfig",
+    "fingerprint",
     "get_rng_state",
     "load_checkpoint",
+    "load_config",
+    "load_policy",
+    "make_optimizer",
+    "make_training_buffer",
+    "make_window_sampler",
+    "prepare_stages",
     "save_checkpoint",
     "set_rng_state",
-    "make_optimizer",
+    "train",
+    "train_step",
     "warmup_cosine_schedule",
 ]

@@ -1,0 +1,204 @@
+"""Typed, validated configuration of a training run (one TOML file per experiment under ``configs/``).
+
+A run is: fit the FAST tokenizer -> train and freeze the video VAE ->
+precompute frozen features -> train the world action model. Each stage has
+its own section; ``load_config(TrainConfig, "configs/x.toml", ["optim.lr=3e-4"])``
+builds one (see :mod:`aed_rl.trainers.overrides`).
+
+Examples:
+    >>> cfg = TrainConfig(dataset="data/ds", run_dir="runs/x", preset="tiny", model={"layers": 1})
+    >>> cfg.model_config().layers, cfg.model_switches()
+    (1, {'prefix': 'aed'})
+    >>> TrainConfig(preset="tiny", model={"depth": 3})
+    Traceback (most recent call last):
+        ...
+    ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix']
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from aed_rl.config import ModelConfig, get_preset
+from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
+
+__all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "MODEL_SWITCHES"]
+
+#: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
+MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
+#: The model side of each ablation (the loss side is :func:`~aed_rl.objectives.ablation_loss_config`).
+_ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "none"}
+
+
+def _positive(owner: str, **values) -> None:
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ValueError(f"{owner}: {name} must be > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """The optimiser (paper App. C.2 defaults) and the world-model training loop.
+
+    Attributes:
+        steps: optimiser steps of the world model.
+        batch_size: windows per step (per process under DDP).
+        lr, betas, weight_decay: AdamW.
+        warmup_fraction, final_lr: linear warm-up, then cosine to ``final_lr``.
+        grad_clip: max global gradient norm.
+        bf16: autocast the forward to bfloat16.
+        zero: shard the optimiser state over DDP processes (``ZeroRedundancyOptimizer``, ZeRO-1).
+    """
+
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 0.01
+    warmup_fraction: float = 0.1
+    final_lr: float = 1e-6
+    grad_clip: float = 1.0
+    bf16: bool = False
+    zero: bool = False
+
+    def __post_init__(self) -> None:
+        _positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
+        if not all(0 <= b < 1 for b in self.betas) or not 0 <= self.warmup_fraction < 1:
+            raise ValueError(f"OptimConfig: betas {self.betas} and warmup_fraction {self.warmup_fraction} "
+                             "must lie in [0, 1)")
+        if self.weight_decay < 0 or self.final_lr < 0:
+            raise ValueError("OptimConfig: weight_decay and final_lr must be >= 0")
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """The small video VAE (stage b); ``R = (S / 2^stages) * (2S / 2^stages)`` tokens per frame."""
+
+    latent_channels: int = 16
+    width: int = 32
+    stages: int = 4
+    kl_weight: float = 1e-4
+    steps: int = 500
+    batch_size: int = 32
+    lr: float = 1e-3
+
+    def __post_init__(self) -> None:
+        _positive("VAEConfig", latent_channels=self.latent_channels, width=self.width, stages=self.stages,
+                  steps=self.steps, batch_size=self.batch_size, lr=self.lr)
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """FAST fit (stage a) on the aggregated history endpoints of every dataset step."""
+
+    scale: float = 10.0
+    min_frequency: int = 1
+
+    def __post_init__(self) -> None:
+        _positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Frozen features (stage c).
+
+    Attributes:
+        target_encoder: MT targets ``h``: ``"conv"`` (frozen random conv net) or ``"vae"`` (the VAE latents).
+        target_dim: ``d_z`` of the conv encoder.
+        target_stages: its stride-2 stages (``B_z = S * 2S / 4^stages``).
+        instruction_encoder: ``"hashing"`` (offline, default) or ``"sentence"`` (sentence-transformers).
+        text_dim: ``d_c`` of the hashing encoder.
+        batch_size: frames per encoder call.
+    """
+
+    target_encoder: str = "conv"
+    target_dim: int = 32
+    target_stages: int = 4
+    instruction_encoder: str = "hashing"
+    text_dim: int = 64
+    batch_size: int = 256
+
+    def __post_init__(self) -> None:
+        if self.target_encoder not in ("conv", "vae"):
+            raise ValueError(f"FeatureConfig: target_encoder={self.target_encoder!r}; expected 'conv' or 'vae'")
+        if self.instruction_encoder not in ("hashing", "sentence"):
+            raise ValueError(f"FeatureConfig: instruction_encoder={self.instruction_encoder!r}; "
+                             "expected 'hashing' or 'sentence'")
+        _positive("FeatureConfig", target_dim=self.target_dim, target_stages=self.target_stages,
+                  text_dim=self.text_dim, batch_size=self.batch_size)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run.
+
+    Attributes:
+        dataset: the demonstration dataset directory.
+        run_dir: where checkpoints, logs and the loss curve go.
+        cache_dir: stage cache (default: ``<dataset>/cache``).
+        preset: model size preset (``tiny``, ``cpu``, ``paper``).
+        model: overrides of the preset's :class:`~aed_rl.config.ModelConfig`
+            fields and the architecture switches :data:`MODEL_SWITCHES`.
+        ablation: one of :data:`~aed_rl.objectives.ABLATIONS`; sets the loss
+            side and the model's ``prefix`` (unless ``model.prefix`` is given).
+        loss: the objective (``interval_sampler="none"`` = -MT).
+        optim, vae, tokenizer, features: the stages' settings.
+        seed: seeds every stage.
+        threads: ``torch.set_num_threads`` (0: leave torch's default).
+        log_every: steps between logged rows / progress-bar updates.
+        checkpoint_every: steps between checkpoints (0: at the end only).
+        logger: ``"csv"``, ``"tensorboard"`` (when installed) or ``"none"``.
+        progress: show tqdm bars.
+    """
+
+    dataset: str = ""
+    run_dir: str = "runs/default"
+    cache_dir: str = ""
+    preset: str = "cpu"
+    model: dict = field(default_factory=dict)
+    ablation: str = "full"
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    seed: int = 0
+    threads: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 0
+    logger: str = "csv"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        sizes = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = sorted(set(self.model) - sizes - set(MODEL_SWITCHES))
+        if unknown:
+            raise ValueError(f"TrainConfig.model: unknown key(s) {unknown}; valid: ModelConfig fields and "
+                             f"{sorted(MODEL_SWITCHES)}")
+        self.model_config()  # validates the sizes
+        if self.ablation not in ABLATIONS:
+            raise ValueError(f"TrainConfig: ablation={self.ablation!r}; expected one of {ABLATIONS}")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"TrainConfig: logger={self.logger!r}; expected 'csv', 'tensorboard' or 'none'")
+        for name in ("threads", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig: {name} must be >= 0, got {getattr(self, name)}")
+        _positive("TrainConfig", log_every=self.log_every)
+
+    def model_config(self) -> ModelConfig:
+        """The preset with the ``model`` size overrides applied."""
+        return get_preset(self.preset, **{k: v for k, v in self.model.items() if k not in MODEL_SWITCHES})
+
+    def model_switches(self) -> dict:
+        """Keyword switches of ``AEDWorldActionModel.from_config`` (ablation's prefix unless overridden)."""
+        switches = {"prefix": _ABLATION_PREFIX[self.ablation]}
+        switches.update({k: v for k, v in self.model.items() if k in MODEL_SWITCHES})
+        return switches
+
+    def loss_config(self) -> LossConfig:
+        """The loss after the ablation (``-MT``, ``-VC``, ``-AED`` drop MT)."""
+        return ablation_loss_config(self.ablation, self.loss)
+
+    def replace(self, **changes) -> "TrainConfig":
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,66 @@
+"""What a checkpoint must hold to rebuild a deployable policy, and the model built from it.
+
+:func:`deployment_state` gathers, as weights-only-loadable values, everything
+:func:`~aed_rl.trainers.load_policy` needs besides the world model's weights:
+the model's sizes and switches, the data-dependent dimensions, the frozen
+VAE, the FAST tokenizer, the action and state normalisation, the arm mask,
+the image size and cameras, and each training task's instruction embedding.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from aed_rl.config import ModelConfig
+from aed_rl.data import DemonstrationDataset, MinMaxNormalizer
+from aed_rl.modules import AEDWorldActionModel
+from aed_rl.trainers.configuration import TrainConfig
+
+__all__ = ["deployment_state", "build_world_model", "DEPLOYMENT_KEYS"]
+
+#: Entries of ``checkpoint["deployment"]``.
+DEPLOYMENT_KEYS = ("model_config", "switches", "dims", "vae_config", "vae", "tokenizer", "arm_mask",
+                   "action_min", "action_scale", "state_min", "state_scale", "image_size", "cameras",
+                   "tasks", "instructions", "instruction_embeddings", "instruction_encoder", "text_dim")
+
+
+def model_dims(dataset: DemonstrationDataset, latents: torch.Tensor, targets: torch.Tensor,
+               instructions: torch.Tensor, vocab_size: int, transition: bool) -> dict:
+    """The data-dependent sizes of the world model (``AEDWorldActionModel.from_config`` arguments)."""
+    return {"action_dim": dataset.manifest.action_dim, "state_dim": dataset.manifest.state_dim,
+            "latent_tokens": int(latents.shape[1]), "latent_channels": int(latents.shape[2]),
+            "text_dim": int(instructions.shape[-1]), "vocab_size": int(vocab_size),
+            "transition_dim": int(targets.shape[-1]) if transition else None}
+
+
+def build_world_model(model_config: dict, switches: dict, dims: dict) -> AEDWorldActionModel:
+    """``AEDWorldActionModel`` from the saved sizes (a :class:`ModelConfig` dict), switches and dims."""
+    return AEDWorldActionModel.from_config(ModelConfig(**model_config), **dims, **switches)
+
+
+def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, dims: dict,
+                     state_normalizer: MinMaxNormalizer) -> dict:
+    """The ``checkpoint["deployment"]`` dict (see :data:`DEPLOYMENT_KEYS`)."""
+    action = dataset.normalizer
+    manifest = dataset.manifest
+    return {
+        "model_config": dataclasses.asdict(cfg.model_config()),
+        "switches": cfg.model_switches(),
+        "dims": dims,
+        "vae_config": dataclasses.asdict(cfg.vae),
+        "vae": prepared.vae.state_dict(),
+        "tokenizer": prepared.tokenizer.state_dict(),
+        "arm_mask": list(manifest.arm_mask),
+        "action_min": action.minimum.clone(),
+        "action_scale": action.scale.clone(),
+        "state_min": state_normalizer.minimum.clone(),
+        "state_scale": state_normalizer.scale.clone(),
+        "image_size": manifest.image_size,
+        "cameras": list(manifest.cameras),
+        "tasks": list(manifest.tasks),
+        "instructions": list(manifest.instructions),
+        "instruction_embeddings": prepared.instructions.clone(),
+        "instruction_encoder": cfg.features.instruction_encoder,
+        "text_dim": cfg.features.text_dim,
+    }

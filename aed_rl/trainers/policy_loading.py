@@ -1,0 +1,104 @@
+"""``load_policy``: a trained checkpoint -> a ready :class:`~aed_rl.modules.AEDPolicy`."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from aed_rl.data import MinMaxNormalizer
+from aed_rl.modules import AEDPolicy, FASTActionTokenizer, HistoryActionAggregator, InstructionEncoder
+from aed_rl.trainers.checkpoint import CheckpointError, load_checkpoint
+from aed_rl.trainers.configuration import FeatureConfig, VAEConfig
+from aed_rl.trainers.deployment import DEPLOYMENT_KEYS, build_world_model
+from aed_rl.trainers.stages import make_instruction_encoder, make_vae
+
+__all__ = ["load_policy", "StoredInstructionEncoder"]
+
+
+class StoredInstructionEncoder(InstructionEncoder):
+    """The training tasks' stored instruction embeddings; other texts go to ``fallback`` (if any).
+
+    Args:
+        instructions: the stored texts. embeddings: ``[n, T_c, d_c]``.
+
+    Keyword Args:
+        fallback: an encoder for unseen instructions (``None``: they are refused).
+
+    Examples:
+        >>> import torch
+        >>> enc = StoredInstructionEncoder(["reach"], torch.ones(1, 2, 3))
+        >>> enc(["reach", "reach"]).shape
+        torch.Size([2, 2, 3])
+    """
+
+    def __init__(self, instructions: list[str], embeddings: torch.Tensor, *,
+                 fallback: InstructionEncoder | None = None) -> None:
+        super().__init__()
+        if embeddings.ndim != 3 or embeddings.shape[0] != len(instructions):
+            raise ValueError(f"StoredInstructionEncoder: embeddings must be [{len(instructions)}, T_c, d_c], "
+                             f"got {list(embeddings.shape)}")
+        self.num_tokens, self.embed_dim = int(embeddings.shape[1]), int(embeddings.shape[2])
+        self._cache.update({text: emb.float() for text, emb in zip(instructions, embeddings)})
+        self.fallback = fallback
+
+    def encode_uncached(self, texts: list[str]) -> torch.Tensor:
+        if self.fallback is None:
+            raise ValueError(f"instruction(s) {texts} were not among the training tasks' "
+                             f"{sorted(self._cache)} and no fallback encoder is available")
+        return self.fallback(texts)
+
+
+def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> AEDPolicy:
+    """Rebuild the world model, frozen VAE, tokenizer, aggregator, normalisation and instructions.
+
+    Args:
+        checkpoint_path: a checkpoint written by :func:`~aed_rl.trainers.train`.
+
+    Keyword Args:
+        **policy_kwargs: override :class:`~aed_rl.modules.AEDPolicy` arguments (``execute_steps``,
+            ``steps``, ``cached``, keys...); defaults come from the training config.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: corrupted, foreign, or without the deployment entries.
+
+    Examples:
+        >>> load_policy("/nonexistent/checkpoint.pt")
+        Traceback (most recent call last):
+            ...
+        FileNotFoundError: checkpoint /nonexistent/checkpoint.pt not found
+    """
+    path = Path(checkpoint_path)
+    state = load_checkpoint(path)
+    deploy = state.get("deployment")
+    missing = [k for k in DEPLOYMENT_KEYS if not isinstance(deploy, dict) or k not in deploy]
+    if missing:
+        raise CheckpointError(f"{path} is a checkpoint without deployment entries {missing}: "
+                              "not written by aed_rl.trainers.train")
+    try:
+        model = build_world_model(deploy["model_config"], deploy["switches"], deploy["dims"])
+        model.load_state_dict(state["model"])
+        vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
+        vae.load_state_dict(deploy["vae"])
+        tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
+    except (RuntimeError, TypeError, ValueError, KeyError) as err:
+        raise CheckpointError(f"{path}: the saved model does not rebuild ({type(err).__name__}: {err})") from err
+    mc = deploy["model_config"]
+    fallback = None
+    if deploy["instruction_encoder"] == "hashing":  # deterministic: re-encodes unseen texts exactly as training did
+        fallback = make_instruction_encoder(FeatureConfig(text_dim=deploy["text_dim"]))
+    low = deploy["action_min"]
+    states = MinMaxNormalizer(deploy["state_min"], deploy["state_min"] + deploy["state_scale"], scale_floor=1e-12)
+    kwargs = dict(
+        vae=vae, tokenizer=tokenizer if model.action_encoding == "tokens" else None,
+        aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"]),
+        instruction_encoder=StoredInstructionEncoder(deploy["instructions"], deploy["instruction_embeddings"],
+                                                     fallback=fallback),
+        action_low=low, action_high=low + deploy["action_scale"], normalize_state=states.normalize,
+        history=mc["history"], execute_steps=mc["execute_steps"], steps=mc["euler_steps"], shift=mc["tau_shift"],
+    )
+    kwargs.update(policy_kwargs)
+    policy = AEDPolicy(model, **kwargs)
+    policy.image_size, policy.cameras, policy.tasks = deploy["image_size"], deploy["cameras"], deploy["tasks"]
+    return policy

@@ -1,0 +1,101 @@
+"""A fingerprinted on-disk cache of training stages (tokenizer, VAE, frozen features).
+
+Each artefact lives in ``<root>/<stage>-<fingerprint>/`` with a ``stage.json``
+naming its stage and full fingerprint. The fingerprint hashes everything the
+artefact depends on (the dataset's manifest, the stage's config, upstream
+fingerprints), so a changed config maps to a new directory and is recomputed,
+while an unchanged one is found and skipped. Writes go to a temporary
+directory renamed into place, so a killed stage leaves no half artefact.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["StageCache", "fingerprint", "dataset_fingerprint"]
+
+META_NAME = "stage.json"
+
+
+def fingerprint(*parts: Any) -> str:
+    """A short stable hash of JSON-serialisable ``parts``.
+
+    Examples:
+        >>> fingerprint({"a": 1}, "x") == fingerprint({"a": 1}, "x") != fingerprint({"a": 2}, "x")
+        True
+    """
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def dataset_fingerprint(dataset_path: str | os.PathLike) -> str:
+    """Hash of a dataset's manifest (episodes, statistics, tasks): changes whenever the dataset does."""
+    from aed_rl.data.manifest import MANIFEST_NAME
+
+    return hashlib.sha256((Path(dataset_path) / MANIFEST_NAME).read_bytes()).hexdigest()[:16]
+
+
+class StageCache:
+    """Finds or builds stage artefacts under ``root``.
+
+    Args:
+        root: the cache directory (created on first write).
+
+    Examples:
+        >>> import tempfile
+        >>> cache = StageCache(tempfile.mkdtemp())
+        >>> built = []
+        >>> def build(d):
+        ...     built.append(1); (d / "x.txt").write_text("hi")
+        >>> path = cache.get_or_build("demo", fingerprint(1), build)
+        >>> path = cache.get_or_build("demo", fingerprint(1), build)  # cached: not rebuilt
+        >>> len(built), (path / "x.txt").read_text()
+        (1, 'hi')
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.root / f"{stage}-{key}"
+
+    def lookup(self, stage: str, key: str) -> Path | None:
+        """The cached artefact's directory, or ``None``.
+
+        Raises:
+            ValueError: the directory exists but its ``stage.json`` is missing or
+                names another stage/fingerprint (a foreign or tampered cache).
+        """
+        path = self.path(stage, key)
+        if not path.exists():
+            return None
+        meta_file = path / META_NAME
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{meta_file}: unreadable stage cache ({err}); delete {path} to rebuild it") from err
+        if meta.get("stage") != stage or meta.get("fingerprint") != key:
+            raise ValueError(f"{path}: the cache holds stage {meta.get('stage')!r} with fingerprint "
+                             f"{meta.get('fingerprint')!r}, expected {stage!r} / {key!r}; delete it to rebuild")
+        return path
+
+    def get_or_build(self, stage: str, key: str, build: Callable[[Path], None], info: dict | None = None) -> Path:
+        """The cached directory for ``(stage, key)``, built by ``build(tmp_dir)`` if absent."""
+        found = self.lookup(stage, key)
+        if found is not None:
+            return found
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=self.root, prefix=f".{stage}-{key}."))
+        try:
+            build(tmp)
+            (tmp / META_NAME).write_text(json.dumps({"stage": stage, "fingerprint": key, **(info or {})}, indent=1))
+            os.replace(tmp, self.path(stage, key))
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return self.path(stage, key)

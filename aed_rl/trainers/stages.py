@@ -1,0 +1,185 @@
+"""The frozen stages before world-model training, each cached (:class:`~aed_rl.trainers.StageCache`).
+
+a. :func:`fit_tokenizer_stage`: fit FAST on every step's aggregated history
+   (paper Eq. 1 endpoints, zeros before the episode start as the policy sees
+   them) and store each step's ids ``[N, V, M]``;
+b. :func:`train_vae_stage`: train the small video VAE on the dataset's frames;
+   it is frozen afterwards;
+c. :func:`feature_stage`: per-step frozen latents ``[N, R, c_z]``, MT target
+   features ``[N, B_z, d_z]`` and per-task instruction embeddings ``[n_tasks, T_c, d_c]``.
+
+:func:`prepare_stages` runs the three in order and returns their products.
+Tensors are stored as tensordict memmaps (JSON + raw arrays, no pickle).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from aed_rl.data import DemonstrationDataset, WindowSampler
+from aed_rl.keys import HISTORY_ACTION_KEY, IMAGE_KEY
+from aed_rl.modules import (
+    ConvTargetEncoder,
+    ConvVideoVAE,
+    FASTActionTokenizer,
+    HashingInstructionEncoder,
+    InstructionEncoder,
+    SentenceTransformerInstructionEncoder,
+    aggregate_history,
+)
+from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
+from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.stage_cache import StageCache, dataset_fingerprint, fingerprint
+
+__all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "train_vae_stage", "feature_stage",
+           "make_vae", "make_instruction_encoder"]
+
+
+@dataclass
+class PreparedStages:
+    """What the stages produce for world-model training (``N`` dataset steps).
+
+    Attributes:
+        tokenizer: the fitted FAST tokenizer.
+        token_ids, token_mask: ``long / bool [N, V, M]`` ids of each step's aggregated history.
+        vae: the frozen video VAE.
+        latents: ``float [N, R, c_z]`` its posterior means of every frame.
+        targets: ``float [N, B_z, d_z]`` MT target features (``latents`` for ``target_encoder="vae"``).
+        instructions: ``float [n_tasks, T_c, d_c]`` embedding of each task's instruction.
+        fingerprints: stage name -> cache fingerprint.
+    """
+
+    tokenizer: FASTActionTokenizer
+    token_ids: torch.Tensor
+    token_mask: torch.Tensor
+    vae: ConvVideoVAE
+    latents: torch.Tensor
+    targets: torch.Tensor
+    instructions: torch.Tensor
+    fingerprints: dict
+
+
+def _plain(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.as_subclass(torch.Tensor)  # MemoryMappedTensor -> fast index_select on the same memory
+
+
+def _history_endpoints(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
+    """Aggregated history ``[N, V, d_f]`` of every step (normalised actions)."""
+    mc = cfg.model_config()
+    sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
+                            with_images=False, with_instruction=False)
+    rows = torch.arange(len(dataset))
+    out = [aggregate_history(sampler(rows[i:i + chunk]).get(HISTORY_ACTION_KEY), dataset.manifest.arm_mask,
+                             mc.intervals) for i in range(0, len(dataset), chunk)]
+    return torch.cat(out)
+
+
+def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache
+                        ) -> tuple[FASTActionTokenizer, torch.Tensor, torch.Tensor, str]:
+    """Stage a -> ``(tokenizer, ids [N, V, M], mask [N, V, M], fingerprint)``."""
+    mc = cfg.model_config()
+    key = fingerprint("tokenizer", dataset_fingerprint(dataset.path), dataclasses.asdict(cfg.tokenizer),
+                      mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
+
+    def build(directory: Path) -> None:
+        endpoints = _history_endpoints(dataset, cfg)
+        flat = endpoints.reshape(-1, endpoints.shape[-1])
+        tokenizer = FASTActionTokenizer.fit(flat, scale=cfg.tokenizer.scale, vocab_size=mc.dictionary_size,
+                                            max_tokens=mc.max_tokens, min_frequency=cfg.tokenizer.min_frequency)
+        ids, mask = tokenizer.encode(endpoints)
+        tokenizer.save(directory / "tokenizer")
+        TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
+
+    path = cache.get_or_build("tokenizer", key, build)
+    ids = TensorDict.load_memmap(path / "ids")
+    return FASTActionTokenizer.load(path / "tokenizer"), _plain(ids["ids"]), _plain(ids["mask"]), key
+
+
+def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
+    """The VAE that ``cfg`` describes (untrained)."""
+    return ConvVideoVAE(image_size, latent_channels=cfg.latent_channels, width=cfg.width, stages=cfg.stages,
+                        kl_weight=cfg.kl_weight)
+
+
+def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache) -> tuple[ConvVideoVAE, str]:
+    """Stage b -> ``(frozen VAE, fingerprint)``; Adam on uniformly drawn frames."""
+    key = fingerprint("vae", dataset_fingerprint(dataset.path), dataclasses.asdict(cfg.vae), cfg.seed)
+    image_size = dataset.manifest.image_size
+
+    def build(directory: Path) -> None:
+        torch.manual_seed(cfg.seed)
+        vae = make_vae(image_size, cfg.vae)
+        frames = _plain(dataset.steps.get(IMAGE_KEY))
+        optimizer = torch.optim.Adam(vae.parameters(), lr=cfg.vae.lr)
+        generator = torch.Generator().manual_seed(cfg.seed)
+        bar = tqdm(range(cfg.vae.steps), desc="vae", disable=not cfg.progress, leave=False)
+        for _ in bar:
+            batch = frames.index_select(0, torch.randint(len(frames), (cfg.vae.batch_size,), generator=generator))
+            losses = vae.loss(batch)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimizer.step()
+            bar.set_postfix(recon=f"{losses['loss_recon'].item():.4f}")
+        save_checkpoint(directory / "vae.pt", step=cfg.vae.steps, model=vae.state_dict(),
+                        config=dataclasses.asdict(cfg.vae), image_size=image_size,
+                        recon=float(losses["loss_recon"].detach()))
+
+    path = cache.get_or_build("vae", key, build)
+    vae = make_vae(image_size, cfg.vae)
+    vae.load_state_dict(load_checkpoint(path / "vae.pt")["model"])
+    return vae.freeze(), key
+
+
+def make_instruction_encoder(cfg: FeatureConfig) -> InstructionEncoder:
+    """The instruction encoder that ``cfg`` names."""
+    if cfg.instruction_encoder == "sentence":
+        return SentenceTransformerInstructionEncoder()
+    return HashingInstructionEncoder(embed_dim=cfg.text_dim)
+
+
+@torch.no_grad()
+def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache, vae: ConvVideoVAE,
+                  vae_key: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """Stage c -> ``(latents [N, R, c_z], targets [N, B_z, d_z], instructions [n_tasks, T_c, d_c], fingerprint)``."""
+    fc = cfg.features
+    key = fingerprint("features", dataset_fingerprint(dataset.path), vae_key, dataclasses.asdict(fc))
+
+    def build(directory: Path) -> None:
+        frames = _plain(dataset.steps.get(IMAGE_KEY))
+        target = ConvTargetEncoder(dataset.manifest.image_size, feature_dim=fc.target_dim,
+                                   stages=fc.target_stages, seed=cfg.seed) if fc.target_encoder == "conv" else None
+        latents, targets = [], []
+        for i in tqdm(range(0, len(frames), fc.batch_size), desc="features", disable=not cfg.progress, leave=False):
+            chunk = frames[i:i + fc.batch_size]
+            latents.append(vae.encode(chunk))
+            if target is not None:
+                targets.append(target(chunk))
+        out = TensorDict({"latents": torch.cat(latents)}, batch_size=[len(frames)])
+        if target is not None:
+            out["targets"] = torch.cat(targets)
+        out.memmap(directory / "steps")
+        instructions = make_instruction_encoder(fc)(list(dataset.manifest.instructions))
+        TensorDict({"instructions": instructions}, batch_size=[len(instructions)]).memmap(directory / "tasks")
+
+    path = cache.get_or_build("features", key, build)
+    steps = TensorDict.load_memmap(path / "steps")
+    latents = _plain(steps["latents"])
+    targets = _plain(steps["targets"]) if "targets" in steps.keys() else latents
+    instructions = _plain(TensorDict.load_memmap(path / "tasks")["instructions"])
+    return latents, targets, instructions, key
+
+
+def prepare_stages(dataset: DemonstrationDataset, cfg: TrainConfig) -> PreparedStages:
+    """Run (or load from the cache) stages a, b, c."""
+    cache = StageCache(cfg.cache_dir or Path(dataset.path) / "cache")
+    tokenizer, ids, mask, tok_key = fit_tokenizer_stage(dataset, cfg, cache)
+    vae, vae_key = train_vae_stage(dataset, cfg, cache)
+    latents, targets, instructions, feat_key = feature_stage(dataset, cfg, cache, vae, vae_key)
+    return PreparedStages(tokenizer=tokenizer, token_ids=ids, token_mask=mask, vae=vae, latents=latents,
+                          targets=targets, instructions=instructions,
+                          fingerprints={"tokenizer": tok_key, "vae": vae_key, "features": feat_key})

@@ -1,0 +1,85 @@
+"""The TorchRL replay buffer that feeds world-model training.
+
+A ``TensorDictReplayBuffer`` over the dataset's storage (only the episode id
+and step of each row: all the window needs) with a ``RandomSampler`` and a
+:class:`~aed_rl.data.WindowTransform` that turns sampled rows into training
+windows. The window gathers, by the same index arithmetic, the cached frozen
+products of the stages. A batch holds (``B`` windows):
+
+=================================  ===================================  =============================
+key                                shape                                from
+=================================  ===================================  =============================
+``HISTORY_LATENT_KEY``             ``(B, V+1, R, c_z)``                 VAE latents, frames t-Vk..t
+``FUTURE_LATENT_KEY``              ``(B, V, R, c_z)``                   VAE latents, frames t+k..t+Vk
+``FUTURE_IS_PAD_KEY``              ``bool (B, V)``                      past the episode end
+``TRANSITION_FEATURES_KEY``        ``(B, V+1, B_z, d_z)``               MT targets, frames t..t+Vk
+``TOKEN_IDS_KEY``/``_MASK_KEY``    ``(B, V, M)``                        FAST ids of the history
+``INSTRUCTION_EMBEDDING_KEY``      ``(B, T_c, d_c)``                    per task
+``STATE_KEY``                      ``(B, d_s)``                         min-max normalised proprio
+``ACTION_CHUNK_KEY``/``_IS_PAD``   ``(B, H, d_f)`` / ``(B, H)``         normalised actions t..t+H-1
+``HISTORY_ACTION_KEY``             ``(B, H_h, d_f)``                    normalised actions before t
+=================================  ===================================  =============================
+
+Any TorchRL buffer whose samples carry these keys can feed the trainer
+instead (e.g. an ``OfflineToOnlineReplayBuffer`` whose online part is
+windowed the same way).
+"""
+from __future__ import annotations
+
+import torch
+from torchrl.data import RandomSampler, TensorDictReplayBuffer
+
+from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowFeature, WindowSampler, WindowTransform
+from aed_rl.keys import (
+    EPISODE_ID_KEY,
+    FUTURE_LATENT_KEY,
+    HISTORY_LATENT_KEY,
+    INSTRUCTION_EMBEDDING_KEY,
+    STATE_KEY,
+    STEP_KEY,
+    TOKEN_IDS_KEY,
+    TOKEN_MASK_KEY,
+    TRANSITION_FEATURES_KEY,
+)
+from aed_rl.trainers.configuration import TrainConfig
+
+__all__ = ["make_window_sampler", "make_training_buffer", "state_normalizer"]
+
+
+def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
+    """Min-max statistics of the dataset's proprio (constant dims get the floor)."""
+    return MinMaxNormalizer.from_data(dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float(),
+                                      scale_floor=dataset.manifest.action_scale_floor)
+
+
+def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepared,
+                        states: MinMaxNormalizer) -> WindowSampler:
+    """Windows with the stages' latents, MT targets, token ids, instruction embeddings, normalised state."""
+    mc = cfg.model_config()
+    raw_states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float()
+    features = [
+        WindowFeature(HISTORY_LATENT_KEY, prepared.latents, "history"),
+        WindowFeature(FUTURE_LATENT_KEY, prepared.latents, "future"),
+        WindowFeature(TOKEN_IDS_KEY, prepared.token_ids, "step"),
+        WindowFeature(TOKEN_MASK_KEY, prepared.token_mask, "step"),
+        WindowFeature(INSTRUCTION_EMBEDDING_KEY, prepared.instructions, "task"),
+        WindowFeature(STATE_KEY, states.normalize(raw_states), "step"),
+    ]
+    if cfg.loss_config().transition:
+        features.append(WindowFeature(TRANSITION_FEATURES_KEY, prepared.targets, "transition"))
+    return WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
+                         with_images=False, with_instruction=False, features=features)
+
+
+def make_training_buffer(dataset: DemonstrationDataset, sampler: WindowSampler, batch_size: int
+                         ) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over the dataset's (episode id, step) rows -> training windows.
+
+    Sampling draws from the global torch RNG, so a seeded (or resumed) run is reproducible.
+    """
+    return TensorDictReplayBuffer(
+        storage=dataset.storage(keys=[EPISODE_ID_KEY, STEP_KEY]),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        transform=WindowTransform(sampler),
+    )
