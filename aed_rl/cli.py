@@ -53,9 +53,22 @@ def _collect(args: argparse.Namespace) -> int:
     return run_collect(args)
 
 
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.trainers.train_cli import add_train_arguments
+
+    add_train_arguments(parser)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from aed_rl.trainers.train_cli import run_train
+
+    return run_train(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
+    "train": (_train_args, _train),
 }
 
 

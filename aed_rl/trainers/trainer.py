@@ -74,7 +74,7 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
     optimizer.step()
-    metrics = {key: float(value) for key, value in out.items() if isinstance(key, str) and value.numel() == 1}
+    metrics = {key: float(value.detach()) for key, value in out.items() if isinstance(key, str) and value.numel() == 1}
     metrics.update(loss=float(loss.detach()), grad_norm=float(grad_norm))
     return metrics
 

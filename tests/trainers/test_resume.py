@@ -1,0 +1,39 @@
+import pytest
+from torchrl.data import TensorDictReplayBuffer
+
+from aed_rl.trainers import OptimConfig, load_checkpoint, train
+from conftest import make_tiny_config
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny_dataset, monkeypatch):
+    optim = OptimConfig(steps=6, batch_size=4)
+    full = train(make_tiny_config(tmp_path, run_dir=str(tmp_path / "full"), optim=optim))
+
+    # the same plan, killed while sampling the batch of step 5 (after the step-3 checkpoint)
+    cfg = make_tiny_config(tmp_path, run_dir=str(tmp_path / "killed"), optim=optim, checkpoint_every=3)
+    original, calls = TensorDictReplayBuffer.sample, []
+
+    def dying_sample(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise Killed
+        return original(self, *args, **kwargs)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(TensorDictReplayBuffer, "sample", dying_sample)
+        with pytest.raises(Killed):
+            train(cfg)
+    assert load_checkpoint(tmp_path / "killed" / "checkpoint.pt")["step"] == 3
+
+    resumed = train(cfg, resume=True)
+    assert resumed.steps == 6
+    assert resumed.losses == full.losses[3:]
+
+
+def test_resume_without_a_checkpoint_says_so(tmp_path, tiny_dataset):
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(make_tiny_config(tmp_path), resume=True)

@@ -1,0 +1,51 @@
+import torch
+from tensordict import TensorDict
+
+from aed_rl import keys
+from aed_rl.trainers import CHECKPOINT_NAME, OptimConfig, load_checkpoint, load_policy, train
+from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
+from conftest import make_tiny_config
+
+
+def _obs(batch=2):
+    return TensorDict({keys.IMAGE_KEY: torch.randint(0, 256, (batch, 3, 16, 32), dtype=torch.uint8),
+                       keys.STATE_KEY: torch.randn(batch, 7),
+                       keys.INSTRUCTION_KEY: ["Do task 0.", "Do task 1."][:batch]}, [batch])
+
+
+def test_end_to_end_checkpoint_holds_everything_to_resume_and_deploy(tmp_path, tiny_dataset):
+    cfg = make_tiny_config(tmp_path)
+    result = train(cfg)
+    assert result.steps == 6 and len(result.losses) == 6
+    assert all(torch.isfinite(torch.tensor(result.losses)))
+    state = load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)
+    for key in ("model", "optimizer", "scheduler", "rng", "config", "deployment", "fingerprints"):
+        assert key in state
+    assert set(DEPLOYMENT_KEYS) <= set(state["deployment"])
+    assert state["config"]["preset"] == "tiny" and state["deployment"]["image_size"] == 16
+    assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 0
+    assert (tmp_path / "run" / "train" / "scalars" / "loss.csv").read_text().count("\n") == 3
+
+    policy = load_policy(result.checkpoint, steps=2)
+    action = policy(_obs())["action"]
+    assert action.shape == (2, 4) and torch.isfinite(action).all()
+    low, high = tiny_dataset.normalizer.minimum, tiny_dataset.normalizer.maximum
+    assert ((action >= low - 1e-5) & (action <= high + 1e-5)).all()
+
+
+def test_training_without_mt_and_with_bf16_autocast(tmp_path, tiny_dataset):
+    cfg = make_tiny_config(tmp_path, ablation="-MT", optim=OptimConfig(steps=2, batch_size=4, bf16=True))
+    result = train(cfg)
+    assert len(result.losses) == 2 and all(torch.isfinite(torch.tensor(result.losses)))
+    assert load_policy(result.checkpoint).model.transition_predictor is None
+
+
+def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, tiny_dataset):
+    cfg = make_tiny_config(tmp_path, optim=OptimConfig(steps=1, batch_size=2))
+    train(cfg)
+    try:
+        train(cfg)
+    except ValueError as err:
+        assert "resume" in str(err)
+    else:
+        raise AssertionError("a second run into the same run_dir must be refused")
