@@ -57,12 +57,14 @@ def barrier(info: DistInfo) -> None:
 def wrap_ddp(module: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
     """``DistributedDataParallel(module)`` when distributed, else ``module``.
 
-    ``find_unused_parameters``: a step may leave parts unused (e.g. the MT
-    predictor when a batch has no valid interval).
+    ``static_graph``: the AED loss reaches the MT predictor's parameters through
+    both sub-losses (one module, two functional handles), which plain DDP
+    counts as "ready twice"; a static graph is traced once and reduces each
+    parameter once.
     """
     if not info.enabled:
         return module
-    return DistributedDataParallel(module, find_unused_parameters=True)
+    return DistributedDataParallel(module, static_graph=True)
 
 
 def make_distributed_optimizer(params: Iterable[torch.nn.Parameter], info: DistInfo, *, zero: bool, lr: float,
