@@ -1,0 +1,266 @@
+"""Success rates of a policy on unseen task variations: ``evaluate`` (and the rollouts' videos).
+
+Each episode is one ``env.rollout`` of the policy in the task's TorchRL env
+(with an ``InitTracker``, so :class:`~aed_rl.modules.AEDPolicy` starts a
+fresh history — and replans — at every reset), stopped at the first success
+or the env's step limit. An episode whose env or policy raises (MuJoCo
+instability, a ``mujoco.FatalError``, a policy bug) counts as a failure with
+its reason recorded; the env is rebuilt and the evaluation goes on.
+
+Unseen variations: Meta-World envs are built with ``task_set_seed=1``
+(:data:`EVAL_TASK_SET_SEED`; collection uses the benchmark's set 0), and every
+episode seeds its env from ``(seed, task, episode)`` on a stream of its own
+(:func:`evaluation_seed`), distinct from the collection's per-episode seeds —
+so dm_control episodes, which have no variation sets, start from unseen
+initial states too.
+"""
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from tqdm.auto import tqdm
+
+from aed_rl.analysis.success import TaskResult, summarize, write_results
+from aed_rl.collectors.registry import make_env, resolve_tasks
+from aed_rl.collectors.video import write_video
+from aed_rl.keys import IMAGE_KEY, SUCCESS_KEY
+
+__all__ = ["evaluate", "evaluation_seed", "EpisodeRecord", "EVAL_TASK_SET_SEED"]
+
+#: Meta-World variation set used for evaluation (collection uses set 0).
+EVAL_TASK_SET_SEED = 1
+#: Entropy word that separates evaluation seeds from the collection's ``(seed, task_id, episode)`` ones.
+_EVAL_STREAM = 0x65A1
+
+Policy = Callable[[TensorDictBase], TensorDictBase]
+
+
+def evaluation_seed(seed: int, task: str, episode: int) -> int:
+    """Env seed of evaluation episode ``episode`` of ``task`` (independent of the task list's order).
+
+    Examples:
+        >>> evaluation_seed(0, "reach-v3", 0) == evaluation_seed(0, "reach-v3", 0) != evaluation_seed(0, "reach-v3", 1)
+        True
+    """
+    entropy = [seed, zlib.crc32(task.encode()), episode, _EVAL_STREAM]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode.
+
+    Attributes:
+        task / episode / seed: which episode, and the env seed it ran with.
+        success: whether the task was solved before the step limit.
+        length: env steps taken (``None`` if the episode raised).
+        error: ``"ExceptionType: message"`` if the env or policy raised.
+        video: path of the episode's video, if one was written.
+    """
+
+    task: str
+    episode: int
+    seed: int
+    success: bool = False
+    length: int | None = None
+    error: str | None = None
+    video: str | None = None
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    episodes: tuple[int, ...]
+    seed: int
+    task_set_seed: int
+    max_steps: int | None
+    env_kwargs: tuple[tuple[str, object], ...]
+    video_episodes: int
+    video_dir: str | None
+
+
+def _policy_for(policy: nn.Module | Callable[[str], Policy], task: str) -> Policy:
+    return policy if isinstance(policy, nn.Module) else policy(task)
+
+
+def _build_env(env_factory: Callable[..., EnvBase], job: _Job) -> tuple[EnvBase, int]:
+    env = env_factory(job.task, task_set_seed=job.task_set_seed, max_steps=job.max_steps, **dict(job.env_kwargs))
+    limit = job.max_steps or getattr(env, "max_steps", None)
+    if limit is None:
+        env.close()
+        raise ValueError(f"evaluate: the env of {job.task!r} has no max_steps attribute; pass max_steps")
+    return TransformedEnv(env, InitTracker()), limit
+
+
+def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
+    """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
+    env.set_seed(seed)
+    with torch.no_grad():
+        rollout = env.rollout(limit, policy, break_when_any_done=True)
+    success = rollout.get(("next", SUCCESS_KEY), None)
+    if success is None:
+        raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
+    frames = None
+    if keep_frames:
+        frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
+    return bool(success.any()), rollout.shape[0], frames
+
+
+def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
+             env_factory: Callable[..., EnvBase]) -> Iterator[EpisodeRecord]:
+    """The job's episodes in order, one record each; a raising episode rebuilds the env."""
+    task_policy = _policy_for(policy, job.task)
+    env = None
+    try:
+        for episode in job.episodes:
+            record = EpisodeRecord(job.task, episode, evaluation_seed(job.seed, job.task, episode))
+            try:
+                if env is None:
+                    env, limit = _build_env(env_factory, job)
+                keep = job.video_dir is not None and episode < job.video_episodes
+                record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
+                if keep:
+                    record.video = str(write_video(frames, Path(job.video_dir) / f"{job.task}_episode{episode:03d}"))
+            except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
+                record.success, record.length = False, None
+                message = str(err).strip().splitlines()
+                record.error = f"{type(err).__name__}: {message[0] if message else ''}".strip()
+                if env is not None:
+                    _close_quietly(env)
+                    env = None
+            yield record
+    finally:
+        if env is not None:
+            _close_quietly(env)
+
+
+def _close_quietly(env: EnvBase) -> None:
+    try:
+        env.close()
+    except Exception:  # noqa: BLE001 — an env that just raised may not close cleanly either
+        pass
+
+
+# -- worker processes (one torch thread each: two 2-thread processes thrash on 2 cores) ---------------
+_worker: dict = {}
+
+
+def _init_worker(policy, env_factory) -> None:
+    torch.set_num_threads(1)
+    _worker.update(policy=policy, env_factory=env_factory)
+
+
+def _run_job_in_worker(job: _Job) -> list[EpisodeRecord]:
+    return list(_run_job(job, _worker["policy"], _worker["env_factory"]))
+
+
+def evaluate(
+    policy: nn.Module | Callable[[str], Policy],
+    tasks: str | Sequence[str],
+    episodes_per_task: int,
+    *,
+    out_dir: str | Path | None = None,
+    seed: int = 0,
+    task_set_seed: int = EVAL_TASK_SET_SEED,
+    max_steps: int | None = None,
+    video_episodes: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+    env_kwargs: Mapping | None = None,
+    env_factory: Callable[..., EnvBase] = make_env,
+) -> dict:
+    """Roll ``policy`` out on every task and report success with 95 % Wilson intervals.
+
+    Args:
+        policy: a TorchRL policy (an ``nn.Module`` mapping the env's tensordict
+            to one with ``ACTION_KEY``, e.g. :class:`~aed_rl.modules.AEDPolicy`),
+            used for every task; or a factory ``task -> policy`` such as
+            :func:`~aed_rl.collectors.make_expert`.
+        tasks: task names or groups (see :func:`~aed_rl.collectors.resolve_tasks`).
+        episodes_per_task: evaluation episodes per task.
+
+    Keyword Args:
+        out_dir: where ``results.json`` and ``results.md`` (and ``videos/``) go; ``None`` writes nothing.
+        seed: evaluation seed (episode ``e`` of task ``T`` runs with :func:`evaluation_seed` ``(seed, T, e)``).
+        task_set_seed: Meta-World variation set (default :data:`EVAL_TASK_SET_SEED`, unseen in collection).
+        max_steps: step limit per episode (``None``: the env's, Meta-World 500, dm_control 200).
+        video_episodes: videos of the first this-many episodes of each task (needs ``out_dir``).
+        workers: processes, each with one torch thread and its own copy of the policy
+            (``policy`` and ``env_factory`` must pickle); 1 runs in this process.
+        progress: show a tqdm progress bar.
+        env_kwargs: more keyword arguments of ``env_factory`` (e.g. ``image_size``).
+        env_factory: ``(task, *, task_set_seed, max_steps, **env_kwargs) -> EnvBase`` (default
+            :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
+
+    Returns:
+        :func:`~aed_rl.analysis.success.summarize`'s dict (``tasks``, ``mean_success_rate``,
+        ``pooled_ci95``, ``episodes``) plus ``records`` (one :class:`EpisodeRecord` dict per
+        episode), ``settings``, ``env_steps``, ``seconds`` and ``env_steps_per_second``.
+
+    Examples:
+        >>> from aed_rl.collectors import make_expert
+        >>> out = evaluate(make_expert, "point_mass-easy", 2, env_kwargs={"image_size": 16}, progress=False)
+        >>> out["tasks"]["point_mass-easy"]["episodes"], len(out["tasks"]["point_mass-easy"]["ci95"])
+        (2, 2)
+    """
+    tasks = resolve_tasks(tasks)
+    if not isinstance(episodes_per_task, int) or isinstance(episodes_per_task, bool) or episodes_per_task < 1:
+        raise ValueError(f"evaluate: episodes_per_task must be a positive int, got {episodes_per_task!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"evaluate: workers must be a positive int, got {workers!r}")
+    if video_episodes and out_dir is None:
+        raise ValueError("evaluate: video_episodes > 0 needs an out_dir to write the videos to")
+    if not isinstance(policy, nn.Module) and not callable(policy):
+        raise TypeError(f"evaluate: policy must be an nn.Module or a factory task -> policy, got {type(policy).__name__}")
+    start = time.perf_counter()
+    video_dir = str(Path(out_dir) / "videos") if video_episodes else None
+    chunk = max(1, min(episodes_per_task, math.ceil(episodes_per_task * len(tasks) / (4 * workers))))
+    jobs = [_Job(task, tuple(range(e, min(e + chunk, episodes_per_task))), seed, task_set_seed, max_steps,
+                 tuple(sorted((env_kwargs or {}).items())), video_episodes, video_dir)
+            for task in tasks for e in range(0, episodes_per_task, chunk)]
+    records: list[EpisodeRecord] = []
+    bar = tqdm(total=len(tasks) * episodes_per_task, desc="evaluate", unit="ep", disable=not progress)
+    pool = None
+    try:
+        if workers == 1:
+            batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
+        else:
+            pool = torch.multiprocessing.get_context("spawn").Pool(
+                min(workers, len(jobs)), initializer=_init_worker, initargs=(policy, env_factory))
+            batches = pool.imap_unordered(_run_job_in_worker, jobs)
+        for batch in batches:
+            records.extend(batch)
+            bar.update(len(batch))
+            bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+    order = {task: i for i, task in enumerate(tasks)}
+    records.sort(key=lambda r: (order[r.task], r.episode))
+    results = [TaskResult(task, successes=sum(r.success for r in records if r.task == task), episodes=episodes_per_task,
+                          lengths=[r.length for r in records if r.task == task and r.length is not None],
+                          failures=[f"episode {r.episode}: {r.error}" for r in records if r.task == task and r.error])
+               for task in tasks]
+    seconds = time.perf_counter() - start
+    env_steps = sum(r.length or 0 for r in records)
+    summary = summarize(results)
+    summary.update(
+        records=[asdict(r) for r in records],
+        settings=dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
+                      max_steps=max_steps, workers=workers, env_kwargs=dict(env_kwargs or {})),
+        env_steps=env_steps, seconds=seconds, env_steps_per_second=env_steps / max(seconds, 1e-9),
+    )
+    if out_dir is not None:
+        write_results(summary, out_dir)
+    return summary
