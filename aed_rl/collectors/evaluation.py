@@ -99,6 +99,9 @@ def _build_env(env_factory: Callable[..., EnvBase], job: _Job) -> tuple[EnvBase,
     if limit is None:
         env.close()
         raise ValueError(f"evaluate: the env of {job.task!r} has no max_steps attribute; pass max_steps")
+    if isinstance(env, TransformedEnv):
+        env.append_transform(InitTracker())
+        return env, limit
     return TransformedEnv(env, InitTracker()), limit
 
 
@@ -224,7 +227,10 @@ def evaluate(
         raise TypeError(f"evaluate: policy must be an nn.Module or a factory task -> policy, got {type(policy).__name__}")
     start = time.perf_counter()
     video_dir = str(Path(out_dir) / "videos") if video_episodes else None
-    chunk = max(1, min(episodes_per_task, math.ceil(episodes_per_task * len(tasks) / (4 * workers))))
+    # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
+    # workers, about four jobs per worker so that they finish together.
+    chunk = episodes_per_task if workers == 1 else math.ceil(episodes_per_task * len(tasks) / (4 * workers))
+    chunk = max(1, min(episodes_per_task, chunk))
     jobs = [_Job(task, tuple(range(e, min(e + chunk, episodes_per_task))), seed, task_set_seed, max_steps,
                  tuple(sorted((env_kwargs or {}).items())), video_episodes, video_dir)
             for task in tasks for e in range(0, episodes_per_task, chunk)]

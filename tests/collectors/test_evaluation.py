@@ -1,0 +1,139 @@
+"""evaluate(): real Meta-World / dm_control rollouts of scripted experts and an untrained AEDPolicy."""
+import json
+
+import pytest
+import torch
+from torchrl.envs import Transform, TransformedEnv
+
+from aed_rl import keys as K
+from aed_rl.collectors import make_env, make_expert
+from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED, evaluate, evaluation_seed
+from aed_rl.config import get_preset
+from aed_rl.modules import (
+    AEDPolicy,
+    AEDWorldActionModel,
+    ConvVideoVAE,
+    FASTActionTokenizer,
+    HashingInstructionEncoder,
+    HistoryActionAggregator,
+)
+
+pytestmark = pytest.mark.render
+SMALL = {"image_size": 16}
+
+
+class _RaiseAtStep(Transform):
+    """Raises like an unstable simulator at step ``step`` of the env's ``episode``-th episode."""
+
+    def __init__(self, episode=2, step=5):
+        super().__init__()
+        self.episode, self.step, self.resets, self.count = episode, step, 0, 0
+
+    def _reset(self, tensordict, tensordict_reset):
+        self.resets, self.count = self.resets + 1, 0
+        return tensordict_reset
+
+    def _step(self, tensordict, next_tensordict):
+        self.count += 1
+        if self.resets == self.episode and self.count == self.step:
+            raise RuntimeError("mjWARN_BADQACC: simulation unstable at step 5\nsecond line")
+        return next_tensordict
+
+
+def _raising_env_factory(task, **kwargs):
+    """A real env whose second episode raises (the env evaluate rebuilds afterwards starts afresh)."""
+    return TransformedEnv(make_env(task, **kwargs), _RaiseAtStep())
+
+
+def _make_tiny_policy(task="reach-v3", execute_steps=4):
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    vae = ConvVideoVAE(SMALL["image_size"], latent_channels=8, width=16, stages=2).freeze()
+    tok = FASTActionTokenizer.fit(torch.rand(300, 4) * 2 - 1, vocab_size=64, max_tokens=cfg.max_tokens)
+    state_dim = make_env(task, max_steps=1, **SMALL).observation_spec[K.STATE_KEY].shape[-1]
+    model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=state_dim, latent_channels=8,
+                                            latent_tokens=vae.latent_tokens(), vocab_size=tok.vocab_size, text_dim=16)
+    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=HistoryActionAggregator([True] * 3 + [False], cfg.intervals),
+                     instruction_encoder=HashingInstructionEncoder(embed_dim=16), history=cfg.history,
+                     execute_steps=execute_steps, steps=2, action_low=-torch.ones(4), action_high=torch.ones(4))
+
+
+class TestEvaluate:
+    def test_expert_succeeds_and_writes_results(self, tmp_path):
+        out = evaluate(make_expert, ["reach-v3", "point_mass-easy"], 3, out_dir=tmp_path, env_kwargs=SMALL,
+                       progress=False)
+        assert out["mean_success_rate"] >= 0.8
+        for task in ("reach-v3", "point_mass-easy"):
+            row = out["tasks"][task]
+            low, high = row["ci95"]
+            assert row["episodes"] == 3 and 0 <= low <= row["success_rate"] <= high <= 1
+            assert row["mean_length"] > 0 and row["failures"] == []
+        saved = json.loads((tmp_path / "results.json").read_text())
+        assert saved["mean_success_rate"] == out["mean_success_rate"]
+        assert saved["settings"]["task_set_seed"] == EVAL_TASK_SET_SEED
+        assert len(saved["records"]) == 6 and all(r["error"] is None for r in saved["records"])
+        table = (tmp_path / "results.md").read_text()
+        assert "| reach-v3 |" in table and "95 % CI" in table and "**mean**" in table
+        assert out["env_steps"] == sum(r["length"] for r in out["records"]) > 0
+
+    def test_raising_episode_is_a_failure_and_evaluation_goes_on(self):
+        out = evaluate(make_expert, "reach-v3", 3, env_kwargs=SMALL, env_factory=_raising_env_factory,
+                       progress=False)
+        row = out["tasks"]["reach-v3"]
+        assert row["episodes"] == 3 and row["successes"] == 2
+        assert row["failures"] == ["episode 1: RuntimeError: mjWARN_BADQACC: simulation unstable at step 5"]
+        failed = out["records"][1]
+        assert failed["error"].startswith("RuntimeError") and failed["length"] is None and not failed["success"]
+        assert [r["success"] for r in out["records"]] == [True, False, True]  # the env was rebuilt after the error
+        assert len(row["failures"]) == 1 and row["mean_length"] > 0
+
+    def test_env_that_cannot_be_built_fails_each_episode(self):
+        def broken(task, **kwargs):
+            raise OSError("no GL context")
+
+        out = evaluate(make_expert, "reach-v3", 2, env_factory=broken, progress=False)
+        assert out["tasks"]["reach-v3"]["failures"] == ["episode 0: OSError: no GL context",
+                                                       "episode 1: OSError: no GL context"]
+        assert out["mean_success_rate"] == 0.0
+
+    def test_untrained_aed_policy_replans_with_finite_actions(self, tmp_path):
+        policy = _make_tiny_policy()
+        actions, plan_steps = [], []
+
+        def record(module, args, output):
+            actions.append(output.get(K.ACTION_KEY).clone())
+            plan_steps.append(int(output.get(K.PLAN_STEP_KEY)))
+
+        policy.register_forward_hook(record)
+        out = evaluate(policy, "reach-v3", 2, max_steps=12, out_dir=tmp_path, video_episodes=1, env_kwargs=SMALL,
+                       progress=False)
+        assert [r["length"] for r in out["records"]] == [12, 12]
+        assert all(torch.isfinite(a).all() for a in actions) and len(actions) == 24
+        # plan, execute 4, replan, ...; every episode starts with a fresh plan
+        assert plan_steps == [0, 1, 2, 3] * 3 * 2
+        video = out["records"][0]["video"]
+        assert video is not None and out["records"][1]["video"] is None
+        assert (tmp_path / "videos").is_dir() and tmp_path.joinpath("videos", video.split("/")[-1]).stat().st_size > 0
+
+    def test_parallel_workers_give_the_same_episodes(self):
+        serial = evaluate(make_expert, "point_mass-easy", 4, env_kwargs=SMALL, max_steps=60, progress=False)
+        parallel = evaluate(make_expert, "point_mass-easy", 4, env_kwargs=SMALL, max_steps=60, workers=2,
+                            progress=False)
+        strip = [{k: r[k] for k in ("task", "episode", "seed", "success", "length")} for r in serial["records"]]
+        assert strip == [{k: r[k] for k in ("task", "episode", "seed", "success", "length")}
+                         for r in parallel["records"]]
+
+    def test_evaluation_seeds_differ_from_collection(self):
+        seeds = {evaluation_seed(0, task, e) for task in ("reach-v3", "push-v3") for e in range(50)}
+        assert len(seeds) == 100
+        assert evaluation_seed(1, "reach-v3", 0) != evaluation_seed(0, "reach-v3", 0)
+
+    @pytest.mark.parametrize("kwargs, match", [
+        (dict(episodes_per_task=0), "episodes_per_task"),
+        (dict(workers=0), "workers"),
+        (dict(video_episodes=1), "out_dir"),
+    ])
+    def test_argument_errors(self, kwargs, match):
+        args = dict(policy=make_expert, tasks="reach-v3", episodes_per_task=1, progress=False) | kwargs
+        with pytest.raises(ValueError, match=match):
+            evaluate(**args)
