@@ -53,9 +53,53 @@ def _collect(args: argparse.Namespace) -> int:
     return run_collect(args)
 
 
+def _eval_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
+
+    parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
+    parser.add_argument("--tasks", default=None,
+                        help="task names or groups, comma separated (default: the checkpoint's training tasks)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
+    parser.add_argument("--out", default=None, help="results directory (default: eval/ beside the checkpoint)")
+    parser.add_argument("--videos", type=int, default=0, help="videos of the first N episodes of each task")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    parser.add_argument("--task-set-seed", type=int, default=EVAL_TASK_SET_SEED,
+                        help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
+    parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the env's)")
+    parser.add_argument("--workers", type=int, default=1, help="processes with one torch thread each")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from aed_rl.collectors.evaluation import evaluate
+
+    try:
+        from aed_rl.trainers import load_policy
+    except ImportError as err:
+        print(f"aed-rl eval: this aed_rl has no aed_rl.trainers.load_policy to load {args.checkpoint} ({err})",
+              file=sys.stderr)
+        return 2
+    policy = load_policy(args.checkpoint)
+    tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
+    if not tasks:
+        print(f"aed-rl eval: {args.checkpoint} records no training tasks; pass --tasks", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
+    evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
+             max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
+             progress=not args.no_progress,
+             env_kwargs={"image_size": getattr(policy, "image_size", None) or policy.vae.image_size})
+    print((out / "results.md").read_text(), end="")
+    print(f"results: {out / 'results.json'}, {out / 'results.md'}")
+    return 0
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
+    "eval": (_eval_args, _eval),
 }
 
 
