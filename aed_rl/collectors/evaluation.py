@@ -108,7 +108,10 @@ def _build_env(env_factory: Callable[..., EnvBase], job: _Job) -> tuple[EnvBase,
 def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
     """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
     env.set_seed(seed)
-    with torch.no_grad():
+    # The policy's own randomness (flow-matching noise) is seeded too, on a forked RNG: an episode
+    # gives the same result in any order, in any worker, and the caller's torch RNG is left alone.
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(seed)
         rollout = env.rollout(limit, policy, break_when_any_done=True)
     success = rollout.get(("next", SUCCESS_KEY), None)
     if success is None:

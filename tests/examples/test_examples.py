@@ -1,0 +1,31 @@
+"""Smoke runs of the example scripts at tiny sizes (they import only aed_rl's public API)."""
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_custom_pipeline_trains(tmp_path):
+    losses = _load("custom_pipeline").main(str(tmp_path), steps=2, batch_size=4)
+    assert set(losses) == {"loss_action_fm", "loss_video_fm", "loss_transition"}
+    assert all(math.isfinite(v) for v in losses.values())
+
+
+@pytest.mark.render
+def test_dm_control_reacher_collects_trains_and_evaluates(tmp_path):
+    out = _load("dm_control_reacher").main(str(tmp_path), episodes=2, steps=2, batch_size=4, eval_episodes=1,
+                                           max_steps=20, vae_steps=2)
+    assert all(math.isfinite(v) for v in out["loss"].values()) and "loss_transition" in out["loss"]
+    row = out["eval"]["tasks"]["reacher-easy"]
+    assert row["episodes"] == 1 and row["failures"] == []
+    assert (tmp_path / "eval" / "results.md").is_file() and any((tmp_path / "eval" / "videos").iterdir())
