@@ -67,14 +67,20 @@ def _eval_args(parser: argparse.ArgumentParser) -> None:
                         help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the env's)")
     parser.add_argument("--workers", type=int, default=1, help="processes with one torch thread each")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
+                             "and oversubscribed cores slow it down many times)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    import torch
+
     from aed_rl.collectors.evaluation import evaluate
 
+    torch.set_num_threads(args.threads)
     try:
         from aed_rl.trainers import load_policy
     except ImportError as err:

@@ -8,6 +8,7 @@ includes building the envs (and, for workers, spawning them). Prints a
 Markdown table:
 
     PYTHONPATH=. python benchmarks/bench_eval.py [--tasks reach-v3,drawer-close-v3] [--episodes 4] [--max-steps 100]
+        [--policies expert,aed]
 """
 from __future__ import annotations
 
@@ -53,10 +54,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="episodes per task")
     parser.add_argument("--max-steps", type=int, default=100, help="step limit (the untrained policy never succeeds)")
     parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--policies", default="expert,aed", help="which policies: expert, aed or both")
     args = parser.parse_args()
     tasks = resolve_tasks(args.tasks)
     cfg = get_preset(args.preset)
-    policies = {"scripted expert": make_expert, f"untrained AEDPolicy ({args.preset})": untrained_policy(args.preset, tasks[0])}
+    chosen = args.policies.split(",")
+    policies = {}
+    if "expert" in chosen:
+        policies["scripted expert"] = make_expert
+    if "aed" in chosen:
+        policies[f"untrained AEDPolicy ({args.preset})"] = untrained_policy(args.preset, tasks[0])
     runs = [("in-process, 1 thread", 1, 1), ("in-process, 2 threads", 1, 2), ("2 workers x 1 thread", 2, 1)]
     print(f"tasks={','.join(tasks)} episodes/task={args.episodes} max_steps={args.max_steps} "
           f"image=2x{cfg.image_size}^2")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -130,20 +131,22 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
     try:
         for episode in job.episodes:
             record = EpisodeRecord(job.task, episode, evaluation_seed(job.seed, job.task, episode))
+            keep = job.video_dir is not None and episode < job.video_episodes
+            frames = None
             try:
                 if env is None:
                     env, limit = _build_env(env_factory, job)
-                keep = job.video_dir is not None and episode < job.video_episodes
                 record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
-                if keep:
-                    record.video = str(write_video(frames, Path(job.video_dir) / f"{job.task}_episode{episode:03d}"))
             except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
-                record.success, record.length = False, None
                 message = str(err).strip().splitlines()
                 record.error = f"{type(err).__name__}: {message[0] if message else ''}".strip()
+                warnings.warn(f"evaluate: {job.task} episode {episode} failed: {record.error}", RuntimeWarning,
+                              stacklevel=2)
                 if env is not None:
                     _close_quietly(env)
                     env = None
+            if frames is not None:
+                record.video = str(write_video(frames, Path(job.video_dir) / f"{job.task}_episode{episode:03d}"))
             yield record
     finally:
         if env is not None:

@@ -1,6 +1,7 @@
 """evaluate(): real Meta-World / dm_control rollouts of scripted experts and an untrained AEDPolicy."""
 import json
 
+import mujoco
 import pytest
 import torch
 from torchrl.envs import Transform, TransformedEnv
@@ -25,9 +26,9 @@ SMALL = {"image_size": 16}
 class _RaiseAtStep(Transform):
     """Raises like an unstable simulator at step ``step`` of the env's ``episode``-th episode."""
 
-    def __init__(self, episode=2, step=5):
+    def __init__(self, error, episode=2, step=5):
         super().__init__()
-        self.episode, self.step, self.resets, self.count = episode, step, 0, 0
+        self.error, self.episode, self.step, self.resets, self.count = error, episode, step, 0, 0
 
     def _reset(self, tensordict, tensordict_reset):
         self.resets, self.count = self.resets + 1, 0
@@ -36,13 +37,16 @@ class _RaiseAtStep(Transform):
     def _step(self, tensordict, next_tensordict):
         self.count += 1
         if self.resets == self.episode and self.count == self.step:
-            raise RuntimeError("mjWARN_BADQACC: simulation unstable at step 5\nsecond line")
+            raise self.error("mjWARN_BADQACC: simulation unstable at step 5\nsecond line")
         return next_tensordict
 
 
-def _raising_env_factory(task, **kwargs):
-    """A real env whose second episode raises (the env evaluate rebuilds afterwards starts afresh)."""
-    return TransformedEnv(make_env(task, **kwargs), _RaiseAtStep())
+def _make_raising_env_factory(error):
+    def factory(task, **kwargs):
+        """A real env whose second episode raises (the env evaluate rebuilds afterwards starts afresh)."""
+        return TransformedEnv(make_env(task, **kwargs), _RaiseAtStep(error))
+
+    return factory
 
 
 def _make_tiny_policy(task="reach-v3", execute_steps=4):
@@ -76,14 +80,17 @@ class TestEvaluate:
         assert "| reach-v3 |" in table and "95 % CI" in table and "**mean**" in table
         assert out["env_steps"] == sum(r["length"] for r in out["records"]) > 0
 
-    def test_raising_episode_is_a_failure_and_evaluation_goes_on(self):
-        out = evaluate(make_expert, "reach-v3", 3, env_kwargs=SMALL, env_factory=_raising_env_factory,
-                       progress=False)
+    @pytest.mark.parametrize("error", [RuntimeError, mujoco.FatalError])
+    def test_raising_episode_is_a_failure_and_evaluation_goes_on(self, error):
+        name = error.__name__
+        with pytest.warns(RuntimeWarning, match=f"reach-v3 episode 1 failed: {name}"):
+            out = evaluate(make_expert, "reach-v3", 3, env_kwargs=SMALL, env_factory=_make_raising_env_factory(error),
+                           progress=False)
         row = out["tasks"]["reach-v3"]
         assert row["episodes"] == 3 and row["successes"] == 2
-        assert row["failures"] == ["episode 1: RuntimeError: mjWARN_BADQACC: simulation unstable at step 5"]
+        assert row["failures"] == [f"episode 1: {name}: mjWARN_BADQACC: simulation unstable at step 5"]
         failed = out["records"][1]
-        assert failed["error"].startswith("RuntimeError") and failed["length"] is None and not failed["success"]
+        assert failed["error"].startswith(name) and failed["length"] is None and not failed["success"]
         assert [r["success"] for r in out["records"]] == [True, False, True]  # the env was rebuilt after the error
         assert len(row["failures"]) == 1 and row["mean_length"] > 0
 
@@ -91,7 +98,8 @@ class TestEvaluate:
         def broken(task, **kwargs):
             raise OSError("no GL context")
 
-        out = evaluate(make_expert, "reach-v3", 2, env_factory=broken, progress=False)
+        with pytest.warns(RuntimeWarning, match="no GL context"):
+            out = evaluate(make_expert, "reach-v3", 2, env_factory=broken, progress=False)
         assert out["tasks"]["reach-v3"]["failures"] == ["episode 0: OSError: no GL context",
                                                        "episode 1: OSError: no GL context"]
         assert out["mean_success_rate"] == 0.0
