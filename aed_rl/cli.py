@@ -53,6 +53,18 @@ def _collect(args: argparse.Namespace) -> int:
     return run_collect(args)
 
 
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.trainers.train_cli import add_train_arguments
+
+    add_train_arguments(parser)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from aed_rl.trainers.train_cli import run_train
+
+    return run_train(args)
+
+
 def _eval_args(parser: argparse.ArgumentParser) -> None:
     from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
 
@@ -79,14 +91,9 @@ def _eval(args: argparse.Namespace) -> int:
     import torch
 
     from aed_rl.collectors.evaluation import evaluate
+    from aed_rl.trainers import load_policy
 
     torch.set_num_threads(args.threads)
-    try:
-        from aed_rl.trainers import load_policy
-    except ImportError as err:
-        print(f"aed-rl eval: this aed_rl has no aed_rl.trainers.load_policy to load {args.checkpoint} ({err})",
-              file=sys.stderr)
-        return 2
     policy = load_policy(args.checkpoint)
     tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
     if not tasks:
@@ -105,6 +112,7 @@ def _eval(args: argparse.Namespace) -> int:
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
+    "train": (_train_args, _train),
     "eval": (_eval_args, _eval),
 }
 
