@@ -12,7 +12,10 @@ Unseen variations: Meta-World envs are built with ``task_set_seed=1``
 episode seeds its env from ``(seed, task, episode)`` on a stream of its own
 (:func:`evaluation_seed`), distinct from the collection's per-episode seeds —
 so dm_control episodes, which have no variation sets, start from unseen
-initial states too.
+initial states too. (For ``reach-v3`` the nearest pair of set-0 and set-1
+variations differs by 2.3 cm in object/goal position.) The policy's own
+randomness is seeded per episode on a forked torch RNG, so results do not
+depend on episode order or worker count, and the caller's RNG is untouched.
 """
 from __future__ import annotations
 
