@@ -109,11 +109,24 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.demo import add_demo_arguments
+
+    add_demo_arguments(parser)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from aed_rl.demo import run_demo_command
+
+    return run_demo_command(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
     "train": (_train_args, _train),
     "eval": (_eval_args, _eval),
+    "demo": (_demo_args, _demo),
 }
 
 

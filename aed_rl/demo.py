@@ -1,0 +1,165 @@
+"""``aed-rl demo``: the main job, end to end on a CPU.
+
+Collect scripted Meta-World demonstrations of a few shared-skill MT10 tasks
+-> fit the FAST tokenizer -> train and freeze the video VAE -> precompute the
+frozen features -> train the AED world action model from pixels + proprio ->
+evaluate on unseen task variations -> print the success table.
+
+Every stage is cached under the work directory (the dataset by its
+collection settings, the stages by their fingerprints, the trained model by
+its config), so a second ``aed-rl demo`` only re-evaluates. ``--quick`` is a
+smoke run of a few minutes (finite numbers and a table; success not
+expected). The default settings are those of ``configs/demo_cpu.toml``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from aed_rl.objectives import LossConfig
+from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.overrides import apply_overrides, config_to_dict
+from aed_rl.trainers.stage_cache import fingerprint
+
+__all__ = ["DemoSettings", "DEMO", "QUICK", "demo_config", "run_demo", "add_demo_arguments", "run_demo_command"]
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo collects and how it evaluates (the training side is :func:`demo_config`)."""
+
+    tasks: tuple[str, ...]
+    episodes_per_task: int
+    eval_episodes: int
+    eval_max_steps: int
+    image_size: int = 64
+    seed: int = 0
+
+
+#: Easy MT10 tasks that share reaching/pushing skills; the goal is in the proprio.
+DEMO = DemoSettings(tasks=("reach-v3", "drawer-close-v3", "button-press-topdown-v3", "window-close-v3",
+                           "door-open-v3"), episodes_per_task=15, eval_episodes=10, eval_max_steps=250)
+QUICK = DemoSettings(tasks=("reach-v3", "drawer-close-v3"), episodes_per_task=3, eval_episodes=2,
+                     eval_max_steps=60)
+
+#: The demo's model: the ``cpu`` preset cut to its token budget (V=4 intervals, H=16, R=8 latents per frame).
+DEMO_MODEL = dict(action_dim=128, video_dim=128, layers=2, heads=4, head_dim=32, aed_heads=4, dictionary_size=256,
+                  memory_queries=8, memory_blocks=1, transition_blocks=1, intervals=4, history=16, horizon=16,
+                  max_tokens=16, execute_steps=8, euler_steps=10)
+
+
+def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False) -> TrainConfig:
+    """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
+    cfg = TrainConfig(
+        dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
+        loss=LossConfig(), optim=OptimConfig(steps=3000, batch_size=32, lr=3e-4),
+        vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
+        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=2, log_every=25,
+    )
+    if quick:
+        cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
+                          vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=20, batch_size=16))
+    return cfg
+
+
+def _stage(name: str, timings: dict, fn: Callable):
+    print(f"== {name}", flush=True)
+    start = time.perf_counter()
+    out = fn()
+    timings[name] = time.perf_counter() - start
+    print(f"== {name}: {timings[name]:.0f} s", flush=True)
+    return out
+
+
+def _collect(settings: DemoSettings, workdir: Path) -> Path:
+    from aed_rl.collectors import collect_demonstrations
+    from aed_rl.data.manifest import MANIFEST_NAME
+
+    key = fingerprint(settings.tasks, settings.episodes_per_task, settings.image_size, settings.seed)
+    path = workdir / f"data-{key}"
+    if (path / MANIFEST_NAME).exists():
+        print(f"dataset {path} exists: reused")
+        return path
+    if path.exists():  # an interrupted collection: the writer refuses a non-empty directory
+        import shutil
+
+        shutil.rmtree(path)
+    report = collect_demonstrations(list(settings.tasks), settings.episodes_per_task, path,
+                                    image_size=settings.image_size, seed=settings.seed)
+    print(report.table())
+    return path
+
+
+def _train(cfg: TrainConfig) -> Path:
+    from aed_rl.trainers.checkpoint import load_checkpoint
+    from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
+
+    checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
+    if checkpoint.exists() and load_checkpoint(checkpoint)["step"] >= cfg.optim.steps:
+        print(f"{checkpoint} is trained: reused")
+        return checkpoint
+    result = train(cfg, resume=checkpoint.exists())
+    print(f"trained {result.steps} steps, final loss {result.losses[-1]:.4f}, "
+          f"{result.samples_per_second:.0f} samples/s")
+    return result.checkpoint
+
+
+def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, overrides: Sequence[str] = (),
+             evaluate_policy: bool = True) -> dict:
+    """Collect, run every stage, train, evaluate; returns the evaluation summary (plus ``timings``).
+
+    Args:
+        workdir: where the dataset, caches, run and results go.
+
+    Keyword Args:
+        quick: the smoke settings (:data:`QUICK`).
+        overrides: ``key=value`` overrides of the training config.
+        evaluate_policy: run the evaluation (``False``: train only; the summary then holds the checkpoint).
+    """
+    settings = QUICK if quick else DEMO
+    workdir = Path(workdir) / ("quick" if quick else "default")
+    timings: dict[str, float] = {}
+    dataset = _stage("collect", timings, lambda: _collect(settings, workdir))
+    cfg = apply_overrides(demo_config(workdir, dataset, quick=quick), overrides)
+    cfg = cfg.replace(run_dir=str(workdir / f"run-{fingerprint(config_to_dict(cfg.replace(run_dir='')))}"))
+    checkpoint = _stage("train (stages + world model)", timings, lambda: _train(cfg))
+    summary = {"checkpoint": str(checkpoint)}
+    if evaluate_policy:
+        summary = _stage("evaluate", timings, lambda: _evaluate(checkpoint, settings, Path(cfg.run_dir)))
+    summary["timings"] = timings
+    return summary
+
+
+def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
+    import torch
+
+    from aed_rl.collectors import evaluate
+    from aed_rl.trainers.policy_loading import load_policy
+
+    torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
+    policy = load_policy(checkpoint)
+    summary = evaluate(policy, list(settings.tasks), settings.eval_episodes, out_dir=run_dir / "eval",
+                       seed=settings.seed, max_steps=settings.eval_max_steps,
+                       env_kwargs={"image_size": policy.image_size})
+    summary["checkpoint"] = str(checkpoint)
+    return summary
+
+
+def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
+    parser.add_argument("--workdir", default="runs/demo", help="where data, caches, runs and results go")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="training config overrides")
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    summary = run_demo(args.workdir, quick=args.quick, overrides=args.overrides)
+    table = Path(summary["checkpoint"]).parent / "eval" / "results.md"
+    print(table.read_text() if table.exists() else summary)
+    stages = ", ".join(f"{name} {seconds:.0f} s" for name, seconds in summary["timings"].items())
+    print(f"mean success {100 * summary['mean_success_rate']:.1f} % | {stages} | "
+          f"total {time.perf_counter() - start:.0f} s")
+    return 0
