@@ -1,0 +1,32 @@
+from pathlib import Path
+
+from aed_rl import demo
+from aed_rl.cli import main
+from aed_rl.data import write_synthetic_dataset
+
+CONFIGS = Path(__file__).parents[2] / "configs"
+
+
+def test_train_command_runs_and_resumes(tmp_path, capsys):
+    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25, 40, 20))
+    args = ["train", "--config", str(CONFIGS / "tiny.toml"), f"dataset={tmp_path / 'ds'}",
+            f"run_dir={tmp_path / 'run'}", "optim.steps=3", "progress=false", "vae.steps=2"]
+    assert main(args) == 0
+    assert "trained 3 steps" in capsys.readouterr().out
+    assert main(args[:3] + ["--resume"] + args[3:-2] + ["optim.steps=4", "progress=false", "vae.steps=2"]) == 0
+    assert "trained 4 steps" in capsys.readouterr().out
+
+
+TINY = ["preset=tiny", "model={}", "threads=1", "progress=false", "vae.latent_channels=8", "vae.width=16",
+        "vae.stages=2", "vae.steps=2", "vae.batch_size=4", "features.target_dim=8", "features.target_stages=2",
+        "features.text_dim=16", "optim.steps=2", "optim.batch_size=2"]
+
+
+def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, capsys):
+    # the demo's train part on a tiny synthetic dataset (collection and evaluation have their own tests)
+    monkeypatch.setattr(demo, "_collect", lambda settings, workdir: write_synthetic_dataset(
+        workdir / "data", lengths=(30, 25)).path if not (workdir / "data").exists() else workdir / "data")
+    first = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
+    assert Path(first["checkpoint"]).is_file() and set(first["timings"]) == {"collect", "train (stages + world model)"}
+    second = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
+    assert second["checkpoint"] == first["checkpoint"] and "reused" in capsys.readouterr().out
