@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One entry point that does all the set-up on a fresh machine, then runs:
 #   ./run.sh test      the whole test suite
+#   ./run.sh demo      the main job (aed-rl demo: collect, train, evaluate; --quick for a smoke run)
 # Set-up: Debian packages for headless MuJoCo rendering (Mesa EGL + OSMesa),
 # a virtual environment in .venv (override with AED_VENV), the CPU wheel of
 # torch, then this package with its extras (dev, hf, text, video), so every test runs.
@@ -50,8 +51,13 @@ case "$cmd" in
     # pytest's exit 5 (no tests collected) is a failure too.
     "$VENV/bin/python" -m pytest "$@"
     ;;
+  demo)
+    install_system_packages
+    setup_python
+    "$VENV/bin/aed-rl" demo "$@"
+    ;;
   *)
-    echo "usage: ./run.sh test [pytest args]" >&2
+    echo "usage: ./run.sh test [pytest args] | ./run.sh demo [--quick]" >&2
     exit 2
     ;;
 esac

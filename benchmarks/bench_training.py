@@ -1,0 +1,109 @@
+"""Training throughput of the world model, fed by the real replay buffer (issue 6, "Speed").
+
+For a config (default: the ``cpu`` preset, V=8, H=32, R=32 latent tokens per
+frame; ``--demo``: the demo's model) on a synthetic dataset in the real
+on-disk format, after the (cached) stages: samples/s of full training steps
+(``buffer.sample()`` + forward + backward + AdamW), the share of a step spent
+waiting on data, the achieved FLOP/s of a step (``FlopCounterMode``) as a
+share of the fp32 matmul peak measured in the same run, MT on vs off, and
+bf16 autocast vs fp32. Prints a Markdown table:
+
+    PYTHONPATH=. python benchmarks/bench_training.py --threads 2
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from aed_rl.data import write_synthetic_dataset
+from aed_rl.demo import demo_config
+from aed_rl.objectives import make_aed_loss, total_loss
+from aed_rl.trainers import FeatureConfig, TrainConfig, VAEConfig, make_training_buffer, make_window_sampler
+from aed_rl.trainers import prepare_stages, train_step
+from aed_rl.trainers.deployment import build_world_model, model_dims
+from aed_rl.trainers.training_buffer import state_normalizer
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 1024, repeats: int = 10) -> float:
+    """Best FLOP/s of an ``n x n`` matmul."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best
+
+
+def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> dict:
+    """samples/s, data-wait share and FLOP/s of ``steps`` training steps (after 2 warm-up steps)."""
+    torch.manual_seed(0)
+    sampler = make_window_sampler(dataset, cfg, prepared, state_normalizer(dataset))
+    buffer = make_training_buffer(dataset, sampler, cfg.optim.batch_size)
+    transition = cfg.loss_config().transition
+    dims = model_dims(dataset, prepared.latents, prepared.targets, prepared.instructions,
+                      prepared.tokenizer.vocab_size, transition)
+    model = build_world_model(dataclasses.asdict(cfg.model_config()), cfg.model_switches(), dims)
+    loss = make_aed_loss(model, cfg.loss_config())
+    params = [p for p in loss.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-4)
+    for _ in range(2):
+        train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
+    with FlopCounterMode(display=False) as counter:
+        train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
+    wait = compute = 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        batch = buffer.sample()
+        t1 = time.perf_counter()
+        train_step(loss, batch, optimizer, params, bf16=bf16)
+        t2 = time.perf_counter()
+        wait, compute = wait + t1 - t0, compute + t2 - t1
+    total = wait + compute
+    return {"samples_s": steps * cfg.optim.batch_size / total, "step_ms": 1000 * total / steps,
+            "wait": wait / total, "flops": counter.get_total_flops() * steps / total,
+            "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--demo", action="store_true", help="the demo's model instead of the cpu preset")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    root = Path(tempfile.mkdtemp())
+    dataset = write_synthetic_dataset(root / "ds", lengths=[120] * 20, num_tasks=5, image_size=64)
+    if args.demo:
+        cfg = demo_config(root, root / "ds")
+    else:
+        cfg = TrainConfig(dataset=str(root / "ds"), preset="cpu",
+                          vae=VAEConfig(latent_channels=16, width=16, stages=4, steps=2),
+                          features=FeatureConfig(target_dim=64, target_stages=4))
+    cfg = cfg.replace(progress=False, optim=dataclasses.replace(cfg.optim, batch_size=args.batch))
+    prepared = prepare_stages(dataset, cfg)
+    fp32_peak, bf16_peak = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    mc = cfg.model_config()
+    print(f"{'demo' if args.demo else 'cpu'} model: V={mc.intervals} H={mc.horizon} "
+          f"R={prepared.latents.shape[1]} d_a={mc.action_dim} d_v={mc.video_dim} layers={mc.layers}, "
+          f"batch {args.batch}, {args.threads} threads; matmul peak fp32 {fp32_peak / 1e9:.0f} GFLOP/s, "
+          f"bf16 {bf16_peak / 1e9:.0f} GFLOP/s (1024^3)")
+    print("| setting | samples/s | ms/step | data wait | GFLOP/s | share of fp32 peak | params (M) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, setting, bf16 in (("FM + MT, fp32", cfg, False), ("FM only (-MT), fp32", cfg.replace(ablation="-MT"), False),
+                                ("FM + MT, bf16 autocast", cfg, True)):
+        r = measure(setting, dataset, prepared, steps=args.steps, bf16=bf16)
+        print(f"| {name} | {r['samples_s']:.1f} | {r['step_ms']:.0f} | {100 * r['wait']:.1f} % | "
+              f"{r['flops'] / 1e9:.1f} | {100 * r['flops'] / fp32_peak:.0f} % | {r['params_m']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
