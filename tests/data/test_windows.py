@@ -110,3 +110,35 @@ def test_bad_index_is_a_value_error(dataset):
         sampler(torch.tensor([len(dataset)]))
     with pytest.raises(ValueError, match="int64"):
         sampler(torch.tensor([0.5]))
+
+
+@pytest.mark.parametrize("row", [0, 5, 11, 12, 19, 38, 41])
+def test_window_features_gather_the_frames_of_the_images(dataset, row):
+    from aed_rl.data import WindowFeature
+    from aed_rl.keys import FUTURE_IS_PAD_KEY
+
+    rows = torch.arange(len(dataset), dtype=torch.float32)[:, None]  # feature of row i = i
+    tasks = torch.tensor([[10.0], [20.0]])
+    features = [WindowFeature(("f", "history"), rows, "history"), WindowFeature(("f", "future"), rows, "future"),
+                WindowFeature(("f", "transition"), rows, "transition"), WindowFeature(("f", "step"), rows, "step"),
+                WindowFeature(("f", "task"), tasks, "task")]
+    out = WindowSampler(dataset, history=H_H, intervals=V, horizon=H, features=features)(torch.tensor([row]))[0]
+    frame_row = out[HISTORY_IMAGE_KEY][:, 0, 0, 0].long()  # channel 0 of a synthetic frame is its row % 251
+    assert out["f", "history"][:, 0].long().tolist() == frame_row.tolist()
+    future_row = out[FUTURE_IMAGE_KEY][:, 0, 0, 0].long()
+    assert out["f", "future"][:, 0].long().tolist() == future_row.tolist()
+    assert out["f", "transition"][:, 0].long().tolist() == [row] + future_row.tolist()
+    assert out["f", "step"].item() == row and out["f", "task"].item() == tasks[out[TASK_ID_KEY], 0].item()
+    ep = next(e for e in dataset.manifest.episodes if e["start"] <= row < e["start"] + e["length"])
+    last = ep["start"] + ep["length"] - 1
+    expected_pad = [row + i * (H_H // V) > last for i in range(1, V + 1)]
+    assert out[FUTURE_IS_PAD_KEY].tolist() == expected_pad
+
+
+def test_a_feature_with_the_wrong_row_count_is_refused(dataset):
+    from aed_rl.data import WindowFeature
+
+    with pytest.raises(ValueError, match="expected 42"):
+        WindowSampler(dataset, features=[WindowFeature("x", torch.zeros(5, 2), "step")])
+    with pytest.raises(ValueError, match="span"):
+        WindowFeature("x", torch.zeros(5, 2), "later")

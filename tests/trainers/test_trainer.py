@@ -1,3 +1,4 @@
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -49,3 +50,20 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, tiny_datase
         assert "resume" in str(err)
     else:
         raise AssertionError("a second run into the same run_dir must be refused")
+
+
+@pytest.mark.render
+def test_the_loaded_policy_rolls_out_in_a_meta_world_env(tmp_path, tiny_dataset):
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from aed_rl.collectors import make_env
+
+    checkpoint = train(make_tiny_config(tmp_path, optim=OptimConfig(steps=1, batch_size=2))).checkpoint
+    policy = load_policy(checkpoint, steps=2)
+    env = TransformedEnv(make_env("reach-v3", image_size=policy.image_size, max_steps=6), InitTracker())
+    try:
+        rollout = env.rollout(6, policy)
+    finally:
+        env.close()
+    assert rollout.shape == (6,) and torch.isfinite(rollout["action"]).all()
+    assert rollout[keys.PLAN_STEP_KEY].tolist() == [0, 1, 2, 3, 0, 1]  # tiny preset: replan every 4 actions
