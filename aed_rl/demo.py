@@ -55,7 +55,7 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
     """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
     cfg = TrainConfig(
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
-        loss=LossConfig(), optim=OptimConfig(steps=3000, batch_size=32, lr=3e-4),
+        loss=LossConfig(), optim=OptimConfig(steps=2500, batch_size=32, lr=3e-4),
         vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
         features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
     )

@@ -154,6 +154,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     bar = tqdm(range(start, cfg.optim.steps), desc="train", initial=start, total=cfg.optim.steps,
                disable=not (cfg.progress and info.is_main))
     wait = compute = 0.0
+    samples = 0
     loss_module.train()
     for step in bar:
         t0 = time.perf_counter()
@@ -163,10 +164,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         scheduler.step()
         t2 = time.perf_counter()
         wait, compute = wait + t1 - t0, compute + t2 - t1
+        samples += batch.numel() * info.world_size
         result.losses.append(metrics["loss"])
         result.steps = step + 1
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.optim.steps:
-            rate = batch.numel() * info.world_size * len(result.losses) / (wait + compute)
+            rate = samples / (wait + compute)
             _log(logger, metrics, step + 1, {"lr": scheduler.get_last_lr()[0], "samples_per_second": rate})
             bar.set_postfix(loss=f"{metrics['loss']:.4f}", samples_s=f"{rate:.0f}")
         if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.optim.steps:
@@ -176,7 +178,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     elapsed = wait + compute
     result.seconds = elapsed
     if result.losses:
-        result.samples_per_second = cfg.optim.batch_size * info.world_size * len(result.losses) / elapsed
+        result.samples_per_second = samples / elapsed
         result.data_wait_fraction = wait / elapsed
     if info.is_main and cfg.logger == "csv":
         plot_loss_curve(run_dir, run_dir / "loss_curve.png", names=("loss", "loss_action_fm", "loss_video_fm"))

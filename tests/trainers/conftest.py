@@ -1,4 +1,6 @@
 import aed_rl  # noqa: F401  (chooses the headless MuJoCo backend before TorchRL's envs import mujoco)
+import functools
+
 import pytest
 
 from aed_rl.data import write_synthetic_dataset
@@ -14,6 +16,12 @@ def make_tiny_config(root, **changes) -> TrainConfig:
         optim=OptimConfig(steps=6, batch_size=4), log_every=2, progress=False, threads=1,
     )
     return cfg.replace(**changes)
+
+
+@pytest.fixture
+def tiny_config(tmp_path):
+    """``make_tiny_config`` rooted at ``tmp_path`` (a fixture: spawned DDP workers cannot import conftest)."""
+    return functools.partial(make_tiny_config, tmp_path)
 
 
 @pytest.fixture

@@ -14,7 +14,6 @@ from aed_rl.trainers import make_window_sampler, prepare_stages
 from aed_rl.trainers.deployment import build_world_model, model_dims
 from aed_rl.trainers.distributed import init_distributed, make_distributed_optimizer, wrap_ddp
 from aed_rl.trainers.training_buffer import state_normalizer
-from conftest import make_tiny_config
 
 WORLD = 2
 
@@ -53,8 +52,8 @@ def _free_port():
 
 
 @pytest.mark.slow
-def test_ddp_gradients_and_zero_step_equal_single_process_training(tmp_path, tiny_dataset):
-    cfg = make_tiny_config(tmp_path)
+def test_ddp_gradients_and_zero_step_equal_single_process_training(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config()
     prepared = prepare_stages(tiny_dataset, cfg)
     sampler = make_window_sampler(tiny_dataset, cfg, prepared, state_normalizer(tiny_dataset))
     # unpadded windows only, so each half's masked mean weighs its samples like the combined batch's

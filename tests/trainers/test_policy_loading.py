@@ -2,12 +2,11 @@ import pytest
 import torch
 
 from aed_rl.trainers import CheckpointError, OptimConfig, load_checkpoint, load_policy, save_checkpoint, train
-from conftest import make_tiny_config
 
 
 @pytest.fixture
-def checkpoint(tmp_path, tiny_dataset):
-    return train(make_tiny_config(tmp_path, optim=OptimConfig(steps=1, batch_size=2))).checkpoint
+def checkpoint(tmp_path, tiny_dataset, tiny_config):
+    return train(tiny_config(optim=OptimConfig(steps=1, batch_size=2))).checkpoint
 
 
 def test_a_truncated_checkpoint_is_refused(tmp_path, checkpoint):

@@ -2,19 +2,18 @@ import pytest
 from torchrl.data import TensorDictReplayBuffer
 
 from aed_rl.trainers import OptimConfig, load_checkpoint, train
-from conftest import make_tiny_config
 
 
 class Killed(Exception):
     pass
 
 
-def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny_dataset, monkeypatch):
+def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny_dataset, monkeypatch, tiny_config):
     optim = OptimConfig(steps=6, batch_size=4)
-    full = train(make_tiny_config(tmp_path, run_dir=str(tmp_path / "full"), optim=optim))
+    full = train(tiny_config(run_dir=str(tmp_path / "full"), optim=optim))
 
     # the same plan, killed while sampling the batch of step 5 (after the step-3 checkpoint)
-    cfg = make_tiny_config(tmp_path, run_dir=str(tmp_path / "killed"), optim=optim, checkpoint_every=3)
+    cfg = tiny_config(run_dir=str(tmp_path / "killed"), optim=optim, checkpoint_every=3)
     original, calls = TensorDictReplayBuffer.sample, []
 
     def dying_sample(self, *args, **kwargs):
@@ -34,6 +33,6 @@ def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny
     assert resumed.losses == full.losses[3:]
 
 
-def test_resume_without_a_checkpoint_says_so(tmp_path, tiny_dataset):
+def test_resume_without_a_checkpoint_says_so(tmp_path, tiny_dataset, tiny_config):
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
-        train(make_tiny_config(tmp_path), resume=True)
+        train(tiny_config(), resume=True)

@@ -6,11 +6,10 @@ import torch
 from aed_rl.data import DemonstrationDataset
 from aed_rl.trainers import StageCache, VAEConfig, prepare_stages
 from aed_rl.trainers import stages as stages_module
-from conftest import make_tiny_config
 
 
-def test_second_run_skips_every_stage_and_a_changed_config_recomputes(tmp_path, tiny_dataset, monkeypatch):
-    cfg = make_tiny_config(tmp_path)
+def test_second_run_skips_every_stage_and_a_changed_config_recomputes(tmp_path, tiny_dataset, monkeypatch, tiny_config):
+    cfg = tiny_config()
     first = prepare_stages(tiny_dataset, cfg)
     N = len(tiny_dataset)
     mc = cfg.model_config()

@@ -5,7 +5,6 @@ from tensordict import TensorDict
 from aed_rl import keys
 from aed_rl.trainers import CHECKPOINT_NAME, OptimConfig, load_checkpoint, load_policy, train
 from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
-from conftest import make_tiny_config
 
 
 def _obs(batch=2):
@@ -14,8 +13,8 @@ def _obs(batch=2):
                        keys.INSTRUCTION_KEY: ["Do task 0.", "Do task 1."][:batch]}, [batch])
 
 
-def test_end_to_end_checkpoint_holds_everything_to_resume_and_deploy(tmp_path, tiny_dataset):
-    cfg = make_tiny_config(tmp_path)
+def test_end_to_end_checkpoint_holds_everything_to_resume_and_deploy(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config()
     result = train(cfg)
     assert result.steps == 6 and len(result.losses) == 6
     assert all(torch.isfinite(torch.tensor(result.losses)))
@@ -34,15 +33,15 @@ def test_end_to_end_checkpoint_holds_everything_to_resume_and_deploy(tmp_path, t
     assert ((action >= low - 1e-5) & (action <= high + 1e-5)).all()
 
 
-def test_training_without_mt_and_with_bf16_autocast(tmp_path, tiny_dataset):
-    cfg = make_tiny_config(tmp_path, ablation="-MT", optim=OptimConfig(steps=2, batch_size=4, bf16=True))
+def test_training_without_mt_and_with_bf16_autocast(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config(ablation="-MT", optim=OptimConfig(steps=2, batch_size=4, bf16=True))
     result = train(cfg)
     assert len(result.losses) == 2 and all(torch.isfinite(torch.tensor(result.losses)))
     assert load_policy(result.checkpoint).model.transition_predictor is None
 
 
-def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, tiny_dataset):
-    cfg = make_tiny_config(tmp_path, optim=OptimConfig(steps=1, batch_size=2))
+def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config(optim=OptimConfig(steps=1, batch_size=2))
     train(cfg)
     try:
         train(cfg)
@@ -53,12 +52,12 @@ def test_an_existing_run_is_not_overwritten_without_resume(tmp_path, tiny_datase
 
 
 @pytest.mark.render
-def test_the_loaded_policy_rolls_out_in_a_meta_world_env(tmp_path, tiny_dataset):
+def test_the_loaded_policy_rolls_out_in_a_meta_world_env(tmp_path, tiny_dataset, tiny_config):
     from torchrl.envs import InitTracker, TransformedEnv
 
     from aed_rl.collectors import make_env
 
-    checkpoint = train(make_tiny_config(tmp_path, optim=OptimConfig(steps=1, batch_size=2))).checkpoint
+    checkpoint = train(tiny_config(optim=OptimConfig(steps=1, batch_size=2))).checkpoint
     policy = load_policy(checkpoint, steps=2)
     env = TransformedEnv(make_env("reach-v3", image_size=policy.image_size, max_steps=6), InitTracker())
     try:
