@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One entry point that does all the set-up on a fresh machine, then runs:
 #   ./run.sh test      the whole test suite
+#   ./run.sh demo      the main job (aed-rl demo: collect, train, evaluate; --quick for a smoke run)
 # Set-up: Debian packages for headless MuJoCo rendering (Mesa EGL + OSMesa),
 # a virtual environment in .venv (override with AED_VENV), the CPU wheel of
-# torch, then this package with its extras (dev, hf, text), so every test runs.
+# torch, then this package with its extras (dev, hf, text, video), so every test runs.
 set -euo pipefail
 cd "$(dirname "$0")"
 VENV="${AED_VENV:-.venv}"
@@ -37,7 +38,7 @@ setup_python() {
     # torch first, pinned: on this machine that takes the local CPU wheel; an
     # unpinned torch (or one pulled in by a dependency) is a multi-GB CUDA build.
     "$py" -m pip install -q "torch==2.13.0"
-    "$py" -m pip install -q -e ".[dev,hf,text]"
+    "$py" -m pip install -q -e ".[dev,hf,text,video]"
     touch "$stamp"
   fi
 }
@@ -50,8 +51,13 @@ case "$cmd" in
     # pytest's exit 5 (no tests collected) is a failure too.
     "$VENV/bin/python" -m pytest "$@"
     ;;
+  demo)
+    install_system_packages
+    setup_python
+    "$VENV/bin/aed-rl" demo "$@"
+    ;;
   *)
-    echo "usage: ./run.sh test [pytest args]" >&2
+    echo "usage: ./run.sh test [pytest args] | ./run.sh demo [--quick]" >&2
     exit 2
     ;;
 esac

@@ -53,9 +53,80 @@ def _collect(args: argparse.Namespace) -> int:
     return run_collect(args)
 
 
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.trainers.train_cli import add_train_arguments
+
+    add_train_arguments(parser)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from aed_rl.trainers.train_cli import run_train
+
+    return run_train(args)
+
+
+def _eval_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
+
+    parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
+    parser.add_argument("--tasks", default=None,
+                        help="task names or groups, comma separated (default: the checkpoint's training tasks)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
+    parser.add_argument("--out", default=None, help="results directory (default: eval/ beside the checkpoint)")
+    parser.add_argument("--videos", type=int, default=0, help="videos of the first N episodes of each task")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    parser.add_argument("--task-set-seed", type=int, default=EVAL_TASK_SET_SEED,
+                        help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
+    parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the env's)")
+    parser.add_argument("--workers", type=int, default=1, help="processes with one torch thread each")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
+                             "and oversubscribed cores slow it down many times)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+
+    from aed_rl.collectors.evaluation import evaluate
+    from aed_rl.trainers import load_policy
+
+    torch.set_num_threads(args.threads)
+    policy = load_policy(args.checkpoint)
+    tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
+    if not tasks:
+        print(f"aed-rl eval: {args.checkpoint} records no training tasks; pass --tasks", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
+    evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
+             max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
+             progress=not args.no_progress,
+             env_kwargs={"image_size": getattr(policy, "image_size", None) or policy.vae.image_size})
+    print((out / "results.md").read_text(), end="")
+    print(f"results: {out / 'results.json'}, {out / 'results.md'}")
+    return 0
+
+
+def _demo_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.demo import add_demo_arguments
+
+    add_demo_arguments(parser)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from aed_rl.demo import run_demo_command
+
+    return run_demo_command(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
+    "train": (_train_args, _train),
+    "eval": (_eval_args, _eval),
+    "demo": (_demo_args, _demo),
 }
 
 
