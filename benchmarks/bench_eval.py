@@ -36,13 +36,15 @@ def untrained_policy(preset: str, task: str) -> AEDPolicy:
     torch.manual_seed(0)
     cfg = get_preset(preset)
     vae = ConvVideoVAE(cfg.image_size, latent_channels=16).freeze()
-    tok = FASTActionTokenizer.fit(torch.rand(4000, 4) * 2 - 1, vocab_size=cfg.dictionary_size, max_tokens=cfg.max_tokens)
+    tok = FASTActionTokenizer.fit(torch.rand(4000, 4) * 2 - 1, vocab_size=cfg.dictionary_size,
+                                  max_tokens=cfg.max_tokens)
     env = make_env(task, image_size=cfg.image_size, max_steps=1)
     state_dim = env.observation_spec[STATE_KEY].shape[-1]
     env.close()
     model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=state_dim, latent_channels=16,
                                             latent_tokens=vae.latent_tokens(), vocab_size=tok.vocab_size, text_dim=64)
-    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=HistoryActionAggregator([True] * 3 + [False], cfg.intervals),
+    aggregator = HistoryActionAggregator([True] * 3 + [False], cfg.intervals)
+    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=aggregator,
                      instruction_encoder=HashingInstructionEncoder(embed_dim=64), history=cfg.history,
                      execute_steps=cfg.execute_steps, steps=cfg.euler_steps, action_low=-torch.ones(4),
                      action_high=torch.ones(4))

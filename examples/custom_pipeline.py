@@ -43,7 +43,10 @@ from aed_rl.objectives import LossConfig, make_aed_loss, total_loss
 
 
 class TransitionTargets(nn.Module):
-    """``F`` on frames ``t, t+k, ..., t+Vk``: ``(image [B, 3, S, W], future [B, V, 3, S, W])`` -> ``[B, V+1, B_z, d_z]``."""
+    """``F`` on frames ``t, t+k, ..., t+Vk``.
+
+    ``image [B, 3, S, W]``, ``future [B, V, 3, S, W]`` -> ``[B, V+1, B_z, d_z]``.
+    """
 
     def __init__(self, encoder: ConvTargetEncoder) -> None:
         super().__init__()

@@ -233,7 +233,8 @@ def evaluate(
     if video_episodes and out_dir is None:
         raise ValueError("evaluate: video_episodes > 0 needs an out_dir to write the videos to")
     if not isinstance(policy, nn.Module) and not callable(policy):
-        raise TypeError(f"evaluate: policy must be an nn.Module or a factory task -> policy, got {type(policy).__name__}")
+        raise TypeError(f"evaluate: policy must be an nn.Module or a factory task -> policy, "
+                        f"got {type(policy).__name__}")
     start = time.perf_counter()
     video_dir = str(Path(out_dir) / "videos") if video_episodes else None
     # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with

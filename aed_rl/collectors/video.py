@@ -17,7 +17,12 @@ __all__ = ["write_video", "video_format"]
 
 
 def video_format() -> str:
-    """``"mp4"`` when ``imageio`` and ``imageio-ffmpeg`` are installed, else ``"gif"``."""
+    """``"mp4"`` when ``imageio`` and ``imageio-ffmpeg`` are installed, else ``"gif"``.
+
+    Examples:
+        >>> video_format() in ("mp4", "gif")
+        True
+    """
     try:
         import imageio.v2  # noqa: F401
         import imageio_ffmpeg

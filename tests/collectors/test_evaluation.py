@@ -54,10 +54,13 @@ def _make_tiny_policy(task="reach-v3", execute_steps=4):
     cfg = get_preset("tiny")
     vae = ConvVideoVAE(SMALL["image_size"], latent_channels=8, width=16, stages=2).freeze()
     tok = FASTActionTokenizer.fit(torch.rand(300, 4) * 2 - 1, vocab_size=64, max_tokens=cfg.max_tokens)
-    state_dim = make_env(task, max_steps=1, **SMALL).observation_spec[K.STATE_KEY].shape[-1]
+    env = make_env(task, max_steps=1, **SMALL)
+    state_dim = env.observation_spec[K.STATE_KEY].shape[-1]
+    env.close()
     model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=state_dim, latent_channels=8,
                                             latent_tokens=vae.latent_tokens(), vocab_size=tok.vocab_size, text_dim=16)
-    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=HistoryActionAggregator([True] * 3 + [False], cfg.intervals),
+    aggregator = HistoryActionAggregator([True] * 3 + [False], cfg.intervals)
+    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=aggregator,
                      instruction_encoder=HashingInstructionEncoder(embed_dim=16), history=cfg.history,
                      execute_steps=execute_steps, steps=2, action_low=-torch.ones(4), action_high=torch.ones(4))
 
