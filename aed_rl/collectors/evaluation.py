@@ -149,7 +149,9 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
                     _close_quietly(env)
                     env = None
             if frames is not None:
-                record.video = str(write_video(frames, Path(job.video_dir) / f"{job.task}_episode{episode:03d}"))
+                name = Path(job.video_dir) / f"{job.task}_episode{episode:03d}"
+                # small renders are upscaled (nearest neighbour) to at least 128 px high
+                record.video = str(write_video(frames, name, scale=max(1, 128 // frames.shape[-2])))
             yield record
     finally:
         if env is not None:
@@ -206,7 +208,9 @@ def evaluate(
         seed: evaluation seed (episode ``e`` of task ``T`` runs with :func:`evaluation_seed` ``(seed, T, e)``).
         task_set_seed: Meta-World variation set (default :data:`EVAL_TASK_SET_SEED`, unseen in collection).
         max_steps: step limit per episode (``None``: the env's, Meta-World 500, dm_control 200).
-        video_episodes: videos of the first this-many episodes of each task (needs ``out_dir``).
+        video_episodes: videos of the first this-many episodes of each task (needs ``out_dir``):
+            ``videos/{task}_episode{e:03d}.mp4`` (``.gif`` without the ``[video]`` extra), both
+            camera views side by side.
         workers: processes, each with one torch thread and its own copy of the policy
             (``policy`` and ``env_factory`` must pickle); 1 runs in this process.
         progress: show a tqdm progress bar.
