@@ -300,19 +300,48 @@ class AEDWorldActionModel(TensorDictModuleBase):
         # only the current frame enters the video expert; the rest feed the memory
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
         first = history_tokens[:, V] if history_tokens is not None else self._embed_video(history[:, V:], 0)[:, 0]
-        prefix = None
+        stages = self._prefix_stages(td, history, history_tokens)
+        return first, context, stages.get("e_v", stages.get("f_star"))
+
+    def _prefix_stages(self, td: TensorDictBase, history: torch.Tensor,
+                       history_tokens: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """``{"f_star": [B, V, d_a], "e_v": [B, V, d_a]}``, the entries this model's prefix mode computes."""
+        k, V, B = self.keys, self.intervals, history.shape[0]
+        stages = {}
         if self.action_encoder is not None:
             if self.action_encoding == "mlp":
-                prefix = self.action_encoder(get_input(td, k.aggregated_action, (B, V, self.action_dim)))
+                stages["f_star"] = self.action_encoder(get_input(td, k.aggregated_action, (B, V, self.action_dim)))
             else:
                 ids = get_input(td, k.token_ids, (B, V, "M"))
-                prefix = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
+                stages["f_star"] = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
         if self.visual_memory is not None:
             source = history + self.memory_pos if self.memory_source == "latent" else history_tokens
             memory = self.visual_memory(source.flatten(1, 2))
-            queries = self.vision_queries.expand(B, -1, -1) if prefix is None else prefix
-            prefix = self.dictionary_encoder(queries, memory)
-        return first, context, prefix
+            queries = stages["f_star"] if "f_star" in stages else self.vision_queries.expand(B, -1, -1)
+            stages["e_v"] = self.dictionary_encoder(queries, memory)
+        return stages
+
+    def prefix_stages(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
+        """The AED prefix stage by stage on windows, without running the experts (for analyses).
+
+        Reads the conditioning keys (:attr:`condition_keys`) and returns, for
+        the stages this model's ``prefix`` mode has (none for ``"none"``):
+
+        - ``"content"``: the action content embeddings ``W mean_l D(zeta_j[l])``,
+          paper Eq. 3 before the position ``p_j`` (App. F.1), ``[B, V, d_a]``
+          (``MLP(a_hat[j])`` with ``action_encoding="mlp"``);
+        - ``"f_star"``: ``f*`` of Eq. 4 (content plus ``p_j``), ``[B, V, d_a]``;
+        - ``"e_v"``: the visually conditioned ``e_v = E(f*, z_hat_v^h)`` of Eq. 6,
+          ``[B, V, d_a]`` — the prefix that :meth:`forward` feeds the action expert.
+        """
+        V = self.intervals
+        history = get_input(tensordict, self.keys.history_latent,
+                            ("B", V + 1, self.latent_tokens, self.latent_channels))
+        history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
+        stages = self._prefix_stages(tensordict, history, history_tokens)
+        if "f_star" in stages:
+            stages["content"] = stages["f_star"] - self.action_encoder.position
+        return stages
 
     def _action_stream(self, noisy_action: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor | None) -> Stream:
         x = self.action_embed(noisy_action) + self.action_pos

@@ -92,6 +92,37 @@ class TestAblations:
         torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-5)
 
 
+class TestPrefixStages:
+    """``prefix_stages``: the analyses' view of the prefix, the same tensors the forward uses."""
+
+    @pytest.mark.parametrize("switches, names", [
+        (dict(), {"content", "f_star", "e_v"}), (dict(prefix="action_only"), {"content", "f_star"}),
+        (dict(prefix="vision_only"), {"e_v"}), (dict(prefix="none"), set()),
+        (dict(action_encoding="mlp"), {"content", "f_star", "e_v"}),
+        (dict(memory_source="video_tokens"), {"content", "f_star", "e_v"}),
+    ])
+    def test_stages_match_the_forward_prefix(self, make_model, make_batch, switches, names):
+        model, td = make_model(**switches), make_batch()
+        with torch.no_grad():
+            stages = model.prefix_stages(td)
+            out = model(td.clone())
+        assert set(stages) == names
+        if names:
+            prefix = stages.get("e_v", stages.get("f_star"))
+            torch.testing.assert_close(prefix, out[K.CONDITIONED_EMBEDDING_KEY])
+        if "content" in names:
+            torch.testing.assert_close(stages["content"] + model.action_encoder.position, stages["f_star"])
+
+    def test_content_is_the_pooled_projected_dictionary_rows(self, make_model, make_batch):
+        model, td = make_model(), make_batch()
+        ids, mask = td[K.TOKEN_IDS_KEY], td[K.TOKEN_MASK_KEY]
+        aed = model.action_encoder
+        rows = aed.table.weight[ids] * mask.unsqueeze(-1)
+        expected = aed.proj(rows.sum(-2) / mask.sum(-1, keepdim=True).clamp_min(1))
+        with torch.no_grad():
+            torch.testing.assert_close(model.prefix_stages(td)["content"], expected, rtol=1e-5, atol=1e-6)
+
+
 class TestInference:
     def test_tau_grid(self):
         grid = tau_grid(4, 5.0)
