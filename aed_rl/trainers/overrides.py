@@ -21,7 +21,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["load_config", "apply_overrides", "config_to_dict"]
+__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict"]
 
 C = TypeVar("C")
 
@@ -85,6 +85,20 @@ def _build(cls: type[C], values: dict, where: str) -> C:
 def config_to_dict(cfg: Any) -> dict:
     """A dataclass config as plain nested dicts/lists (JSON/TOML/checkpoint friendly)."""
     return dataclasses.asdict(cfg)
+
+
+def config_from_dict(cls: type[C], values: dict, where: str = "") -> C:
+    """Rebuild a config of type ``cls`` from :func:`config_to_dict`'s output (e.g. a checkpoint's ``config``).
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> @dataclass(frozen=True)
+        ... class Train:
+        ...     betas: tuple[float, float] = (0.9, 0.95)
+        >>> config_from_dict(Train, {"betas": [0.8, 0.9]})
+        Train(betas=(0.8, 0.9))
+    """
+    return _build(cls, values, where)
 
 
 def _parse_value(text: str) -> Any:

@@ -37,7 +37,7 @@ from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
 from aed_rl.trainers.stage_cache import StageCache, dataset_fingerprint, fingerprint
 
 __all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "train_vae_stage", "feature_stage",
-           "make_vae", "make_instruction_encoder"]
+           "make_vae", "make_instruction_encoder", "history_endpoints"]
 
 
 @dataclass
@@ -68,8 +68,8 @@ def _plain(tensor: torch.Tensor) -> torch.Tensor:
     return tensor.as_subclass(torch.Tensor)  # MemoryMappedTensor -> fast index_select on the same memory
 
 
-def _history_endpoints(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
-    """Aggregated history ``[N, V, d_f]`` of every step (normalised actions)."""
+def history_endpoints(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
+    """Aggregated history ``[N, V, d_f]`` of every step (Eq. 1 of ``dataset.normalizer``-normalised actions)."""
     mc = cfg.model_config()
     sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
                             with_images=False, with_instruction=False)
@@ -87,7 +87,7 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
                       mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
-        endpoints = _history_endpoints(dataset, cfg)
+        endpoints = history_endpoints(dataset, cfg)
         flat = endpoints.reshape(-1, endpoints.shape[-1])
         tokenizer = FASTActionTokenizer.fit(flat, scale=cfg.tokenizer.scale, vocab_size=mc.dictionary_size,
                                             max_tokens=mc.max_tokens, min_frequency=cfg.tokenizer.min_frequency)
