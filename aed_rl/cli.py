@@ -121,12 +121,25 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo_command(args)
 
 
+def _analyze_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.analysis.report import add_analyze_arguments
+
+    add_analyze_arguments(parser)
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    from aed_rl.analysis.report import run_analyze
+
+    return run_analyze(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
     "train": (_train_args, _train),
     "eval": (_eval_args, _eval),
     "demo": (_demo_args, _demo),
+    "analyze": (_analyze_args, _analyze),
 }
 
 

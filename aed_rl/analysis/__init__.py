@@ -1,4 +1,29 @@
-"""Analyses of trained models and evaluations (success statistics, the paper's AED analyses)."""
-from aed_rl.analysis.success import TaskResult, summarize, wilson_interval, write_results
+"""Analyses of trained models and evaluations: success statistics and the paper's AED analyses.
 
-__all__ = ["TaskResult", "summarize", "wilson_interval", "write_results"]
+- :mod:`~aed_rl.analysis.retrieval`: retrieval frequency of dictionary entries (App. F.2);
+- :mod:`~aed_rl.analysis.similarity` with :mod:`~aed_rl.analysis.skills`: cross-task similarity of
+  action embeddings, same vs different skill (App. F.1);
+- :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. D.3);
+- :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. E.1, Theorem 1);
+- :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
+- :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``.
+"""
+from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
+from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
+from aed_rl.analysis.report import run_analyses
+from aed_rl.analysis.retrieval import RetrievalFrequency, group_coverage, plot_retrieval_heatmap, retrieval_frequency
+from aed_rl.analysis.similarity import SkillSimilarity, cross_task_similarity, plot_skill_similarity, skill_similarity
+from aed_rl.analysis.skills import SKILLS, label_dataset, label_episode, skill_family
+from aed_rl.analysis.success import TaskResult, summarize, wilson_interval, write_results
+from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_marginal, window_sampling_table
+
+__all__ = [
+    "CheckpointWindows", "load_checkpoint_windows",
+    "CompositionErrors", "composition_analysis", "composition_errors",
+    "RetrievalFrequency", "group_coverage", "plot_retrieval_heatmap", "retrieval_frequency",
+    "SkillSimilarity", "cross_task_similarity", "plot_skill_similarity", "skill_similarity",
+    "SKILLS", "label_dataset", "label_episode", "skill_family",
+    "plot_window_sampling", "start_span_marginal", "window_sampling_table",
+    "run_analyses",
+    "TaskResult", "summarize", "wilson_interval", "write_results",
+]

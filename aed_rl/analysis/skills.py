@@ -55,7 +55,11 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["SKILLS", "SKILL_FAMILIES", "SkillThresholds", "skill_family", "label_episode", "majority_label"]
+from aed_rl.data import DemonstrationDataset
+from aed_rl.keys import ACTION_KEY, STATE_KEY
+
+__all__ = ["SKILLS", "SKILL_FAMILIES", "SkillThresholds", "skill_family", "label_episode", "label_dataset",
+           "majority_label", "history_skill_labels"]
 
 #: Skill names; a label is an index into this tuple.
 SKILLS = ("reach", "grasp", "transport", "release", "push", "pull")
@@ -216,3 +220,53 @@ def majority_label(labels: torch.Tensor, valid: torch.Tensor | None = None) -> t
         -1, labels.clamp_min(0), torch.where(valid, torch.arange(n).expand_as(labels), -1), reduce="amax")
     score = counts.double() + (last.double() + 1) / (n + 1)
     return torch.where(valid.any(-1), score.argmax(-1), -1)
+
+
+def label_dataset(dataset: DemonstrationDataset, families: Mapping[str, str] | None = None,
+                  thresholds: SkillThresholds = SkillThresholds()) -> torch.Tensor:
+    """:func:`label_episode` of every episode of ``dataset`` (raw stored state and action): ``long [N]``.
+
+    Raises:
+        ValueError: a task without a family (see :func:`skill_family`), or not Meta-World-shaped steps.
+    """
+    states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor)
+    actions = dataset.steps.get(ACTION_KEY).as_subclass(torch.Tensor)
+    tasks = dataset.manifest.tasks
+    labels = torch.empty(len(dataset), dtype=torch.long)
+    for episode in dataset.manifest.episodes:
+        rows = slice(episode["start"], episode["start"] + episode["length"])
+        family = skill_family(tasks[episode["task_id"]], families)
+        labels[rows] = label_episode(states[rows], actions[rows], family, thresholds)
+    return labels
+
+
+def history_skill_labels(step_labels: torch.Tensor, rows: torch.Tensor, episode_start: torch.Tensor, history: int,
+                         intervals: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Skill labels of the history of the windows at ``rows``: per interval and per window.
+
+    The window at row ``t`` aggregated the actions of rows ``t - H_h .. t - 1`` into ``V`` intervals of
+    ``k = H_h / V``; an interval's label is the majority of its ``k`` steps' labels, a window's the majority
+    of all its history steps'. Steps before the episode start do not vote (-1 where none does).
+
+    Args:
+        step_labels: ``long [N]`` per dataset row. rows: ``long [n]`` the windows.
+        episode_start: ``long [n]`` first row of each window's episode. history: ``H_h``. intervals: ``V``.
+
+    Returns:
+        ``(interval_labels long [n, V], window_labels long [n])``.
+
+    Examples:
+        >>> import torch
+        >>> steps = torch.tensor([0, 0, 0, 4, 4, 4, 4, 4])
+        >>> history_skill_labels(steps, torch.tensor([5, 2]), torch.tensor([0, 0]), history=4, intervals=2)
+        (tensor([[ 0,  4],
+                [-1,  0]]), tensor([4, 0]))
+    """
+    if history % intervals:
+        raise ValueError(f"history_skill_labels: history={history} is not a multiple of intervals={intervals}")
+    past = rows[:, None] + torch.arange(-history, 0)
+    valid = past >= episode_start[:, None]
+    labels = step_labels[past.clamp_min(0)]
+    k = history // intervals
+    per_interval = majority_label(labels.view(-1, intervals, k), valid.view(-1, intervals, k))
+    return per_interval, majority_label(labels, valid)

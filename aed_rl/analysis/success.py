@@ -9,10 +9,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
+
+from aed_rl.analysis.files import write_text_atomic
 
 __all__ = ["wilson_interval", "TaskResult", "summarize", "write_results"]
 
@@ -102,14 +103,6 @@ def write_results(summary: Mapping, directory: str | os.PathLike, name: str = "r
         | **mean** | **70.0 %** | 48–85 % (pooled) | 20 | | |
     """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for suffix, text in ((".json", json.dumps(summary, indent=2)), (".md", _markdown(summary))):
-        target = directory / f"{name}{suffix}"
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{target.name}.")
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, target)
-        paths.append(target)
-    return paths[0], paths[1]
+    return (write_text_atomic(directory / f"{name}.json", json.dumps(summary, indent=2)),
+            write_text_atomic(directory / f"{name}.md", _markdown(summary)))
 

@@ -1,0 +1,264 @@
+"""``aed-rl analyze CHECKPOINT``: the paper's AED analyses of a trained checkpoint, as JSON, Markdown and PNGs.
+
+1. retrieval frequency of the dictionary entries per task (App. F.2);
+2. cross-task cosine similarity of action embeddings, same vs different skill (App. F.1);
+3. the exact window-sampling distributions of the MT interval samplers (App. D.3);
+4. direct vs composed transition predictions and Theorem 1's bound (App. E.1).
+
+An analysis that does not apply to the checkpoint (no dictionary, no
+transition predictor, tasks without a skill family) is reported as skipped,
+with the reason, and the others still run. Files in ``--out``
+(default ``<checkpoint dir>/analysis``): ``analysis.json``, ``analysis.md``,
+``retrieval_frequency.png``, ``skill_similarity.png``,
+``window_sampling_V{V}.png``, ``composition.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+
+import torch
+
+from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
+from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
+from aed_rl.analysis.files import write_text_atomic
+from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency
+from aed_rl.analysis.similarity import SOURCES, cross_task_similarity, plot_skill_similarity
+from aed_rl.analysis.window_sampling import DEFAULT_SAMPLERS, plot_window_sampling, start_span_marginal
+from aed_rl.analysis.window_sampling import window_sampling_table
+from aed_rl.modules import ActionExperienceDictionary
+from aed_rl.objectives import interval_distribution
+
+__all__ = ["run_analyses", "add_analyze_arguments", "run_analyze", "parse_families"]
+
+#: The paper's figure uses V = 8 (its four-action intervals).
+PAPER_INTERVALS = 8
+
+
+def _retrieval(windows: CheckpointWindows, rows: torch.Tensor, out: Path, top: int) -> dict:
+    if not isinstance(windows.model.action_encoder, ActionExperienceDictionary):
+        return {"skipped": f"the model has no dictionary (prefix {windows.model.prefix_mode!r}, action_encoding "
+                           f"{windows.model.action_encoding!r}): nothing is retrieved"}
+    prepared = windows.prepared
+    result = retrieval_frequency(prepared.token_ids[rows], prepared.token_mask[rows], windows.task_ids[rows],
+                                 windows.tasks, windows.model.action_encoder.num_entries)
+    plot_retrieval_heatmap(result, out / "retrieval_frequency.png", top=top)
+    return {**result.summary(top), "figure": "retrieval_frequency.png"}
+
+
+def _similarity(windows: CheckpointWindows, rows: torch.Tensor, out: Path, families, batch_size: int) -> dict:
+    try:
+        results = cross_task_similarity(windows, rows, families=families, batch_size=batch_size)
+    except ValueError as err:
+        return {"skipped": str(err)}
+    if not results:
+        return {"skipped": f"the model has no AED prefix (prefix {windows.model.prefix_mode!r})"}
+    plot_skill_similarity(results, out / "skill_similarity.png")
+    return {"sources": {name: SOURCES[name] for name in {key.split("/")[0] for key in results}},
+            "results": {name: result.summary() for name, result in results.items()},
+            "figure": "skill_similarity.png"}
+
+
+def _window_sampling(windows: CheckpointWindows, out: Path) -> dict:
+    mc = windows.config.model_config()
+    report = {"trained_sampler": windows.config.loss_config().interval_sampler, "intervals": {}}
+    for V in sorted({PAPER_INTERVALS, mc.intervals}):
+        name = f"window_sampling_V{V}.png"
+        k = mc.interval if V == mc.intervals else 4  # the paper's four actions per interval
+        plot_window_sampling(DEFAULT_SAMPLERS, V, out / name, actions_per_interval=k)
+        closed_form = start_span_marginal(V) == interval_distribution(DEFAULT_SAMPLERS["start_span"], V)[1]
+        report["intervals"][str(V)] = {"samplers": window_sampling_table(DEFAULT_SAMPLERS, V),
+                                       "start_span_matches_eq_app_window_marginal": closed_form, "figure": name}
+    return report
+
+
+def _composition(windows: CheckpointWindows, rows: torch.Tensor, out: Path, seed: int, batch_size: int) -> dict:
+    reason = transition_status(windows)
+    if reason is not None:
+        return {"skipped": reason}
+    errors = composition_analysis(windows, rows, seed=seed, batch_size=batch_size)
+    plot_composition(errors, out / "composition.png")
+    return {**errors.summary(), "loss_type": windows.config.loss.transition_loss, "figure": "composition.png"}
+
+
+def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | None = None,
+                 out: str | os.PathLike | None = None, windows_per_task: int = 32, top_ids: int = 20,
+                 families: dict[str, str] | None = None, seed: int = 0, batch_size: int = 64) -> dict:
+    """Run the four analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
+
+    Retrieval frequency counts every full-history window of the dataset; the model-based analyses
+    (similarity, composition) use ``windows_per_task`` of them per task, drawn with ``seed``.
+    Returns the report (the JSON's content).
+    """
+    windows = load_checkpoint_windows(checkpoint, dataset)
+    out = Path(out) if out is not None else windows.path.parent / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    every = windows.full_history_rows()
+    sample = windows.select_rows(windows_per_task, seed=seed)
+    mc = windows.config.model_config()
+    report = {
+        "checkpoint": {"path": str(windows.path), "step": windows.step, "preset": windows.config.preset,
+                       "ablation": windows.config.ablation, "prefix": windows.model.prefix_mode,
+                       "action_encoding": windows.model.action_encoding, "intervals": mc.intervals,
+                       "history": mc.history, "trained_with_mt": windows.trained_with_mt},
+        "dataset": {"path": str(windows.dataset.path), "tasks": windows.tasks, "steps": len(windows.dataset),
+                    "full_history_windows": len(every), "model_windows": len(sample), "seed": seed},
+        "retrieval": _retrieval(windows, every, out, top_ids),
+        "similarity": _similarity(windows, sample, out, families, batch_size),
+        "window_sampling": _window_sampling(windows, out),
+        "composition": _composition(windows, sample, out, seed, batch_size),
+    }
+    write_text_atomic(out / "analysis.json", json.dumps(_json_ready(report), indent=2, allow_nan=False))
+    write_text_atomic(out / "analysis.md", render_markdown(report))
+    return report
+
+
+def _json_ready(value):
+    """``value`` with every NaN/inf float replaced by ``None`` (strict JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {key: _json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(item) for item in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _number(value, digits: int = 4) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _skipped(section: dict) -> list[str]:
+    return [f"*Skipped:* {section['skipped']}", ""]
+
+
+def _retrieval_md(section: dict) -> list[str]:
+    if "skipped" in section:
+        return _skipped(section)
+    lines = [f"{section['statistic']}. Ids used: {section['ids_used']}, by every task: "
+             f"{section['ids_used_by_every_task']}.", "", f"![retrieval frequency]({section['figure']})", "",
+             "| task | windows | retrievals | distinct ids | top ids (coverage %) |", "|---|---|---|---|---|"]
+    for task, row in section["tasks"].items():
+        top = ", ".join(f"{k}: {v:.0f}" for k, v in list(row["top_ids"].items())[:8])
+        lines.append(f"| {task} | {row['windows']} | {row['retrievals']} | {row['distinct_ids']} | {top} |")
+    return lines + [""]
+
+
+def _similarity_md(section: dict) -> list[str]:
+    if "skipped" in section:
+        return _skipped(section)
+    lines = ["Sources: " + "; ".join(f"`{k}` = {v}" for k, v in sorted(section["sources"].items())) + ".", "",
+             f"![skill similarity]({section['figure']})", "",
+             "| source/unit | samples | same skill | different skills | gap |", "|---|---|---|---|---|"]
+    for name, row in section["results"].items():
+        lines.append(f"| {name} | {row['samples']} | {_number(row['same_skill_mean'])} | "
+                     f"{_number(row['different_skill_mean'])} | {_number(row['gap'])} |")
+    lines += ["", "Per skill (medians over cross-task pairs, the paper's violins):", "",
+              "| source/unit | skill | same | different | gap | task pairs |", "|---|---|---|---|---|---|"]
+    for name, row in section["results"].items():
+        for skill, stats in row["per_skill"].items():
+            lines.append(f"| {name} | {skill} | {_number(stats['same_median'])} | "
+                         f"{_number(stats['different_median'])} | {_number(stats['gap'])} | {stats['task_pairs']} |")
+    return lines + [""]
+
+
+def _window_sampling_md(section: dict) -> list[str]:
+    lines = [f"Exact distributions (the checkpoint trained with `{section['trained_sampler']}`).", ""]
+    for V, block in section["intervals"].items():
+        samplers = block["samplers"]
+        lines += [f"V = {V} (Start->Span matches Eq. app_window_marginal: "
+                  f"{block['start_span_matches_eq_app_window_marginal']}):", "",
+                  f"![window sampling V={V}]({block['figure']})", "",
+                  "| Delta | " + " | ".join(samplers) + " |", "|---" * (len(samplers) + 1) + "|"]
+        for d in range(1, int(V)):
+            lines.append(f"| {d} | " + " | ".join(f"{100 * table['marginal'].get(str(d), 0):.2f} %"
+                                                   for table in samplers.values()) + " |")
+        lines.append("")
+    return lines
+
+
+def _composition_md(section: dict) -> list[str]:
+    if "skipped" in section:
+        return _skipped(section)
+    mean, bound = section["mean"], section["theorem1"]
+    lines = [f"{section['windows']} windows, {section['triples']} triples a<b<c; errors are "
+             f"{section['normalisation']} (MT loss type `{section['loss_type']}`).", "",
+             f"![composition]({section['figure']})", "",
+             "| span c-a | direct vs composed | direct vs truth | composed vs truth | no change |", "|---|---|---|---|---|",
+             f"| all | {_number(mean['composition'])} | {_number(mean['direct'])} | {_number(mean['composed'])} | "
+             f"{_number(mean['truth'])} |"]
+    for span, row in section["by_span"].items():
+        lines.append(f"| {span} | {_number(row['composition'])} | {_number(row['direct'])} | "
+                     f"{_number(row['composed'])} | {_number(row['truth'])} |")
+    lines += ["", f"Theorem 1 on {bound['windows']} full windows: max composition error / weighted MT loss = "
+              f"{_number(bound['max_composition_over_weighted_loss_mean'], 2)} on average (bound "
+              f"{bound['constant']}); largest pointwise ratio to kappa l_bar "
+              f"{_number(bound['max_pointwise_ratio'], 3)} (<= 1: {bound['holds']}).", ""]
+    return lines
+
+
+def render_markdown(report: dict) -> str:
+    """The report as Markdown (tables and the figures' links)."""
+    ckpt, data = report["checkpoint"], report["dataset"]
+    lines = [f"# AED analyses of `{ckpt['path']}` (step {ckpt['step']})", "",
+             f"Preset `{ckpt['preset']}`, ablation `{ckpt['ablation']}`, prefix `{ckpt['prefix']}`, "
+             f"V = {ckpt['intervals']}, H_h = {ckpt['history']}, MT trained: {ckpt['trained_with_mt']}. "
+             f"Dataset `{data['path']}`: {len(data['tasks'])} tasks, {data['steps']} steps, "
+             f"{data['full_history_windows']} full-history windows ({data['model_windows']} through the model, "
+             f"seed {data['seed']}).", "",
+             "## 1. Retrieval frequency of dictionary entries (App. F.2)", "", *_retrieval_md(report["retrieval"]),
+             "## 2. Cross-task similarity of action embeddings (App. F.1)", "",
+             *_similarity_md(report["similarity"]),
+             "## 3. Window-sampling distributions (App. D.3)", "", *_window_sampling_md(report["window_sampling"]),
+             "## 4. Direct vs composed transition predictions (App. E.1)", "",
+             *_composition_md(report["composition"])]
+    return "\n".join(lines)
+
+
+def parse_families(text: str | None) -> dict[str, str] | None:
+    """``"task-0=push,task-1=pick"`` -> ``{"task-0": "push", "task-1": "pick"}``.
+
+    Examples:
+        >>> parse_families("task-0=push, task-1=pick")
+        {'task-0': 'push', 'task-1': 'pick'}
+    """
+    if not text:
+        return None
+    families = {}
+    for item in text.split(","):
+        task, sep, family = item.strip().partition("=")
+        if not sep or not task or not family:
+            raise ValueError(f"--skill-families: {item.strip()!r} must look like TASK=FAMILY")
+        families[task] = family
+    return families
+
+
+def add_analyze_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
+    parser.add_argument("--dataset", default=None, help="the demonstration dataset (default: the training one)")
+    parser.add_argument("--out", default=None, help="results directory (default: analysis/ beside the checkpoint)")
+    parser.add_argument("--windows-per-task", type=int, default=32,
+                        help="windows per task through the model (similarity, composition)")
+    parser.add_argument("--top-ids", type=int, default=20, help="most shared dictionary ids in the heat map")
+    parser.add_argument("--skill-families", default=None,
+                        help="TASK=FAMILY,... for tasks that are not Meta-World names (families: reach, pick, "
+                             "push, pull)")
+    parser.add_argument("--seed", type=int, default=0, help="window choice and flow-matching noise")
+    parser.add_argument("--batch-size", type=int, default=64, help="windows per model forward")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    report = run_analyses(args.checkpoint, dataset=args.dataset, out=args.out,
+                          windows_per_task=args.windows_per_task, top_ids=args.top_ids,
+                          families=parse_families(args.skill_families), seed=args.seed, batch_size=args.batch_size)
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent / "analysis"
+    skipped = [name for name in ("retrieval", "similarity", "composition") if "skipped" in report[name]]
+    print(f"analysis: {out / 'analysis.md'}, {out / 'analysis.json'}"
+          + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
+    return 0
