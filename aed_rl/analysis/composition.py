@@ -172,6 +172,9 @@ def composition_analysis(windows: CheckpointWindows, rows: torch.Tensor, *, seed
                          batch_size: int = 64) -> CompositionErrors:
     """:func:`composition_errors` over the windows at ``rows``, with the checkpoint's training loss forward.
 
+    Batch ``i`` draws its flow times and noise from ``seed + i``: the same ``rows``, ``seed`` and
+    ``batch_size`` give the same numbers.
+
     Raises:
         ValueError: the checkpoint has no trained transition predictor (see :func:`transition_status`).
     """

@@ -111,7 +111,8 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
         "window_sampling": _window_sampling(windows, out),
         "composition": _composition(windows, sample, out, seed, batch_size),
     }
-    write_text_atomic(out / "analysis.json", json.dumps(_json_ready(report), indent=2, allow_nan=False))
+    report = _json_ready(report)
+    write_text_atomic(out / "analysis.json", json.dumps(report, indent=2, allow_nan=False))
     write_text_atomic(out / "analysis.md", render_markdown(report))
     return report
 

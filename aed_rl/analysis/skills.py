@@ -34,9 +34,10 @@ was below ``min_command``) or changes direction by more than ``acos(turn_cosine)
     (the grasp command); without one, every step is ``reach``;
   * ``open``: the first later step whose command falls by ``command_step``
     (the release command), else ``T``;
-  * ``carry``: the first turn in ``[closed, open)``, where ``closed`` is the
-    first step after ``close`` at which the fingers have closed by
-    ``closed_drop`` (``g_t <= g_close - closed_drop``); else ``open``;
+  * ``carry``: the first turn in ``[close, open)`` (else ``open``), but not
+    before ``closed``, the first step at which the fingers have closed by
+    ``closed_drop`` since ``close`` or are closed anyway
+    (``g_t <= g_close - closed_drop`` or ``g_t <= closed_opening``; else ``open``);
   * ``reach`` on ``[0, close)``, ``grasp`` on ``[close, carry)``,
     ``transport`` on ``[carry, open)``, ``release`` on ``[open, T)``.
 
@@ -45,7 +46,9 @@ phase logic (``metaworld.policies``): every switch falls on the step where the
 expert starts its last move — push-v3 39, button-press-topdown 48,
 drawer-close 49, window-close 58 (push); door-open 28, drawer-open 64,
 window-open 61 (pull); pick-place grasp 24 / transport 32 and
-peg-insert-side 30 / 57 (two-leg carry); reach-v3 all reach. "Open" tasks
+peg-insert-side 30 / 57 (two-leg carry); reach-v3 all reach; also box-close
+(fingers half closed from the start) 27 / 75. None of these experts opens the
+gripper again, so ``release`` only appears in other data. "Open" tasks
 count as pull and "close" tasks as push, also the sliding windows.
 """
 from __future__ import annotations
@@ -92,7 +95,8 @@ class SkillThresholds:
         min_cosine: the least cosine between a motion and the direction to the target.
         turn_cosine: consecutive commands with a lower cosine make a turn.
         command_step: the least rise (fall) of the gripper command that is a grasp (release).
-        closed_drop: how much the opening must fall after the grasp command before carrying.
+        closed_drop: how much the opening must fall after the grasp command before carrying ...
+        closed_opening: ... unless it is this low already (fingers closed before the grasp command).
     """
 
     near: float = 0.01
@@ -102,6 +106,7 @@ class SkillThresholds:
     turn_cosine: float = 0.5
     command_step: float = 0.3
     closed_drop: float = 0.1
+    closed_opening: float = 0.6
 
 
 def skill_family(task: str, families: Mapping[str, str] | None = None) -> str:
@@ -190,9 +195,10 @@ def label_episode(states: torch.Tensor, actions: torch.Tensor, family: str,
             close = int(rises[0]) + 1
             falls = (change[close:] <= -th.command_step).nonzero()
             release = close + int(falls[0]) + 1 if falls.numel() else T
-            closed = (opening[close:release] <= opening[close] - th.closed_drop).nonzero()
-            earliest = close + int(closed[0]) if closed.numel() else release
-            carry = _first_turn(command, earliest, release, th)
+            fingers = opening[close:release]
+            closed = ((fingers <= opening[close] - th.closed_drop) | (fingers <= th.closed_opening)).nonzero()
+            closed = close + int(closed[0]) if closed.numel() else release
+            carry = max(_first_turn(command, close, release, th), closed)
             labels[close:carry] = SKILLS.index("grasp")
             labels[carry:release] = SKILLS.index("transport")
             labels[release:] = SKILLS.index("release")
@@ -211,13 +217,14 @@ def majority_label(labels: torch.Tensor, valid: torch.Tensor | None = None) -> t
         ...                torch.tensor([[True] * 4, [True] * 4, [False] * 4]))
         tensor([ 0,  2, -1])
     """
-    valid = torch.ones_like(labels, dtype=torch.bool) if valid is None else valid
+    valid = torch.ones_like(labels, dtype=torch.bool) if valid is None else valid & (labels >= 0)
+    labels = labels.masked_fill(~valid, 0)
     counts = torch.zeros(*labels.shape[:-1], len(SKILLS), dtype=torch.long)
-    counts.scatter_add_(-1, labels.clamp_min(0), valid.long())
+    counts.scatter_add_(-1, labels, valid.long())
     # break ties towards the latest valid step: add its position as a fraction below one count
     n = labels.shape[-1]
     last = torch.full_like(counts, -1).scatter_reduce_(
-        -1, labels.clamp_min(0), torch.where(valid, torch.arange(n).expand_as(labels), -1), reduce="amax")
+        -1, labels, torch.where(valid, torch.arange(n).expand_as(labels), -1), reduce="amax")
     score = counts.double() + (last.double() + 1) / (n + 1)
     return torch.where(valid.any(-1), score.argmax(-1), -1)
 

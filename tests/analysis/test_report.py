@@ -1,0 +1,56 @@
+import json
+import time
+
+import pytest
+
+from aed_rl.analysis.report import parse_families, run_analyses
+from aed_rl.cli import COMMANDS, main
+
+FIGURES = ("retrieval_frequency.png", "skill_similarity.png", "window_sampling_V4.png", "window_sampling_V8.png",
+           "composition.png")
+
+
+def _strict_json(path):
+    def refuse(name):
+        raise ValueError(f"{path} holds {name}: not strict JSON")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_analyze_command_end_to_end(runs, tmp_path, capsys):
+    assert "analyze" in COMMANDS
+    out = tmp_path / "analysis"
+    start = time.perf_counter()
+    code = main(["analyze", str(runs["full"]), "--dataset", str(runs["dataset"]), "--out", str(out),
+                 "--windows-per-task", "6", "--skill-families", "task-0=pick,task-1=push", "--threads", "1"])
+    assert code == 0 and time.perf_counter() - start < 30
+    assert "analysis.md" in capsys.readouterr().out
+    for name in FIGURES:
+        assert (out / name).read_bytes()[:4] == b"\x89PNG", name
+    report = _strict_json(out / "analysis.json")
+    assert report["checkpoint"]["step"] == 3 and report["dataset"]["model_windows"] == 12
+    assert set(report["retrieval"]["tasks"]) == {"task-0", "task-1"}
+    assert set(report["similarity"]["results"]) == {"content/interval", "content/window", "e_v/interval",
+                                                    "e_v/window"}
+    assert report["window_sampling"]["intervals"]["8"]["start_span_matches_eq_app_window_marginal"]
+    assert report["composition"]["theorem1"]["holds"] and report["composition"]["windows"] > 0
+    markdown = (out / "analysis.md").read_text()
+    for heading in ("## 1. Retrieval", "## 2. Cross-task", "## 3. Window-sampling", "## 4. Direct vs composed"):
+        assert heading in markdown
+    assert "| 1 | 37.04 % | 14.29 % | 0.00 % |" in markdown and "(composition.png)" in markdown
+
+
+def test_without_mt_or_skill_families_the_report_says_why(runs, tmp_path):
+    report = run_analyses(runs["-MT"], out=tmp_path, windows_per_task=2)
+    assert "trained without the MT loss" in report["composition"]["skipped"]
+    assert "no skill family for task 'task-0'" in report["similarity"]["skipped"]
+    assert report["retrieval"]["ids_used"] > 0
+    markdown = (tmp_path / "analysis.md").read_text()
+    assert "*Skipped:* " in markdown and not (tmp_path / "composition.png").exists()
+    _strict_json(tmp_path / "analysis.json")
+
+
+def test_parse_families():
+    assert parse_families(None) is None
+    with pytest.raises(ValueError, match="'task-0' must look like TASK=FAMILY"):
+        parse_families("task-0")
