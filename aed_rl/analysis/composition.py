@@ -89,7 +89,7 @@ class CompositionErrors:
         return torch.where(self.interval_valid.all(-1), l_bar, torch.nan)
 
     def bound_ratios(self) -> torch.Tensor:
-        """``composition_{a:b:c} / (kappa_{a:b:c} l_bar)`` ``[n, n_t]``: at most 1 by Theorem 1 (NaN where undefined)."""
+        """``composition_{a:b:c} / (kappa_{a:b:c} l_bar)`` ``[n, n_t]``: at most 1 by Theorem 1 (NaN: undefined)."""
         V = self.intervals
         a, b = self.triples[:, 0].double(), self.triples[:, 1].double()
         kappa = (V - 1) * (3 * V - 2 * a - b)

@@ -93,6 +93,9 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
     (similarity, composition) use ``windows_per_task`` of them per task, drawn with ``seed``.
     Returns the report (the JSON's content).
     """
+    for name, value in (("windows_per_task", windows_per_task), ("top_ids", top_ids), ("batch_size", batch_size)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"run_analyses: {name} must be a positive int, got {value!r}")
     windows = load_checkpoint_windows(checkpoint, dataset)
     out = Path(out) if out is not None else windows.path.parent / "analysis"
     out.mkdir(parents=True, exist_ok=True)
@@ -111,10 +114,20 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
         "window_sampling": _window_sampling(windows, out),
         "composition": _composition(windows, sample, out, seed, batch_size),
     }
+    report["files"] = ["analysis.json", "analysis.md", *_figures(report)]
+    report["out"] = str(out)
     report = _json_ready(report)
     write_text_atomic(out / "analysis.json", json.dumps(report, indent=2, allow_nan=False))
     write_text_atomic(out / "analysis.md", render_markdown(report))
     return report
+
+
+def _figures(value) -> list[str]:
+    """Every ``"figure"`` entry of the report's sections, in order."""
+    if not isinstance(value, dict):
+        return []
+    own = [value["figure"]] if "figure" in value else []
+    return own + [name for item in value.values() for name in _figures(item)]
 
 
 def _json_ready(value):
@@ -188,7 +201,8 @@ def _composition_md(section: dict) -> list[str]:
     lines = [f"{section['windows']} windows, {section['triples']} triples a<b<c; errors are "
              f"{section['normalisation']} (MT loss type `{section['loss_type']}`).", "",
              f"![composition]({section['figure']})", "",
-             "| span c-a | direct vs composed | direct vs truth | composed vs truth | no change |", "|---|---|---|---|---|",
+             "| span c-a | direct vs composed | direct vs truth | composed vs truth | no change |",
+             "|---|---|---|---|---|",
              f"| all | {_number(mean['composition'])} | {_number(mean['direct'])} | {_number(mean['composed'])} | "
              f"{_number(mean['truth'])} |"]
     for span, row in section["by_span"].items():
@@ -258,7 +272,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     report = run_analyses(args.checkpoint, dataset=args.dataset, out=args.out,
                           windows_per_task=args.windows_per_task, top_ids=args.top_ids,
                           families=parse_families(args.skill_families), seed=args.seed, batch_size=args.batch_size)
-    out = Path(args.out) if args.out else Path(args.checkpoint).parent / "analysis"
+    out = Path(report["out"])
     skipped = [name for name in ("retrieval", "similarity", "composition") if "skipped" in report[name]]
     print(f"analysis: {out / 'analysis.md'}, {out / 'analysis.json'}"
           + (f" (skipped: {', '.join(skipped)})" if skipped else ""))

@@ -32,7 +32,8 @@ def _valid_ids(ids: torch.Tensor, mask: torch.Tensor, num_entries: int) -> torch
     if ids.ndim != 3 or ids.dtype not in (torch.int32, torch.int64):
         raise ValueError(f"token ids: expected long [W, V, M], got {ids.dtype} {list(ids.shape)}")
     if mask.shape != ids.shape or mask.dtype != torch.bool:
-        raise ValueError(f"token mask: expected bool {list(ids.shape)} like the ids, got {mask.dtype} {list(mask.shape)}")
+        raise ValueError(f"token mask: expected bool {list(ids.shape)} like the ids, got "
+                         f"{mask.dtype} {list(mask.shape)}")
     valid = mask & (ids != num_entries)
     if valid.any() and (int(ids[valid].min()) < 0 or int(ids[valid].max()) >= num_entries):
         raise ValueError(f"token ids: valid ids must lie in [0, {num_entries}) (PAD is {num_entries}); got "
@@ -97,8 +98,8 @@ class RetrievalFrequency:
         return torch.tensor([k for k in order if tasks_using[k] > 0][:top], dtype=torch.long)
 
     def summary(self, top: int = 20) -> dict:
-        """JSON-ready: per task, its windows and top entries; the most shared entries with their coverage."""
-        used = (self.counts > 0).sum(0)
+        """JSON-ready: per task, its windows and top entries; the most shared entries with coverage and share."""
+        used, share = (self.counts > 0).sum(0), self.share
         per_task = {}
         for t, task in enumerate(self.tasks):
             ranked = self.coverage[t].argsort(descending=True)[: min(top, int((self.counts[t] > 0).sum()))]
@@ -114,7 +115,9 @@ class RetrievalFrequency:
             "ids_used": int((used > 0).sum()),
             "most_shared": [{"id": int(k), "tasks": int(used[k]),
                              "coverage_percent": {task: round(100 * float(self.coverage[t, k]), 2)
-                                                  for t, task in enumerate(self.tasks)}} for k in shared],
+                                                  for t, task in enumerate(self.tasks)},
+                             "share_percent": {task: round(100 * float(share[t, k]), 2)
+                                               for t, task in enumerate(self.tasks)}} for k in shared],
         }
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import statistics
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,7 +79,7 @@ class SkillSimilarity:
 
 
 def _median(values: list[float]) -> float | None:
-    return float(torch.tensor(values).median()) if values else None
+    return statistics.median(values) if values else None
 
 
 def skill_similarity(embeddings: torch.Tensor, skills: torch.Tensor, tasks: torch.Tensor) -> SkillSimilarity:
@@ -102,13 +103,12 @@ def skill_similarity(embeddings: torch.Tensor, skills: torch.Tensor, tasks: torc
                          f"{list(embeddings.shape)}, {list(skills.shape)}, {list(tasks.shape)}")
     keep = skills >= 0
     x, skills, tasks = F.normalize(embeddings[keep].double(), dim=-1), skills[keep], tasks[keep]
-    present = skills.unique().tolist()
-    task_list = tasks.unique().tolist()
+    present, s_index = skills.unique(return_inverse=True)
+    task_list, t_index = tasks.unique(return_inverse=True)
+    present = present.tolist()
     # group sums of unit vectors: sums[t, s] = sum over samples of task t and skill s
     sums = torch.zeros(len(task_list), len(present), x.shape[1], dtype=torch.float64)
     counts = torch.zeros(len(task_list), len(present), dtype=torch.float64)
-    t_index = torch.tensor([task_list.index(t) for t in tasks.tolist()], dtype=torch.long)
-    s_index = torch.tensor([present.index(s) for s in skills.tolist()], dtype=torch.long)
     sums.index_put_((t_index, s_index), x, accumulate=True)
     counts.index_put_((t_index, s_index), torch.ones(len(x), dtype=torch.float64), accumulate=True)
     # dot[t1, a, t2, b] = sum of cosines over pairs (task t1, skill a) x (task t2, skill b); keep t1 != t2

@@ -132,7 +132,7 @@ def skill_family(task: str, families: Mapping[str, str] | None = None) -> str:
 
 def _final_approach(hand: torch.Tensor, motions: tuple[torch.Tensor, torch.Tensor], target: torch.Tensor,
                     lo: int, hi: int, th: SkillThresholds) -> int:
-    """Start of the final approach to ``target`` in ``[lo, hi)``: the earliest ``s`` from which every step heads for it."""
+    """Start of the final approach to ``target`` in ``[lo, hi)``: the earliest ``s`` whose steps all head for it."""
     to_target = target - hand[lo:hi]
     distance = to_target.norm(dim=-1)
     ok = distance < th.near
@@ -180,7 +180,8 @@ def label_episode(states: torch.Tensor, actions: torch.Tensor, family: str,
     if states.ndim != 2 or states.shape[-1] < 4 or actions.ndim != 2 or actions.shape[-1] != 4 \
             or states.shape[0] != actions.shape[0] or states.shape[0] < 1:
         raise ValueError(f"label_episode: expected states [T, d_s >= 4] (hand xyz, gripper opening) and "
-                         f"actions [T, 4] (xyz, gripper) with T >= 1, got {list(states.shape)} and {list(actions.shape)}")
+                         f"actions [T, 4] (xyz, gripper) with T >= 1, got {list(states.shape)} and "
+                         f"{list(actions.shape)}")
     states, actions = states.double(), actions.double()
     T, th = states.shape[0], thresholds
     hand, opening, command, grip = states[:, :3], states[:, 3], actions[:, :3], actions[:, 3]

@@ -28,6 +28,7 @@ def test_analyze_command_end_to_end(runs, tmp_path, capsys):
     for name in FIGURES:
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name
     report = _strict_json(out / "analysis.json")
+    assert sorted(report["files"]) == sorted(["analysis.json", "analysis.md", *FIGURES])
     assert report["checkpoint"]["step"] == 3 and report["dataset"]["model_windows"] == 12
     assert set(report["retrieval"]["tasks"]) == {"task-0", "task-1"}
     assert set(report["similarity"]["results"]) == {"content/interval", "content/window", "e_v/interval",
@@ -47,7 +48,10 @@ def test_without_mt_or_skill_families_the_report_says_why(runs, tmp_path):
     assert report["retrieval"]["ids_used"] > 0
     markdown = (tmp_path / "analysis.md").read_text()
     assert "*Skipped:* " in markdown and not (tmp_path / "composition.png").exists()
-    _strict_json(tmp_path / "analysis.json")
+    assert _strict_json(tmp_path / "analysis.json")["files"] == [
+        "analysis.json", "analysis.md", "retrieval_frequency.png", "window_sampling_V4.png", "window_sampling_V8.png"]
+    with pytest.raises(ValueError, match="top_ids must be a positive int, got 0"):
+        run_analyses(runs["-MT"], out=tmp_path, top_ids=0)
 
 
 def test_parse_families():

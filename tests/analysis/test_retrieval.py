@@ -57,7 +57,8 @@ class TestRetrievalFrequency:
         assert result.shared_ids(4).tolist() == [0, 1, 5, 2]
         summary = result.summary(top=2)
         assert summary["ids_used_by_every_task"] == 2 and summary["ids_used"] == 6
-        assert summary["most_shared"][0] == {"id": 0, "tasks": 2, "coverage_percent": {"a": 75.0, "b": 100.0}}
+        assert summary["most_shared"][0] == {"id": 0, "tasks": 2, "coverage_percent": {"a": 75.0, "b": 100.0},
+                                             "share_percent": {"a": 25.0, "b": 33.33}}
         assert summary["tasks"]["b"] == {"windows": 1, "retrievals": 6, "distinct_ids": 3,
                                          "top_ids": {"0": 100.0, "1": 100.0}}
 

@@ -28,7 +28,8 @@ class TestSkillSimilarity:
         # reach-push: every (reach of one task, push of another task) pair
         pushes = {0: [[0.0, 1.0]], 1: [[0.6, 0.8]], 2: [[0.0, 1.0], [0.0, 1.0]]}
         reaches = {0: [1.0, 0.0], 1: [1.0, 0.0], 2: [0.8, 0.6]}
-        cross = [sum(a * b for a, b in zip(reaches[t], p)) for t in reaches for s in pushes if s != t for p in pushes[s]]
+        cross = [sum(a * b for a, b in zip(reaches[t], p))
+                 for t in reaches for s in pushes if s != t for p in pushes[s]]
         expected = [[(1 + 0.8 + 0.8) / 3, sum(cross) / len(cross)], [sum(cross) / len(cross), 4.4 / 5]]
         torch.testing.assert_close(result.matrix, torch.tensor(expected), rtol=1e-6, atol=1e-6)
         assert result.pairs.tolist() == [[6, len(cross)], [len(cross), 10]]  # same-skill pairs count both orders
