@@ -38,55 +38,65 @@ __all__ = ["run_analyses", "add_analyze_arguments", "run_analyze", "parse_famili
 PAPER_INTERVALS = 8
 
 
-def _retrieval(windows: CheckpointWindows, rows: torch.Tensor, out: Path, top: int) -> dict:
+def _draw(figures: Path | None, name: str, plot, *args, **kwargs) -> dict:
+    """``plot(*args, figures / name, **kwargs)`` and ``{"figure": name}``; nothing without ``figures``."""
+    if figures is None:
+        return {}
+    plot(*args, figures / name, **kwargs)
+    return {"figure": name}
+
+
+def _retrieval(windows: CheckpointWindows, rows: torch.Tensor, figures: Path | None, top: int) -> dict:
     if not isinstance(windows.model.action_encoder, ActionExperienceDictionary):
         return {"skipped": f"the model has no dictionary (prefix {windows.model.prefix_mode!r}, action_encoding "
                            f"{windows.model.action_encoding!r}): nothing is retrieved"}
     prepared = windows.prepared
     result = retrieval_frequency(prepared.token_ids[rows], prepared.token_mask[rows], windows.task_ids[rows],
                                  windows.tasks, windows.model.action_encoder.num_entries)
-    plot_retrieval_heatmap(result, out / "retrieval_frequency.png", top=top)
-    return {**result.summary(top), "figure": "retrieval_frequency.png"}
+    return {**result.summary(top), **_draw(figures, "retrieval_frequency.png", plot_retrieval_heatmap, result, top=top)}
 
 
-def _similarity(windows: CheckpointWindows, rows: torch.Tensor, out: Path, families, batch_size: int) -> dict:
+def _similarity(windows: CheckpointWindows, rows: torch.Tensor, figures: Path | None, families,
+                batch_size: int) -> dict:
     try:
         results = cross_task_similarity(windows, rows, families=families, batch_size=batch_size)
     except ValueError as err:
         return {"skipped": str(err)}
     if not results:
         return {"skipped": f"the model has no AED prefix (prefix {windows.model.prefix_mode!r})"}
-    plot_skill_similarity(results, out / "skill_similarity.png")
     return {"sources": {name: SOURCES[name] for name in {key.split("/")[0] for key in results}},
             "results": {name: result.summary() for name, result in results.items()},
-            "figure": "skill_similarity.png"}
+            **_draw(figures, "skill_similarity.png", plot_skill_similarity, results)}
 
 
-def _window_sampling(windows: CheckpointWindows, out: Path) -> dict:
+def _window_sampling(windows: CheckpointWindows, figures: Path | None) -> dict:
     mc = windows.config.model_config()
     report = {"trained_sampler": windows.config.loss_config().interval_sampler, "intervals": {}}
     for V in sorted({PAPER_INTERVALS, mc.intervals}):
-        name = f"window_sampling_V{V}.png"
         k = mc.interval if V == mc.intervals else 4  # the paper's four actions per interval
-        plot_window_sampling(DEFAULT_SAMPLERS, V, out / name, actions_per_interval=k)
         closed_form = start_span_marginal(V) == interval_distribution(DEFAULT_SAMPLERS["start_span"], V)[1]
-        report["intervals"][str(V)] = {"samplers": window_sampling_table(DEFAULT_SAMPLERS, V),
-                                       "start_span_matches_eq_app_window_marginal": closed_form, "figure": name}
+        report["intervals"][str(V)] = {
+            "samplers": window_sampling_table(DEFAULT_SAMPLERS, V),
+            "start_span_matches_eq_app_window_marginal": closed_form,
+            **_draw(figures, f"window_sampling_V{V}.png", plot_window_sampling, DEFAULT_SAMPLERS, V,
+                    actions_per_interval=k)}
     return report
 
 
-def _composition(windows: CheckpointWindows, rows: torch.Tensor, out: Path, seed: int, batch_size: int) -> dict:
+def _composition(windows: CheckpointWindows, rows: torch.Tensor, figures: Path | None, seed: int,
+                 batch_size: int) -> dict:
     reason = transition_status(windows)
     if reason is not None:
         return {"skipped": reason}
     errors = composition_analysis(windows, rows, seed=seed, batch_size=batch_size)
-    plot_composition(errors, out / "composition.png")
-    return {**errors.summary(), "loss_type": windows.config.loss.transition_loss, "figure": "composition.png"}
+    return {**errors.summary(), "loss_type": windows.config.loss.transition_loss,
+            **_draw(figures, "composition.png", plot_composition, errors)}
 
 
 def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | None = None,
                  out: str | os.PathLike | None = None, windows_per_task: int = 32, top_ids: int = 20,
-                 families: dict[str, str] | None = None, seed: int = 0, batch_size: int = 64) -> dict:
+                 families: dict[str, str] | None = None, seed: int = 0, batch_size: int = 64,
+                 figures: bool = True) -> dict:
     """Run the four analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
 
     Retrieval frequency counts every full-history window of the dataset; the model-based analyses
@@ -101,6 +111,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
     out.mkdir(parents=True, exist_ok=True)
     every = windows.full_history_rows()
     sample = windows.select_rows(windows_per_task, seed=seed)
+    drawn = out if figures else None
     mc = windows.config.model_config()
     report = {
         "checkpoint": {"path": str(windows.path), "step": windows.step, "preset": windows.config.preset,
@@ -109,10 +120,10 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
                        "history": mc.history, "trained_with_mt": windows.trained_with_mt},
         "dataset": {"path": str(windows.dataset.path), "tasks": windows.tasks, "steps": len(windows.dataset),
                     "full_history_windows": len(every), "model_windows": len(sample), "seed": seed},
-        "retrieval": _retrieval(windows, every, out, top_ids),
-        "similarity": _similarity(windows, sample, out, families, batch_size),
-        "window_sampling": _window_sampling(windows, out),
-        "composition": _composition(windows, sample, out, seed, batch_size),
+        "retrieval": _retrieval(windows, every, drawn, top_ids),
+        "similarity": _similarity(windows, sample, drawn, families, batch_size),
+        "window_sampling": _window_sampling(windows, drawn),
+        "composition": _composition(windows, sample, drawn, seed, batch_size),
     }
     report["files"] = ["analysis.json", "analysis.md", *_figures(report)]
     report["out"] = str(out)
@@ -145,6 +156,10 @@ def _number(value, digits: int = 4) -> str:
     return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _image(section: dict, alt: str) -> list[str]:
+    return [f"![{alt}]({section['figure']})", ""] if "figure" in section else []
+
+
 def _skipped(section: dict) -> list[str]:
     return [f"*Skipped:* {section['skipped']}", ""]
 
@@ -153,7 +168,7 @@ def _retrieval_md(section: dict) -> list[str]:
     if "skipped" in section:
         return _skipped(section)
     lines = [f"{section['statistic']}. Ids used: {section['ids_used']}, by every task: "
-             f"{section['ids_used_by_every_task']}.", "", f"![retrieval frequency]({section['figure']})", "",
+             f"{section['ids_used_by_every_task']}.", "", *_image(section, "retrieval frequency"),
              "| task | windows | retrievals | distinct ids | top ids (coverage %) |", "|---|---|---|---|---|"]
     for task, row in section["tasks"].items():
         top = ", ".join(f"{k}: {v:.0f}" for k, v in list(row["top_ids"].items())[:8])
@@ -165,7 +180,7 @@ def _similarity_md(section: dict) -> list[str]:
     if "skipped" in section:
         return _skipped(section)
     lines = ["Sources: " + "; ".join(f"`{k}` = {v}" for k, v in sorted(section["sources"].items())) + ".", "",
-             f"![skill similarity]({section['figure']})", "",
+             *_image(section, "skill similarity"),
              "| source/unit | samples | same skill | different skills | gap |", "|---|---|---|---|---|"]
     for name, row in section["results"].items():
         lines.append(f"| {name} | {row['samples']} | {_number(row['same_skill_mean'])} | "
@@ -185,7 +200,7 @@ def _window_sampling_md(section: dict) -> list[str]:
         samplers = block["samplers"]
         lines += [f"V = {V} (Start->Span matches Eq. app_window_marginal: "
                   f"{block['start_span_matches_eq_app_window_marginal']}):", "",
-                  f"![window sampling V={V}]({block['figure']})", "",
+                  *_image(block, f"window sampling V={V}"),
                   "| Delta | " + " | ".join(samplers) + " |", "|---" * (len(samplers) + 1) + "|"]
         for d in range(1, int(V)):
             lines.append(f"| {d} | " + " | ".join(f"{100 * table['marginal'].get(str(d), 0):.2f} %"
@@ -200,7 +215,7 @@ def _composition_md(section: dict) -> list[str]:
     mean, bound = section["mean"], section["theorem1"]
     lines = [f"{section['windows']} windows, {section['triples']} triples a<b<c; errors are "
              f"{section['normalisation']} (MT loss type `{section['loss_type']}`).", "",
-             f"![composition]({section['figure']})", "",
+             *_image(section, "composition"),
              "| span c-a | direct vs composed | direct vs truth | composed vs truth | no change |",
              "|---|---|---|---|---|",
              f"| all | {_number(mean['composition'])} | {_number(mean['direct'])} | {_number(mean['composed'])} | "
@@ -263,6 +278,7 @@ def add_analyze_arguments(parser: argparse.ArgumentParser) -> None:
                              "push, pull)")
     parser.add_argument("--seed", type=int, default=0, help="window choice and flow-matching noise")
     parser.add_argument("--batch-size", type=int, default=64, help="windows per model forward")
+    parser.add_argument("--no-figures", action="store_true", help="JSON and Markdown only (no PNGs)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
 
 
@@ -271,7 +287,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     report = run_analyses(args.checkpoint, dataset=args.dataset, out=args.out,
                           windows_per_task=args.windows_per_task, top_ids=args.top_ids,
-                          families=parse_families(args.skill_families), seed=args.seed, batch_size=args.batch_size)
+                          families=parse_families(args.skill_families), seed=args.seed, batch_size=args.batch_size,
+                          figures=not args.no_figures)
     out = Path(report["out"])
     skipped = [name for name in ("retrieval", "similarity", "composition") if "skipped" in report[name]]
     print(f"analysis: {out / 'analysis.md'}, {out / 'analysis.json'}"

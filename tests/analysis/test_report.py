@@ -42,14 +42,13 @@ def test_analyze_command_end_to_end(runs, tmp_path, capsys):
 
 
 def test_without_mt_or_skill_families_the_report_says_why(runs, tmp_path):
-    report = run_analyses(runs["-MT"], out=tmp_path, windows_per_task=2)
+    report = run_analyses(runs["-MT"], out=tmp_path, windows_per_task=2, figures=False)
     assert "trained without the MT loss" in report["composition"]["skipped"]
     assert "no skill family for task 'task-0'" in report["similarity"]["skipped"]
     assert report["retrieval"]["ids_used"] > 0
     markdown = (tmp_path / "analysis.md").read_text()
-    assert "*Skipped:* " in markdown and not (tmp_path / "composition.png").exists()
-    assert _strict_json(tmp_path / "analysis.json")["files"] == [
-        "analysis.json", "analysis.md", "retrieval_frequency.png", "window_sampling_V4.png", "window_sampling_V8.png"]
+    assert "*Skipped:* " in markdown and "![" not in markdown and not list(tmp_path.glob("*.png"))
+    assert _strict_json(tmp_path / "analysis.json")["files"] == ["analysis.json", "analysis.md"]
     with pytest.raises(ValueError, match="top_ids must be a positive int, got 0"):
         run_analyses(runs["-MT"], out=tmp_path, top_ids=0)
 
