@@ -26,6 +26,7 @@ sums of unit vectors, so no ``n x n`` matrix is formed.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import statistics
 from collections.abc import Iterable, Mapping
@@ -151,7 +152,7 @@ def prefix_embeddings(model: AEDWorldActionModel, batches: Iterable[TensorDictBa
         for name, value in model.prefix_stages(batch).items():
             if name in SOURCES:
                 stacked.setdefault(name, []).append(value.float())
-    return {name: torch.cat(values) for name, values in stacked.items()}
+    return {name: torch.cat(stacked[name]) for name in SOURCES if name in stacked}
 
 
 def cross_task_similarity(windows: CheckpointWindows, rows: torch.Tensor, *,
@@ -190,6 +191,7 @@ def plot_skill_similarity(results: Mapping[str, SkillSimilarity], path: str | os
         image = annotated_heatmap(ax, result.matrix.numpy(), result.skills, result.skills, fmt="{:.2f}",
                                   cmap="coolwarm", vmin=-1, vmax=1)
         ax.tick_params(axis="x", labelrotation=45)
-        ax.set_title(f"{name}\nsame {result.same:.3f} vs different {result.different:.3f}", fontsize=9)
+        same, different = (f"{v:.3f}" if math.isfinite(v) else "n/a" for v in (result.same, result.different))
+        ax.set_title(f"{name}\nsame {same} vs different {different}", fontsize=9)
     fig.colorbar(image, ax=list(axes[0]), label="cross-task cosine similarity")
     return save_figure(fig, path)
