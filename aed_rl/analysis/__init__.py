@@ -8,14 +8,26 @@
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
 - :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``.
 """
-from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
 from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
-from aed_rl.analysis.report import run_analyses
 from aed_rl.analysis.retrieval import RetrievalFrequency, group_coverage, plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SkillSimilarity, cross_task_similarity, plot_skill_similarity, skill_similarity
 from aed_rl.analysis.skills import SKILLS, label_dataset, label_episode, skill_family
 from aed_rl.analysis.success import TaskResult, summarize, wilson_interval, write_results
 from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_marginal, window_sampling_table
+
+#: Names that need the trainers (checkpoint loading), imported on first use so that
+#: ``aed_rl.analysis.success`` stays light for the collectors.
+_LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
+         "run_analyses": "report"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"aed_rl.analysis.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'aed_rl.analysis' has no attribute {name!r}")
+
 
 __all__ = [
     "CheckpointWindows", "load_checkpoint_windows",

@@ -36,13 +36,16 @@ import itertools
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
 
-from aed_rl.analysis.checkpoint_windows import CheckpointWindows
 from aed_rl.analysis.plotting import save_figure, subplots
 from aed_rl.objectives import MotionAwareTransitionLoss, StartSpanSampler, interval_distribution, make_aed_loss
+
+if TYPE_CHECKING:  # the trainers stand above the analyses' pure parts
+    from aed_rl.analysis.checkpoint_windows import CheckpointWindows
 
 __all__ = ["CompositionErrors", "composition_errors", "transition_status", "composition_analysis",
            "plot_composition"]

@@ -32,15 +32,18 @@ import statistics
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 
-from aed_rl.analysis.checkpoint_windows import CheckpointWindows
 from aed_rl.analysis.plotting import annotated_heatmap, save_figure, subplots
 from aed_rl.analysis.skills import SKILLS, SkillThresholds, history_skill_labels, label_dataset
 from aed_rl.modules import AEDWorldActionModel
+
+if TYPE_CHECKING:  # the trainers stand above the analyses' pure parts
+    from aed_rl.analysis.checkpoint_windows import CheckpointWindows
 
 __all__ = ["SkillSimilarity", "skill_similarity", "prefix_embeddings", "cross_task_similarity",
            "plot_skill_similarity"]
