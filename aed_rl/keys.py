@@ -51,6 +51,7 @@ __all__ = [
     "SUCCESS_KEY",
     "INSTRUCTION_EMBEDDING_KEY",
     "SIMULATOR_STATE_KEY",
+    "CURRENT_LATENT_KEY",
     # history
     "HISTORY_ACTION_KEY",
     "HISTORY_ACTION_VALID_KEY",
@@ -78,6 +79,9 @@ __all__ = [
     "ACTION_HIDDEN_KEY",
     # policy bookkeeping
     "PLAN_STEP_KEY",
+    # flat inputs of TorchRL's ACT / diffusion baselines
+    "FLAT_OBSERVATION_KEY",
+    "FLAT_ACTION_CHUNK_KEY",
 ]
 
 # -- dataset / env bookkeeping ------------------------------------------------
@@ -91,6 +95,8 @@ STEP_KEY = "step"
 SUCCESS_KEY = "success"
 #: Precomputed instruction embedding ``float [*B, T_c, d_c]`` (text tokens).
 INSTRUCTION_EMBEDDING_KEY = ("observation", "instruction_embedding")
+#: Frozen video latents of the current frame ``float [*B, R, c_z]`` (what the baselines see of the image).
+CURRENT_LATENT_KEY = ("observation", "latent")
 
 # -- history (inputs of the AED) ------------------------------------------------
 #: Past executed actions, normalised ``float [*B, H_h, d_f]`` (oldest first).
@@ -157,7 +163,14 @@ ACTION_HIDDEN_KEY = ("flow", "action_hidden")
 #: concatenated proprio for its controllers).
 SIMULATOR_STATE_KEY = ("observation", "simulator_state")
 
-# -- policy bookkeeping (written by AEDPolicy into rollouts) ---------------------
+# -- policy bookkeeping (written by AEDPolicy and ChunkPolicy into rollouts) -------
 #: Index of the executed action within the current chunk ``long [*B]``
 #: (0 = the chunk was just (re)planned).
 PLAN_STEP_KEY = ("aed", "plan_step")
+
+# -- flat inputs of TorchRL's ACT / diffusion baselines (aed_rl.modules.FlatObservation) ---------
+#: Current latents, state and instruction embedding, flattened and concatenated
+#: ``float [*B, R c_z + d_s + T_c d_c]`` (TorchRL's ``ACTModel`` / ``DiffusionActor`` observation).
+FLAT_OBSERVATION_KEY = ("baseline", "observation")
+#: The normalised action chunk flattened ``float [*B, H d_f]`` (``DiffusionBCLoss``'s clean action).
+FLAT_ACTION_CHUNK_KEY = ("baseline", "action_chunk")

@@ -1,8 +1,11 @@
-"""TensorDictModules of the AED world action model."""
+"""TensorDictModules of the AED world action model and of its baselines (flow matching, ACT, diffusion)."""
+from aed_rl.modules.act_policy import ACTPlanner, make_act_actor
 from aed_rl.modules.action_tokenizer import ActionTokenizerModule
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator, aggregate_history, split_intervals
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
+from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
+from aed_rl.modules.diffusion_policy import ChunkDenoiser, DiffusionPlanner, make_diffusion_actor
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
 from aed_rl.modules.instruction import (
@@ -11,6 +14,8 @@ from aed_rl.modules.instruction import (
     SentenceTransformerInstructionEncoder,
 )
 from aed_rl.modules.experts import KVCache, MixtureOfTransformers, Stream, joint_mask
+from aed_rl.modules.flat_observation import FlatObservation
+from aed_rl.modules.flow_matching_policy import ActionTransformer, FlowMatchingActionModel
 from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
 from aed_rl.modules.policy import AEDPolicy
 from aed_rl.modules.sampler import FlowMatchingSampler, shift_tau, tau_grid
@@ -21,6 +26,16 @@ from aed_rl.modules.visual_memory import VisualMemoryCompressor
 from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCache, ModelKeys
 
 __all__ = [
+    "ACTPlanner",
+    "ActionTransformer",
+    "ChunkDenoiser",
+    "ChunkPlanner",
+    "ChunkPolicy",
+    "DiffusionPlanner",
+    "FlatObservation",
+    "FlowMatchingActionModel",
+    "make_act_actor",
+    "make_diffusion_actor",
     "AggregationMode",
     "HistoryActionAggregator",
     "aggregate_history",

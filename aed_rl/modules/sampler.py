@@ -46,10 +46,12 @@ class FlowMatchingSampler(TensorDictModuleBase):
     everything each step (the reference; same result to float tolerance).
 
     Args:
-        model: the world action model.
+        model: the world action model; with ``cached=False``, any module with
+            ``action_velocity(td, x, tau)``, ``horizon``, ``action_dim`` and
+            ``condition_keys`` (e.g. :class:`~aed_rl.modules.FlowMatchingActionModel`).
 
     Keyword Args:
-        steps: ``K``. shift: ``s``. cached: use the K/V cache.
+        steps: ``K``. shift: ``s``. cached: use the K/V cache (needs the model's ``prefill``).
         out_key: where the chunk ``[B, H, d_f]`` (normalised actions) goes.
         compile: opt-in, with ``cached=True``: run the Euler steps after the first through
             ``torch.compile`` (compiled on the first chunk, tens of seconds on a CPU, and again for a new
@@ -73,6 +75,9 @@ class FlowMatchingSampler(TensorDictModuleBase):
 
     def __init__(self, model: AEDWorldActionModel, *, steps: int = 10, shift: float = 5.0, cached: bool = True,
                  out_key: NestedKey = ACTION_CHUNK_KEY, compile: bool = False) -> None:
+        if cached and not hasattr(model, "prefill"):
+            raise ValueError(f"FlowMatchingSampler: {type(model).__name__} has no K/V cache (prefill); "
+                             "pass cached=False")
         super().__init__()
         self.model = model
         self.steps, self.shift, self.cached = steps, shift, cached
@@ -80,6 +85,14 @@ class FlowMatchingSampler(TensorDictModuleBase):
         self.register_buffer("taus", tau_grid(steps, shift), persistent=False)
         self.in_keys = list(model.condition_keys)
         self.out_keys = [out_key]
+
+    @property
+    def horizon(self) -> int:
+        return self.model.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.model.action_dim
 
     @torch.inference_mode()  # cheaper per op than no_grad: no version counters
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:

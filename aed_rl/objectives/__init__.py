@@ -3,13 +3,16 @@
 - :class:`FlowMatchingLoss`: paper Eq. 1, video and action experts;
 - :class:`MotionAwareTransitionLoss` and its interval samplers: Sec. 3.2;
 - :class:`AEDLoss`, :func:`total_loss`, :class:`LossConfig`,
-  :func:`make_aed_loss`: the full objective and its ablations (Sec. 3.3).
+  :func:`make_aed_loss`: the full objective and its ablations (Sec. 3.3);
+- :class:`FlatInputLoss`, :func:`make_act_loss`, :func:`make_diffusion_loss`:
+  TorchRL's ``ACTLoss`` / ``DiffusionBCLoss`` for the baselines on the same windows.
 
 One model forward per step: :class:`FlowMatchingLoss` writes the noisy
 inputs and the model's outputs (velocities, ``ACTION_HIDDEN_KEY``) into the
 input tensordict; :class:`MotionAwareTransitionLoss` reads the hidden states
 from that same tensordict. :class:`AEDLoss` runs them in this order.
 """
+from aed_rl.objectives.baselines import FlatInputLoss, make_act_loss, make_diffusion_loss
 from aed_rl.objectives.composite import AEDLoss, total_loss
 from aed_rl.objectives.config import ABLATIONS, LossConfig, ablation_loss_config, make_aed_loss
 from aed_rl.objectives.flow_matching import FlowMatchingLoss
@@ -35,6 +38,9 @@ __all__ = [
     "ABLATIONS",
     "ablation_loss_config",
     "make_aed_loss",
+    "FlatInputLoss",
+    "make_act_loss",
+    "make_diffusion_loss",
     "GaussianTimeWeight",
     "sample_flow_time",
     "IntervalSampler",

@@ -48,9 +48,11 @@ class FlowMatchingLoss(LossModule):
         action_weight (float): ``lambda_a``. Default 1.
         video_weight (float): ``lambda_v``. Default 1.
         video (bool): compute the video term. With ``False`` (action-only
-            training) noisy video inputs are still written — the model's
-            contract needs them and the actions attend to the video expert —
-            but the video velocity is neither read nor penalised.
+            training) noisy video inputs are still written when the model
+            reads them (the AED model's contract needs them and the actions
+            attend to the video expert), but the video velocity is neither
+            read nor penalised; a model without ``noisy_latent`` among its
+            ``in_keys`` (an action-only policy) gets no video inputs at all.
         tau_shift (float): shift ``s`` of the schedule; ``1.0`` is plain U(0, 1).
             Default 5 (Fast-WAM).
         time_weight (nn.Module, optional): maps ``tau [*B]`` to per-sample
@@ -162,7 +164,8 @@ class FlowMatchingLoss(LossModule):
     def in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
         model_in = [key for key in self.world_model.in_keys if key not in self._written_keys()]
-        return list(dict.fromkeys([k.action, k.action_is_pad, k.latent, k.latent_is_pad, *model_in]))
+        video = [k.latent, k.latent_is_pad] if self._video_inputs else []
+        return list(dict.fromkeys([k.action, k.action_is_pad, *video, *model_in]))
 
     @property
     def out_keys(self) -> list[str]:
@@ -170,6 +173,11 @@ class FlowMatchingLoss(LossModule):
         if self.video:
             out += ["loss_video_fm", "video_fm_mse", "video_tau_mean"]
         return out
+
+    @property
+    def _video_inputs(self) -> bool:
+        """Whether the model gets noisy video latents: for the video term, or because it reads them anyway."""
+        return self.video or self.tensor_keys.noisy_latent in self.world_model.in_keys
 
     def _written_keys(self) -> set[NestedKey]:
         k = self.tensor_keys
@@ -237,7 +245,8 @@ class FlowMatchingLoss(LossModule):
         """
         k = self.tensor_keys
         action_target, action_tau = self._noise(tensordict, k.action, k.noisy_action, k.action_tau, 2)
-        video_target, video_tau = self._noise(tensordict, k.latent, k.noisy_latent, k.video_tau, 3)
+        if self._video_inputs:
+            video_target, video_tau = self._noise(tensordict, k.latent, k.noisy_latent, k.video_tau, 3)
         with self.world_model_params.to_module(self.world_model, preserve_module_state=False):
             self.world_model(tensordict)
 

@@ -1,6 +1,15 @@
-"""Offline training: typed configs, cached stages, the replay-buffer-fed loop, checkpoints, DDP, policy loading."""
+"""Offline training: typed configs, cached stages, the replay-buffer-fed loop (AED or a baseline), checkpoints, DDP,
+policy loading."""
 from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
-from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TokenizerConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.configuration import (
+    POLICY_KINDS,
+    BaselineConfig,
+    FeatureConfig,
+    OptimConfig,
+    TokenizerConfig,
+    TrainConfig,
+    VAEConfig,
+)
 from aed_rl.trainers.overrides import load_config
 from aed_rl.trainers.policy_loading import load_policy
 from aed_rl.trainers.schedule import make_optimizer, warmup_cosine_schedule
@@ -11,6 +20,8 @@ from aed_rl.trainers.training_buffer import make_training_buffer, make_window_sa
 
 __all__ = [
     "CHECKPOINT_NAME",
+    "POLICY_KINDS",
+    "BaselineConfig",
     "CheckpointError",
     "FeatureConfig",
     "OptimConfig",

@@ -13,6 +13,10 @@ Examples:
     Traceback (most recent call last):
         ...
     ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix']
+    >>> TrainConfig(policy="bc")
+    Traceback (most recent call last):
+        ...
+    ValueError: TrainConfig: policy='bc'; expected one of ('aed', 'flow_matching', 'act', 'diffusion')
 """
 from __future__ import annotations
 
@@ -22,10 +26,14 @@ from dataclasses import dataclass, field
 from aed_rl.config import ModelConfig, get_preset
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
-__all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "MODEL_SWITCHES"]
+__all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
+           "MODEL_SWITCHES", "POLICY_KINDS"]
 
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
 MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
+#: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines
+#: (:mod:`aed_rl.trainers.policy_kinds`).
+POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")
 #: The model side of each ablation (the loss side is :func:`~aed_rl.objectives.ablation_loss_config`).
 _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "none"}
 
@@ -129,6 +137,29 @@ class FeatureConfig:
 
 
 @dataclass(frozen=True)
+class BaselineConfig:
+    """Settings of the baselines that the model sizes do not give (``policy="act"`` / ``"diffusion"``).
+
+    Attributes:
+        act_kl_weight: ``beta`` of ``ACTLoss`` (the ACT paper's 10).
+        act_latent_dim: ACT's CVAE latent width.
+        act_dropout: dropout in ACT's transformer layers.
+        diffusion_steps: DDPM steps ``T`` of ``DiffusionActor`` (training noise levels and reverse chain).
+    """
+
+    act_kl_weight: float = 10.0
+    act_latent_dim: int = 32
+    act_dropout: float = 0.1
+    diffusion_steps: int = 100
+
+    def __post_init__(self) -> None:
+        _positive("BaselineConfig", act_latent_dim=self.act_latent_dim, diffusion_steps=self.diffusion_steps)
+        if self.act_kl_weight < 0 or not 0 <= self.act_dropout < 1:
+            raise ValueError(f"BaselineConfig: act_kl_weight={self.act_kl_weight} must be >= 0 and "
+                             f"act_dropout={self.act_dropout} in [0, 1)")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """A whole training run.
 
@@ -136,12 +167,21 @@ class TrainConfig:
         dataset: the demonstration dataset directory.
         run_dir: where checkpoints, logs and the loss curve go.
         cache_dir: stage cache (default: ``<dataset>/cache``).
+        policy: one of :data:`POLICY_KINDS`: ``"aed"`` (the AED world action
+            model) or a baseline trained on the same windows and budget:
+            ``"flow_matching"`` (action-only flow-matching transformer),
+            ``"act"`` (TorchRL's ``ACTModel`` + ``ACTLoss``), ``"diffusion"``
+            (TorchRL's ``DiffusionActor`` + ``DiffusionBCLoss``). The baselines
+            take their width, depth, heads, horizon and replanning from the
+            same :class:`~aed_rl.config.ModelConfig`.
         preset: model size preset (``tiny``, ``cpu``, ``paper``).
         model: overrides of the preset's :class:`~aed_rl.config.ModelConfig`
-            fields and the architecture switches :data:`MODEL_SWITCHES`.
-        ablation: one of :data:`~aed_rl.objectives.ABLATIONS`; sets the loss
+            fields and (AED only) the architecture switches :data:`MODEL_SWITCHES`.
+        ablation: one of :data:`~aed_rl.objectives.ABLATIONS` (AED only); sets the loss
             side and the model's ``prefix`` (unless ``model.prefix`` is given).
-        loss: the objective (``interval_sampler="none"`` = -MT).
+        loss: the objective (``interval_sampler="none"`` = -MT); the flow-matching
+            baseline uses its action terms (``action_weight``, ``tau_shift``, time weighting).
+        baseline: the ACT / diffusion settings.
         optim, vae, tokenizer, features: the stages' settings.
         seed: seeds every stage.
         threads: ``torch.set_num_threads`` (0: leave torch's default).
@@ -154,10 +194,12 @@ class TrainConfig:
     dataset: str = ""
     run_dir: str = "runs/default"
     cache_dir: str = ""
+    policy: str = "aed"
     preset: str = "cpu"
     model: dict = field(default_factory=dict)
     ablation: str = "full"
     loss: LossConfig = field(default_factory=LossConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
@@ -170,6 +212,12 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.policy not in POLICY_KINDS:
+            raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
+        switches = sorted(set(self.model) & set(MODEL_SWITCHES))
+        if self.policy != "aed" and (self.ablation != "full" or switches):
+            raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
+                             f"policy={self.policy!r} takes neither")
         sizes = {f.name for f in dataclasses.fields(ModelConfig)}
         unknown = sorted(set(self.model) - sizes - set(MODEL_SWITCHES))
         if unknown:

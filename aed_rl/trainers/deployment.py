@@ -4,7 +4,9 @@
 :func:`~aed_rl.trainers.load_policy` needs besides the world model's weights:
 the model's sizes and switches, the data-dependent dimensions, the frozen
 VAE, the FAST tokenizer, the action and state normalisation, the arm mask,
-the image size and cameras, and each training task's instruction embedding.
+the image size and cameras, and each training task's instruction embedding;
+and which policy kind was trained (``policy``, absent in checkpoints from
+before the baselines: ``"aed"``) with its ``baseline`` settings.
 """
 from __future__ import annotations
 
@@ -41,10 +43,12 @@ def build_world_model(model_config: dict, switches: dict, dims: dict) -> AEDWorl
 
 def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, dims: dict,
                      state_normalizer: MinMaxNormalizer) -> dict:
-    """The ``checkpoint["deployment"]`` dict (see :data:`DEPLOYMENT_KEYS`)."""
+    """The ``checkpoint["deployment"]`` dict (:data:`DEPLOYMENT_KEYS`, ``policy`` and ``baseline``)."""
     action = dataset.normalizer
     manifest = dataset.manifest
     return {
+        "policy": cfg.policy,
+        "baseline": dataclasses.asdict(cfg.baseline),
         "model_config": dataclasses.asdict(cfg.model_config()),
         "switches": cfg.model_switches(),
         "dims": dims,

@@ -1,4 +1,5 @@
-"""``load_policy``: a trained checkpoint -> a ready :class:`~aed_rl.modules.AEDPolicy`."""
+"""``load_policy``: a trained checkpoint -> a ready :class:`~aed_rl.modules.AEDPolicy` (or a baseline's
+:class:`~aed_rl.modules.ChunkPolicy`)."""
 from __future__ import annotations
 
 import os
@@ -7,10 +8,11 @@ from pathlib import Path
 import torch
 
 from aed_rl.data import MinMaxNormalizer
-from aed_rl.modules import AEDPolicy, FASTActionTokenizer, HistoryActionAggregator, InstructionEncoder
+from aed_rl.modules import AEDPolicy, ChunkPolicy, FASTActionTokenizer, HistoryActionAggregator, InstructionEncoder
 from aed_rl.trainers.checkpoint import CheckpointError, load_checkpoint
-from aed_rl.trainers.configuration import FeatureConfig, VAEConfig
-from aed_rl.trainers.deployment import DEPLOYMENT_KEYS, build_world_model
+from aed_rl.trainers.configuration import POLICY_KINDS, FeatureConfig, VAEConfig
+from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
+from aed_rl.trainers.policy_kinds import build_network, make_planner
 from aed_rl.trainers.stages import make_instruction_encoder, make_vae
 
 __all__ = ["load_policy", "StoredInstructionEncoder"]
@@ -49,19 +51,28 @@ class StoredInstructionEncoder(InstructionEncoder):
         return self.fallback(texts)
 
 
-def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> AEDPolicy:
-    """Rebuild the world model, frozen VAE, tokenizer, aggregator, normalisation and instructions.
+def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPolicy:
+    """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's tokenizer).
+
+    The checkpoint's ``deployment["policy"]`` says which kind was trained
+    (:data:`~aed_rl.trainers.configuration.POLICY_KINDS`; ``"aed"`` when absent);
+    ``policy.kind`` tells it back.
 
     Args:
         checkpoint_path: a checkpoint written by :func:`~aed_rl.trainers.train`.
 
     Keyword Args:
         **policy_kwargs: override :class:`~aed_rl.modules.AEDPolicy` arguments (``execute_steps``,
-            ``steps``, ``cached``, keys...); defaults come from the training config.
+            ``steps``, ``cached``, keys...) or, for a baseline, :class:`~aed_rl.modules.ChunkPolicy`
+            ones (and ``steps``/``shift`` for flow matching); defaults come from the training config.
+
+    Returns:
+        an :class:`~aed_rl.modules.AEDPolicy` (``policy="aed"``) or a :class:`~aed_rl.modules.ChunkPolicy`
+        over the baseline's planner.
 
     Raises:
         FileNotFoundError: no such file.
-        CheckpointError: corrupted, foreign, or without the deployment entries.
+        CheckpointError: corrupted, foreign, of an unknown policy kind, or without the deployment entries.
 
     Examples:
         >>> load_policy("/nonexistent/checkpoint.pt")
@@ -76,29 +87,41 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> AEDPolic
     if missing:
         raise CheckpointError(f"{path} is a checkpoint without deployment entries {missing}: "
                               "not written by aed_rl.trainers.train")
+    kind = deploy.get("policy", "aed")
+    if kind not in POLICY_KINDS:
+        raise CheckpointError(f"{path}: policy kind {kind!r} is not one of {POLICY_KINDS}")
+    mc = deploy["model_config"]
     try:
-        model = build_world_model(deploy["model_config"], deploy["switches"], deploy["dims"])
-        model.load_state_dict(state["model"])
+        network = build_network(kind, mc, deploy["dims"], switches=deploy["switches"],
+                                baseline=deploy.get("baseline", {}))
+        network.load_state_dict(state["model"])
         vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
         vae.load_state_dict(deploy["vae"])
         tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
     except (RuntimeError, TypeError, ValueError, KeyError) as err:
         raise CheckpointError(f"{path}: the saved model does not rebuild ({type(err).__name__}: {err})") from err
-    mc = deploy["model_config"]
     fallback = None
     if deploy["instruction_encoder"] == "hashing":  # deterministic: re-encodes unseen texts exactly as training did
         fallback = make_instruction_encoder(FeatureConfig(text_dim=deploy["text_dim"]))
     low = deploy["action_min"]
     states = MinMaxNormalizer(deploy["state_min"], deploy["state_min"] + deploy["state_scale"], scale_floor=1e-12)
     kwargs = dict(
-        vae=vae, tokenizer=tokenizer if model.action_encoding == "tokens" else None,
-        aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"]),
+        vae=vae,
         instruction_encoder=StoredInstructionEncoder(deploy["instructions"], deploy["instruction_embeddings"],
                                                      fallback=fallback),
         action_low=low, action_high=low + deploy["action_scale"], normalize_state=states.normalize,
-        history=mc["history"], execute_steps=mc["execute_steps"], steps=mc["euler_steps"], shift=mc["tau_shift"],
+        execute_steps=mc["execute_steps"],
     )
-    kwargs.update(policy_kwargs)
-    policy = AEDPolicy(model, **kwargs)
+    if kind == "aed":
+        kwargs.update(tokenizer=tokenizer if network.action_encoding == "tokens" else None,
+                      aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"]),
+                      history=mc["history"], steps=mc["euler_steps"], shift=mc["tau_shift"])
+        kwargs.update(policy_kwargs)
+        policy = AEDPolicy(network, **kwargs)
+    else:
+        options = {name: policy_kwargs.pop(name) for name in ("steps", "shift") if name in policy_kwargs}
+        kwargs.update(policy_kwargs)
+        policy = ChunkPolicy(make_planner(kind, network, mc, deploy["dims"], **options), **kwargs)
+    policy.kind = kind
     policy.image_size, policy.cameras, policy.tasks = deploy["image_size"], deploy["cameras"], deploy["tasks"]
     return policy

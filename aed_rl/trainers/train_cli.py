@@ -1,4 +1,7 @@
-"""``aed-rl train --config configs/x.toml [key=value ...] [--resume]``: stages + world-model training."""
+"""``aed-rl train --config configs/x.toml [key=value ...] [--resume]``: stages + world-model training.
+
+``policy=flow_matching`` (or ``act``, ``diffusion``) trains a baseline instead of the AED model.
+"""
 from __future__ import annotations
 
 import argparse
@@ -22,5 +25,6 @@ def run_train(args: argparse.Namespace) -> int:
     result = train(cfg, resume=args.resume)
     print(f"trained {result.steps} steps: final loss {result.losses[-1] if result.losses else float('nan'):.4f}, "
           f"{result.samples_per_second:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f} %")
+    print(f"policy: {cfg.policy}, {result.parameters / 1e6:.2f} M trainable parameters")
     print(f"checkpoint: {result.checkpoint}")
     return 0

@@ -2,9 +2,11 @@
 
 :func:`train` reads top to bottom: config, data (the cached stages and the
 replay buffer), model, loss, optimiser and schedule, resume, loop, final
-checkpoint. Any TorchRL buffer with the keys of
-:mod:`aed_rl.trainers.training_buffer` and any ``LossModule`` whose output has
-``loss_*`` terms can be passed in instead of the defaults.
+checkpoint. ``TrainConfig.policy`` picks the AED model or one of its
+baselines (:mod:`aed_rl.trainers.policy_kinds`); all run this same loop. Any
+TorchRL buffer with the keys of :mod:`aed_rl.trainers.training_buffer` and any
+``LossModule`` whose output has ``loss_*`` terms can be passed in instead of
+the defaults.
 """
 from __future__ import annotations
 
@@ -22,10 +24,10 @@ from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
 from aed_rl.data import DemonstrationDataset
-from aed_rl.objectives import make_aed_loss, total_loss
+from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import TrainConfig
-from aed_rl.trainers.deployment import build_world_model, deployment_state, model_dims
+from aed_rl.trainers.deployment import deployment_state
 from aed_rl.trainers.distributed import (
     DistInfo,
     barrier,
@@ -35,6 +37,7 @@ from aed_rl.trainers.distributed import (
     wrap_ddp,
 )
 from aed_rl.trainers.overrides import config_to_dict
+from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
 from aed_rl.trainers.run_logging import make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
 from aed_rl.trainers.stages import prepare_stages
@@ -55,6 +58,7 @@ class TrainResult:
     seconds: float = 0.0
     samples_per_second: float = 0.0
     data_wait_fraction: float = 0.0
+    parameters: int = 0  # trainable parameters of the policy
 
 
 def seed_everything(seed: int) -> None:
@@ -96,8 +100,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     Keyword Args:
         resume: continue from ``<run_dir>/checkpoint.pt`` (model, optimiser, schedule, RNG):
             the next losses equal those of an uninterrupted run.
-        loss_module: a ``LossModule`` over the world model (default :func:`~aed_rl.objectives.make_aed_loss`);
-            it must own the model built here, so pass a factory's result only with ``buffer`` too.
+        loss_module: a ``LossModule`` over the network (default: ``cfg.policy``'s,
+            :func:`~aed_rl.trainers.policy_kinds.make_policy_loss`);
+            it must own the network built here, so pass a factory's result only with ``buffer`` too.
         buffer: any TorchRL buffer whose ``sample()`` gives training windows (default
             :func:`~aed_rl.trainers.training_buffer.make_training_buffer`).
     """
@@ -126,18 +131,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
 
     # -- model, loss, optimiser, schedule
     seed_everything(cfg.seed)
-    dims = model_dims(dataset, prepared.latents, prepared.targets, prepared.instructions,
-                      prepared.tokenizer.vocab_size, cfg.loss_config().transition)
-    model = build_world_model(dataclasses.asdict(cfg.model_config()), cfg.model_switches(), dims)
+    dims = network_dims(cfg, dataset, prepared)
+    model = build_network(cfg.policy, dataclasses.asdict(cfg.model_config()), dims, switches=cfg.model_switches(),
+                          baseline=dataclasses.asdict(cfg.baseline))
     if loss_module is None:
-        loss_module = make_aed_loss(model, cfg.loss_config())
+        loss_module = make_policy_loss(cfg, model, dims)
     params = [p for p in loss_module.parameters() if p.requires_grad]
     optimizer = make_distributed_optimizer(params, info, zero=cfg.optim.zero, lr=cfg.optim.lr,
                                            betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
     scheduler = warmup_cosine_schedule(optimizer, cfg.optim.steps, warmup_fraction=cfg.optim.warmup_fraction,
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
-    start = _resume(checkpoint_path, model, optimizer, scheduler, info) if resume else 0
+    start = _resume(checkpoint_path, cfg.policy, model, optimizer, scheduler, info) if resume else 0
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
 
@@ -150,7 +155,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
 
     # -- loop
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
-    result = TrainResult(checkpoint=checkpoint_path, steps=start)
+    result = TrainResult(checkpoint=checkpoint_path, steps=start, parameters=sum(p.numel() for p in params))
     bar = tqdm(range(start, cfg.optim.steps), desc="train", initial=start, total=cfg.optim.steps,
                disable=not (cfg.progress and info.is_main))
     wait = compute = 0.0
@@ -185,11 +190,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo) -> int:
+def _resume(path: Path, policy: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
+            info: DistInfo) -> int:
     """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from."""
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
     state = load_checkpoint(path)
+    saved_policy = state.get("config", {}).get("policy", "aed")
+    if saved_policy != policy:
+        raise ValueError(f"resume: {path} trained policy={saved_policy!r}, this run has policy={policy!r}")
     saved = state.get("world_size", 1)
     if saved != info.world_size:
         raise ValueError(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")

@@ -20,6 +20,10 @@ key                                shape                                from
 ``HISTORY_ACTION_KEY``             ``(B, H_h, d_f)``                    normalised actions before t
 =================================  ===================================  =============================
 
+The latents, MT targets and token ids are the AED model's; a baseline
+(``TrainConfig.policy``) gets ``CURRENT_LATENT_KEY`` ``(B, R, c_z)`` (VAE
+latents of frame t) in their place, from the same windows.
+
 Any TorchRL buffer whose samples carry these keys can feed the trainer
 instead (e.g. an ``OfflineToOnlineReplayBuffer`` whose online part is
 windowed the same way).
@@ -31,6 +35,7 @@ from torchrl.data import RandomSampler, TensorDictReplayBuffer
 
 from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowFeature, WindowSampler, WindowTransform
 from aed_rl.keys import (
+    CURRENT_LATENT_KEY,
     EPISODE_ID_KEY,
     FUTURE_LATENT_KEY,
     HISTORY_LATENT_KEY,
@@ -54,18 +59,24 @@ def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
 
 def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepared,
                         states: MinMaxNormalizer) -> WindowSampler:
-    """Windows with the stages' latents, MT targets, token ids, instruction embeddings, normalised state."""
+    """Windows with the stages' latents, MT targets, token ids, instruction embeddings, normalised state
+    (a baseline's: the current frame's latents, instruction embeddings, normalised state)."""
     mc = cfg.model_config()
     raw_states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float()
     features = [
-        WindowFeature(HISTORY_LATENT_KEY, prepared.latents, "history"),
-        WindowFeature(FUTURE_LATENT_KEY, prepared.latents, "future"),
-        WindowFeature(TOKEN_IDS_KEY, prepared.token_ids, "step"),
-        WindowFeature(TOKEN_MASK_KEY, prepared.token_mask, "step"),
         WindowFeature(INSTRUCTION_EMBEDDING_KEY, prepared.instructions, "task"),
         WindowFeature(STATE_KEY, states.normalize(raw_states), "step"),
     ]
-    if cfg.loss_config().transition:
+    if cfg.policy != "aed":
+        features.append(WindowFeature(CURRENT_LATENT_KEY, prepared.latents, "step"))
+    else:
+        features += [
+            WindowFeature(HISTORY_LATENT_KEY, prepared.latents, "history"),
+            WindowFeature(FUTURE_LATENT_KEY, prepared.latents, "future"),
+            WindowFeature(TOKEN_IDS_KEY, prepared.token_ids, "step"),
+            WindowFeature(TOKEN_MASK_KEY, prepared.token_mask, "step"),
+        ]
+    if cfg.policy == "aed" and cfg.loss_config().transition:
         features.append(WindowFeature(TRANSITION_FEATURES_KEY, prepared.targets, "transition"))
     return WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
                          with_images=False, with_instruction=False, features=features)

@@ -1,4 +1,4 @@
-"""AEDPolicy inside real TorchRL rollouts, on a small batched pixel env written here."""
+"""AEDPolicy and the baselines' ChunkPolicy inside real TorchRL rollouts, on a small batched pixel env written here."""
 import pytest
 import torch
 from tensordict import TensorDict
@@ -8,12 +8,20 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from aed_rl import keys as K
 from aed_rl.config import get_preset
 from aed_rl.modules import (
+    ACTPlanner,
     AEDPolicy,
     AEDWorldActionModel,
+    ChunkPolicy,
     ConvVideoVAE,
+    DiffusionPlanner,
     FASTActionTokenizer,
+    FlatObservation,
+    FlowMatchingActionModel,
+    FlowMatchingSampler,
     HashingInstructionEncoder,
     HistoryActionAggregator,
+    make_act_actor,
+    make_diffusion_actor,
 )
 
 S, D_F, D_S = 16, 4, 5
@@ -184,3 +192,43 @@ def test_ablated_models_roll_out(switches):
         policy.tokenizer = None  # not needed: no dictionary lookup
     rollout = TransformedEnv(PointPixelEnv(lengths=(3, 4)), InitTracker()).rollout(6, policy, break_when_any_done=False)
     assert rollout["action"].shape == (2, 6, D_F) and torch.isfinite(rollout["action"]).all()
+
+
+def _make_chunk_policy(kind, execute_steps=3):
+    """A baseline's planner (tiny, untrained) in a ChunkPolicy; hashing instructions: T_c = 16, d_c = 16."""
+    torch.manual_seed(0)
+    vae = ConvVideoVAE(S, latent_channels=8, width=16, stages=2)
+    sizes = dict(action_dim=D_F, state_dim=D_S, latent_channels=8, latent_tokens=vae.latent_tokens(), text_dim=16,
+                 model_dim=32, layers=1, heads=2, head_dim=16, horizon=8)
+    flat = FlatObservation(latent_tokens=vae.latent_tokens(), latent_channels=8, state_dim=D_S, text_tokens=16,
+                           text_dim=16)
+    planner = {
+        "flow_matching": lambda: FlowMatchingSampler(FlowMatchingActionModel(**sizes), steps=2, cached=False),
+        "act": lambda: ACTPlanner(make_act_actor(observation_dim=flat.dim, action_dim=D_F, horizon=8, model_dim=32,
+                                                 heads=2, layers=1), flat),
+        "diffusion": lambda: DiffusionPlanner(make_diffusion_actor(observation=flat, num_steps=5, **sizes), flat),
+    }[kind]()
+    return ChunkPolicy(planner, vae=vae, instruction_encoder=HashingInstructionEncoder(embed_dim=16),
+                       execute_steps=execute_steps, action_low=LOW, action_high=HIGH)
+
+
+@pytest.mark.parametrize("kind", ["flow_matching", "act", "diffusion"])
+def test_baseline_chunk_policies_replan_every_n_and_reset_at_episode_boundaries(kind):
+    policy = _make_chunk_policy(kind, execute_steps=3)
+    assert not policy.planner.training  # ACT's dropout is off when it plans
+    rollout = TransformedEnv(PointPixelEnv(lengths=(5, 8)), InitTracker()).rollout(14, policy, break_when_any_done=False)
+    for b, length in enumerate((5, 8)):
+        assert rollout[K.PLAN_STEP_KEY][b].tolist() == _expected_plan_steps(length, 14, 3)
+    action = rollout["action"]
+    assert torch.isfinite(action).all() and ((action >= LOW - 1e-6) & (action <= HIGH + 1e-6)).all()
+    assert K.HISTORY_ACTION_KEY not in rollout.keys(True)  # no history: that is AED's
+
+
+def test_act_plans_at_the_prior_mean_and_diffusion_samples_its_chunk():
+    obs = PointPixelEnv(lengths=(3, 3)).reset()
+    for kind, same in (("act", True), ("diffusion", False)):
+        policy = _make_chunk_policy(kind)
+        first = policy(obs.clone())["action"]
+        policy.reset()
+        # ACT: z = 0 and no dropout, the same chunk again; diffusion: a fresh DDPM chain from fresh noise
+        assert torch.allclose(first, policy(obs.clone())["action"]) is same

@@ -166,9 +166,23 @@ class TestFlowMatchingLoss:
         data = _make_data()
         out = loss(data)
         assert "loss_video_fm" not in out.keys() and "loss_video_fm" not in loss.out_keys
-        assert keys.NOISY_LATENT_KEY in data.keys(True)  # the model contract still gets its inputs
+        assert keys.NOISY_LATENT_KEY not in data.keys(True)  # an action-only model gets no video inputs
+        assert keys.FUTURE_LATENT_KEY not in loss.in_keys
+        del data[keys.FUTURE_LATENT_KEY]
+        loss(data)  # nor needs the clean video latents
         with pytest.raises(ValueError, match="video_velocity"):
             FlowMatchingLoss(model)(_make_data())
+
+    def test_action_only_still_feeds_a_model_that_reads_the_video(self):
+        class ReadsVideo(nn.Module):
+            def forward(self, noisy_action, noisy_latent):
+                return torch.zeros_like(noisy_action)
+
+        model = TensorDictModule(ReadsVideo(), in_keys=[keys.NOISY_ACTION_KEY, keys.NOISY_LATENT_KEY],
+                                 out_keys=[keys.ACTION_VELOCITY_KEY])
+        data = _make_data()
+        out = FlowMatchingLoss(model, video=False)(data)
+        assert "loss_video_fm" not in out.keys() and keys.NOISY_LATENT_KEY in data.keys(True)
 
     def test_set_keys_reroutes_reads_and_writes(self):
         custom = {

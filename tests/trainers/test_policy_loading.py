@@ -35,6 +35,13 @@ def test_weights_that_do_not_fit_the_saved_sizes_are_refused(tmp_path, checkpoin
         load_policy(tmp_path / "mismatch.pt")
 
 
+def test_a_checkpoint_from_before_the_baselines_loads_as_aed(tmp_path, checkpoint):
+    state = load_checkpoint(checkpoint)
+    del state["deployment"]["policy"], state["deployment"]["baseline"], state["config"]["policy"]
+    save_checkpoint(tmp_path / "old.pt", **state)
+    assert load_policy(tmp_path / "old.pt").kind == "aed"
+
+
 def test_unseen_instructions_use_the_recorded_encoder(checkpoint):
     policy = load_policy(checkpoint)
     seen = policy.instruction_encoder(["Do task 0."])

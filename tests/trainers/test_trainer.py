@@ -23,10 +23,12 @@ def test_end_to_end_checkpoint_holds_everything_to_resume_and_deploy(tmp_path, t
         assert key in state
     assert set(DEPLOYMENT_KEYS) <= set(state["deployment"])
     assert state["config"]["preset"] == "tiny" and state["deployment"]["image_size"] == 16
+    assert state["config"]["policy"] == state["deployment"]["policy"] == "aed"  # the default kind
     assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 0
     assert (tmp_path / "run" / "train" / "scalars" / "loss.csv").read_text().count("\n") == 3
 
     policy = load_policy(result.checkpoint, steps=2)
+    assert policy.kind == "aed"
     action = policy(_obs())["action"]
     assert action.shape == (2, 4) and torch.isfinite(action).all()
     low, high = tiny_dataset.normalizer.minimum, tiny_dataset.normalizer.maximum

@@ -1,0 +1,207 @@
+"""``ChunkPolicy``: any action-chunk planner as a receding-horizon TorchRL policy (plan ``H``, execute ``n``, replan)."""
+from __future__ import annotations
+
+from typing import Callable, Protocol, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from aed_rl import keys as K
+from aed_rl.modules.instruction import InstructionEncoder
+from aed_rl.modules.video_vae import ConvVideoVAE
+
+__all__ = ["ChunkPolicy", "ChunkPlanner"]
+
+
+class ChunkPlanner(Protocol):
+    """What :class:`ChunkPolicy` asks for a chunk: ``sample(td) -> [n, H, d_f]`` normalised actions."""
+
+    horizon: int
+    action_dim: int
+
+    def sample(self, tensordict: TensorDictBase) -> torch.Tensor: ...
+
+
+class ChunkPolicy(TensorDictModuleBase):
+    """Predict an ``H``-step chunk, execute the first ``n``, replan; one plan per env.
+
+    Every step encodes the current frame with the frozen VAE. At an episode
+    start (``is_init`` or ``done`` True, the first call, or a new batch size)
+    and after ``n`` executed actions, the envs that need it get a new chunk from
+    ``planner.sample`` on a tensordict of ``CURRENT_LATENT_KEY`` ``[n, R, c_z]``,
+    ``STATE_KEY`` ``[n, d_s]`` (after ``normalize_state``) and
+    ``INSTRUCTION_EMBEDDING_KEY`` ``[n, T_c, d_c]`` — the inputs of the
+    baselines (:class:`~aed_rl.modules.FlowMatchingActionModel`, TorchRL's
+    ACT and diffusion policies). :class:`~aed_rl.modules.AEDPolicy` is this
+    loop with a history of actions and frames.
+
+    Reads ``image_key`` (``uint8 [*B, 3, S, W]``), ``state_key`` (``[*B, d_s]``)
+    and the instruction (``instruction_key``, text) unless
+    ``INSTRUCTION_EMBEDDING_KEY`` is present; ``is_init``/``done`` if present
+    (add TorchRL's ``InitTracker`` to the env). Writes ``action_key``
+    (``[*B, d_f]`` in env units: the min-max normalisation ``[-1, 1]`` is
+    undone with ``action_low``/``action_high``) and ``PLAN_STEP_KEY``.
+
+    Args:
+        planner: a :class:`ChunkPlanner` (eval mode is set when it is an ``nn.Module``).
+
+    Keyword Args:
+        vae: the frozen video VAE (frames -> latents).
+        action_low, action_high: ``[d_f]`` bounds of the min-max normalisation.
+        instruction_encoder: text -> ``[n, T_c, d_c]``; or pass ``instruction_embedding``
+            ``[T_c, d_c]`` used for every env.
+        normalize_state: maps raw env state to the planner's normalised state.
+        execute_steps: ``n``.
+        image_key, state_key, instruction_key, action_key: env keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from aed_rl.modules import (ConvVideoVAE, FlowMatchingActionModel, FlowMatchingSampler,
+        ...     HashingInstructionEncoder)
+        >>> vae = ConvVideoVAE(16, latent_channels=8, width=16, stages=2).freeze()
+        >>> model = FlowMatchingActionModel(action_dim=4, state_dim=5, latent_channels=8,
+        ...     latent_tokens=vae.latent_tokens(), text_dim=16, model_dim=32, layers=1, heads=2, head_dim=16, horizon=8)
+        >>> policy = ChunkPolicy(FlowMatchingSampler(model, steps=2, cached=False), vae=vae,
+        ...     instruction_encoder=HashingInstructionEncoder(embed_dim=16), execute_steps=4,
+        ...     action_low=-torch.ones(4), action_high=torch.ones(4))
+        >>> td = TensorDict({("observation", "image"): torch.randint(0, 256, (2, 3, 16, 32), dtype=torch.uint8),
+        ...     ("observation", "state"): torch.randn(2, 5), "language_instruction": ["reach", "push"]}, [2])
+        >>> out = policy(td)
+        >>> out["action"].shape, out["aed", "plan_step"].tolist()
+        (torch.Size([2, 4]), [0, 0])
+    """
+
+    def __init__(
+        self,
+        planner: ChunkPlanner,
+        *,
+        vae: ConvVideoVAE,
+        action_low: torch.Tensor,
+        action_high: torch.Tensor,
+        instruction_encoder: InstructionEncoder | None = None,
+        instruction_embedding: torch.Tensor | None = None,
+        normalize_state: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        execute_steps: int = 10,
+        image_key: NestedKey = K.IMAGE_KEY,
+        state_key: NestedKey = K.STATE_KEY,
+        instruction_key: NestedKey = K.INSTRUCTION_KEY,
+        action_key: NestedKey = K.ACTION_KEY,
+    ) -> None:
+        super().__init__()
+        name = type(self).__name__
+        if instruction_encoder is None and instruction_embedding is None:
+            raise ValueError(f"{name}: pass instruction_encoder or instruction_embedding [T_c, d_c]")
+        horizon, action_dim = planner.horizon, planner.action_dim
+        if not 1 <= execute_steps <= horizon:
+            raise ValueError(f"{name}: execute_steps={execute_steps} must lie in [1, horizon={horizon}]")
+        low, high = torch.as_tensor(action_low).float(), torch.as_tensor(action_high).float()
+        if low.shape != (action_dim,) or high.shape != (action_dim,):
+            raise ValueError(f"{name}: action_low/action_high: expected shape [{action_dim}], "
+                             f"got {list(low.shape)} and {list(high.shape)}")
+        self.planner = planner.eval() if isinstance(planner, nn.Module) else planner
+        self.vae = vae.freeze()
+        self.instruction_encoder = instruction_encoder
+        self.instruction_embedding = instruction_embedding
+        self.normalize_state = normalize_state
+        self.horizon, self.action_dim, self.execute_steps = horizon, action_dim, execute_steps
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.image_key, self.state_key, self.instruction_key, self.action_key = image_key, state_key, instruction_key, action_key
+        self.in_keys = [image_key, state_key, instruction_key, "is_init", "done"]
+        self.out_keys = [action_key, K.PLAN_STEP_KEY]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every env's plan (the next call starts all episodes afresh)."""
+        self._latent = self._plan = self._cursor = None
+
+    # -- what a subclass with more memory (AEDPolicy) overrides ---------------------------------------
+    def _observe(self, latent: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
+        """Take in the current frames' latents ``[B, R, c_z]`` (``start``: envs starting an episode;
+        ``fresh``: all envs are new)."""
+        self._latent = latent
+
+    def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
+        """The planner's inputs for the envs ``rows``."""
+        device = self._latent.device
+        return TensorDict(
+            {
+                K.CURRENT_LATENT_KEY: self._latent[rows],
+                K.STATE_KEY: self._state(td, rows, batch).to(device),
+                K.INSTRUCTION_EMBEDDING_KEY: self._instructions(td, batch)[rows].to(device),
+            },
+            batch_size=[len(rows)],
+        )
+
+    def _executed(self, normalised: torch.Tensor, td: TensorDictBase) -> None:
+        """Called with this step's normalised actions ``[B, d_f]`` before they are written."""
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _state(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
+        state = td.get(self.state_key).reshape(batch, -1)[rows].float()
+        return self.normalize_state(state) if self.normalize_state is not None else state
+
+    def _instructions(self, td: TensorDictBase, batch: int) -> torch.Tensor:
+        if K.INSTRUCTION_EMBEDDING_KEY in td.keys(include_nested=True):
+            return td.get(K.INSTRUCTION_EMBEDDING_KEY).reshape(batch, *td.get(K.INSTRUCTION_EMBEDDING_KEY).shape[-2:])
+        if self.instruction_encoder is None:
+            return self.instruction_embedding.expand(batch, -1, -1)
+        name = type(self).__name__
+        text = td.get(self.instruction_key, None)
+        if text is None:
+            raise ValueError(f"{name}: missing instruction key {self.instruction_key!r} (text per env)")
+        text = text.tolist() if hasattr(text, "tolist") else text
+        texts = [text] * batch if isinstance(text, str) else [str(t) for t in _flatten(text)]
+        if len(texts) != batch:
+            raise ValueError(f"{name}: {self.instruction_key!r}: expected {batch} instructions, got {len(texts)}")
+        return self.instruction_encoder(texts)
+
+    def _episode_start(self, td: TensorDictBase, batch: int) -> torch.Tensor:
+        start = torch.zeros(batch, dtype=torch.bool)
+        for key in ("is_init", "done"):
+            flag = td.get(key, None)
+            if flag is not None:
+                start |= flag.reshape(batch, -1).any(-1).cpu()
+        if self._plan is None or self._plan.shape[0] != batch:
+            start[:] = True
+        return start
+
+    # -- the step -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        image = tensordict.get(self.image_key, None)
+        if image is None:
+            raise ValueError(f"{type(self).__name__}: missing image key {self.image_key!r} (uint8 [*B, 3, S, W])")
+        batch = max(tensordict.batch_size.numel(), 1)
+        latent = self.vae.encode(image.reshape(batch, *image.shape[-3:]).to(self.action_low.device))
+        start = self._episode_start(tensordict, batch)
+        fresh = self._plan is None or self._plan.shape[0] != batch
+        if fresh:
+            self._plan = latent.new_zeros(batch, self.horizon, self.action_dim)
+            self._cursor = torch.zeros(batch, dtype=torch.long)
+        self._observe(latent, start, fresh)
+        self._cursor[start] = self.execute_steps
+        replan = self._cursor >= self.execute_steps
+        if replan.any():
+            rows = replan.nonzero().squeeze(-1)
+            self._plan[rows] = self.planner.sample(self._inputs(tensordict, rows, batch)).clamp(-1.0, 1.0)
+            self._cursor[rows] = 0
+        normalised = self._plan[torch.arange(batch), self._cursor]
+        self._cursor += 1
+        self._executed(normalised, tensordict)
+        action = self.action_low + (normalised + 1) / 2 * (self.action_high - self.action_low)
+        shape = tensordict.batch_size
+        tensordict.set(self.action_key, action.reshape(*shape, -1))
+        tensordict.set(K.PLAN_STEP_KEY, (self._cursor - 1).reshape(shape))
+        return tensordict
+
+
+def _flatten(items: Sequence) -> list:
+    out = []
+    for item in items:
+        out.extend(_flatten(item) if isinstance(item, (list, tuple)) else [item])
+    return out
