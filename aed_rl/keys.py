@@ -7,7 +7,8 @@ else AED-specific lives under a few sub-tensordicts:
 - ``"history"``: what the policy has seen and done before time ``t``;
 - ``"future"``: training targets after ``t`` (video, transition features);
 - ``"aed"``: intermediate products of the Action Experience Dictionary;
-- ``"flow"``: flow-matching inputs and predictions.
+- ``"flow"``: flow-matching inputs and predictions;
+- ``"baseline"``: the flat inputs of TorchRL's ACT and diffusion baselines.
 
 Shape symbols used across the package (documented once here):
 

@@ -61,14 +61,16 @@ class FlatInputLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, loss: LossModule, inputs: TensorDictModuleBase, *, metrics: Mapping[str, str] = {}) -> None:
+    def __init__(self, loss: LossModule, inputs: TensorDictModuleBase, *,
+                 metrics: Mapping[str, str] | None = None) -> None:
         if not isinstance(loss, LossModule):
             raise TypeError(f"FlatInputLoss: loss must be a LossModule, got {type(loss).__name__}")
+        metrics = dict(metrics or {})
         bad = [name for name in metrics.values() if name.startswith("loss_")]
         if bad:
             raise ValueError(f"FlatInputLoss: metrics are renamed away from 'loss_*', got {bad}")
         super().__init__()
-        self.loss, self.inputs, self.metrics = loss, inputs, dict(metrics)
+        self.loss, self.inputs, self.metrics = loss, inputs, metrics
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator
