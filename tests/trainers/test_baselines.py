@@ -23,10 +23,9 @@ CONFIGS = Path(__file__).parents[2] / "configs"
 PLANNERS = {"flow_matching": FlowMatchingSampler, "act": ACTPlanner, "diffusion": DiffusionPlanner}
 
 
-def _train(tiny_config, kind, steps=8, **changes):
-    cfg = tiny_config(policy=kind, baseline=BaselineConfig(diffusion_steps=10),
-                      optim=OptimConfig(steps=steps, batch_size=8, lr=1e-3), **changes)
-    return train(cfg)
+def _train(tiny_config, kind, steps=8):
+    return train(tiny_config(policy=kind, baseline=BaselineConfig(diffusion_steps=10),
+                             optim=OptimConfig(steps=steps, batch_size=8, lr=1e-3)))
 
 
 @pytest.mark.render
@@ -49,7 +48,7 @@ def test_each_baseline_trains_checkpoints_loads_as_its_kind_and_is_evaluated(tmp
     assert record["error"] is None and record["length"] == 6
 
 
-def test_unknown_policy_kinds_are_refused_with_the_valid_ones(tmp_path, tiny_config):
+def test_unknown_policy_kinds_are_refused_with_the_valid_ones():
     valid = r"\('aed', 'flow_matching', 'act', 'diffusion'\)"
     with pytest.raises(ValueError, match=rf"policy='bc'; expected one of {valid}"):
         load_config(TrainConfig, None, ["policy=bc"])
