@@ -121,12 +121,25 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo_command(args)
 
 
+def _experiment_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.trainers.experiment import add_experiment_arguments
+
+    add_experiment_arguments(parser)
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    from aed_rl.trainers.experiment import run_experiment_command
+
+    return run_experiment_command(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
     "train": (_train_args, _train),
     "eval": (_eval_args, _eval),
     "demo": (_demo_args, _demo),
+    "experiment": (_experiment_args, _experiment),
 }
 
 
@@ -135,7 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (add_arguments, _) in COMMANDS.items():
         add_arguments(sub.add_parser(name))
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # argparse takes positionals in one run, so `key=value` overrides after a flag
+    # (`aed-rl experiment ablation --report optim.steps=10`) come back unparsed: they are overrides too.
+    if extra and (not isinstance(getattr(args, "overrides", None), list)
+                  or any(e.startswith("-") or "=" not in e for e in extra)):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if extra:
+        args.overrides += extra
     return COMMANDS[args.command][1](args)
 
 

@@ -21,6 +21,7 @@ from typing import Callable, Sequence
 
 from aed_rl.objectives import LossConfig
 from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.experiment import DatasetSpec, EvalSpec, collect_dataset, evaluate_checkpoint, train_to_budget
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
@@ -75,36 +76,8 @@ def _stage(name: str, timings: dict, fn: Callable):
 
 
 def _collect(settings: DemoSettings, workdir: Path) -> Path:
-    from aed_rl.collectors import collect_demonstrations
-    from aed_rl.data.manifest import MANIFEST_NAME
-
-    key = fingerprint(settings.tasks, settings.episodes_per_task, settings.image_size, settings.seed)
-    path = workdir / f"data-{key}"
-    if (path / MANIFEST_NAME).exists():
-        print(f"dataset {path} exists: reused")
-        return path
-    if path.exists():  # an interrupted collection: the writer refuses a non-empty directory
-        import shutil
-
-        shutil.rmtree(path)
-    report = collect_demonstrations(list(settings.tasks), settings.episodes_per_task, path,
-                                    image_size=settings.image_size, seed=settings.seed)
-    print(report.table())
-    return path
-
-
-def _train(cfg: TrainConfig) -> Path:
-    from aed_rl.trainers.checkpoint import load_checkpoint
-    from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
-
-    checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
-    if checkpoint.exists() and load_checkpoint(checkpoint)["step"] >= cfg.optim.steps:
-        print(f"{checkpoint} is trained: reused")
-        return checkpoint
-    result = train(cfg, resume=checkpoint.exists())
-    print(f"trained {result.steps} steps, final loss {result.losses[-1]:.4f}, "
-          f"{result.samples_per_second:.0f} samples/s")
-    return result.checkpoint
+    return collect_dataset(DatasetSpec(settings.tasks, settings.episodes_per_task, settings.image_size, settings.seed),
+                           workdir)
 
 
 def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, overrides: Sequence[str] = (),
@@ -125,7 +98,7 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
     dataset = _stage("collect", timings, lambda: _collect(settings, workdir))
     cfg = apply_overrides(demo_config(workdir, dataset, quick=quick), overrides)
     cfg = cfg.replace(run_dir=str(workdir / f"run-{fingerprint(config_to_dict(cfg.replace(run_dir='')))}"))
-    checkpoint = _stage("train (stages + world model)", timings, lambda: _train(cfg))
+    checkpoint = _stage("train (stages + world model)", timings, lambda: train_to_budget(cfg))
     summary = {"checkpoint": str(checkpoint)}
     if evaluate_policy:
         summary = _stage("evaluate", timings, lambda: _evaluate(checkpoint, settings, Path(cfg.run_dir)))
@@ -134,18 +107,8 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
 
 
 def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
-    import torch
-
-    from aed_rl.collectors import evaluate
-    from aed_rl.trainers.policy_loading import load_policy
-
-    torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
-    policy = load_policy(checkpoint)
-    summary = evaluate(policy, list(settings.tasks), settings.eval_episodes, out_dir=run_dir / "eval",
-                       seed=settings.seed, max_steps=settings.eval_max_steps,
-                       env_kwargs={"image_size": policy.image_size})
-    summary["checkpoint"] = str(checkpoint)
-    return summary
+    spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed)
+    return evaluate_checkpoint(checkpoint, spec, run_dir / "eval")
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:

@@ -95,7 +95,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
 
     Keyword Args:
         resume: continue from ``<run_dir>/checkpoint.pt`` (model, optimiser, schedule, RNG):
-            the next losses equal those of an uninterrupted run.
+            the next losses equal those of an uninterrupted run. The checkpoint's ``train_seconds``
+            counts the loop's seconds over every sitting.
         loss_module: a ``LossModule`` over the world model (default :func:`~aed_rl.objectives.make_aed_loss`);
             it must own the model built here, so pass a factory's result only with ``buffer`` too.
         buffer: any TorchRL buffer whose ``sample()`` gives training windows (default
@@ -137,7 +138,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     scheduler = warmup_cosine_schedule(optimizer, cfg.optim.steps, warmup_fraction=cfg.optim.warmup_fraction,
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
-    start = _resume(checkpoint_path, model, optimizer, scheduler, info) if resume else 0
+    start, seconds_before = _resume(checkpoint_path, model, optimizer, scheduler, info) if resume else (0, 0.0)
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
 
@@ -146,7 +147,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         if info.is_main:
             save_checkpoint(checkpoint_path, step=step, model=model.state_dict(), optimizer=state,
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
-                            deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size)
+                            deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
+                            train_seconds=seconds_before + wait + compute)
 
     # -- loop
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
@@ -185,8 +187,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo) -> int:
-    """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from."""
+def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
+            info: DistInfo) -> tuple[int, float]:
+    """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from and the
+    loop seconds spent reaching it."""
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
     state = load_checkpoint(path)
@@ -198,4 +202,4 @@ def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer
     scheduler.load_state_dict(state["scheduler"])
     if info.rank == 0:
         set_rng_state(state["rng"])
-    return int(state["step"])
+    return int(state["step"]), float(state.get("train_seconds", 0.0))

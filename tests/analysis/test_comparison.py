@@ -1,0 +1,41 @@
+import json
+
+import pytest
+
+from aed_rl.analysis import TaskResult, summarize, wilson_interval
+from aed_rl.analysis.comparison import RunOutcome, compare_variants, pool_evaluations, write_comparison
+
+
+def _seed(**counts):
+    return summarize([TaskResult(task, s, n) for task, (s, n) in counts.items()])
+
+
+def test_pooling_means_over_seeds_and_pools_every_episode_into_one_wilson_interval():
+    # seed 0: reach 3/4, push 1/4 (mean 0.5); seed 1: reach 4/4, push 2/6 (mean (1 + 1/3) / 2 = 2/3)
+    pooled = pool_evaluations([_seed(reach=(3, 4), push=(1, 4)), _seed(reach=(4, 4), push=(2, 6))])
+    assert pooled["per_seed"] == pytest.approx([0.5, 2 / 3])
+    assert pooled["mean_success_rate"] == pytest.approx(7 / 12)  # not the pooled 10/18
+    assert (pooled["successes"], pooled["episodes"], pooled["seeds"]) == (10, 18, 2)
+    # Wilson 95 % of 10/18: centre (p + z^2/2n) / (1 + z^2/n), half-width z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n)
+    assert pooled["ci95"] == pytest.approx([0.3372, 0.7544], abs=1e-4)
+    assert pooled["ci95"] == pytest.approx(list(wilson_interval(10, 18)))
+    assert pooled["tasks"]["reach"] == {"success_rate": 7 / 8, "ci95": pytest.approx(list(wilson_interval(7, 8))),
+                                        "successes": 7, "episodes": 8}
+    assert pooled["tasks"]["push"]["successes"] == 3 and pooled["tasks"]["push"]["episodes"] == 10
+    assert pool_evaluations([])["mean_success_rate"] is None
+
+
+def test_comparison_report_lists_variants_tasks_and_runs(tmp_path):
+    outcomes = [RunOutcome("full", 0, "evaluated", "runs/a", 10, 10, 60.0, _seed(reach=(3, 4), push=(1, 4))),
+                RunOutcome("full", 1, "evaluated", "runs/b", 10, 10, 120.0, _seed(reach=(4, 4), push=(2, 6))),
+                RunOutcome("-MT", 0, "partial", "runs/c", 4, 10, 20.0)]
+    variants = compare_variants(outcomes, ["full", "-MT"])
+    assert variants["-MT"]["mean_success_rate"] is None and variants["-MT"]["runs"][0]["status"] == "partial"
+    paths = write_comparison({"experiment": "demo", "description": "d", "settings": {"budget": "10 steps"},
+                              "variants": variants}, tmp_path)
+    assert [p.name for p in paths] == ["results.json", "results.md", "results.png"]
+    assert json.loads(paths[0].read_text())["variants"]["full"]["episodes"] == 18
+    md = paths[1].read_text()
+    assert "- budget: 10 steps" in md
+    assert "| full | 58.3 % | 34–75 % | 50 %, 67 % (2/2 seeds) | 18 | 10 | 90 s |" in md
+    assert "| reach | 88 % (7/8) | - |" in md and "| -MT | 0 | partial | 4/10 |" in md

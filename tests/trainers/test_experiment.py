@@ -1,0 +1,166 @@
+"""aed-rl experiment: a tiny experiment over a real dm_control collection, end to end, and the shipped files."""
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from aed_rl.cli import main
+from aed_rl.trainers import TrainConfig, load_checkpoint
+from aed_rl.trainers import experiment as ex
+from aed_rl.trainers import trainer
+
+CONFIGS = Path(__file__).parents[2] / "configs"
+class Killed(Exception):
+    """The end of a sitting, in the middle of a run."""
+
+
+TINY_BUDGET = ["optim.steps=2", "optim.batch_size=2", "vae.steps=2", "vae.batch_size=4", "log_every=1"]
+
+
+def _make_experiment(directory: Path, name: str, variants: str = 'full = []\n"-MT" = ["ablation=-MT"]') -> Path:
+    """A two-task reacher experiment at the tiny preset: 2 demos a task, 2 steps, 1 evaluation episode of 5 steps."""
+    path = directory / f"{name}.toml"
+    path.write_text(f"""
+config = "{CONFIGS / 'tiny.toml'}"
+overrides = {json.dumps(TINY_BUDGET)}
+seeds = [0]
+[data]
+tasks = ["reacher-easy", "reacher-hard"]
+episodes_per_task = 2
+image_size = 16
+[eval]
+tasks = ["reacher-easy"]
+episodes_per_task = 1
+max_steps = 5
+[variants]
+{variants}
+""")
+    return path
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    """One output root for the module: the dataset is collected once and shared (runs are keyed apart)."""
+    return tmp_path_factory.mktemp("experiments")
+
+
+@pytest.fixture
+def calls(monkeypatch):
+    """Counts the runner's calls to ``train`` (their ``resume`` flags) and to the evaluation."""
+    seen = {"train": [], "evaluate": 0}
+    real_train, real_evaluate = ex.train, ex.evaluate_checkpoint
+
+    def train(cfg, **kwargs):
+        seen["train"].append(kwargs.get("resume"))
+        return real_train(cfg, **kwargs)
+
+    def evaluate(*args, **kwargs):
+        seen["evaluate"] += 1
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(ex, "train", train)
+    monkeypatch.setattr(ex, "evaluate_checkpoint", evaluate)
+    return seen
+
+
+@pytest.mark.render
+def test_experiment_runs_end_to_end_and_a_second_invocation_runs_nothing(out, calls):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
+    results = ex.run_experiment(spec, out, progress=False)
+    assert calls == {"train": [False, False], "evaluate": 2}
+    assert all((out / "tiny_e2e" / f"results.{s}").stat().st_size > 0 for s in ("json", "md", "png"))
+    saved = json.loads((out / "tiny_e2e" / "results.json").read_text())
+    assert list(saved["variants"]) == ["full", "-MT"] and saved["variants"]["-MT"]["overrides"] == ["ablation=-MT"]
+    for variant in saved["variants"].values():
+        (run,) = variant["runs"]
+        assert run["status"] == "evaluated" and run["steps"] == 2 and run["train_seconds"] > 0
+        assert load_checkpoint(Path(run["run_dir"]) / "checkpoint.pt")["step"] == 2
+        assert variant["episodes"] == 1 and variant["tasks"]["reacher-easy"]["episodes"] == 1
+        assert 0 <= variant["mean_success_rate"] <= 1 and len(variant["ci95"]) == 2
+    assert saved["variants"]["full"]["runs"][0]["run_dir"] != saved["variants"]["-MT"]["runs"][0]["run_dir"]
+    assert "| -MT |" in (out / "tiny_e2e" / "results.md").read_text()
+
+    again = ex.run_experiment(spec, out, progress=False)
+    assert calls == {"train": [False, False], "evaluate": 2}  # nothing trained or evaluated again
+    assert again["variants"]["full"]["mean_success_rate"] == results["variants"]["full"]["mean_success_rate"]
+
+
+@pytest.mark.render
+def test_a_killed_run_resumes_where_it_stopped(out, calls, monkeypatch):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_killed"))
+    budget = ["optim.steps=4", "checkpoint_every=2"]
+    real_step, steps = trainer.train_step, []
+
+    def dies_at_step_3(*args, **kwargs):
+        steps.append(1)
+        if len(steps) == 3:
+            raise Killed
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "train_step", dies_at_step_3)
+    with pytest.raises(Killed):
+        ex.run_experiment(spec, out, only=["full"], overrides=budget, progress=False)
+    (run, *_) = ex.plan_runs(spec, out, overrides=budget)
+    assert load_checkpoint(run.checkpoint)["step"] == 2 and calls["evaluate"] == 0
+
+    results = ex.run_experiment(spec, out, only=["full"], overrides=budget, progress=False)
+    assert calls["train"] == [False, True] and calls["evaluate"] == 1
+    state = load_checkpoint(run.checkpoint)
+    assert state["step"] == 4 and state["train_seconds"] > 0
+    assert results["variants"]["full"]["runs"][0]["status"] == "evaluated"
+    assert results["variants"]["-MT"]["runs"][0]["status"] == "not started"  # --only: reported, not run
+
+
+@pytest.mark.render
+def test_report_aggregates_what_has_finished_without_running_anything(out, monkeypatch, capsys):
+    path = _make_experiment(out, "tiny_report")
+    ex.run_experiment(ex.load_experiment(path), out, only=["full"], overrides=["optim.lr=2e-4"], progress=False)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("--report must neither train nor evaluate")
+
+    for name in ("train", "evaluate_checkpoint", "collect_dataset"):
+        monkeypatch.setattr(ex, name, refuse)
+    capsys.readouterr()
+    assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress", "optim.lr=2e-4"]) == 0
+    printed = capsys.readouterr().out
+    assert "| full |" in printed and "not started" in printed
+    saved = json.loads((out / "tiny_report" / "results.json").read_text())
+    assert saved["variants"]["full"]["runs"][0]["status"] == "evaluated"
+    assert saved["variants"]["-MT"]["mean_success_rate"] is None and (out / "tiny_report" / "results.png").is_file()
+
+
+def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_path, capsys):
+    with pytest.raises(ex.ExperimentError, match=r"unknown experiment 'nope'; available: \[.*'ablation'"):
+        ex.load_experiment("nope")
+    assert main(["experiment", "nope"]) == 2 and "available" in capsys.readouterr().err
+    spec = ex.load_experiment(_make_experiment(tmp_path, "tiny_bad", 'full = []\nbad = ["model.depth=3"]'))
+    with pytest.raises(ex.ExperimentError, match=r"unknown variant\(s\) \['nope'\]; variants: \['full', 'bad'\]"):
+        ex.run_experiment(spec, tmp_path, only=["nope"])
+    with pytest.raises(ex.ExperimentError, match="invalid variant config.*bad.*depth"):
+        ex.run_experiment(spec, tmp_path, only=["bad"])
+    report = ex.run_experiment(spec, tmp_path, report_only=True)  # an invalid variant is reported as such
+    assert report["variants"]["bad"]["runs"][0]["status"] == "invalid"
+    assert report["variants"]["full"]["runs"][0]["status"] == "not started"
+
+
+def test_shipped_experiments_resolve_and_share_runs(tmp_path):
+    has_policy = "policy" in {f.name for f in dataclasses.fields(TrainConfig)}
+    plans = {}
+    for path in sorted(ex.EXPERIMENTS_DIR.glob("*.toml")):
+        spec = ex.load_experiment(path.stem)
+        plans[path.stem] = {(r.variant, r.seed): r for r in ex.plan_runs(spec, tmp_path)}
+        for (variant, _), run in plans[path.stem].items():
+            uses_policy = any(o.startswith("policy=") for o in spec.variants[variant])
+            if run.error:  # only the baselines' policy= variants may fail, until TrainConfig.policy lands
+                assert uses_policy and not has_policy and "policy" in run.error, run.error
+            assert run.eval.episodes_per_task >= 20 and run.eval.tasks
+    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines"}
+    assert len(ex.load_experiment("ablation").seeds) >= 2
+    full = plans["ablation"][("Full", 0)].cfg.run_dir
+    assert plans["design_ablations"][("Full", 0)].cfg.run_dir == full == plans["baselines"][("aed", 0)].cfg.run_dir
+    assert plans["ablation"][("-MT", 0)].cfg.run_dir != full
+    alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
+    assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
+    assert alone.data.resolved_tasks() == joint.data.resolved_tasks()[:5] == alone.eval.tasks
