@@ -49,6 +49,10 @@ class RunOutcome:
     evaluation: Mapping | None = None
     error: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"RunOutcome: status={self.status!r}; expected one of {STATUSES}")
+
     def row(self) -> dict:
         """A JSON-ready summary (the evaluation reduced to its totals)."""
         ev = self.evaluation
@@ -147,9 +151,10 @@ def _markdown(results: Mapping) -> str:
     for v in variants.values():
         for r in v["runs"]:
             status = r["status"] + (f": {r['error']}" if r["error"] else "")
-            lines.append(f"| {r['variant']} | {r['seed']} | {status} | {r['steps']}/{r['target_steps']} | "
-                         f"{_duration(r['train_seconds'])} | {_duration(r['eval_seconds'])} | "
-                         f"{_percent(r['mean_success_rate'])} | `{r['run_dir']}` |")
+            steps = f"{r['steps']}/{r['target_steps']}" if r["target_steps"] else "-"
+            lines.append(f"| {r['variant']} | {r['seed']} | {status} | {steps} | {_duration(r['train_seconds'])} | "
+                         f"{_duration(r['eval_seconds'])} | {_percent(r['mean_success_rate'])} | "
+                         f"{f'`{d}`' if (d := r['run_dir']) else '-'} |")
     return "\n".join(lines) + "\n"
 
 

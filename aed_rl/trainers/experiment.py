@@ -48,7 +48,7 @@ from aed_rl.trainers.stage_cache import fingerprint
 from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
 
 __all__ = ["DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPERIMENTS_DIR", "load_experiment",
-           "plan_runs", "run_experiment", "collect_dataset", "train_to_budget", "evaluate_checkpoint",
+           "plan_runs", "run_key", "run_experiment", "collect_dataset", "train_to_budget", "evaluate_checkpoint",
            "add_experiment_arguments", "run_experiment_command"]
 
 #: Where ``aed-rl experiment NAME`` looks for ``NAME.toml``.
@@ -60,6 +60,18 @@ _NOT_IN_RUN_KEY = ("dataset", "run_dir", "cache_dir", "progress", "threads", "lo
 
 class ExperimentError(ValueError):
     """An unknown experiment or variant, or an experiment file that does not describe one."""
+
+
+def _resolve_tasks(tasks: Sequence[str]) -> tuple[str, ...]:
+    from aed_rl.collectors.registry import resolve_tasks
+
+    return tuple(resolve_tasks(list(tasks)))
+
+
+def _check_positive(owner: str, **values: int) -> None:
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{owner}: {name} must be a positive int, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -76,10 +88,11 @@ class DatasetSpec:
     image_size: int = 64
     seed: int = 0
 
-    def resolved_tasks(self) -> tuple[str, ...]:
-        from aed_rl.collectors.registry import resolve_tasks
+    def __post_init__(self) -> None:
+        _check_positive("DatasetSpec", episodes_per_task=self.episodes_per_task, image_size=self.image_size)
 
-        return tuple(resolve_tasks(list(self.tasks)))
+    def resolved_tasks(self) -> tuple[str, ...]:
+        return _resolve_tasks(self.tasks)
 
     def key(self) -> str:
         """The dataset's cache key (groups expanded, so ``mt10`` and its ten names share one)."""
@@ -100,6 +113,10 @@ class EvalSpec:
     max_steps: int | None = None
     seed: int = 0
     workers: int = 1
+
+    def __post_init__(self) -> None:
+        _check_positive("EvalSpec", episodes_per_task=self.episodes_per_task, workers=self.workers,
+                        max_steps=1 if self.max_steps is None else self.max_steps)
 
     def key(self) -> str:
         """Hash of what changes the episodes (not ``workers``: results do not depend on it)."""
@@ -155,7 +172,10 @@ def load_experiment(name: str | Path) -> ExperimentSpec:
         available = sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml"))
         raise ExperimentError(f"unknown experiment {str(name)!r}; available: {available} "
                               f"(in {EXPERIMENTS_DIR}), or a path to an experiment .toml file")
-    spec = load_config(ExperimentSpec, path)
+    try:
+        spec = load_config(ExperimentSpec, path)
+    except (TypeError, ValueError) as err:
+        raise ExperimentError(f"{path}: {err}") from err
     if not spec.variants or not spec.config or not spec.seeds:
         raise ExperimentError(f"{path}: an experiment needs `config`, `seeds` and at least one [variants] entry")
     config = Path(spec.config) if Path(spec.config).is_absolute() else path.parent / spec.config
@@ -213,7 +233,7 @@ def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, ove
             try:
                 run.data = apply_overrides(spec.data, data_ov)
                 run.eval = apply_overrides(spec.eval, eval_ov)
-                run.eval = dataclasses.replace(run.eval, tasks=run.eval.tasks or run.data.resolved_tasks())
+                run.eval = dataclasses.replace(run.eval, tasks=_resolve_tasks(run.eval.tasks or run.data.tasks))
                 cfg = load_config(TrainConfig, spec.config, train_ov).replace(seed=seed, progress=progress)
                 data_dir = out / f"data-{run.data.key()}"
                 run.cfg = cfg.replace(dataset=str(data_dir), run_dir=str(out / "runs" / run_key(cfg, run.data)))
@@ -272,11 +292,15 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
 
     if not spec.tasks:
         raise ValueError("evaluate_checkpoint: EvalSpec.tasks is empty; name the tasks to evaluate")
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
-    policy = load_policy(checkpoint)
-    summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
-                       max_steps=spec.max_steps, workers=spec.workers, progress=progress,
-                       env_kwargs={"image_size": policy.image_size})
+    try:
+        policy = load_policy(checkpoint)
+        summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
+                           max_steps=spec.max_steps, workers=spec.workers, progress=progress,
+                           env_kwargs={"image_size": policy.image_size})
+    finally:
+        torch.set_num_threads(threads)
     summary["checkpoint"] = str(checkpoint)
     return summary
 
