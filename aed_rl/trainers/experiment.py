@@ -354,7 +354,8 @@ def _settings(spec: ExperimentSpec, runs: Sequence[PlannedRun], overrides: Seque
     return {
         "data": f"{', '.join(data.tasks)}: {data.episodes_per_task} scripted demonstrations attempted per task "
                 f"(successful ones kept), {data.image_size} px views, collection seed {data.seed}",
-        "training": f"`{_shown(spec.config)}`, then {list(spec.overrides)}, the variant's overrides and {list(overrides)}",
+        "training": f"`{_shown(spec.config)}`, then {list(spec.overrides)}, the variant's overrides and "
+                    f"{list(overrides)}",
         "budget": f"{'/'.join(map(str, steps))} optimiser steps per run at batch {'/'.join(map(str, batches))}"
                   " (wall time per run below)",
         "evaluation": f"{ev.episodes_per_task} episodes per task on {', '.join(ev.tasks)} (unseen variations), "
