@@ -8,7 +8,9 @@ over a demonstration dataset, with the checkpoint's own frozen products:
   the dataset's own), so the history's FAST ids are the ones the model's
   dictionary looks up even on another dataset of the same tasks;
 - the ids are its FAST tokenizer's encoding of every step's aggregated
-  history (stage a, :func:`~aed_rl.trainers.stages.history_endpoints`);
+  history (stage a, :func:`~aed_rl.trainers.stages.history_inputs`, in the
+  run's ``aggregation_mode()``); an MLP-encoding run gets the aggregated
+  actions instead;
 - the latents and MT targets are stage c's, computed with the checkpoint's
   frozen VAE (found in the dataset's stage cache when training left them
   there, otherwise computed and cached there, as training would);
@@ -31,7 +33,7 @@ from aed_rl.trainers import CheckpointError, PreparedStages, StageCache, TrainCo
 from aed_rl.trainers import make_window_sampler
 from aed_rl.trainers.overrides import config_from_dict
 from aed_rl.trainers.stage_cache import fingerprint
-from aed_rl.trainers.stages import feature_stage, history_endpoints
+from aed_rl.trainers.stages import feature_stage, history_inputs
 
 __all__ = ["CheckpointWindows", "load_checkpoint_windows"]
 
@@ -45,9 +47,10 @@ class CheckpointWindows:
         step: optimiser steps the checkpoint was trained for.
         config: the run's :class:`~aed_rl.trainers.TrainConfig`.
         model: the world model, in eval mode.
-        tokenizer: its FAST tokenizer.
+        tokenizer: its FAST tokenizer (``None`` for the MLP encoding).
         dataset: the dataset (actions normalised with the checkpoint's statistics).
-        prepared: ids ``[N, V, M]``, latents ``[N, R, c_z]``, MT targets ``[N, B_z, d_z]`` of every step.
+        prepared: ids ``[N, V, M]`` (or aggregated actions ``[N, V, d_f]``), latents ``[N, R, c_z]``,
+            MT targets ``[N, B_z, d_z]`` of every step.
         sampler: the trainer's :class:`~aed_rl.data.WindowSampler` over them.
     """
 
@@ -55,7 +58,7 @@ class CheckpointWindows:
     step: int
     config: TrainConfig
     model: AEDWorldActionModel
-    tokenizer: FASTActionTokenizer
+    tokenizer: FASTActionTokenizer | None
     dataset: DemonstrationDataset
     prepared: PreparedStages
     sampler: WindowSampler
@@ -139,14 +142,19 @@ def load_checkpoint_windows(checkpoint: str | os.PathLike, dataset: str | os.Pat
     _check_dataset(data, deploy, path)
     data.normalizer = _normalizer(deploy["action_min"], deploy["action_scale"])
 
-    tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
-    ids, mask = tokenizer.encode(history_endpoints(data, config))
+    history = history_inputs(data, config)
+    tokenizer = ids = mask = aggregated = None
+    if deploy["tokenizer"] is None:  # the MLP encoding
+        aggregated = history
+    else:
+        tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
+        ids, mask = tokenizer.encode(history)
     vae_key = state.get("fingerprints", {}).get("vae") or fingerprint("checkpoint-vae", str(path), state["step"])
     cache = StageCache(config.cache_dir or root / "cache")
     latents, targets, _, _ = feature_stage(data, config, cache, policy.vae, vae_key)
     instructions = policy.instruction_encoder(list(data.manifest.instructions))
     prepared = PreparedStages(tokenizer=tokenizer, token_ids=ids, token_mask=mask, vae=policy.vae, latents=latents,
-                              targets=targets, instructions=instructions,
+                              targets=targets, instructions=instructions, aggregated_actions=aggregated,
                               fingerprints=dict(state.get("fingerprints", {})))
     states = _normalizer(deploy["state_min"], deploy["state_scale"])
     return CheckpointWindows(path=path, step=int(state["step"]), config=config, model=policy.model.eval(),

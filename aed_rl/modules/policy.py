@@ -8,7 +8,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from aed_rl import keys as K
-from aed_rl.modules.aggregation import HistoryActionAggregator
+from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator
 from aed_rl.modules.chunk_policy import ChunkPolicy
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.instruction import InstructionEncoder
@@ -43,7 +43,10 @@ class AEDPolicy(ChunkPolicy):
 
     Keyword Args:
         vae: the frozen video VAE (frames -> latents).
-        aggregator: history aggregation (paper Eq. 1; ``None`` if the model has no action prefix).
+        aggregator: history aggregation (paper Eq. 1; ``None`` if the model has no action prefix). Its
+            ``mode`` (App. D.2) must match the tokenizer's: ``TOK_AGG`` (interval chunks) for a tokenizer
+            of ``T = k`` steps, ``AGG_TOK`` (endpoints) for ``T = 1``; ``AGG_TOK`` or ``MLP`` for the MLP
+            encoding.
         tokenizer: the fitted FAST tokenizer (``None`` for the MLP encoding or no prefix).
         instruction_encoder: text -> ``[n, T_c, d_c]``; or pass ``instruction_embedding``
             ``[T_c, d_c]`` used for every env.
@@ -104,6 +107,8 @@ class AEDPolicy(ChunkPolicy):
             raise ValueError("AEDPolicy: the model retrieves dictionary rows by FAST ids, so a tokenizer is required")
         if history % model.intervals:
             raise ValueError(f"AEDPolicy: history={history} must be divisible by the model's intervals V={model.intervals}")
+        if needs_actions:
+            _check_aggregation(model, aggregator, tokenizer, history // model.intervals)
         super().__init__(
             FlowMatchingSampler(model, steps=steps, shift=shift, cached=cached), vae=vae, action_low=action_low,
             action_high=action_high, instruction_encoder=instruction_encoder,
@@ -140,26 +145,49 @@ class AEDPolicy(ChunkPolicy):
             self._latents[start] = latent[start, None].expand(-1, frames, -1, -1)
             self._actions[start] = 0.0
 
-    def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
-        model = self.model
-        inputs = TensorDict(
-            {
-                model.keys.history_latent: self._latents[rows][:, :: self.interval],
-                model.keys.state: self._state(td, rows, batch).to(self._latents.device),
-                model.keys.instruction_embedding: self._instructions(td, batch)[rows].to(self._latents.device),
-                K.HISTORY_ACTION_KEY: self._actions[rows],
-            },
-            batch_size=[len(rows)],
-        )
+    def history_inputs(self, actions: torch.Tensor) -> TensorDictBase:
+        """The model's dictionary input from normalised past actions ``actions: (n, H_h, d_f)``.
+
+        What every replanning step computes online, and what the trainer caches per dataset step
+        (:mod:`aed_rl.trainers.stages`, stage a): ``HISTORY_ACTION_KEY`` and the aggregator's output,
+        plus the FAST ids and mask ``(n, V, M)`` when the policy has a tokenizer.
+        """
+        inputs = TensorDict({K.HISTORY_ACTION_KEY: actions}, batch_size=actions.shape[:1])
         if self.aggregator is not None:
             self.aggregator(inputs)
             if self.tokenizer is not None:
                 ids, mask = self.tokenizer.encode(inputs.get(self.aggregator.out_keys[0]))
-                inputs.set(model.keys.token_ids, ids.to(self._latents.device))
-                inputs.set(model.keys.token_mask, mask.to(self._latents.device))
+                inputs.set(self.model.keys.token_ids, ids.to(actions.device))
+                inputs.set(self.model.keys.token_mask, mask.to(actions.device))
+        return inputs
+
+    def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
+        model = self.model
+        inputs = self.history_inputs(self._actions[rows])
+        inputs.update({
+            model.keys.history_latent: self._latents[rows][:, :: self.interval],
+            model.keys.state: self._state(td, rows, batch).to(self._latents.device),
+            model.keys.instruction_embedding: self._instructions(td, batch)[rows].to(self._latents.device),
+        })
         return inputs
 
     def _executed(self, normalised: torch.Tensor, td: TensorDictBase) -> None:
         seen_history = self._actions.clone()
         self._actions = torch.cat([self._actions[:, 1:], normalised[:, None]], dim=1)
         td.set(K.HISTORY_ACTION_KEY, seen_history.reshape(*td.batch_size, self.history, -1))
+
+
+def _check_aggregation(model: AEDWorldActionModel, aggregator: HistoryActionAggregator,
+                       tokenizer: FASTActionTokenizer | None, interval: int) -> None:
+    """The aggregator writes what the model (MLP) or the tokenizer (its ``T``) reads (paper App. D.2)."""
+    mode = aggregator.mode
+    if model.action_encoding == "mlp":
+        if mode is AggregationMode.TOK_AGG:
+            raise ValueError("AEDPolicy: the MLP encoding reads the aggregated endpoints [n, V, d_f], but the "
+                             "aggregator's mode 'tok_agg' writes interval chunks; use 'agg_tok' or 'mlp'")
+        return
+    steps = interval if mode is AggregationMode.TOK_AGG else 1
+    if tokenizer.time_steps != steps:
+        raise ValueError(f"AEDPolicy: the aggregator's mode {mode.value!r} gives the tokenizer sequences of "
+                         f"{steps} step(s), but it was fitted on T={tokenizer.time_steps} ('tok_agg' needs "
+                         f"T = k = {interval}, 'agg_tok' T = 1)")

@@ -7,8 +7,12 @@ builds one (see :mod:`aed_rl.trainers.overrides`).
 
 Examples:
     >>> cfg = TrainConfig(dataset="data/ds", run_dir="runs/x", preset="tiny", model={"layers": 1})
-    >>> cfg.model_config().layers, cfg.model_switches()
-    (1, {'prefix': 'aed'})
+    >>> cfg.model_config().layers, cfg.model_switches(), cfg.aggregation_mode().value
+    (1, {'prefix': 'aed'}, 'agg_tok')
+    >>> TokenizerConfig(aggregation="mlp")
+    Traceback (most recent call last):
+        ...
+    ValueError: TokenizerConfig: aggregation='mlp'; expected one of ('agg_tok', 'tok_agg') (the MLP encoding is model.action_encoding='mlp')
     >>> TrainConfig(preset="tiny", model={"depth": 3})
     Traceback (most recent call last):
         ...
@@ -24,10 +28,11 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from aed_rl.config import ModelConfig, get_preset
+from aed_rl.modules import AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
 __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
-           "MODEL_SWITCHES", "POLICY_KINDS"]
+           "MODEL_SWITCHES", "POLICY_KINDS", "TOKENIZER_AGGREGATIONS"]
 
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
 MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
@@ -36,6 +41,8 @@ MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
 POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")
 #: The model side of each ablation (the loss side is :func:`~aed_rl.objectives.ablation_loss_config`).
 _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "none"}
+#: ``TokenizerConfig.aggregation``: the order of aggregation and FAST tokenization (paper App. D.2).
+TOKENIZER_AGGREGATIONS = (AggregationMode.AGG_TOK.value, AggregationMode.TOK_AGG.value)
 
 
 def _positive(owner: str, **values) -> None:
@@ -97,13 +104,26 @@ class VAEConfig:
 
 @dataclass(frozen=True)
 class TokenizerConfig:
-    """FAST fit (stage a) on the aggregated history endpoints of every dataset step."""
+    """FAST fit (stage a) on the history of every dataset step.
+
+    Attributes:
+        scale, min_frequency: FAST's DCT scale and BPE merge threshold.
+        aggregation: one of :data:`TOKENIZER_AGGREGATIONS` (paper App. D.2): ``"agg_tok"``
+            (the paper's: aggregate each interval into its Eq. 1 endpoint, then tokenize the
+            endpoint) or ``"tok_agg"`` (tokenize each interval's ``k`` raw actions jointly; the
+            dictionary pools their embeddings). The third App. D.2 variant, an MLP on the
+            endpoints instead of tokens, is ``model.action_encoding = "mlp"``.
+    """
 
     scale: float = 10.0
     min_frequency: int = 1
+    aggregation: str = "agg_tok"
 
     def __post_init__(self) -> None:
         _positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)
+        if self.aggregation not in TOKENIZER_AGGREGATIONS:
+            raise ValueError(f"TokenizerConfig: aggregation={self.aggregation!r}; expected one of "
+                             f"{TOKENIZER_AGGREGATIONS} (the MLP encoding is model.action_encoding='mlp')")
 
 
 @dataclass(frozen=True)
@@ -215,9 +235,13 @@ class TrainConfig:
         if self.policy not in POLICY_KINDS:
             raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
         switches = sorted(set(self.model) & set(MODEL_SWITCHES))
-        if self.policy != "aed" and (self.ablation != "full" or switches):
-            raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
-                             f"policy={self.policy!r} takes neither")
+        aggregation = self.tokenizer.aggregation
+        if self.policy != "aed" and (self.ablation != "full" or switches or aggregation != "agg_tok"):
+            raise ValueError(f"TrainConfig: ablation={self.ablation!r}, model switches {switches} and "
+                             f"tokenizer.aggregation={aggregation!r} are AED's; policy={self.policy!r} takes none")
+        if self.model.get("action_encoding") == "mlp" and aggregation != "agg_tok":
+            raise ValueError(f"TrainConfig: model.action_encoding='mlp' encodes the aggregated endpoints, so it "
+                             f"takes no tokenizer.aggregation={aggregation!r} (leave it 'agg_tok')")
         sizes = {f.name for f in dataclasses.fields(ModelConfig)}
         unknown = sorted(set(self.model) - sizes - set(MODEL_SWITCHES))
         if unknown:
@@ -242,6 +266,13 @@ class TrainConfig:
         switches = {"prefix": _ABLATION_PREFIX[self.ablation]}
         switches.update({k: v for k, v in self.model.items() if k in MODEL_SWITCHES})
         return switches
+
+    def aggregation_mode(self) -> AggregationMode:
+        """How the history becomes dictionary input (paper App. D.2): ``MLP`` with
+        ``model.action_encoding="mlp"``, else ``tokenizer.aggregation``."""
+        if self.model.get("action_encoding") == "mlp":
+            return AggregationMode.MLP
+        return AggregationMode(self.tokenizer.aggregation)
 
     def loss_config(self) -> LossConfig:
         """The loss after the ablation (``-MT``, ``-VC``, ``-AED`` drop MT)."""

@@ -3,10 +3,14 @@
 :func:`deployment_state` gathers, as weights-only-loadable values, everything
 :func:`~aed_rl.trainers.load_policy` needs besides the world model's weights:
 the model's sizes and switches, the data-dependent dimensions, the frozen
-VAE, the FAST tokenizer, the action and state normalisation, the arm mask,
-the image size and cameras, and each training task's instruction embedding;
-and which policy kind was trained (``policy``, absent in checkpoints from
-before the baselines: ``"aed"``) with its ``baseline`` settings.
+VAE, the FAST tokenizer (``None`` for the MLP encoding, which needs none),
+the action and state normalisation, the arm mask, the image size and
+cameras, and each training task's instruction embedding; which policy kind
+was trained (``policy``, absent in checkpoints from before the baselines:
+``"aed"``) with its ``baseline`` settings; and how the policy turns its
+history into dictionary input (``aggregation``, an
+:class:`~aed_rl.modules.AggregationMode` value; absent in checkpoints from
+before the App. D.2 ablations: ``"agg_tok"``).
 """
 from __future__ import annotations
 
@@ -28,11 +32,12 @@ DEPLOYMENT_KEYS = ("model_config", "switches", "dims", "vae_config", "vae", "tok
 
 
 def model_dims(dataset: DemonstrationDataset, latents: torch.Tensor, targets: torch.Tensor,
-               instructions: torch.Tensor, vocab_size: int, transition: bool) -> dict:
-    """The data-dependent sizes of the world model (``AEDWorldActionModel.from_config`` arguments)."""
+               instructions: torch.Tensor, vocab_size: int | None, transition: bool) -> dict:
+    """The data-dependent sizes of the world model (``AEDWorldActionModel.from_config`` arguments;
+    ``vocab_size=None``: no tokenizer, the preset's ``dictionary_size``)."""
     return {"action_dim": dataset.manifest.action_dim, "state_dim": dataset.manifest.state_dim,
             "latent_tokens": int(latents.shape[1]), "latent_channels": int(latents.shape[2]),
-            "text_dim": int(instructions.shape[-1]), "vocab_size": int(vocab_size),
+            "text_dim": int(instructions.shape[-1]), "vocab_size": None if vocab_size is None else int(vocab_size),
             "transition_dim": int(targets.shape[-1]) if transition else None}
 
 
@@ -43,7 +48,8 @@ def build_world_model(model_config: dict, switches: dict, dims: dict) -> AEDWorl
 
 def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, dims: dict,
                      state_normalizer: MinMaxNormalizer) -> dict:
-    """The ``checkpoint["deployment"]`` dict (:data:`DEPLOYMENT_KEYS`, ``policy`` and ``baseline``)."""
+    """The ``checkpoint["deployment"]`` dict (:data:`DEPLOYMENT_KEYS`, ``policy``, ``baseline`` and
+    ``aggregation``)."""
     action = dataset.normalizer
     manifest = dataset.manifest
     return {
@@ -54,7 +60,8 @@ def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, 
         "dims": dims,
         "vae_config": dataclasses.asdict(cfg.vae),
         "vae": prepared.vae.state_dict(),
-        "tokenizer": prepared.tokenizer.state_dict(),
+        "aggregation": cfg.aggregation_mode().value,
+        "tokenizer": None if prepared.tokenizer is None else prepared.tokenizer.state_dict(),
         "arm_mask": list(manifest.arm_mask),
         "action_min": action.minimum.clone(),
         "action_scale": action.scale.clone(),

@@ -79,8 +79,9 @@ def _check(kind: str) -> None:
 
 def network_dims(cfg: TrainConfig, dataset: DemonstrationDataset, prepared) -> dict:
     """The data-dependent sizes of ``cfg.policy``'s network (saved in the checkpoint)."""
-    dims = model_dims(dataset, prepared.latents, prepared.targets, prepared.instructions,
-                      prepared.tokenizer.vocab_size, cfg.policy == "aed" and cfg.loss_config().transition)
+    vocab_size = None if prepared.tokenizer is None else prepared.tokenizer.vocab_size
+    dims = model_dims(dataset, prepared.latents, prepared.targets, prepared.instructions, vocab_size,
+                      cfg.policy == "aed" and cfg.loss_config().transition)
     if cfg.policy == "aed":
         return dims
     return {**{k: dims[k] for k in _BASELINE_DIMS}, "text_tokens": int(prepared.instructions.shape[1])}

@@ -8,7 +8,14 @@ from pathlib import Path
 import torch
 
 from aed_rl.data import MinMaxNormalizer
-from aed_rl.modules import AEDPolicy, ChunkPolicy, FASTActionTokenizer, HistoryActionAggregator, InstructionEncoder
+from aed_rl.modules import (
+    AEDPolicy,
+    AggregationMode,
+    ChunkPolicy,
+    FASTActionTokenizer,
+    HistoryActionAggregator,
+    InstructionEncoder,
+)
 from aed_rl.trainers.checkpoint import CheckpointError, load_checkpoint
 from aed_rl.trainers.configuration import POLICY_KINDS, FeatureConfig, VAEConfig
 from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
@@ -52,11 +59,15 @@ class StoredInstructionEncoder(InstructionEncoder):
 
 
 def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPolicy:
-    """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's tokenizer).
+    """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's
+    history aggregation and tokenizer).
 
     The checkpoint's ``deployment["policy"]`` says which kind was trained
     (:data:`~aed_rl.trainers.configuration.POLICY_KINDS`; ``"aed"`` when absent);
-    ``policy.kind`` tells it back.
+    ``policy.kind`` tells it back. An AED policy aggregates its live history as
+    training did (``deployment["aggregation"]``, App. D.2: Agg->Tok, Tok->Agg or
+    MLP) and gets the FAST tokenizer only when its model looks up dictionary
+    rows by ids (not for the MLP encoding, nor without an action prefix).
 
     Args:
         checkpoint_path: a checkpoint written by :func:`~aed_rl.trainers.train`.
@@ -97,7 +108,10 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
         network.load_state_dict(state["model"])
         vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
         vae.load_state_dict(deploy["vae"])
-        tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
+        aggregation = AggregationMode(deploy.get("aggregation", AggregationMode.AGG_TOK))
+        tokenizer = None
+        if kind == "aed" and network.action_encoder is not None and network.action_encoding == "tokens":
+            tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
     except (RuntimeError, TypeError, ValueError, KeyError) as err:
         raise CheckpointError(f"{path}: the saved model does not rebuild ({type(err).__name__}: {err})") from err
     fallback = None
@@ -113,8 +127,8 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
         execute_steps=mc["execute_steps"],
     )
     if kind == "aed":
-        kwargs.update(tokenizer=tokenizer if network.action_encoding == "tokens" else None,
-                      aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"]),
+        kwargs.update(tokenizer=tokenizer,
+                      aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"], mode=aggregation),
                       history=mc["history"], steps=mc["euler_steps"], shift=mc["tau_shift"])
         kwargs.update(policy_kwargs)
         policy = AEDPolicy(network, **kwargs)

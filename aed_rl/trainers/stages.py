@@ -1,8 +1,12 @@
 """The frozen stages before world-model training, each cached (:class:`~aed_rl.trainers.StageCache`).
 
-a. :func:`fit_tokenizer_stage`: fit FAST on every step's aggregated history
-   (paper Eq. 1 endpoints, zeros before the episode start as the policy sees
-   them) and store each step's ids ``[N, V, M]``;
+a. the history's dictionary input, every step's past actions (zeros before the
+   episode start, as the policy sees them) turned into what the model reads,
+   by ``TrainConfig.aggregation_mode()`` (paper App. D.2):
+   :func:`fit_tokenizer_stage` (Agg->Tok, Tok->Agg): fit FAST on the Eq. 1
+   endpoints (or, Tok->Agg, on the raw interval chunks) and store each step's
+   ids ``[N, V, M]``; :func:`aggregation_stage` (MLP): store each step's
+   endpoints ``[N, V, d_f]``, no tokenizer;
 b. :func:`train_vae_stage`: train the small video VAE on the dataset's frames;
    it is frozen afterwards;
 c. :func:`feature_stage`: per-step frozen latents ``[N, R, c_z]``, MT target
@@ -19,25 +23,27 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
 from aed_rl.data import DemonstrationDataset, WindowSampler
-from aed_rl.keys import HISTORY_ACTION_KEY, IMAGE_KEY
+from aed_rl.keys import AGGREGATED_ACTION_KEY, IMAGE_KEY, TOKEN_IDS_KEY, TOKEN_MASK_KEY
 from aed_rl.modules import (
+    AggregationMode,
     ConvTargetEncoder,
     ConvVideoVAE,
     FASTActionTokenizer,
     HashingInstructionEncoder,
+    HistoryActionAggregator,
     InstructionEncoder,
     SentenceTransformerInstructionEncoder,
-    aggregate_history,
 )
 from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
 from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
 from aed_rl.trainers.stage_cache import StageCache, dataset_fingerprint, fingerprint
 
-__all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "train_vae_stage", "feature_stage",
-           "make_vae", "make_instruction_encoder", "history_endpoints"]
+__all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "aggregation_stage", "train_vae_stage",
+           "feature_stage", "make_vae", "make_instruction_encoder", "history_inputs"]
 
 
 @dataclass
@@ -45,59 +51,87 @@ class PreparedStages:
     """What the stages produce for world-model training (``N`` dataset steps).
 
     Attributes:
-        tokenizer: the fitted FAST tokenizer.
-        token_ids, token_mask: ``long / bool [N, V, M]`` ids of each step's aggregated history.
+        tokenizer: the fitted FAST tokenizer (``None`` for the MLP encoding).
+        token_ids, token_mask: ``long / bool [N, V, M]`` ids of each step's history (``None`` for MLP).
         vae: the frozen video VAE.
         latents: ``float [N, R, c_z]`` its posterior means of every frame.
         targets: ``float [N, B_z, d_z]`` MT target features (``latents`` for ``target_encoder="vae"``).
         instructions: ``float [n_tasks, T_c, d_c]`` embedding of each task's instruction.
         fingerprints: stage name -> cache fingerprint.
+        aggregated_actions: ``float [N, V, d_f]`` each step's Eq. 1 endpoints (the MLP encoding's input;
+            ``None`` otherwise).
     """
 
-    tokenizer: FASTActionTokenizer
-    token_ids: torch.Tensor
-    token_mask: torch.Tensor
+    tokenizer: FASTActionTokenizer | None
+    token_ids: torch.Tensor | None
+    token_mask: torch.Tensor | None
     vae: ConvVideoVAE
     latents: torch.Tensor
     targets: torch.Tensor
     instructions: torch.Tensor
     fingerprints: dict
+    aggregated_actions: torch.Tensor | None = None
+
+    def history_features(self) -> dict[NestedKey, torch.Tensor]:
+        """The per-step dictionary input, by the key the model reads it under: ``AGGREGATED_ACTION_KEY``
+        ``[N, V, d_f]`` (MLP), else ``TOKEN_IDS_KEY`` and ``TOKEN_MASK_KEY`` ``[N, V, M]``."""
+        if self.aggregated_actions is not None:
+            return {AGGREGATED_ACTION_KEY: self.aggregated_actions}
+        return {TOKEN_IDS_KEY: self.token_ids, TOKEN_MASK_KEY: self.token_mask}
 
 
 def _plain(tensor: torch.Tensor) -> torch.Tensor:
     return tensor.as_subclass(torch.Tensor)  # MemoryMappedTensor -> fast index_select on the same memory
 
 
-def history_endpoints(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
-    """Aggregated history ``[N, V, d_f]`` of every step (Eq. 1 of ``dataset.normalizer``-normalised actions)."""
+def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
+    """Every step's aggregated history, as :class:`~aed_rl.modules.HistoryActionAggregator` gives it online
+    (``mode=cfg.aggregation_mode()``, ``dataset.normalizer``-normalised actions): the Eq. 1 endpoints
+    ``[N, V, d_f]`` (Agg->Tok, MLP) or the raw interval chunks ``[N, V, k, d_f]`` (Tok->Agg)."""
     mc = cfg.model_config()
     sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
                             with_images=False, with_instruction=False)
+    aggregator = HistoryActionAggregator(dataset.manifest.arm_mask, mc.intervals, mode=cfg.aggregation_mode())
     rows = torch.arange(len(dataset))
-    out = [aggregate_history(sampler(rows[i:i + chunk]).get(HISTORY_ACTION_KEY), dataset.manifest.arm_mask,
-                             mc.intervals) for i in range(0, len(dataset), chunk)]
+    out = [aggregator(sampler(rows[i:i + chunk])).get(aggregator.out_keys[0]) for i in range(0, len(dataset), chunk)]
     return torch.cat(out)
 
 
 def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache
                         ) -> tuple[FASTActionTokenizer, torch.Tensor, torch.Tensor, str]:
-    """Stage a -> ``(tokenizer, ids [N, V, M], mask [N, V, M], fingerprint)``."""
+    """Stage a (Agg->Tok, Tok->Agg) -> ``(tokenizer, ids [N, V, M], mask [N, V, M], fingerprint)``.
+
+    FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
+    """
     mc = cfg.model_config()
     key = fingerprint("tokenizer", dataset_fingerprint(dataset.path), dataclasses.asdict(cfg.tokenizer),
                       mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
-        endpoints = history_endpoints(dataset, cfg)
-        flat = endpoints.reshape(-1, endpoints.shape[-1])
-        tokenizer = FASTActionTokenizer.fit(flat, scale=cfg.tokenizer.scale, vocab_size=mc.dictionary_size,
-                                            max_tokens=mc.max_tokens, min_frequency=cfg.tokenizer.min_frequency)
-        ids, mask = tokenizer.encode(endpoints)
+        inputs = history_inputs(dataset, cfg)
+        tokenizer = FASTActionTokenizer.fit(inputs.flatten(0, 1), scale=cfg.tokenizer.scale,
+                                            vocab_size=mc.dictionary_size, max_tokens=mc.max_tokens,
+                                            min_frequency=cfg.tokenizer.min_frequency)
+        ids, mask = tokenizer.encode(inputs)
         tokenizer.save(directory / "tokenizer")
         TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
 
     path = cache.get_or_build("tokenizer", key, build)
     ids = TensorDict.load_memmap(path / "ids")
     return FASTActionTokenizer.load(path / "tokenizer"), _plain(ids["ids"]), _plain(ids["mask"]), key
+
+
+def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache
+                      ) -> tuple[torch.Tensor, str]:
+    """Stage a (MLP encoding) -> ``(endpoints [N, V, d_f], fingerprint)``; no tokenizer is fitted."""
+    mc = cfg.model_config()
+    key = fingerprint("aggregation", dataset_fingerprint(dataset.path), mc.history, mc.intervals)
+
+    def build(directory: Path) -> None:
+        TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")
+
+    path = cache.get_or_build("aggregation", key, build)
+    return _plain(TensorDict.load_memmap(path / "steps")["endpoints"]), key
 
 
 def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
@@ -177,9 +211,15 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
 def prepare_stages(dataset: DemonstrationDataset, cfg: TrainConfig) -> PreparedStages:
     """Run (or load from the cache) stages a, b, c."""
     cache = StageCache(cfg.cache_dir or Path(dataset.path) / "cache")
-    tokenizer, ids, mask, tok_key = fit_tokenizer_stage(dataset, cfg, cache)
+    tokenizer = ids = mask = aggregated = None
+    if cfg.aggregation_mode() is AggregationMode.MLP:
+        aggregated, history_key = aggregation_stage(dataset, cfg, cache)
+        fingerprints = {"aggregation": history_key}
+    else:
+        tokenizer, ids, mask, history_key = fit_tokenizer_stage(dataset, cfg, cache)
+        fingerprints = {"tokenizer": history_key}
     vae, vae_key = train_vae_stage(dataset, cfg, cache)
     latents, targets, instructions, feat_key = feature_stage(dataset, cfg, cache, vae, vae_key)
     return PreparedStages(tokenizer=tokenizer, token_ids=ids, token_mask=mask, vae=vae, latents=latents,
-                          targets=targets, instructions=instructions,
-                          fingerprints={"tokenizer": tok_key, "vae": vae_key, "features": feat_key})
+                          targets=targets, instructions=instructions, aggregated_actions=aggregated,
+                          fingerprints={**fingerprints, "vae": vae_key, "features": feat_key})

@@ -14,13 +14,17 @@ key                                shape                                from
 ``FUTURE_IS_PAD_KEY``              ``bool (B, V)``                      past the episode end
 ``TRANSITION_FEATURES_KEY``        ``(B, V+1, B_z, d_z)``               MT targets, frames t..t+Vk
 ``TOKEN_IDS_KEY``/``_MASK_KEY``    ``(B, V, M)``                        FAST ids of the history
+``AGGREGATED_ACTION_KEY``          ``(B, V, d_f)``                      its endpoints (MLP, no ids)
 ``INSTRUCTION_EMBEDDING_KEY``      ``(B, T_c, d_c)``                    per task
 ``STATE_KEY``                      ``(B, d_s)``                         min-max normalised proprio
 ``ACTION_CHUNK_KEY``/``_IS_PAD``   ``(B, H, d_f)`` / ``(B, H)``         normalised actions t..t+H-1
 ``HISTORY_ACTION_KEY``             ``(B, H_h, d_f)``                    normalised actions before t
 =================================  ===================================  =============================
 
-The latents, MT targets and token ids are the AED model's; a baseline
+The latents, MT targets and the history's dictionary input (token ids, or
+aggregated actions for ``model.action_encoding="mlp"``: stage a's
+:meth:`~aed_rl.trainers.PreparedStages.history_features`) are the AED
+model's; a baseline
 (``TrainConfig.policy``) gets ``CURRENT_LATENT_KEY`` ``(B, R, c_z)`` (VAE
 latents of frame t) in their place, from the same windows.
 
@@ -42,8 +46,6 @@ from aed_rl.keys import (
     INSTRUCTION_EMBEDDING_KEY,
     STATE_KEY,
     STEP_KEY,
-    TOKEN_IDS_KEY,
-    TOKEN_MASK_KEY,
     TRANSITION_FEATURES_KEY,
 )
 from aed_rl.trainers.configuration import TrainConfig
@@ -59,8 +61,9 @@ def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
 
 def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepared,
                         states: MinMaxNormalizer) -> WindowSampler:
-    """Windows with the stages' latents, MT targets, token ids, instruction embeddings, normalised state
-    (a baseline's: the current frame's latents, instruction embeddings, normalised state)."""
+    """Windows with the stages' latents, MT targets, token ids (or aggregated actions), instruction
+    embeddings, normalised state (a baseline's: the current frame's latents, instruction embeddings,
+    normalised state)."""
     mc = cfg.model_config()
     raw_states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float()
     features = [
@@ -73,9 +76,8 @@ def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepare
         features += [
             WindowFeature(HISTORY_LATENT_KEY, prepared.latents, "history"),
             WindowFeature(FUTURE_LATENT_KEY, prepared.latents, "future"),
-            WindowFeature(TOKEN_IDS_KEY, prepared.token_ids, "step"),
-            WindowFeature(TOKEN_MASK_KEY, prepared.token_mask, "step"),
         ]
+        features += [WindowFeature(key, value, "step") for key, value in prepared.history_features().items()]
     if cfg.policy == "aed" and cfg.loss_config().transition:
         features.append(WindowFeature(TRANSITION_FEATURES_KEY, prepared.targets, "transition"))
     return WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,

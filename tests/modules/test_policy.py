@@ -194,6 +194,35 @@ def test_ablated_models_roll_out(switches):
     assert rollout["action"].shape == (2, 6, D_F) and torch.isfinite(rollout["action"]).all()
 
 
+def test_tok_agg_policy_tokenizes_interval_chunks_and_rolls_out():
+    policy = _make_policy(execute_steps=2)
+    k = policy.interval
+    chunks = FASTActionTokenizer.fit(torch.rand(400, k, D_F) * 2 - 1, vocab_size=64, max_tokens=8)
+    policy = AEDPolicy(policy.model, vae=policy.vae, tokenizer=chunks,
+                       aggregator=HistoryActionAggregator([True, True, True, False], policy.model.intervals,
+                                                          mode="tok_agg"),
+                       instruction_encoder=policy.instruction_encoder, history=policy.history, execute_steps=2,
+                       steps=2, action_low=LOW, action_high=HIGH)
+    actions = torch.rand(3, policy.history, D_F) * 2 - 1
+    ids, mask = chunks.encode(actions.reshape(3, policy.model.intervals, k, D_F))
+    online = policy.history_inputs(actions)
+    assert torch.equal(online[K.TOKEN_IDS_KEY], ids) and torch.equal(online[K.TOKEN_MASK_KEY], mask)
+    rollout = TransformedEnv(PointPixelEnv(lengths=(3, 4)), InitTracker()).rollout(5, policy, break_when_any_done=False)
+    assert torch.isfinite(rollout["action"]).all()
+
+
+def test_an_aggregator_that_does_not_fit_the_tokenizer_or_encoding_is_refused():
+    policy = _make_policy()
+    tok_agg = HistoryActionAggregator([True, True, True, False], policy.model.intervals, mode="tok_agg")
+    common = dict(vae=policy.vae, aggregator=tok_agg, instruction_encoder=policy.instruction_encoder,
+                  history=policy.history, execute_steps=2, action_low=LOW, action_high=HIGH)
+    with pytest.raises(ValueError, match=r"fitted on T=1 \('tok_agg' needs T = k = 2"):
+        AEDPolicy(policy.model, tokenizer=policy.tokenizer, **common)
+    mlp = _make_policy(action_encoding="mlp").model
+    with pytest.raises(ValueError, match="MLP encoding reads the aggregated endpoints"):
+        AEDPolicy(mlp, **common)
+
+
 def _make_chunk_policy(kind, execute_steps=3):
     """A baseline's planner (tiny, untrained) in a ChunkPolicy; hashing instructions: T_c = 16, d_c = 16."""
     torch.manual_seed(0)
