@@ -23,3 +23,9 @@ def runs(tmp_path_factory):
     dataset = write_synthetic_dataset(root / "ds", lengths=(30, 25, 40, 20)).path
     return {"dataset": dataset, "full": _train(root / "full", dataset),
             "-MT": _train(root / "no_mt", dataset, ablation="-MT")}
+
+
+@pytest.fixture
+def train_run():
+    """``train_run(root, dataset, **changes)``: a tiny checkpoint of another configuration (one test's own)."""
+    return _train

@@ -4,7 +4,7 @@ import torch
 from aed_rl import keys
 from aed_rl.analysis.checkpoint_windows import load_checkpoint_windows
 from aed_rl.data import DemonstrationDataset, write_synthetic_dataset
-from aed_rl.trainers import CheckpointError, load_checkpoint, prepare_stages, save_checkpoint
+from aed_rl.trainers import CheckpointError, TokenizerConfig, load_checkpoint, prepare_stages, save_checkpoint
 
 
 def test_windows_are_the_trainers_with_the_training_ids_and_features(runs):
@@ -19,6 +19,18 @@ def test_windows_are_the_trainers_with_the_training_ids_and_features(runs):
     batch = next(windows.windows(rows, batch_size=len(rows)))
     assert torch.equal(batch[keys.TOKEN_IDS_KEY], trained.token_ids[rows])
     assert batch[keys.TRANSITION_FEATURES_KEY].shape[:2] == (len(rows), windows.config.model_config().intervals + 1)
+
+
+@pytest.mark.parametrize("changes", [dict(tokenizer=TokenizerConfig(aggregation="tok_agg")),
+                                     dict(model={"action_encoding": "mlp"})], ids=["tok_agg", "mlp"])
+def test_an_aggregation_ablation_gets_the_history_input_it_trained_on(runs, tmp_path, train_run, changes):
+    windows = load_checkpoint_windows(train_run(tmp_path, runs["dataset"], **changes))
+    trained = prepare_stages(DemonstrationDataset(runs["dataset"]), windows.config)
+    rows = windows.select_rows(3)
+    batch = next(windows.windows(rows, batch_size=len(rows)))
+    for key, value in trained.history_features().items():
+        assert torch.equal(batch[key], value[rows]), key
+    assert windows.model.prefix_stages(batch)["e_v"].shape[:2] == (len(rows), windows.config.model_config().intervals)
 
 
 def test_select_rows_draws_full_history_windows_per_task(runs):
