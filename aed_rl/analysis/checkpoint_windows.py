@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 
 from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowSampler
 from aed_rl.keys import STEP_KEY, TASK_ID_KEY
-from aed_rl.modules import AEDWorldActionModel, FASTActionTokenizer
+from aed_rl.modules import AEDWorldActionModel, AggregationMode, FASTActionTokenizer
 from aed_rl.trainers import CheckpointError, PreparedStages, StageCache, TrainConfig, load_checkpoint, load_policy
 from aed_rl.trainers import make_window_sampler
 from aed_rl.trainers.overrides import config_from_dict
@@ -144,7 +144,7 @@ def load_checkpoint_windows(checkpoint: str | os.PathLike, dataset: str | os.Pat
 
     history = history_inputs(data, config)
     tokenizer = ids = mask = aggregated = None
-    if deploy["tokenizer"] is None:  # the MLP encoding
+    if config.aggregation_mode() is AggregationMode.MLP:
         aggregated = history
     else:
         tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))

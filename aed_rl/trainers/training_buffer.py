@@ -24,9 +24,8 @@ key                                shape                                from
 The latents, MT targets and the history's dictionary input (token ids, or
 aggregated actions for ``model.action_encoding="mlp"``: stage a's
 :meth:`~aed_rl.trainers.PreparedStages.history_features`) are the AED
-model's; a baseline
-(``TrainConfig.policy``) gets ``CURRENT_LATENT_KEY`` ``(B, R, c_z)`` (VAE
-latents of frame t) in their place, from the same windows.
+model's; a baseline (``TrainConfig.policy``) gets ``CURRENT_LATENT_KEY``
+``(B, R, c_z)`` (VAE latents of frame t) in their place, from the same windows.
 
 Any TorchRL buffer whose samples carry these keys can feed the trainer
 instead (e.g. an ``OfflineToOnlineReplayBuffer`` whose online part is
