@@ -235,10 +235,13 @@ class TrainConfig:
         if self.policy not in POLICY_KINDS:
             raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
         switches = sorted(set(self.model) & set(MODEL_SWITCHES))
+        if self.policy != "aed" and (self.ablation != "full" or switches):
+            raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
+                             f"policy={self.policy!r} takes neither")
         aggregation = self.tokenizer.aggregation
-        if self.policy != "aed" and (self.ablation != "full" or switches or aggregation != "agg_tok"):
-            raise ValueError(f"TrainConfig: ablation={self.ablation!r}, model switches {switches} and "
-                             f"tokenizer.aggregation={aggregation!r} are AED's; policy={self.policy!r} takes none")
+        if self.policy != "aed" and aggregation != "agg_tok":
+            raise ValueError(f"TrainConfig: tokenizer.aggregation={aggregation!r} is AED's (its dictionary input); "
+                             f"policy={self.policy!r} sees no past actions")
         if self.model.get("action_encoding") == "mlp" and aggregation != "agg_tok":
             raise ValueError(f"TrainConfig: model.action_encoding='mlp' encodes the aggregated endpoints, so it "
                              f"takes no tokenizer.aggregation={aggregation!r} (leave it 'agg_tok')")

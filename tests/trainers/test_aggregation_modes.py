@@ -103,7 +103,7 @@ def test_bad_or_conflicting_modes_are_refused_with_the_valid_ones():
         TokenizerConfig(aggregation="mlp")
     with pytest.raises(ValueError, match="takes no tokenizer.aggregation='tok_agg'"):
         TrainConfig(model={"action_encoding": "mlp"}, tokenizer=TokenizerConfig(aggregation="tok_agg"))
-    with pytest.raises(ValueError, match="are AED's"):
+    with pytest.raises(ValueError, match="tokenizer.aggregation='tok_agg' is AED's"):
         TrainConfig(policy="act", tokenizer=TokenizerConfig(aggregation="tok_agg"))
 
 
