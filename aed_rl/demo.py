@@ -37,6 +37,7 @@ class DemoSettings:
     eval_max_steps: int
     image_size: int = 64
     seed: int = 0
+    eval_workers: int = 2
 
 
 #: Easy MT10 tasks that share reaching/pushing skills; the goal is in the proprio.
@@ -55,9 +56,9 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
     """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
     cfg = TrainConfig(
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
-        loss=LossConfig(), optim=OptimConfig(steps=2500, batch_size=32, lr=3e-4),
+        loss=LossConfig(), optim=OptimConfig(steps=1500, batch_size=32, lr=3e-4, ema_decay=0.995),
         vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
-        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
+        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=2, log_every=25,
     )
     if quick:
         cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
@@ -142,7 +143,7 @@ def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
     torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
     policy = load_policy(checkpoint)
     summary = evaluate(policy, list(settings.tasks), settings.eval_episodes, out_dir=run_dir / "eval",
-                       seed=settings.seed, max_steps=settings.eval_max_steps,
+                       seed=settings.seed, max_steps=settings.eval_max_steps, workers=settings.eval_workers,
                        env_kwargs={"image_size": policy.image_size})
     summary["checkpoint"] = str(checkpoint)
     return summary

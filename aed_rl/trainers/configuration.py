@@ -48,6 +48,8 @@ class OptimConfig:
         grad_clip: max global gradient norm.
         bf16: autocast the forward to bfloat16.
         zero: shard the optimiser state over DDP processes (``ZeroRedundancyOptimizer``, ZeRO-1).
+        ema_decay: keep an exponential moving average of the weights with this decay
+            (:mod:`aed_rl.trainers.ema`) and deploy it; 0 turns it off (the paper's recipe).
     """
 
     steps: int = 1000
@@ -60,6 +62,7 @@ class OptimConfig:
     grad_clip: float = 1.0
     bf16: bool = False
     zero: bool = False
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         _positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
@@ -68,6 +71,8 @@ class OptimConfig:
                              "must lie in [0, 1)")
         if self.weight_decay < 0 or self.final_lr < 0:
             raise ValueError("OptimConfig: weight_decay and final_lr must be >= 0")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"OptimConfig: ema_decay must lie in [0, 1) (0 = no EMA), got {self.ema_decay}")
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,8 @@ import torch.distributed as dist
 from torch.distributed.optim import ZeroRedundancyOptimizer
 from torch.nn.parallel import DistributedDataParallel
 
+from aed_rl.trainers.schedule import make_optimizer
+
 __all__ = ["DistInfo", "init_distributed", "wrap_ddp", "make_distributed_optimizer", "barrier"]
 
 
@@ -73,8 +75,8 @@ def make_distributed_optimizer(params: Iterable[torch.nn.Parameter], info: DistI
     params = [p for p in params if p.requires_grad]
     if zero and info.enabled:
         return ZeroRedundancyOptimizer(params, optimizer_class=torch.optim.AdamW, lr=lr, betas=betas,
-                                       weight_decay=weight_decay)
-    return torch.optim.AdamW(params, lr=lr, betas=betas, weight_decay=weight_decay)
+                                       weight_decay=weight_decay, fused=True)
+    return make_optimizer(params, lr=lr, betas=betas, weight_decay=weight_decay)
 
 
 def optimizer_state(optimizer: torch.optim.Optimizer, info: DistInfo) -> dict | None:

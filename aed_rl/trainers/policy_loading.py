@@ -13,7 +13,7 @@ from aed_rl.trainers.configuration import FeatureConfig, VAEConfig
 from aed_rl.trainers.deployment import DEPLOYMENT_KEYS, build_world_model
 from aed_rl.trainers.stages import make_instruction_encoder, make_vae
 
-__all__ = ["load_policy", "StoredInstructionEncoder"]
+__all__ = ["load_policy", "deployed_weights", "StoredInstructionEncoder"]
 
 
 class StoredInstructionEncoder(InstructionEncoder):
@@ -49,6 +49,13 @@ class StoredInstructionEncoder(InstructionEncoder):
         return self.fallback(texts)
 
 
+def deployed_weights(state: dict) -> dict:
+    """The world model's weights to deploy: the EMA's when the run kept one (``optim.ema_decay``), else the last."""
+    if "ema" not in state:
+        return state["model"]
+    return {name[len("module."):]: value for name, value in state["ema"].items() if name.startswith("module.")}
+
+
 def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> AEDPolicy:
     """Rebuild the world model, frozen VAE, tokenizer, aggregator, normalisation and instructions.
 
@@ -78,7 +85,7 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> AEDPolic
                               "not written by aed_rl.trainers.train")
     try:
         model = build_world_model(deploy["model_config"], deploy["switches"], deploy["dims"])
-        model.load_state_dict(state["model"])
+        model.load_state_dict(deployed_weights(state))
         vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
         vae.load_state_dict(deploy["vae"])
         tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))

@@ -26,6 +26,7 @@ from aed_rl.objectives import make_aed_loss, total_loss
 from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import TrainConfig
 from aed_rl.trainers.deployment import build_world_model, deployment_state, model_dims
+from aed_rl.trainers.ema import make_ema
 from aed_rl.trainers.distributed import (
     DistInfo,
     barrier,
@@ -137,7 +138,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     scheduler = warmup_cosine_schedule(optimizer, cfg.optim.steps, warmup_fraction=cfg.optim.warmup_fraction,
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
-    start = _resume(checkpoint_path, model, optimizer, scheduler, info) if resume else 0
+    ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
+    start = _resume(checkpoint_path, model, optimizer, scheduler, info, ema) if resume else 0
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
 
@@ -146,7 +148,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         if info.is_main:
             save_checkpoint(checkpoint_path, step=step, model=model.state_dict(), optimizer=state,
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
-                            deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size)
+                            deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
+                            **({"ema": ema.state_dict()} if ema is not None else {}))
 
     # -- loop
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
@@ -162,6 +165,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         t1 = time.perf_counter()
         metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip, bf16=cfg.optim.bf16)
         scheduler.step()
+        if ema is not None:
+            ema.update_parameters(model)
         t2 = time.perf_counter()
         wait, compute = wait + t1 - t0, compute + t2 - t1
         samples += batch.numel() * info.world_size
@@ -185,7 +190,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo) -> int:
+def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo,
+            ema: torch.nn.Module | None) -> int:
     """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from."""
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
@@ -196,6 +202,10 @@ def _resume(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
+    if ema is not None:
+        if "ema" not in state:
+            raise ValueError(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
+        ema.load_state_dict(state["ema"])
     if info.rank == 0:
         set_rng_state(state["rng"])
     return int(state["step"])

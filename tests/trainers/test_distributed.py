@@ -13,6 +13,7 @@ from aed_rl.objectives import make_aed_loss, total_loss
 from aed_rl.trainers import make_window_sampler, prepare_stages
 from aed_rl.trainers.deployment import build_world_model, model_dims
 from aed_rl.trainers.distributed import init_distributed, make_distributed_optimizer, wrap_ddp
+from aed_rl.trainers.schedule import make_optimizer
 from aed_rl.trainers.training_buffer import state_normalizer
 
 WORLD = 2
@@ -52,6 +53,7 @@ def _free_port():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(240)  # a lost peer would otherwise hang the suite
 def test_ddp_gradients_and_zero_step_equal_single_process_training(tmp_path, tiny_dataset, tiny_config):
     cfg = tiny_config()
     prepared = prepare_stages(tiny_dataset, cfg)
@@ -70,7 +72,7 @@ def test_ddp_gradients_and_zero_step_equal_single_process_training(tmp_path, tin
 
     loss = _loss_module(spec)
     params = [p for p in loss.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=1e-3, betas=(0.9, 0.95), weight_decay=0.01)
+    optimizer = make_optimizer(params, lr=1e-3, betas=(0.9, 0.95), weight_decay=0.01)
     (sum(_half_loss(loss, b, r) for r, b in enumerate(batches)) / WORLD).backward()
     for p, g in zip(params, ddp["grads"]):
         expected = p.grad if p.grad is not None else torch.zeros_like(p)

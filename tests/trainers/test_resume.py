@@ -1,4 +1,5 @@
 import pytest
+import torch
 from torchrl.data import TensorDictReplayBuffer
 
 from aed_rl.trainers import OptimConfig, load_checkpoint, train
@@ -9,7 +10,7 @@ class Killed(Exception):
 
 
 def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny_dataset, monkeypatch, tiny_config):
-    optim = OptimConfig(steps=6, batch_size=4)
+    optim = OptimConfig(steps=6, batch_size=4, ema_decay=0.9)  # the EMA resumes too
     full = train(tiny_config(run_dir=str(tmp_path / "full"), optim=optim))
 
     # the same plan, killed while sampling the batch of step 5 (after the step-3 checkpoint)
@@ -31,6 +32,9 @@ def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny
     resumed = train(cfg, resume=True)
     assert resumed.steps == 6
     assert resumed.losses == full.losses[3:]
+    ema = [load_checkpoint(tmp_path / run / "checkpoint.pt")["ema"] for run in ("full", "killed")]
+    for name, value in ema[0].items():
+        torch.testing.assert_close(ema[1][name], value, rtol=0, atol=0)
 
 
 def test_resume_without_a_checkpoint_says_so(tmp_path, tiny_dataset, tiny_config):
