@@ -38,6 +38,7 @@ class DemoSettings:
     eval_max_steps: int
     image_size: int = 64
     seed: int = 0
+    eval_workers: int = 2
 
 
 #: Easy MT10 tasks that share reaching/pushing skills; the goal is in the proprio.
@@ -56,9 +57,9 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
     """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
     cfg = TrainConfig(
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
-        loss=LossConfig(), optim=OptimConfig(steps=2500, batch_size=32, lr=3e-4),
+        loss=LossConfig(), optim=OptimConfig(steps=1500, batch_size=32, lr=3e-4, ema_decay=0.995),
         vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
-        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
+        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=2, log_every=25,
     )
     if quick:
         cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
@@ -107,7 +108,8 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
 
 
 def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
-    spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed)
+    spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed,
+                    settings.eval_workers)
     return evaluate_checkpoint(checkpoint, spec, run_dir / "eval")
 
 

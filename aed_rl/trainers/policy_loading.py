@@ -22,7 +22,7 @@ from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
 from aed_rl.trainers.policy_kinds import build_network, make_planner
 from aed_rl.trainers.stages import make_instruction_encoder, make_vae
 
-__all__ = ["load_policy", "StoredInstructionEncoder"]
+__all__ = ["load_policy", "deployed_weights", "StoredInstructionEncoder"]
 
 
 class StoredInstructionEncoder(InstructionEncoder):
@@ -56,6 +56,13 @@ class StoredInstructionEncoder(InstructionEncoder):
             raise ValueError(f"instruction(s) {texts} were not among the training tasks' "
                              f"{sorted(self._cache)} and no fallback encoder is available")
         return self.fallback(texts)
+
+
+def deployed_weights(state: dict) -> dict:
+    """The network's weights to deploy: the EMA's when the run kept one (``optim.ema_decay``), else the last."""
+    if "ema" not in state:
+        return state["model"]
+    return {name[len("module."):]: value for name, value in state["ema"].items() if name.startswith("module.")}
 
 
 def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPolicy:
@@ -105,7 +112,7 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     try:
         network = build_network(kind, mc, deploy["dims"], switches=deploy["switches"],
                                 baseline=deploy.get("baseline", {}))
-        network.load_state_dict(state["model"])
+        network.load_state_dict(deployed_weights(state))
         vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
         vae.load_state_dict(deploy["vae"])
         aggregation = AggregationMode(deploy.get("aggregation", AggregationMode.AGG_TOK))

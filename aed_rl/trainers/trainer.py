@@ -28,6 +28,7 @@ from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import TrainConfig
 from aed_rl.trainers.deployment import deployment_state
+from aed_rl.trainers.ema import make_ema
 from aed_rl.trainers.distributed import (
     DistInfo,
     barrier,
@@ -143,7 +144,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     scheduler = warmup_cosine_schedule(optimizer, cfg.optim.steps, warmup_fraction=cfg.optim.warmup_fraction,
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
-    start, seconds_before = (_resume(checkpoint_path, cfg.policy, model, optimizer, scheduler, info) if resume
+    ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
+    start, seconds_before = (_resume(checkpoint_path, cfg.policy, model, optimizer, scheduler, info, ema) if resume
                              else (0, 0.0))
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
@@ -154,7 +156,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
             save_checkpoint(checkpoint_path, step=step, model=model.state_dict(), optimizer=state,
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
                             deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
-                            train_seconds=seconds_before + wait + compute)
+                            train_seconds=seconds_before + wait + compute,
+                            **({"ema": ema.state_dict()} if ema is not None else {}))
 
     # -- loop
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
@@ -170,6 +173,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         t1 = time.perf_counter()
         metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip, bf16=cfg.optim.bf16)
         scheduler.step()
+        if ema is not None:
+            ema.update_parameters(model)
         t2 = time.perf_counter()
         wait, compute = wait + t1 - t0, compute + t2 - t1
         samples += batch.numel() * info.world_size
@@ -194,7 +199,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
 
 
 def _resume(path: Path, policy: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
-            info: DistInfo) -> tuple[int, float]:
+            info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
     """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from and the
     loop seconds spent reaching it."""
     if not path.exists():
@@ -209,6 +214,10 @@ def _resume(path: Path, policy: str, model: torch.nn.Module, optimizer: torch.op
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
+    if ema is not None:
+        if "ema" not in state:
+            raise ValueError(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
+        ema.load_state_dict(state["ema"])
     if info.rank == 0:
         set_rng_state(state["rng"])
     return int(state["step"]), float(state.get("train_seconds", 0.0))
