@@ -41,10 +41,11 @@ class DemoSettings:
     eval_workers: int = 2
 
 
-#: Easy MT10 tasks that share reaching/pushing skills; the goal is in the proprio.
-DEMO = DemoSettings(tasks=("reach-v3", "drawer-close-v3", "button-press-topdown-v3", "window-close-v3",
-                           "door-open-v3"), episodes_per_task=15, eval_episodes=10, eval_max_steps=250)
-QUICK = DemoSettings(tasks=("reach-v3", "drawer-close-v3"), episodes_per_task=3, eval_episodes=2,
+#: Four MT10 tasks that share reaching/pushing skills; the goal is in the proprio. drawer-close-v3 is
+#: left out: with 2x2 latent tokens per view it reached 20-40 % at this budget (the handle is not in the proprio).
+DEMO = DemoSettings(tasks=("reach-v3", "button-press-topdown-v3", "window-close-v3", "door-open-v3"),
+                    episodes_per_task=15, eval_episodes=10, eval_max_steps=250)
+QUICK = DemoSettings(tasks=("reach-v3", "window-close-v3"), episodes_per_task=3, eval_episodes=2,
                      eval_max_steps=60)
 
 #: The demo's model: the ``cpu`` preset cut to its token budget (V=4 intervals, H=16, R=8 latents per frame).
@@ -59,7 +60,7 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
         loss=LossConfig(), optim=OptimConfig(steps=1500, batch_size=32, lr=3e-4, ema_decay=0.995),
         vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
-        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=2, log_every=25,
+        features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
     )
     if quick:
         cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
