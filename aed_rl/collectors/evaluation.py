@@ -24,6 +24,8 @@ import time
 import warnings
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -255,17 +257,24 @@ def evaluate(
         if workers == 1:
             batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
         else:
-            pool = torch.multiprocessing.get_context("spawn").Pool(
-                min(workers, len(jobs)), initializer=_init_worker, initargs=(policy, env_factory))
-            batches = pool.imap_unordered(_run_job_in_worker, jobs)
+            # concurrent.futures, not multiprocessing.Pool: a worker that dies (a MuJoCo abort, a
+            # script without a __main__ guard under spawn) raises here instead of hanging forever
+            pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=torch.multiprocessing.get_context("spawn"),
+                                       initializer=_init_worker, initargs=(policy, env_factory))
+            batches = (future.result() for future in as_completed([pool.submit(_run_job_in_worker, job)
+                                                                   for job in jobs]))
         for batch in batches:
             records.extend(batch)
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+    except BrokenProcessPool as err:
+        raise RuntimeError(f"evaluate: a worker process died after {len(records)} of {bar.total} episodes "
+                           "(a crash outside Python, or a script that calls evaluate(workers>1) without "
+                           "`if __name__ == '__main__':`); rerun with workers=1 to see the error") from err
     finally:
         bar.close()
         if pool is not None:
-            pool.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
     order = {task: i for i, task in enumerate(tasks)}
     records.sort(key=lambda r: (order[r.task], r.episode))
     results = [TaskResult(task, successes=sum(r.success for r in records if r.task == task), episodes=episodes_per_task,

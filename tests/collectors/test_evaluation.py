@@ -1,5 +1,6 @@
 """evaluate(): real Meta-World / dm_control rollouts of scripted experts and an untrained AEDPolicy."""
 import json
+import os
 
 import mujoco
 import pytest
@@ -63,6 +64,15 @@ def _make_tiny_policy(task="reach-v3", execute_steps=4):
     return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=aggregator,
                      instruction_encoder=HashingInstructionEncoder(embed_dim=16), history=cfg.history,
                      execute_steps=execute_steps, steps=2, action_low=-torch.ones(4), action_high=torch.ones(4))
+
+
+class _ExitOnFirstAction(torch.nn.Module):
+    def forward(self, td):
+        os._exit(3)  # what a MuJoCo abort does to a worker: no Python exception, the process is gone
+
+
+def _make_dying_policy(task):
+    return _ExitOnFirstAction()
 
 
 class TestEvaluate:
@@ -133,6 +143,11 @@ class TestEvaluate:
         strip = [{k: r[k] for k in ("task", "episode", "seed", "success", "length")} for r in serial["records"]]
         assert strip == [{k: r[k] for k in ("task", "episode", "seed", "success", "length")}
                          for r in parallel["records"]]
+
+    def test_a_dying_worker_raises_instead_of_hanging(self):
+        with pytest.raises(RuntimeError, match="worker process died"):
+            evaluate(_make_dying_policy, "point_mass-easy", 2, env_kwargs=SMALL, max_steps=5, workers=2,
+                     progress=False)
 
     def test_evaluation_seeds_differ_from_collection(self):
         seeds = {evaluation_seed(0, task, e) for task in ("reach-v3", "push-v3") for e in range(50)}
