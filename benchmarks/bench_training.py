@@ -25,7 +25,7 @@ from aed_rl.data import write_synthetic_dataset
 from aed_rl.demo import demo_config
 from aed_rl.objectives import make_aed_loss, total_loss
 from aed_rl.trainers import FeatureConfig, TrainConfig, VAEConfig, make_training_buffer, make_window_sampler
-from aed_rl.trainers import prepare_stages, train_step
+from aed_rl.trainers import make_optimizer, prepare_stages, train_step
 from aed_rl.trainers.deployment import build_world_model, model_dims
 from aed_rl.trainers.training_buffer import state_normalizer
 
@@ -53,7 +53,7 @@ def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> d
     model = build_world_model(dataclasses.asdict(cfg.model_config()), cfg.model_switches(), dims)
     loss = make_aed_loss(model, cfg.loss_config())
     params = [p for p in loss.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=1e-4)
+    optimizer = make_optimizer(params, lr=1e-4)  # fused, as training uses
     for _ in range(2):
         train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
     with FlopCounterMode(display=False) as counter:
