@@ -39,12 +39,13 @@ class DemoSettings:
     image_size: int = 64
     seed: int = 0
     eval_workers: int = 2
+    collect_max_steps: int = 200  # the experts need ~70 steps: a failed attempt then costs 200, not 500
 
 
 #: Four MT10 tasks that share reaching/pushing skills; the goal is in the proprio. drawer-close-v3 is
 #: left out: with 2x2 latent tokens per view it reached 20-40 % at this budget (the handle is not in the proprio).
 DEMO = DemoSettings(tasks=("reach-v3", "button-press-topdown-v3", "window-close-v3", "door-open-v3"),
-                    episodes_per_task=15, eval_episodes=10, eval_max_steps=250)
+                    episodes_per_task=15, eval_episodes=10, eval_max_steps=200)
 QUICK = DemoSettings(tasks=("reach-v3", "window-close-v3"), episodes_per_task=3, eval_episodes=2,
                      eval_max_steps=60)
 
@@ -58,8 +59,8 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
     """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
     cfg = TrainConfig(
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
-        loss=LossConfig(), optim=OptimConfig(steps=1500, batch_size=32, lr=3e-4, ema_decay=0.995),
-        vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=300, batch_size=32),
+        loss=LossConfig(), optim=OptimConfig(steps=1000, batch_size=32, lr=3e-4, ema_decay=0.995),
+        vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=200, batch_size=32),
         features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
     )
     if quick:
@@ -78,7 +79,8 @@ def _stage(name: str, timings: dict, fn: Callable):
 
 
 def _collect(settings: DemoSettings, workdir: Path) -> Path:
-    return collect_dataset(DatasetSpec(settings.tasks, settings.episodes_per_task, settings.image_size, settings.seed),
+    return collect_dataset(DatasetSpec(settings.tasks, settings.episodes_per_task, settings.image_size, settings.seed,
+                                       settings.collect_max_steps),
                            workdir)
 
 

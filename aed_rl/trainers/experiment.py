@@ -87,16 +87,19 @@ class DatasetSpec:
     episodes_per_task: int = 10
     image_size: int = 64
     seed: int = 0
+    max_steps: int | None = None  # the experts' step limit (None: the env's, 500 for Meta-World)
 
     def __post_init__(self) -> None:
-        _check_positive("DatasetSpec", episodes_per_task=self.episodes_per_task, image_size=self.image_size)
+        _check_positive("DatasetSpec", episodes_per_task=self.episodes_per_task, image_size=self.image_size,
+                        max_steps=1 if self.max_steps is None else self.max_steps)
 
     def resolved_tasks(self) -> tuple[str, ...]:
         return _resolve_tasks(self.tasks)
 
     def key(self) -> str:
         """The dataset's cache key (groups expanded, so ``mt10`` and its ten names share one)."""
-        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed)
+        limit = () if self.max_steps is None else (self.max_steps,)  # keeps the keys of earlier datasets
+        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed, *limit)
 
 
 @dataclass(frozen=True)
@@ -255,7 +258,8 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
     if path.exists():  # an interrupted collection: the writer refuses a non-empty directory
         shutil.rmtree(path)
     report = collect_demonstrations(list(spec.resolved_tasks()), spec.episodes_per_task, path,
-                                    image_size=spec.image_size, seed=spec.seed, progress=progress)
+                                    image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
+                                    progress=progress)
     print(report.table())
     return path
 
