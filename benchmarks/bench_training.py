@@ -42,6 +42,19 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / best
 
 
+class _NoModuleTracking:
+    """Stands in for ``FlopCounterMode``'s module tracker, which compares modules with ``==`` and so
+    fails on the ``TensorDictParams`` of TorchRL losses; the total FLOP count does not need it."""
+
+    parents = {"Global"}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> dict:
     """samples/s, data-wait share and FLOP/s of ``steps`` training steps (after 2 warm-up steps)."""
     torch.manual_seed(0)
@@ -56,7 +69,9 @@ def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> d
     optimizer = make_optimizer(params, lr=1e-4)  # fused, as training uses
     for _ in range(2):
         train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
-    with FlopCounterMode(display=False) as counter:
+    counter = FlopCounterMode(display=False)
+    counter.mod_tracker = _NoModuleTracking()
+    with counter:
         train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
     wait = compute = 0.0
     for _ in range(steps):
