@@ -18,7 +18,7 @@ from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_mar
 #: Names that need the trainers (checkpoint loading), imported on first use so that
 #: ``aed_rl.analysis.success`` stays light for the collectors.
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
-         "run_analyses": "report"}
+         "history_reliance": "history_reliance", "run_analyses": "report"}
 
 
 def __getattr__(name: str):
@@ -36,6 +36,6 @@ __all__ = [
     "SkillSimilarity", "cross_task_similarity", "plot_skill_similarity", "skill_similarity",
     "SKILLS", "label_dataset", "label_episode", "skill_family",
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
-    "run_analyses",
+    "history_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
 ]

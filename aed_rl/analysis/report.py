@@ -3,7 +3,9 @@
 1. retrieval frequency of the dictionary entries per task (App. F.2);
 2. cross-task cosine similarity of action embeddings, same vs different skill (App. F.1);
 3. the exact window-sampling distributions of the MT interval samplers (App. D.3);
-4. direct vs composed transition predictions and Theorem 1's bound (App. E.1).
+4. direct vs composed transition predictions and Theorem 1's bound (App. E.1);
+5. open-loop reliance on the action history: chunk error with another window's history
+   (:mod:`aed_rl.analysis.history_reliance`; not in the paper).
 
 An analysis that does not apply to the checkpoint (no dictionary, no
 transition predictor, tasks without a skill family) is reported as skipped,
@@ -25,6 +27,7 @@ import torch
 from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
 from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
 from aed_rl.analysis.files import write_text_atomic
+from aed_rl.analysis.history_reliance import history_reliance
 from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SOURCES, cross_task_similarity, plot_skill_similarity
 from aed_rl.analysis.window_sampling import DEFAULT_SAMPLERS, plot_window_sampling, start_span_marginal
@@ -97,7 +100,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
                  out: str | os.PathLike | None = None, windows_per_task: int = 32, top_ids: int = 20,
                  families: dict[str, str] | None = None, seed: int = 0, batch_size: int = 64,
                  figures: bool = True) -> dict:
-    """Run the four analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
+    """Run the five analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
 
     Retrieval frequency counts every full-history window of the dataset; the model-based analyses
     (similarity, composition) use ``windows_per_task`` of them per task, drawn with ``seed``.
@@ -124,6 +127,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
         "similarity": _similarity(windows, sample, drawn, families, batch_size),
         "window_sampling": _window_sampling(windows, drawn),
         "composition": _composition(windows, sample, drawn, seed, batch_size),
+        "history_reliance": history_reliance(windows, sample, seed=seed, batch_size=batch_size),
     }
     report["files"] = ["analysis.json", "analysis.md", *_figures(report)]
     report["out"] = str(out)
@@ -244,8 +248,19 @@ def render_markdown(report: dict) -> str:
              *_similarity_md(report["similarity"]),
              "## 3. Window-sampling distributions (App. D.3)", "", *_window_sampling_md(report["window_sampling"]),
              "## 4. Direct vs composed transition predictions (App. E.1)", "",
-             *_composition_md(report["composition"])]
+             *_composition_md(report["composition"]),
+             "## 5. Reliance on the action history (open loop)", "", *_history_reliance_md(report["history_reliance"])]
     return "\n".join(lines)
+
+
+def _history_reliance_md(section: dict) -> list[str]:
+    lines = [f"Chunk MSE against the demonstration ({section['windows']} windows, K = {section['euler_steps']}, "
+             "fixed noise) with each window's own action history and with another window's (a model without "
+             "an action prefix gives the same error in every row).", "",
+             "| history | MSE | / own |", "|---|---|---|"]
+    for name, value in section["mse"].items():
+        lines.append(f"| {name} | {_number(value)} | {_number(section['ratio'][name], 2)} |")
+    return lines + [""]
 
 
 def parse_families(text: str | None) -> dict[str, str] | None:
