@@ -103,7 +103,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
     """Run the five analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
 
     Retrieval frequency counts every full-history window of the dataset; the model-based analyses
-    (similarity, composition) use ``windows_per_task`` of them per task, drawn with ``seed``.
+    (similarity, composition, history reliance) use ``windows_per_task`` of them per task, drawn with ``seed``.
     Returns the report (the JSON's content).
     """
     for name, value in (("windows_per_task", windows_per_task), ("top_ids", top_ids), ("batch_size", batch_size)):
