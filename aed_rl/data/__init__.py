@@ -1,5 +1,6 @@
 """On-disk demonstration datasets, training windows and normalisation statistics."""
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
+from aed_rl.data.history_dropout import HistoryDropout
 from aed_rl.data.manifest import FORMAT_VERSION, MANIFEST_NAME, DatasetManifest
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
 from aed_rl.data.synthetic import write_synthetic_dataset
@@ -11,6 +12,7 @@ __all__ = [
     "DemonstrationDataset",
     "DEFAULT_SCALE_FLOOR",
     "FORMAT_VERSION",
+    "HistoryDropout",
     "MANIFEST_NAME",
     "MinMaxNormalizer",
     "WINDOW_SPANS",

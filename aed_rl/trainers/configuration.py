@@ -208,6 +208,10 @@ class TrainConfig:
             baseline uses its action terms (``action_weight``, ``tau_shift``, time weighting).
         baseline: the ACT / diffusion settings.
         optim, vae, tokenizer, features: the stages' settings.
+        history_dropout: chance that a training window's action history is
+            replaced by the empty one of an episode's first step
+            (:class:`~aed_rl.data.HistoryDropout`; AED only, default 0: off), against
+            the copycat shortcut of imitating from past actions.
         seed: seeds every stage.
         threads: ``torch.set_num_threads`` (0: leave torch's default).
         log_every: steps between logged rows / progress-bar updates.
@@ -229,6 +233,7 @@ class TrainConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    history_dropout: float = 0.0
     seed: int = 0
     threads: int = 0
     log_every: int = 10
@@ -243,6 +248,10 @@ class TrainConfig:
         if self.policy != "aed" and (self.ablation != "full" or switches):
             raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
                              f"policy={self.policy!r} takes neither")
+        if not 0.0 <= self.history_dropout <= 1.0:
+            raise ValueError(f"TrainConfig: history_dropout={self.history_dropout}; expected a probability in [0, 1]")
+        if self.policy != "aed" and self.history_dropout:
+            raise ValueError(f"TrainConfig: history_dropout is AED's; policy={self.policy!r} sees no past actions")
         aggregation = self.tokenizer.aggregation
         if self.policy != "aed" and aggregation != "agg_tok":
             raise ValueError(f"TrainConfig: tokenizer.aggregation={aggregation!r} is AED's (its dictionary input); "

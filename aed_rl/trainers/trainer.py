@@ -23,7 +23,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
-from aed_rl.data import DemonstrationDataset
+from aed_rl.data import DemonstrationDataset, HistoryDropout
 from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import TrainConfig
@@ -42,7 +42,12 @@ from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, networ
 from aed_rl.trainers.run_logging import make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
 from aed_rl.trainers.stages import prepare_stages
-from aed_rl.trainers.training_buffer import make_training_buffer, make_window_sampler, state_normalizer
+from aed_rl.trainers.training_buffer import (
+    empty_history,
+    make_training_buffer,
+    make_window_sampler,
+    state_normalizer,
+)
 
 __all__ = ["train", "train_step", "TrainResult", "CHECKPOINT_NAME"]
 
@@ -128,8 +133,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         prepared = prepare_stages(dataset, cfg)
     states = state_normalizer(dataset)
     if buffer is None:
+        dropout = (HistoryDropout(empty_history(dataset, prepared.history_features()), cfg.history_dropout)
+                   if cfg.history_dropout else None)
         buffer = make_training_buffer(dataset, make_window_sampler(dataset, cfg, prepared, states),
-                                      cfg.optim.batch_size)
+                                      cfg.optim.batch_size, history_dropout=dropout)
 
     # -- model, loss, optimiser, schedule
     seed_everything(cfg.seed)

@@ -30,13 +30,19 @@ model's; a baseline (``TrainConfig.policy``) gets ``CURRENT_LATENT_KEY``
 Any TorchRL buffer whose samples carry these keys can feed the trainer
 instead (e.g. an ``OfflineToOnlineReplayBuffer`` whose online part is
 windowed the same way).
+
+With ``TrainConfig.history_dropout`` a :class:`~aed_rl.data.HistoryDropout`
+follows the window transform: that fraction of the windows gets the empty
+history of an episode's first step (:func:`empty_history`).
 """
 from __future__ import annotations
 
 import torch
+from tensordict.utils import NestedKey
 from torchrl.data import RandomSampler, TensorDictReplayBuffer
+from torchrl.envs.transforms import Compose
 
-from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowFeature, WindowSampler, WindowTransform
+from aed_rl.data import DemonstrationDataset, HistoryDropout, MinMaxNormalizer, WindowFeature, WindowSampler, WindowTransform
 from aed_rl.keys import (
     CURRENT_LATENT_KEY,
     EPISODE_ID_KEY,
@@ -49,7 +55,7 @@ from aed_rl.keys import (
 )
 from aed_rl.trainers.configuration import TrainConfig
 
-__all__ = ["make_window_sampler", "make_training_buffer", "state_normalizer"]
+__all__ = ["empty_history", "make_window_sampler", "make_training_buffer", "state_normalizer"]
 
 
 def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
@@ -83,15 +89,34 @@ def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepare
                          with_images=False, with_instruction=False, features=features)
 
 
-def make_training_buffer(dataset: DemonstrationDataset, sampler: WindowSampler, batch_size: int
-                         ) -> TensorDictReplayBuffer:
-    """``TensorDictReplayBuffer`` over the dataset's (episode id, step) rows -> training windows.
+def empty_history(dataset: DemonstrationDataset, features: dict[NestedKey, torch.Tensor]
+                  ) -> dict[NestedKey, torch.Tensor]:
+    """The dictionary input of an episode's first step (no past actions), by key, from the per-step
+    ``features`` ``[N, ...]`` (``PreparedStages.history_features()``); every episode must agree on it."""
+    starts = (dataset.steps.get(STEP_KEY).as_subclass(torch.Tensor) == 0).nonzero().squeeze(-1)
+    if not len(starts):
+        raise ValueError(f"{dataset.path}: no episode has a step 0, so there is no empty history to drop to")
+    empty = {}
+    for key, values in features.items():
+        first = values[starts]
+        if not (first == first[:1]).all():
+            raise ValueError(f"history features {key!r}: the episodes' first steps differ, so no single "
+                             "empty history exists (was the dictionary input computed from the actions alone?)")
+        empty[key] = first[0]
+    return empty
+
+
+def make_training_buffer(dataset: DemonstrationDataset, sampler: WindowSampler, batch_size: int, *,
+                         history_dropout: HistoryDropout | None = None) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over the dataset's (episode id, step) rows -> training windows
+    (then ``history_dropout``, when given).
 
     Sampling draws from the global torch RNG, so a seeded (or resumed) run is reproducible.
     """
+    transform = WindowTransform(sampler)
     return TensorDictReplayBuffer(
         storage=dataset.storage(keys=[EPISODE_ID_KEY, STEP_KEY]),
         sampler=RandomSampler(),
         batch_size=batch_size,
-        transform=WindowTransform(sampler),
+        transform=transform if history_dropout is None else Compose(transform, history_dropout),
     )

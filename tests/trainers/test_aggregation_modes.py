@@ -18,7 +18,7 @@ from aed_rl.trainers import (
     save_checkpoint,
     train,
 )
-from aed_rl.trainers.training_buffer import state_normalizer
+from aed_rl.trainers.training_buffer import empty_history, state_normalizer
 
 #: ``TrainConfig`` changes that select each mode.
 MODES = {
@@ -77,6 +77,12 @@ def test_training_windows_hold_what_the_loaded_policy_computes_online(tiny_datas
     assert set(cached) == ({keys.AGGREGATED_ACTION_KEY} if mode == "mlp" else {keys.TOKEN_IDS_KEY, keys.TOKEN_MASK_KEY})
     for key in cached:
         assert torch.equal(online[key], batch[key]), key
+
+    # what history dropout trains with is what the policy computes at an episode's first step
+    empty = empty_history(tiny_dataset, cached)
+    first_step = policy.history_inputs(torch.zeros(1, *batch[keys.HISTORY_ACTION_KEY].shape[1:]))
+    for key in cached:
+        assert torch.equal(first_step[key][0], empty[key]), key
 
 
 def test_the_history_stage_fingerprint_and_products_change_with_the_mode(tiny_dataset, tiny_config):
