@@ -11,6 +11,8 @@ _EXPORTS = {
     "CollectionReport": "collection",
     "collect_demonstrations": "collection",
     "DMControlTaskEnv": "dm_control_env",
+    "EpisodeLog": "episode_log",
+    "EPISODE_LOG_NAME": "episode_log",
     "EpisodeRecord": "evaluation",
     "EVAL_TASK_SET_SEED": "evaluation",
     "evaluate": "evaluation",

@@ -16,6 +16,8 @@ initial states too. (For ``reach-v3`` the nearest pair of set-0 and set-1
 variations differs by 2.3 cm in object/goal position.) The policy's own
 randomness is seeded per episode on a forked torch RNG, so results do not
 depend on episode order or worker count, and the caller's RNG is untouched.
+That also lets an interrupted evaluation resume where it stopped
+(:mod:`~aed_rl.collectors.episode_log`).
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from tqdm.auto import tqdm
 
 from aed_rl.analysis.success import TaskResult, summarize, write_results
+from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
 from aed_rl.keys import IMAGE_KEY, SUCCESS_KEY
@@ -192,6 +195,7 @@ def evaluate(
     video_episodes: int = 0,
     workers: int = 1,
     progress: bool = True,
+    resume: bool = False,
     env_kwargs: Mapping | None = None,
     env_factory: Callable[..., EnvBase] = make_env,
 ) -> dict:
@@ -207,6 +211,7 @@ def evaluate(
 
     Keyword Args:
         out_dir: where ``results.json`` and ``results.md`` (and ``videos/``) go; ``None`` writes nothing.
+            Finished episodes are logged to ``episodes.jsonl`` there as they end.
         seed: evaluation seed (episode ``e`` of task ``T`` runs with :func:`evaluation_seed` ``(seed, T, e)``).
         task_set_seed: Meta-World variation set (default :data:`EVAL_TASK_SET_SEED`, unseen in collection).
         max_steps: step limit per episode (``None``: the env's, Meta-World 500, dm_control 200).
@@ -216,6 +221,8 @@ def evaluate(
         workers: processes, each with one torch thread and its own copy of the policy
             (``policy`` and ``env_factory`` must pickle); 1 runs in this process.
         progress: show a tqdm progress bar.
+        resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
+            settings, else ``ValueError``), and count the wall time they took in ``seconds``.
         env_kwargs: more keyword arguments of ``env_factory`` (e.g. ``image_size``).
         env_factory: ``(task, *, task_set_seed, max_steps, **env_kwargs) -> EnvBase`` (default
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
@@ -241,17 +248,30 @@ def evaluate(
     if not isinstance(policy, nn.Module) and not callable(policy):
         raise TypeError(f"evaluate: policy must be an nn.Module or a factory task -> policy, "
                         f"got {type(policy).__name__}")
+    if resume and out_dir is None:
+        raise ValueError("evaluate: resume=True needs the out_dir whose episodes.jsonl to resume from")
     start = time.perf_counter()
+    settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
+                    max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
+    log = None if out_dir is None else EpisodeLog(Path(out_dir) / EPISODE_LOG_NAME,
+                                                    dict(settings, video_episodes=video_episodes))
+    logged, earlier_seconds = log.load() if resume else ([], 0.0)
+    if log is not None:
+        log.start(logged, earlier_seconds)
+    records = [EpisodeRecord(**record) for record in logged]
+    done = {(r.task, r.episode) for r in records}
+    remaining = {task: [e for e in range(episodes_per_task) if (task, e) not in done] for task in tasks}
     video_dir = str(Path(out_dir) / "videos") if video_episodes else None
     # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
     # workers, about four jobs per worker so that they finish together.
-    chunk = episodes_per_task if workers == 1 else math.ceil(episodes_per_task * len(tasks) / (4 * workers))
+    left = sum(map(len, remaining.values()))
+    chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
     chunk = max(1, min(episodes_per_task, chunk))
-    jobs = [_Job(task, tuple(range(e, min(e + chunk, episodes_per_task))), seed, task_set_seed, max_steps,
+    jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
                  tuple(sorted((env_kwargs or {}).items())), video_episodes, video_dir)
-            for task in tasks for e in range(0, episodes_per_task, chunk)]
-    records: list[EpisodeRecord] = []
-    bar = tqdm(total=len(tasks) * episodes_per_task, desc="evaluate", unit="ep", disable=not progress)
+            for task, episodes in remaining.items() for i in range(0, len(episodes), chunk)]
+    bar = tqdm(total=len(tasks) * episodes_per_task, initial=len(records), desc="evaluate", unit="ep",
+               disable=not progress)
     pool = None
     try:
         if workers == 1:
@@ -265,6 +285,8 @@ def evaluate(
                                                                    for job in jobs]))
         for batch in batches:
             records.extend(batch)
+            if log is not None:
+                log.append([asdict(r) for r in batch], earlier_seconds + time.perf_counter() - start)
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
     except BrokenProcessPool as err:
@@ -281,13 +303,12 @@ def evaluate(
                           lengths=[r.length for r in records if r.task == task and r.length is not None],
                           failures=[f"episode {r.episode}: {r.error}" for r in records if r.task == task and r.error])
                for task in tasks]
-    seconds = time.perf_counter() - start
+    seconds = earlier_seconds + time.perf_counter() - start
     env_steps = sum(r.length or 0 for r in records)
     summary = summarize(results)
     summary.update(
         records=[asdict(r) for r in records],
-        settings=dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
-                      max_steps=max_steps, workers=workers, env_kwargs=dict(env_kwargs or {})),
+        settings=dict(settings, workers=workers),
         env_steps=env_steps, seconds=seconds, env_steps_per_second=env_steps / max(seconds, 1e-9),
     )
     if out_dir is not None:

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
+from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.configuration import TrainConfig
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict, load_config
@@ -288,7 +289,10 @@ def train_to_budget(cfg: TrainConfig) -> Path:
 
 
 def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | Path, *, progress: bool = True) -> dict:
-    """Evaluate a trained checkpoint on ``spec.tasks``; writes ``out_dir/results.{json,md}``."""
+    """Evaluate a trained checkpoint on ``spec.tasks``; writes ``out_dir/results.{json,md}``.
+
+    Resumes from the episodes ``out_dir/episodes.jsonl`` logged: ``out_dir`` is the run's, keyed by
+    what it learnt and how it is evaluated, so its episodes are this checkpoint's."""
     import torch
 
     from aed_rl.collectors import evaluate
@@ -301,7 +305,7 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     try:
         policy = load_policy(checkpoint)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
-                           max_steps=spec.max_steps, workers=spec.workers, progress=progress,
+                           max_steps=spec.max_steps, workers=spec.workers, progress=progress, resume=True,
                            env_kwargs={"image_size": policy.image_size})
     finally:
         torch.set_num_threads(threads)
@@ -326,6 +330,7 @@ def _execute(run: PlannedRun, out: Path, progress: bool) -> None:
     collect_dataset(run.data, out, progress=progress)
     _write_run_info(run)
     checkpoint = train_to_budget(run.cfg)
+    print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
     summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress)
     print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
           f"({summary['seconds']:.0f} s)")

@@ -9,6 +9,7 @@ from torchrl.envs import Transform, TransformedEnv
 
 from aed_rl import keys as K
 from aed_rl.collectors import make_env, make_expert
+from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
 from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED, evaluate, evaluation_seed
 from aed_rl.config import get_preset
 from aed_rl.modules import (
@@ -149,6 +150,37 @@ class TestEvaluate:
             evaluate(_make_dying_policy, "point_mass-easy", 2, env_kwargs=SMALL, max_steps=5, workers=2,
                      progress=False)
 
+    def test_an_interrupted_evaluation_resumes_with_the_episodes_an_uninterrupted_one_gives(self, tmp_path):
+        args = dict(policy=make_expert, tasks="point_mass-easy", episodes_per_task=4, env_kwargs=SMALL, max_steps=60,
+                    progress=False)
+        whole = evaluate(**args, out_dir=tmp_path / "whole")
+        log = tmp_path / "resumed" / EPISODE_LOG_NAME
+        with pytest.raises(KeyboardInterrupt):  # a kill during episode 1
+            evaluate(**args, out_dir=log.parent, env_factory=_make_raising_env_factory(KeyboardInterrupt))
+        assert len(log.read_text().splitlines()) == 1 + 1
+        with log.open("a") as f:
+            f.write('{"seconds": 3.0, "record": {"task": "point_')  # a line cut short by the kill
+
+        envs = []
+
+        def counting(task, **kwargs):
+            envs.append(TransformedEnv(make_env(task, **kwargs), _RaiseAtStep(RuntimeError, episode=-1)))
+            return envs[-1]
+
+        resumed = evaluate(**args, out_dir=log.parent, env_factory=counting, resume=True)
+        assert sum(env.transform[0].resets for env in envs) == 3  # episode 0 did not run again
+        fields = ("task", "episode", "seed", "success", "length")
+        assert [{k: r[k] for k in fields} for r in resumed["records"]] == [{k: r[k] for k in fields}
+                                                                          for r in whole["records"]]
+        assert resumed["tasks"] == whole["tasks"] and resumed["env_steps"] == whole["env_steps"]
+        assert len(log.read_text().splitlines()) == 1 + 4  # the cut line is gone
+        assert json.loads((log.parent / "results.json").read_text())["mean_success_rate"] == whole["mean_success_rate"]
+
+        with pytest.raises(ValueError, match=r"episodes.jsonl: logged under other settings \(episodes_per_task differ"):
+            evaluate(**(args | dict(episodes_per_task=5)), out_dir=log.parent, resume=True)
+        evaluate(**(args | dict(episodes_per_task=1)), out_dir=log.parent)  # without resume: starts over
+        assert len(log.read_text().splitlines()) == 1 + 1
+
     def test_evaluation_seeds_differ_from_collection(self):
         seeds = {evaluation_seed(0, task, e) for task in ("reach-v3", "push-v3") for e in range(50)}
         assert len(seeds) == 100
@@ -158,6 +190,7 @@ class TestEvaluate:
         (dict(episodes_per_task=0), "episodes_per_task"),
         (dict(workers=0), "workers"),
         (dict(video_episodes=1), "out_dir"),
+        (dict(resume=True), "resume=True needs the out_dir"),
     ])
     def test_argument_errors(self, kwargs, match):
         args = dict(policy=make_expert, tasks="reach-v3", episodes_per_task=1, progress=False) | kwargs
