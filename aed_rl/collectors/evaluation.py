@@ -274,7 +274,7 @@ def evaluate(
                disable=not progress)
     pool = None
     try:
-        if workers == 1:
+        if workers == 1 or not jobs:  # nothing left to run after a resume: no pool
             batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
         else:
             # concurrent.futures, not multiprocessing.Pool: a worker that dies (a MuJoCo abort, a

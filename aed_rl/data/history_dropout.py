@@ -3,7 +3,8 @@
 Imitation from action history invites the copycat shortcut: on demonstrations
 the past actions predict the next ones, so the policy learns to continue them
 rather than to read the scene, and in closed loop the history is its own
-(Wen et al., "Fighting Copycat Agents in Behavioral Cloning from Observation
+(de Haan et al., "Causal Confusion in Imitation Learning", NeurIPS 2019; Wen
+et al., "Fighting Copycat Agents in Behavioral Cloning from Observation
 Histories", NeurIPS 2020). Replacing the action history of a random fraction
 of the training windows by the *empty* history forces those windows to be
 predicted from the frames, state and instruction alone. The empty history is

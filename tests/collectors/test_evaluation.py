@@ -175,6 +175,8 @@ class TestEvaluate:
         assert resumed["tasks"] == whole["tasks"] and resumed["env_steps"] == whole["env_steps"]
         assert len(log.read_text().splitlines()) == 1 + 4  # the cut line is gone
         assert json.loads((log.parent / "results.json").read_text())["mean_success_rate"] == whole["mean_success_rate"]
+        again = evaluate(**args, out_dir=log.parent, resume=True, workers=2)  # all done: nothing runs
+        assert again["records"] == resumed["records"]
 
         with pytest.raises(ValueError, match=r"episodes.jsonl: logged under other settings \(episodes_per_task differ"):
             evaluate(**(args | dict(episodes_per_task=5)), out_dir=log.parent, resume=True)
