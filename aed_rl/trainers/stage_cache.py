@@ -94,7 +94,13 @@ class StageCache:
         try:
             build(tmp)
             (tmp / META_NAME).write_text(json.dumps({"stage": stage, "fingerprint": key, **(info or {})}, indent=1))
-            os.replace(tmp, self.path(stage, key))
+            try:
+                os.replace(tmp, self.path(stage, key))
+            except OSError:
+                if self.lookup(stage, key) is None:
+                    raise
+                # another process (a run beside this one) built it meanwhile: the first artefact wins
+                shutil.rmtree(tmp, ignore_errors=True)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

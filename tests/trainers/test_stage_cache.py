@@ -53,3 +53,16 @@ def test_a_failed_build_leaves_no_artefact(tmp_path):
     with pytest.raises(RuntimeError):
         cache.get_or_build("features", "k", boom)
     assert cache.lookup("features", "k") is None and list(tmp_path.iterdir()) == []
+
+
+def test_a_stage_built_meanwhile_by_another_run_wins_and_the_late_build_is_dropped(tmp_path):
+    cache = StageCache(tmp_path)
+
+    def late(directory):
+        (directory / "value.txt").write_text("late")
+        # a run beside this one finishes the same stage first
+        cache.get_or_build("vae", "k", lambda d: (d / "value.txt").write_text("first"))
+
+    path = cache.get_or_build("vae", "k", late)
+    assert (path / "value.txt").read_text() == "first"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["vae-k"]  # no temporary directory left
