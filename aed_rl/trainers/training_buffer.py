@@ -42,7 +42,14 @@ from tensordict.utils import NestedKey
 from torchrl.data import RandomSampler, TensorDictReplayBuffer
 from torchrl.envs.transforms import Compose
 
-from aed_rl.data import DemonstrationDataset, HistoryDropout, MinMaxNormalizer, WindowFeature, WindowSampler, WindowTransform
+from aed_rl.data import (
+    DemonstrationDataset,
+    HistoryDropout,
+    MinMaxNormalizer,
+    WindowFeature,
+    WindowSampler,
+    WindowTransform,
+)
 from aed_rl.keys import (
     CURRENT_LATENT_KEY,
     EPISODE_ID_KEY,
