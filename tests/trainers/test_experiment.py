@@ -1,12 +1,11 @@
 """aed-rl experiment: a tiny experiment over a real dm_control collection, end to end, and the shipped files."""
-import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
 from aed_rl.cli import main
-from aed_rl.trainers import TrainConfig, load_checkpoint
+from aed_rl.trainers import load_checkpoint
 from aed_rl.trainers import experiment as ex
 from aed_rl.trainers import trainer
 
@@ -146,21 +145,24 @@ def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_p
 
 
 def test_shipped_experiments_resolve_and_share_runs(tmp_path):
-    has_policy = "policy" in {f.name for f in dataclasses.fields(TrainConfig)}
     plans = {}
     for path in sorted(ex.EXPERIMENTS_DIR.glob("*.toml")):
         spec = ex.load_experiment(path.stem)
         plans[path.stem] = {(r.variant, r.seed): r for r in ex.plan_runs(spec, tmp_path)}
-        for (variant, _), run in plans[path.stem].items():
-            uses_policy = any(o.startswith("policy=") for o in spec.variants[variant])
-            if run.error:  # only the baselines' policy= variants may fail, until TrainConfig.policy lands
-                assert uses_policy and not has_policy and "policy" in run.error, run.error
+        for run in plans[path.stem].values():
+            assert not run.error, f"{path.stem}: {run.variant}: {run.error}"
             assert run.eval.episodes_per_task >= 20 and run.eval.tasks
-    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines"}
+    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout"}
     assert len(ex.load_experiment("ablation").seeds) >= 2
-    full = plans["ablation"][("Full", 0)].cfg.run_dir
-    assert plans["design_ablations"][("Full", 0)].cfg.run_dir == full == plans["baselines"][("aed", 0)].cfg.run_dir
-    assert plans["ablation"][("-MT", 0)].cfg.run_dir != full
+    ablation, dropout, design, baselines = ({v: r.cfg.run_dir for v, r in plans[n].items()}
+                                            for n in ("ablation", "history_dropout", "design_ablations", "baselines"))
+    assert ablation[("Full", 0)] == dropout[("Full", 0)] == baselines[("aed", 0)]
+    assert ablation[("-MT-VC-AED", 0)] == dropout[("-MT-VC-AED", 0)]
+    assert ablation[("-MT", 0)] != ablation[("Full", 0)] != dropout[("Full+drop0.5", 0)]
+    # design_ablations trains with history dropout, so it shares history_dropout.toml's ladder
+    assert design[("Full", 0)] == dropout[("Full+drop0.5", 0)] == baselines[("aed+drop0.5", 0)]
+    assert design[("no sampling (-MT)", 0)] == dropout[("-MT+drop0.5", 0)]
+    assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
     assert alone.data.resolved_tasks() == joint.data.resolved_tasks()[:5] == alone.eval.tasks
