@@ -53,8 +53,6 @@ def history_reliance(windows: CheckpointWindows, rows: torch.Tensor, *, steps: i
     ratios near 1 mean the chunk hardly depends on the history.
     """
     model = windows.model
-    history_keys = [k for k in (model.keys.token_ids, model.keys.token_mask, model.keys.aggregated_action)
-                    if k in model.condition_keys]
     sampler = FlowMatchingSampler(model, steps=steps)
     generator = torch.Generator().manual_seed(seed)
     errors: dict[str, list[torch.Tensor]] = {name: [] for name in HISTORIES}
@@ -66,7 +64,7 @@ def history_reliance(windows: CheckpointWindows, rows: torch.Tensor, *, steps: i
                   "other_task": _donors(tasks, False, generator)}
         for name, donor in donors.items():
             swapped = td.clone(False)
-            for key in history_keys:
+            for key in model.history_keys:
                 swapped.set(key, td.get(key)[donor])
             errors[name].append(_chunk_error(sampler.sample(swapped, noise=noise), td))
     mse = {name: torch.cat(e).mean().item() for name, e in errors.items()}

@@ -93,7 +93,7 @@ class _Job:
     seed: int
     task_set_seed: int
     max_steps: int | None
-    env_kwargs: tuple[tuple[str, object], ...]
+    env_kwargs: dict[str, object]
     video_episodes: int
     video_dir: str | None
 
@@ -103,7 +103,7 @@ def _policy_for(policy: nn.Module | Callable[[str], Policy], task: str) -> Polic
 
 
 def _build_env(env_factory: Callable[..., EnvBase], job: _Job) -> tuple[EnvBase, int]:
-    env = env_factory(job.task, task_set_seed=job.task_set_seed, max_steps=job.max_steps, **dict(job.env_kwargs))
+    env = env_factory(job.task, task_set_seed=job.task_set_seed, max_steps=job.max_steps, **job.env_kwargs)
     limit = job.max_steps or getattr(env, "max_steps", None)
     if limit is None:
         env.close()
@@ -268,7 +268,7 @@ def evaluate(
     chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
     chunk = max(1, min(episodes_per_task, chunk))
     jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
-                 tuple(sorted((env_kwargs or {}).items())), video_episodes, video_dir)
+                 settings["env_kwargs"], video_episodes, video_dir)
             for task, episodes in remaining.items() for i in range(0, len(episodes), chunk)]
     bar = tqdm(total=len(tasks) * episodes_per_task, initial=len(records), desc="evaluate", unit="ep",
                disable=not progress)

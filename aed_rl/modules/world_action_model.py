@@ -264,13 +264,19 @@ class AEDWorldActionModel(TensorDictModuleBase):
         return self
 
     @property
+    def history_keys(self) -> list[NestedKey]:
+        """The dictionary input (the past actions, encoded): none without an action encoder (-AED,
+        vision-only), the aggregated endpoints for the MLP encoding, else the FAST ids and mask."""
+        k = self.keys
+        if self.action_encoder is None:
+            return []
+        return [k.aggregated_action] if self.action_encoding == "mlp" else [k.token_ids, k.token_mask]
+
+    @property
     def condition_keys(self) -> list[NestedKey]:
         """Inputs needed to condition the action expert (inference inputs)."""
         k = self.keys
-        out = [k.history_latent, k.state, k.instruction_embedding]
-        if self.action_encoder is not None:
-            out += [k.aggregated_action] if self.action_encoding == "mlp" else [k.token_ids, k.token_mask]
-        return out
+        return [k.history_latent, k.state, k.instruction_embedding, *self.history_keys]
 
     @property
     def in_keys(self) -> list[NestedKey]:
