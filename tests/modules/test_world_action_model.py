@@ -65,11 +65,11 @@ class TestAblations:
         assert _param_names(mlp, "action_encoder.mlp") and not _param_names(mlp, "action_encoder.table")
         cross = make_model(injection="cross_attention")
         assert _param_names(cross, "mot.action_layers.0.injection_attn")
+        assert not _param_names(full, "mot.action_layers.0.injection_attn")
         # the dictionary input is read only where an action encoder exists
         assert full.history_keys == no_vc.history_keys == [K.TOKEN_IDS_KEY, K.TOKEN_MASK_KEY]
         assert mlp.history_keys == [K.AGGREGATED_ACTION_KEY] and none.history_keys == vision.history_keys == []
         assert K.TOKEN_IDS_KEY not in none.condition_keys and K.TOKEN_IDS_KEY in full.condition_keys
-        assert not _param_names(full, "mot.action_layers.0.injection_attn")
 
     def test_memory_source(self, make_model):
         latent, video = make_model(), make_model(memory_source="video_tokens")
