@@ -166,7 +166,7 @@ def _plot(results: Mapping, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = list(results["variants"])
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(names) + 1.5), 3.5))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(names) + 1.5), 3.5))
     for i, name in enumerate(names):
         v = results["variants"][name]
         if v["mean_success_rate"] is None:
