@@ -18,7 +18,8 @@ seed 0 first, so a budget cut short still compares all variants):
    killed one resumes from its last checkpoint, and experiments that share a
    run (the full model of ``ablation`` and ``design_ablations``) train it once;
 3. evaluate each finished run once, cached as ``<run>/eval-<key>/results.json``;
-4. write ``<out>/NAME/results.{json,md,png}`` (:mod:`aed_rl.analysis.comparison`).
+4. write ``<out>/NAME/results.{json,md,png}`` (:mod:`aed_rl.analysis.comparison`); with
+   command-line overrides ``<out>/NAME--key=value/`` instead (:func:`report_dir`).
 
 Rerunning the command continues where it stopped; ``report_only`` aggregates
 whatever has finished and runs nothing.
@@ -33,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -374,13 +376,24 @@ def _settings(spec: ExperimentSpec, runs: Sequence[PlannedRun], overrides: Seque
     }
 
 
+def report_dir(spec: ExperimentSpec, out: str | Path, overrides: Sequence[str] = ()) -> Path:
+    """``OUT/NAME``, or ``OUT/NAME--key=value--...`` with command-line overrides, so that a report at
+    another budget (``--steps 4000``) does not overwrite the one at the file's settings."""
+    if not overrides:
+        return Path(out) / spec.name
+    suffix = "--".join(re.sub(r"[^\w.,=+-]", "_", o.strip()) for o in overrides)
+    if len(suffix) > 100:  # a file name has at most 255 bytes
+        suffix = fingerprint(list(overrides))
+    return Path(out) / f"{spec.name}--{suffix}"
+
+
 def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, only: Sequence[str] = (),
                    overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True) -> dict:
     """Train, evaluate and compare every run of ``spec`` that is not done yet; returns the results dict.
 
     Args:
         spec: the experiment (:func:`load_experiment`).
-        out: the root of datasets (``data-*``), runs (``runs/*``) and reports (``NAME/``).
+        out: the root of datasets (``data-*``), runs (``runs/*``) and reports (:func:`report_dir`).
 
     Keyword Args:
         only: train and evaluate only these variants (the report still covers all of them).
@@ -413,7 +426,7 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         v["overrides"] = spec.variants[name]
     results = {"experiment": spec.name, "description": spec.description,
                "settings": _settings(spec, runs, overrides), "variants": variants}
-    paths = write_comparison(results, out / spec.name)
+    paths = write_comparison(results, report_dir(spec, out, overrides))
     print(f"results: {', '.join(map(str, paths))}")
     return results
 
@@ -429,7 +442,8 @@ def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
     available = ", ".join(sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml")))
     parser.add_argument("name", help=f"an experiment of configs/experiments ({available}) or a .toml path")
     parser.add_argument("--out", default="runs/experiments",
-                        help="root of datasets, runs and reports (report: OUT/NAME/results.{json,md,png})")
+                        help="root of datasets, runs and reports (report: OUT/NAME/results.{json,md,png}; "
+                             "OUT/NAME--key=value/ with overrides or --steps)")
     parser.add_argument("--only", action="append", default=[], metavar="VARIANT",
                         help="train/evaluate only this variant (repeatable; write --only=-MT for names that "
                              "start with '-'); the report still covers every variant")
@@ -452,5 +466,5 @@ def run_experiment_command(args: argparse.Namespace) -> int:
     except ExperimentError as err:
         print(f"aed-rl experiment: {err}", file=sys.stderr)
         return 2
-    print((Path(args.out) / spec.name / "results.md").read_text(), end="")
+    print((report_dir(spec, args.out, overrides) / "results.md").read_text(), end="")
     return 0

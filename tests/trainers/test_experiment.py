@@ -125,9 +125,24 @@ def test_report_aggregates_what_has_finished_without_running_anything(out, monke
     assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress", "optim.lr=2e-4"]) == 0
     printed = capsys.readouterr().out
     assert "| full |" in printed and "not started" in printed
-    saved = json.loads((out / "tiny_report" / "results.json").read_text())
+    report = out / "tiny_report--optim.lr=2e-4"  # the overrides' own report: not the file's settings
+    saved = json.loads((report / "results.json").read_text())
     assert saved["variants"]["full"]["runs"][0]["status"] == "evaluated"
-    assert saved["variants"]["-MT"]["mean_success_rate"] is None and (out / "tiny_report" / "results.png").is_file()
+    assert saved["variants"]["-MT"]["mean_success_rate"] is None and (report / "results.png").is_file()
+
+    assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress"]) == 0
+    at_file_settings = json.loads((out / "tiny_report" / "results.json").read_text())
+    assert at_file_settings["variants"]["full"]["runs"][0]["status"] == "not started"
+    assert json.loads((report / "results.json").read_text()) == saved  # not overwritten
+
+
+def test_report_directories_name_the_overrides_as_a_file_name_can(tmp_path):
+    spec = ex.load_experiment("ablation")
+    assert ex.report_dir(spec, tmp_path) == tmp_path / "ablation"
+    assert ex.report_dir(spec, tmp_path, ["optim.steps=2000"]) == tmp_path / "ablation--optim.steps=2000"
+    assert ex.report_dir(spec, tmp_path, ['data.tasks=["reach-v3"]']).name == "ablation--data.tasks=__reach-v3__"
+    long = [f"model.width={i}" for i in range(20)]
+    assert ex.report_dir(spec, tmp_path, long) == tmp_path / f"ablation--{ex.fingerprint(long)}"
 
 
 def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_path, capsys):
