@@ -211,7 +211,8 @@ class TrainConfig:
         history_dropout: chance that a training window's action history is
             replaced by the empty one of an episode's first step
             (:class:`~aed_rl.data.HistoryDropout`; AED only, default 0: off), against
-            the copycat shortcut of imitating from past actions.
+            the copycat shortcut of imitating from past actions. A prefix that reads no
+            past actions (vision-only, -AED) leaves it nothing to drop: no effect.
         seed: seeds every stage.
         threads: ``torch.set_num_threads`` (0: leave torch's default).
         log_every: steps between logged rows / progress-bar updates.

@@ -96,6 +96,17 @@ def _log(logger, metrics: dict[str, float], step: int, extra: dict[str, float]) 
         logger.log_scalar(name, value, step=step)
 
 
+def _history_dropout(cfg: TrainConfig, model: torch.nn.Module, dataset: DemonstrationDataset,
+                     prepared) -> HistoryDropout | None:
+    """``cfg.history_dropout`` over the history the model reads; ``None`` when off or when it reads none
+    (vision-only, -AED: nothing to drop)."""
+    keys = model.history_keys if cfg.history_dropout else []
+    if not keys:
+        return None
+    features = prepared.history_features()
+    return HistoryDropout(empty_history(dataset, {key: features[key] for key in keys}), cfg.history_dropout)
+
+
 def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | None = None,
           buffer: ReplayBuffer | None = None) -> TrainResult:
     """Run the stages (cached) and train the world model; write ``<run_dir>/checkpoint.pt``.
@@ -132,17 +143,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     if not info.is_main:
         prepared = prepare_stages(dataset, cfg)
     states = state_normalizer(dataset)
-    if buffer is None:
-        dropout = (HistoryDropout(empty_history(dataset, prepared.history_features()), cfg.history_dropout)
-                   if cfg.history_dropout else None)
-        buffer = make_training_buffer(dataset, make_window_sampler(dataset, cfg, prepared, states),
-                                      cfg.optim.batch_size, history_dropout=dropout)
 
     # -- model, loss, optimiser, schedule
     seed_everything(cfg.seed)
     dims = network_dims(cfg, dataset, prepared)
     model = build_network(cfg.policy, dataclasses.asdict(cfg.model_config()), dims, switches=cfg.model_switches(),
                           baseline=dataclasses.asdict(cfg.baseline))
+    if buffer is None:
+        buffer = make_training_buffer(dataset, make_window_sampler(dataset, cfg, prepared, states),
+                                      cfg.optim.batch_size, history_dropout=_history_dropout(cfg, model, dataset,
+                                                                                             prepared))
     if loss_module is None:
         loss_module = make_policy_loss(cfg, model, dims)
     params = [p for p in loss_module.parameters() if p.requires_grad]

@@ -41,3 +41,14 @@ def test_history_dropout_is_refused_outside_0_1_and_for_the_baselines(tiny_confi
         tiny_config(history_dropout=-0.1)
     with pytest.raises(ValueError, match="history_dropout is AED's; policy='act' sees no past actions"):
         tiny_config(policy="act", history_dropout=0.5)
+
+
+@pytest.mark.parametrize("switches", [{"prefix": "vision_only"}, {}])
+def test_dropout_acts_only_on_a_history_the_model_reads(tiny_dataset, tiny_config, tmp_path, switches):
+    """Vision-only reads no past actions: dropout leaves its run exactly as it is (not even an RNG draw);
+    the full model's run changes."""
+    def losses(p: float, name: str) -> list[float]:
+        return train(tiny_config(history_dropout=p, model=switches, run_dir=str(tmp_path / name))).losses
+
+    same = losses(0.0, "off") == losses(1.0, "on")
+    assert same == (switches.get("prefix") == "vision_only")
