@@ -41,7 +41,7 @@ from aed_rl.trainers.overrides import config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
 from aed_rl.trainers.run_logging import make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
-from aed_rl.trainers.stages import prepare_stages
+from aed_rl.trainers.stages import PreparedStages, prepare_stages
 from aed_rl.trainers.training_buffer import (
     empty_history,
     make_training_buffer,
@@ -97,7 +97,7 @@ def _log(logger, metrics: dict[str, float], step: int, extra: dict[str, float]) 
 
 
 def _history_dropout(cfg: TrainConfig, model: torch.nn.Module, dataset: DemonstrationDataset,
-                     prepared) -> HistoryDropout | None:
+                     prepared: PreparedStages) -> HistoryDropout | None:
     """``cfg.history_dropout`` over the history the model reads; ``None`` when off or when it reads none
     (vision-only, -AED: nothing to drop)."""
     keys = model.history_keys if cfg.history_dropout else []
