@@ -132,7 +132,7 @@ def test_report_aggregates_what_has_finished_without_running_anything(out, monke
 
     assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress"]) == 0
     at_file_settings = json.loads((out / "tiny_report" / "results.json").read_text())
-    assert at_file_settings["variants"]["full"]["runs"][0]["status"] == "not started"
+    assert at_file_settings["variants"]["full"]["runs"][0]["run_dir"] != saved["variants"]["full"]["runs"][0]["run_dir"]
     assert json.loads((report / "results.json").read_text()) == saved  # not overwritten
 
 
