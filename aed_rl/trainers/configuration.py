@@ -32,8 +32,12 @@ from aed_rl.modules import AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
 __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
-           "MODEL_SWITCHES", "POLICY_KINDS", "TOKENIZER_AGGREGATIONS"]
+           "MODEL_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS", "TOKENIZER_AGGREGATIONS"]
 
+#: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
+#: left out of an experiment's run key, and free to change when a run resumes.
+RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
+                  "logger")
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
 MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
 #: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines

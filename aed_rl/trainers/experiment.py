@@ -45,7 +45,7 @@ from pathlib import Path
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
 from aed_rl.trainers.checkpoint import load_checkpoint
-from aed_rl.trainers.configuration import TrainConfig
+from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict, load_config
 from aed_rl.trainers.stage_cache import fingerprint
 from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
@@ -56,9 +56,6 @@ __all__ = ["DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPE
 
 #: Where ``aed-rl experiment NAME`` looks for ``NAME.toml``.
 EXPERIMENTS_DIR = Path(__file__).resolve().parents[2] / "configs" / "experiments"
-#: Config fields that do not change what a run learns (left out of its key, so changing them resumes it).
-_NOT_IN_RUN_KEY = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
-                   "logger")
 
 
 class ExperimentError(ValueError):
@@ -219,9 +216,9 @@ def _changes(values: dict, defaults: dict) -> dict:
 
 def run_key(cfg: TrainConfig, data: DatasetSpec) -> str:
     """What a run learns: its config's changes from the defaults (so a new config field with a default
-    keeps old runs) minus :data:`_NOT_IN_RUN_KEY`, and its dataset."""
+    keeps old runs) minus :data:`~aed_rl.trainers.configuration.RUNTIME_FIELDS`, and its dataset."""
     changes = _changes(config_to_dict(cfg), config_to_dict(TrainConfig()))
-    return fingerprint({k: v for k, v in changes.items() if k not in _NOT_IN_RUN_KEY}, data.key())
+    return fingerprint({k: v for k, v in changes.items() if k not in RUNTIME_FIELDS}, data.key())
 
 
 def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, overrides: Sequence[str] = (),

@@ -21,7 +21,8 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict"]
+__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict",
+           "config_differences"]
 
 C = TypeVar("C")
 
@@ -99,6 +100,30 @@ def config_from_dict(cls: type[C], values: dict, where: str = "") -> C:
         Train(betas=(0.8, 0.9))
     """
     return _build(cls, values, where)
+
+
+def config_differences(saved: dict, current: dict, defaults: dict) -> dict[str, tuple[Any, Any]]:
+    """``"section.field" -> (saved value, current value)`` for every leaf where two :func:`config_to_dict`
+    outputs differ; a key ``saved`` lacks (a field added since it was written) takes its value in ``defaults``.
+
+    Examples:
+        >>> config_differences({"model": {"layers": 2}, "seed": 0}, {"model": {}, "seed": 0, "bf16": False},
+        ...                    {"model": {}, "seed": 0, "bf16": False})
+        {'model.layers': (2, None)}
+    """
+    old, new = _leaves(_deep_merge(defaults, saved)), _leaves(current)
+    return {key: (old.get(key), new.get(key)) for key in sorted(old.keys() | new.keys())
+            if old.get(key) != new.get(key)}
+
+
+def _leaves(values: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 def _parse_value(text: str) -> Any:

@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 from aed_rl.data import DemonstrationDataset, HistoryDropout
 from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
-from aed_rl.trainers.configuration import TrainConfig
+from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
 from aed_rl.trainers.deployment import deployment_state
 from aed_rl.trainers.ema import make_ema
 from aed_rl.trainers.distributed import (
@@ -37,7 +37,7 @@ from aed_rl.trainers.distributed import (
     optimizer_state,
     wrap_ddp,
 )
-from aed_rl.trainers.overrides import config_to_dict
+from aed_rl.trainers.overrides import config_differences, config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
 from aed_rl.trainers.run_logging import make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
@@ -162,8 +162,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
     ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
-    start, seconds_before = (_resume(checkpoint_path, cfg.policy, model, optimizer, scheduler, info, ema) if resume
-                             else (0, 0.0))
+    start, seconds_before = (_resume(checkpoint_path, cfg, prepared.fingerprints, model, optimizer, scheduler, info,
+                                     ema) if resume else (0, 0.0))
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
 
@@ -215,16 +215,28 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, policy: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler,
-            info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
+def _resume(path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module,
+            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
     """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from and the
-    loop seconds spent reaching it."""
+    loop seconds spent reaching it.
+
+    Refuses a checkpoint trained with other settings or stages: only :data:`RUNTIME_FIELDS` and
+    ``optim.steps`` may change (a longer run continues the cosine schedule stretched to the new length).
+    """
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
     state = load_checkpoint(path)
-    saved_policy = state.get("config", {}).get("policy", "aed")
-    if saved_policy != policy:
-        raise ValueError(f"resume: {path} trained policy={saved_policy!r}, this run has policy={policy!r}")
+    differences = {key: values for key, values in config_differences(
+        state.get("config", {}), config_to_dict(cfg), config_to_dict(TrainConfig())).items()
+        if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
+    if differences:
+        listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
+        raise ValueError(f"resume: {path} was trained with {listed}; resume it with its own settings "
+                         f"or choose another run_dir")
+    if state.get("fingerprints", fingerprints) != fingerprints:
+        changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
+        raise ValueError(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
+                         f"run's: is {cfg.dataset} the dataset it was trained on?")
     saved = state.get("world_size", 1)
     if saved != info.world_size:
         raise ValueError(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")

@@ -61,7 +61,7 @@ def test_unknown_policy_kinds_are_refused_with_the_valid_ones():
 
 def test_a_checkpoint_keeps_its_kind_resume_and_load_refuse_others(tmp_path, tiny_dataset, tiny_config):
     result = _train(tiny_config, "act", steps=2)
-    with pytest.raises(ValueError, match="trained policy='act', this run has policy='flow_matching'"):
+    with pytest.raises(ValueError, match="policy='act' \\(this run: 'flow_matching'\\)"):
         train(tiny_config(policy="flow_matching", optim=OptimConfig(steps=3, batch_size=8)), resume=True)
     with pytest.raises(ValueError, match="takes no \\['steps'\\]"):
         load_policy(result.checkpoint, steps=2)  # DDPM/ACT have no Euler steps

@@ -2,6 +2,7 @@ import pytest
 import torch
 from torchrl.data import TensorDictReplayBuffer
 
+from aed_rl.data import write_synthetic_dataset
 from aed_rl.trainers import OptimConfig, load_checkpoint, train
 
 
@@ -40,3 +41,17 @@ def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny
 def test_resume_without_a_checkpoint_says_so(tmp_path, tiny_dataset, tiny_config):
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         train(tiny_config(), resume=True)
+
+
+def test_resume_refuses_other_settings_or_data_but_not_a_longer_budget(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config(optim=OptimConfig(steps=2, batch_size=4))
+    train(cfg)
+    changed = cfg.replace(model={"layers": 1}, optim=OptimConfig(steps=2, batch_size=4, lr=1e-3))
+    with pytest.raises(ValueError, match=r"trained with model.layers=None \(this run: 1\), "
+                                         r"optim.lr=0.0001 \(this run: 0.001\);"):
+        train(changed, resume=True)
+    other = write_synthetic_dataset(tmp_path / "other", lengths=(35, 30))
+    with pytest.raises(ValueError, match="other features, tokenizer, vae stage outputs .* is .*other the dataset"):
+        train(cfg.replace(dataset=str(other.path)), resume=True)
+    longer = train(cfg.replace(optim=OptimConfig(steps=3, batch_size=4), log_every=1), resume=True)
+    assert longer.steps == 3 and len(longer.losses) == 1
