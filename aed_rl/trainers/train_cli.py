@@ -11,8 +11,8 @@ __all__ = ["add_train_arguments", "run_train"]
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="a TOML experiment file (e.g. configs/mt10_cpu.toml)")
-    parser.add_argument("--resume", action="store_true", help="continue <run_dir>/checkpoint.pt (same settings and data; "
-                                                                  "optim.steps may grow)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue <run_dir>/checkpoint.pt (same settings and data; optim.steps may grow)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides, e.g. optim.steps=2000 model.layers=2 dataset=data/mt10")
 
