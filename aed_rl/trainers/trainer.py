@@ -215,8 +215,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module,
-            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
+def _resume(path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+            scheduler, info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
     """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from and the
     loop seconds spent reaching it.
 
