@@ -78,6 +78,10 @@ def _eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task-set-seed", type=int, default=EVAL_TASK_SET_SEED,
                         help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the env's)")
+    parser.add_argument("--execute-steps", type=int, default=None,
+                        help="actions executed per predicted chunk before replanning (default: the training config's)")
+    parser.add_argument("--euler-steps", type=int, default=None,
+                        help="flow-matching Euler steps K per chunk (default: the training config's)")
     parser.add_argument("--workers", type=int, default=1, help="processes with one torch thread each")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
@@ -94,7 +98,13 @@ def _eval(args: argparse.Namespace) -> int:
     from aed_rl.trainers import load_policy
 
     torch.set_num_threads(args.threads)
-    policy = load_policy(args.checkpoint)
+    policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
+                                                       ("steps", args.euler_steps)) if value is not None}
+    try:
+        policy = load_policy(args.checkpoint, **policy_settings)
+    except ValueError as err:  # a foreign checkpoint, or settings the policy does not take
+        print(f"aed-rl eval: {err}", file=sys.stderr)
+        return 2
     tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
     if not tasks:
         print(f"aed-rl eval: {args.checkpoint} records no training tasks; pass --tasks", file=sys.stderr)
@@ -102,7 +112,7 @@ def _eval(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
     evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
              max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
-             progress=not args.no_progress,
+             progress=not args.no_progress, policy_settings=policy_settings,
              env_kwargs={"image_size": getattr(policy, "image_size", None) or policy.vae.image_size})
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -35,6 +36,15 @@ def test_eval_of_a_trained_checkpoint_prints_the_table(tmp_path, capsys):
     assert "| reach-v3 | 0 % |" in out and "**mean**" in out
     results = run.checkpoint.parent / "eval"
     assert (results / "results.json").is_file() and len(list((results / "videos").iterdir())) == 1
+
+    # replanning every action with one Euler step: recorded with the results
+    replan = tmp_path / "replan"
+    assert main(["eval", str(run.checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "3",
+                 "--execute-steps", "1", "--euler-steps", "1", "--out", str(replan), "--no-progress"]) == 0
+    settings = json.loads((replan / "results.json").read_text())["settings"]
+    assert settings["policy_settings"] == {"execute_steps": 1, "steps": 1}
+    assert main(["eval", str(run.checkpoint), "--execute-steps", "99", "--no-progress"]) == 2
+    assert "execute_steps=99 must lie in [1, horizon=" in capsys.readouterr().err
 
 
 def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_path, capsys, monkeypatch):

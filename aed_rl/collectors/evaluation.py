@@ -197,6 +197,7 @@ def evaluate(
     progress: bool = True,
     resume: bool = False,
     env_kwargs: Mapping | None = None,
+    policy_settings: Mapping | None = None,
     env_factory: Callable[..., EnvBase] = make_env,
 ) -> dict:
     """Roll ``policy`` out on every task and report success with 95 % Wilson intervals.
@@ -224,6 +225,8 @@ def evaluate(
         resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
             settings, else ``ValueError``), and count the wall time they took in ``seconds``.
         env_kwargs: more keyword arguments of ``env_factory`` (e.g. ``image_size``).
+        policy_settings: how ``policy`` was set up when that is not its default (e.g.
+            ``{"execute_steps": 4}``): recorded in ``settings``, so a resumed log must match.
         env_factory: ``(task, *, task_set_seed, max_steps, **env_kwargs) -> EnvBase`` (default
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
 
@@ -253,6 +256,8 @@ def evaluate(
     start = time.perf_counter()
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
                     max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
+    if policy_settings:  # only when given: the logs of default evaluations keep resuming
+        settings["policy_settings"] = dict(policy_settings)
     log = None if out_dir is None else EpisodeLog(Path(out_dir) / EPISODE_LOG_NAME,
                                                     dict(settings, video_episodes=video_episodes))
     logged, earlier_seconds = log.load() if resume else ([], 0.0)
