@@ -155,6 +155,18 @@ def _experiment(args: argparse.Namespace) -> int:
     return run_experiment_command(args)
 
 
+def _compare_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.analysis.significance import add_compare_arguments
+
+    add_compare_arguments(parser)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from aed_rl.analysis.significance import run_compare
+
+    return run_compare(args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {
     "info": (_info_args, _info),
     "collect": (_collect_args, _collect),
@@ -163,6 +175,7 @@ COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[a
     "demo": (_demo_args, _demo),
     "analyze": (_analyze_args, _analyze),
     "experiment": (_experiment_args, _experiment),
+    "compare": (_compare_args, _compare),
 }
 
 

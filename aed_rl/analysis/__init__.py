@@ -6,7 +6,9 @@
 - :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. D.3);
 - :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. E.1, Theorem 1);
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
-- :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``.
+- :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``;
+- :mod:`~aed_rl.analysis.significance`: two evaluations compared, episode by episode where they
+  ran the same episodes (``aed-rl compare``).
 """
 from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
 from aed_rl.analysis.retrieval import RetrievalFrequency, group_coverage, plot_retrieval_heatmap, retrieval_frequency
@@ -15,10 +17,12 @@ from aed_rl.analysis.skills import SKILLS, label_dataset, label_episode, skill_f
 from aed_rl.analysis.success import TaskResult, summarize, wilson_interval, write_results
 from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_marginal, window_sampling_table
 
-#: Names that need the trainers (checkpoint loading), imported on first use so that
-#: ``aed_rl.analysis.success`` stays light for the collectors.
+#: Names imported on first use so that ``aed_rl.analysis.success`` stays light for the collectors:
+#: those that need the trainers (checkpoint loading) or scipy.stats.
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
-         "history_reliance": "history_reliance", "run_analyses": "report"}
+         "history_reliance": "history_reliance", "run_analyses": "report",
+         "compare_evaluations": "significance", "mcnemar_exact_p": "significance",
+         "two_proportion_z_test": "significance"}
 
 
 def __getattr__(name: str):
@@ -38,4 +42,5 @@ __all__ = [
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
     "history_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
+    "compare_evaluations", "mcnemar_exact_p", "two_proportion_z_test",
 ]

@@ -1,0 +1,59 @@
+import json
+import math
+
+import pytest
+
+from aed_rl.analysis import compare_evaluations, mcnemar_exact_p, two_proportion_z_test
+from aed_rl.cli import main
+
+
+def _records(outcomes, seed_offset=0):
+    """Episode records of one task: ``outcomes[e]`` is episode e's success."""
+    return [{"task": "reach-v3", "episode": e, "seed": 100 + e + seed_offset, "success": s, "length": 10}
+            for e, s in enumerate(outcomes)]
+
+
+def test_z_test_by_hand():
+    # 6/10 vs 3/10: pooled 0.45, se = sqrt(0.45 * 0.55 * 0.2) = 0.2225, z = 0.3 / 0.2225
+    z, p = two_proportion_z_test(6, 10, 3, 10)
+    assert z == pytest.approx(0.3 / math.sqrt(0.45 * 0.55 * 0.2))
+    assert p == pytest.approx(math.erfc(z / math.sqrt(2)))
+    assert two_proportion_z_test(3, 10, 6, 10)[0] == pytest.approx(-z)
+    assert two_proportion_z_test(10, 10, 5, 5) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="evaluation b has 6 successes in 5 episodes"):
+        two_proportion_z_test(1, 2, 6, 5)
+
+
+def test_mcnemar_counts_only_the_disagreements():
+    # 5 disagreements all one way: p = 2 * 0.5**5
+    assert mcnemar_exact_p(5, 0) == pytest.approx(2 * 0.5 ** 5)
+    assert mcnemar_exact_p(0, 0) == 1.0
+
+
+def test_same_episodes_pair_up_and_different_ones_do_not():
+    a = _records([1, 1, 1, 1, 1, 0, 0, 0])
+    b = _records([1, 1, 1, 0, 0, 0, 0, 1])
+    paired = compare_evaluations(a, b)
+    assert paired.paired and (paired.only_a, paired.only_b) == (2, 1)
+    assert paired.successes == (5, 4) and paired.episodes == (8, 8)
+    assert paired.p_paired == pytest.approx(mcnemar_exact_p(2, 1))
+    other_seeds = compare_evaluations(a, _records([1, 1, 1, 0, 0, 0, 0, 1], seed_offset=1))
+    assert not other_seeds.paired and other_seeds.p_paired is None
+    assert other_seeds.p_unpaired == pytest.approx(paired.p_unpaired)
+    with pytest.raises(ValueError, match="evaluation b lacks 'seed'"):
+        compare_evaluations(a, [{"task": "reach-v3", "episode": 0, "success": True}])
+
+
+def test_compare_command_reads_two_evaluations(tmp_path, capsys):
+    for name, outcomes in (("a", [1, 1, 1, 1, 0, 0]), ("b", [0, 0, 0, 0, 0, 0])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps({"records": _records(outcomes)}))
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b" / "results.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| 66.7 % (4) | 6 |" in out and "4 solved by a alone, 0 by b alone" in out
+    assert f"McNemar p = {2 * 0.5 ** 4:.3f}" in out
+    # two runs a side (e.g. two training seeds), pooled; run i of a pairs with run i of b
+    assert main(["compare", f"{tmp_path / 'a'},{tmp_path / 'a'}", f"{tmp_path / 'b'},{tmp_path / 'b'}"]) == 0
+    assert "8 solved by a alone, 0 by b alone" in capsys.readouterr().out
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+    assert "missing not found: not a finished evaluation" in capsys.readouterr().err
