@@ -21,8 +21,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict",
-           "config_differences"]
+__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict", "config_differences"]
 
 C = TypeVar("C")
 
