@@ -134,6 +134,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     checkpoint_path = run_dir / CHECKPOINT_NAME
     if not resume and info.is_main and checkpoint_path.exists():
         raise ValueError(f"{checkpoint_path} exists: pass resume=True (--resume) or choose another run_dir")
+    saved_state = _resumable_state(checkpoint_path, cfg, info) if resume else None  # refused before any stage runs
 
     # -- data: cached stages (rank 0 builds, the others then read the cache) and the buffer
     dataset = DemonstrationDataset(cfg.dataset)
@@ -162,8 +163,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
     ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
-    start, seconds_before = (_resume(checkpoint_path, cfg, prepared.fingerprints, model, optimizer, scheduler, info,
-                                     ema) if resume else (0, 0.0))
+    start, seconds_before = (_resume(saved_state, checkpoint_path, cfg, prepared.fingerprints, model, optimizer,
+                                     scheduler, info, ema) if resume else (0, 0.0))
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
 
@@ -215,14 +216,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
-def _resume(path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-            scheduler, info: DistInfo, ema: torch.nn.Module | None) -> tuple[int, float]:
-    """Load model, optimiser, schedule and RNG from ``path``; returns the step to continue from and the
-    loop seconds spent reaching it.
-
-    Refuses a checkpoint trained with other settings or stages: only :data:`RUNTIME_FIELDS` and
-    ``optim.steps`` may change (a longer run continues the cosine schedule stretched to the new length).
-    """
+def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
+    """The checkpoint at ``path``, refused when it was trained with other settings: only
+    :data:`RUNTIME_FIELDS` and ``optim.steps`` may change (a longer run continues the cosine schedule
+    stretched to the new length)."""
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
     state = load_checkpoint(path)
@@ -233,13 +230,22 @@ def _resume(path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Mo
         listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
         raise ValueError(f"resume: {path} was trained with {listed}; resume it with its own settings "
                          f"or choose another run_dir")
+    saved = state.get("world_size", 1)
+    if saved != info.world_size:
+        raise ValueError(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")
+    return state
+
+
+def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module,
+            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo,
+            ema: torch.nn.Module | None) -> tuple[int, float]:
+    """Load model, optimiser, schedule and RNG from the checkpoint ``state`` (of :func:`_resumable_state`)
+    once its stage outputs match ``fingerprints``; returns the step to continue from and the loop seconds
+    spent reaching it."""
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise ValueError(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
                          f"run's: is {cfg.dataset} the dataset it was trained on?")
-    saved = state.get("world_size", 1)
-    if saved != info.world_size:
-        raise ValueError(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
