@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 __all__ = ["add_train_arguments", "run_train"]
 
@@ -17,13 +18,28 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="config overrides, e.g. optim.steps=2000 model.layers=2 dataset=data/mt10")
 
 
+def _refused(err: Exception) -> int:
+    print(f"aed-rl train: {err}", file=sys.stderr)
+    return 2
+
+
 def run_train(args: argparse.Namespace) -> int:
+    """Exit 2 with the message, not a traceback, for a bad config, dataset or checkpoint."""
+    from aed_rl.data import DemonstrationDataset
     from aed_rl.trainers.configuration import TrainConfig
     from aed_rl.trainers.overrides import load_config
-    from aed_rl.trainers.trainer import train
+    from aed_rl.trainers.trainer import RunRefused, train
 
-    cfg = load_config(TrainConfig, args.config, args.overrides)
-    result = train(cfg, resume=args.resume)
+    try:
+        cfg = load_config(TrainConfig, args.config, args.overrides)
+        if cfg.dataset:
+            DemonstrationDataset(cfg.dataset)  # named before any stage runs
+    except (FileNotFoundError, TypeError, ValueError) as err:
+        return _refused(err)
+    try:
+        result = train(cfg, resume=args.resume)
+    except (FileNotFoundError, RunRefused) as err:
+        return _refused(err)
     print(f"trained {result.steps} steps: final loss {result.losses[-1] if result.losses else float('nan'):.4f}, "
           f"{result.samples_per_second:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f} %")
     print(f"policy: {cfg.policy}, {result.parameters / 1e6:.2f} M trainable parameters")

@@ -49,9 +49,13 @@ from aed_rl.trainers.training_buffer import (
     state_normalizer,
 )
 
-__all__ = ["train", "train_step", "TrainResult", "CHECKPOINT_NAME"]
+__all__ = ["train", "train_step", "TrainResult", "RunRefused", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+
+
+class RunRefused(ValueError):
+    """:func:`train` will not run ``cfg``: no dataset, a checkpoint it would overwrite, or one it cannot resume."""
 
 
 @dataclass
@@ -125,7 +129,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
             :func:`~aed_rl.trainers.training_buffer.make_training_buffer`).
     """
     if not cfg.dataset:
-        raise ValueError("TrainConfig.dataset is empty: give the demonstration dataset's directory")
+        raise RunRefused("TrainConfig.dataset is empty: give the demonstration dataset's directory")
     info = init_distributed()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -133,7 +137,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / CHECKPOINT_NAME
     if not resume and info.is_main and checkpoint_path.exists():
-        raise ValueError(f"{checkpoint_path} exists: pass resume=True (--resume) or choose another run_dir")
+        raise RunRefused(f"{checkpoint_path} exists: pass resume=True (--resume) or choose another run_dir")
     saved_state = _resumable_state(checkpoint_path, cfg, info) if resume else None  # refused before any stage runs
 
     # -- data: cached stages (rank 0 builds, the others then read the cache) and the buffer
@@ -228,11 +232,11 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
         if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
     if differences:
         listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
-        raise ValueError(f"resume: {path} was trained with {listed}; resume it with its own settings "
+        raise RunRefused(f"resume: {path} was trained with {listed}; resume it with its own settings "
                          f"or choose another run_dir")
     saved = state.get("world_size", 1)
     if saved != info.world_size:
-        raise ValueError(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")
+        raise RunRefused(f"resume: {path} was written by {saved} process(es), this run has {info.world_size}")
     return state
 
 
@@ -244,14 +248,14 @@ def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model
     spent reaching it."""
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
-        raise ValueError(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
+        raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
                          f"run's: is {cfg.dataset} the dataset it was trained on?")
     model.load_state_dict(state["model"])
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     if ema is not None:
         if "ema" not in state:
-            raise ValueError(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
+            raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
         ema.load_state_dict(state["ema"])
     if info.rank == 0:
         set_rng_state(state["rng"])

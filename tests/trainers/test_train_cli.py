@@ -17,6 +17,23 @@ def test_train_command_runs_and_resumes(tmp_path, capsys):
     assert "trained 4 steps" in capsys.readouterr().out
 
 
+def test_train_command_names_bad_input_without_a_traceback(tmp_path, capsys):
+    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25))
+    base = ["train", "--config", str(CONFIGS / "tiny.toml"), f"run_dir={tmp_path / 'run'}", "progress=false"]
+    cases = [
+        ([f"dataset={tmp_path / 'ds'}", "model.layerz=2"], "unknown key(s) ['layerz']"),
+        ([f"dataset={tmp_path / 'missing'}"], str(tmp_path / "missing")),
+        ([f"dataset={tmp_path / 'ds'}", "--resume"], "nothing to resume"),
+    ]
+    for extra, message in cases:
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("aed-rl train: ") and message in err and "Traceback" not in err
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")  # a run a plain `train` would overwrite
+    assert main(base + [f"dataset={tmp_path / 'ds'}"]) == 2
+    assert "exists: pass resume=True (--resume)" in capsys.readouterr().err
+
+
 TINY = ["preset=tiny", "model={}", "threads=1", "progress=false", "vae.latent_channels=8", "vae.width=16",
         "vae.stages=2", "vae.steps=2", "vae.batch_size=4", "features.target_dim=8", "features.target_stages=2",
         "features.text_dim=16", "optim.steps=2", "optim.batch_size=2"]
