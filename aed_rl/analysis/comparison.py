@@ -6,7 +6,9 @@ each seed's mean over tasks, and its 95 % Wilson interval pools every
 episode of every seed (``successes / episodes`` in all). The pooled interval
 counts episodes, not seeds: it says how well the episodes pin the rate down
 and leaves out the spread between training seeds, which the per-seed means
-show beside it.
+show beside it. Every variant is also tested against the first one on the
+seeds both have evaluated (:mod:`aed_rl.analysis.significance`): the
+z-test, and the exact McNemar test where the two ran the same episodes.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from aed_rl.analysis.significance import compare_evaluations, format_p
 from aed_rl.analysis.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
@@ -96,13 +99,33 @@ def pool_evaluations(summaries: Sequence[Mapping]) -> dict:
             "episodes": pooled["episodes"], "seeds": len(per_seed), "tasks": tasks}
 
 
+def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome]) -> dict | None:
+    """``runs`` against ``reference`` on the seeds both have evaluated, seed s pairing with seed s."""
+    def by_seed(outcomes):
+        return {o.seed: o.evaluation["records"] for o in outcomes if o.evaluation and o.evaluation.get("records")}
+
+    own, ref = by_seed(runs), by_seed(reference)
+    seeds = sorted(own.keys() & ref.keys())
+    if not seeds:
+        return None
+    c = compare_evaluations(*[[dict(r, run=s) for s in seeds for r in records[s]] for records in (own, ref)])
+    return {"seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
+            "p_unpaired": c.p_unpaired, "paired": c.paired, "only_variant": c.only_a, "only_reference": c.only_b,
+            "p_paired": c.p_paired}
+
+
 def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) -> dict:
-    """Per variant (in ``variants``' order): :func:`pool_evaluations` of its evaluated runs plus every run's row."""
+    """Per variant (in ``variants``' order): :func:`pool_evaluations` of its evaluated runs, every run's row
+    and, but for the first variant, ``vs_reference``: the tests against the first variant (``None``
+    without a seed that both have evaluated)."""
     out = {}
-    for variant in variants:
+    reference = [o for o in outcomes if o.variant == variants[0]] if variants else []
+    for i, variant in enumerate(variants):
         runs = [o for o in outcomes if o.variant == variant]
         out[variant] = pool_evaluations([o.evaluation for o in runs if o.evaluation is not None])
         out[variant]["runs"] = [o.row() for o in runs]
+        if i:
+            out[variant]["vs_reference"] = _against(runs, reference)
     return out
 
 
@@ -146,6 +169,18 @@ def _markdown(results: Mapping) -> str:
             cells = [f"{_percent(row['success_rate'], 0)} ({row['successes']}/{row['episodes']})"
                      if (row := v["tasks"].get(task)) else "-" for v in variants.values()]
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    tested = {name: t for name, v in variants.items() if (t := v.get("vs_reference"))}
+    if tested:
+        reference = next(iter(variants))
+        lines += ["", f"## Against {reference} (same seeds; paired: the same episodes)", "",
+                  f"| variant | seeds | success vs {reference} | z-test p | solved by it alone / by {reference} alone "
+                  "| exact McNemar p |", "|---|---|---|---|---|---|"]
+        for name, t in tested.items():
+            rates = [_percent(s / n) for s, n in zip(t["successes"], t["episodes"])]
+            paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
+                      else "not paired | -")
+            lines.append(f"| {name} | {', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | "
+                         f"{format_p(t['p_unpaired'])} | {paired} |")
     lines += ["", "## Runs", "", "| variant | seed | status | steps | train time | eval time | success | run |",
               "|---|---|---|---|---|---|---|---|"]
     for v in variants.values():

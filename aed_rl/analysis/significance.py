@@ -23,7 +23,7 @@ from typing import Mapping, Sequence
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "load_episode_records", "add_compare_arguments", "run_compare"]
+           "load_episode_records", "format_p", "add_compare_arguments", "run_compare"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -83,16 +83,17 @@ class EvaluationComparison:
         lines = ["| | evaluation | success | episodes |", "|---|---|---|---|"]
         lines += [f"| {label} | {name} | {100 * s / n:.1f} % ({s}) | {n} |"
                   for label, name, s, n in zip("ab", names, self.successes, self.episodes)]
-        lines.append(f"\ntwo-proportion z-test: z = {self.z:.2f}, p = {_p(self.p_unpaired)}")
+        lines.append(f"\ntwo-proportion z-test: z = {self.z:.2f}, p = {format_p(self.p_unpaired)}")
         if self.paired:
             lines.append(f"paired episodes (same seeds): {self.only_a} solved by a alone, {self.only_b} by b alone; "
-                         f"exact McNemar p = {_p(self.p_paired)}")
+                         f"exact McNemar p = {format_p(self.p_paired)}")
         else:
             lines.append("not paired: the two evaluations ran different episodes (tasks, counts or seeds)")
         return "\n".join(lines) + "\n"
 
 
-def _p(value: float) -> str:
+def format_p(value: float) -> str:
+    """Three decimals, or two significant digits below 0.001."""
     return f"{value:.3f}" if value >= 0.001 else f"{value:.1e}"
 
 

@@ -39,3 +39,33 @@ def test_comparison_report_lists_variants_tasks_and_runs(tmp_path):
     assert "- budget: 10 steps" in md
     assert "| full | 58.3 % | 34–75 % | 50 %, 67 % (2/2 seeds) | 18 | 10 | 90 s |" in md
     assert "| reach | 88 % (7/8) | - |" in md and "| -MT | 0 | partial | 4/10 |" in md
+
+
+def _evaluated(outcomes: list[bool], *, seed: int = 0) -> dict:
+    """An evaluation summary of reach episodes 0.. with these outcomes and their episode records."""
+    summary = _seed(reach=(sum(outcomes), len(outcomes)))
+    summary["records"] = [{"task": "reach", "episode": e, "seed": 1000 * seed + e, "success": s}
+                          for e, s in enumerate(outcomes)]
+    return summary
+
+
+def test_every_variant_is_tested_against_the_first_on_the_seeds_both_evaluated(tmp_path):
+    outcomes = [RunOutcome("full", 0, "evaluated", evaluation=_evaluated([False] * 6)),
+                RunOutcome("aed", 0, "evaluated", evaluation=_evaluated([True] * 6)),
+                RunOutcome("aed", 1, "evaluated", evaluation=_evaluated([True] * 6)),  # full has no seed 1
+                RunOutcome("other", 0, "evaluated", evaluation=_evaluated([True] * 6, seed=7)),
+                RunOutcome("late", 1, "evaluated", evaluation=_evaluated([True] * 6))]
+    variants = compare_variants(outcomes, ["full", "aed", "other", "late"])
+    assert "vs_reference" not in variants["full"] and variants["late"]["vs_reference"] is None
+    aed = variants["aed"]["vs_reference"]
+    # 6 of 6 against 0 of 6, the same episodes: all 6 disagree, each a fair coin under H0 -> p = 2 / 2^6;
+    # z = 1 / sqrt(0.25 * (1/6 + 1/6)) = 3.464, p = erfc(z / sqrt 2) = 5.3e-4
+    assert (aed["seeds"], aed["successes"], aed["episodes"], aed["paired"]) == ([0], [6, 0], [6, 6], True)
+    assert (aed["only_variant"], aed["only_reference"], aed["p_paired"]) == (6, 0, 0.03125)
+    assert aed["z"] == pytest.approx(3.4641, abs=1e-4) and aed["p_unpaired"] == pytest.approx(5.32e-4, abs=1e-6)
+    assert variants["other"]["vs_reference"]["paired"] is False  # other episode seeds
+    md = write_comparison({"experiment": "x", "variants": variants}, tmp_path)[1].read_text()
+    assert "## Against full (same seeds; paired: the same episodes)" in md
+    assert "| aed | 0 | 100.0 % vs 0.0 % | 5.3e-04 | 6 / 0 | 0.031 |" in md
+    against = md.split("## Against")[1].split("## Runs")[0]
+    assert "| other | 0 | 100.0 % vs 0.0 % | 5.3e-04 | not paired | - |" in against and "| late |" not in against
