@@ -27,17 +27,17 @@ from aed_rl.trainers.overrides import apply_overrides
 from aed_rl.trainers.stages import train_vae_stage
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiment", default="history_dropout")
     parser.add_argument("--out", default="runs/experiments", help="the experiment's --out")
     parser.add_argument("--samples", type=int, default=1024, help="frames whose reconstruction is scored")
     parser.add_argument("settings", nargs="+", help="vae.key=value[,vae.key=value...] per setting")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     run = plan_runs(load_experiment(args.experiment), args.out, progress=False)[0]
     dataset = DemonstrationDataset(run.cfg.dataset)
-    frames, tasks = dataset.steps.get(IMAGE_KEY).as_tensor(), dataset.steps.get(TASK_ID_KEY).as_tensor()
+    frames, tasks = (dataset.steps.get(key).as_subclass(torch.Tensor) for key in (IMAGE_KEY, TASK_ID_KEY))
     cache = StageCache(Path(dataset.path) / "cache")
     print("| VAE setting | R | MSE, all pixels | moving pixels | static pixels | VAE training |")
     print("|---|---|---|---|---|---|")

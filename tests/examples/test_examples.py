@@ -29,3 +29,22 @@ def test_dm_control_reacher_collects_trains_and_evaluates(tmp_path):
     row = out["eval"]["tasks"]["reacher-easy"]
     assert row["episodes"] == 1 and row["failures"] == []
     assert (tmp_path / "eval" / "results.md").is_file() and any((tmp_path / "eval" / "videos").iterdir())
+
+
+def test_vae_quality_scores_each_setting_and_caches_its_vae(tmp_path, capsys):
+    from aed_rl.data import write_synthetic_dataset
+    from aed_rl.trainers.experiment import load_experiment, plan_runs
+
+    spec = tmp_path / "tiny_vae.toml"
+    spec.write_text(f'config = "{EXAMPLES.parent / "configs" / "tiny.toml"}"\nseeds = [0]\n'
+                    '[data]\ntasks = ["reacher-easy"]\nepisodes_per_task = 2\nimage_size = 16\n'
+                    '[variants]\nfull = []\n')
+    run = plan_runs(load_experiment(spec), tmp_path / "out", progress=False)[0]
+    write_synthetic_dataset(run.cfg.dataset, lengths=(12, 9), num_tasks=1)
+    args = ["--experiment", str(spec), "--out", str(tmp_path / "out"), "--samples", "8",
+            "vae.steps=1", "vae.steps=2,vae.width=8"]
+    _load("experiments/vae_quality").main(args)
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| vae.")]
+    assert [row.split(" | ")[0] for row in rows] == ["| vae.steps=1", "| vae.steps=2,vae.width=8"]
+    assert (tmp_path / "out" / "vae_quality.png").is_file()
+    assert len(list((tmp_path / "out").glob("data-*/cache/vae-*"))) == 2  # the runs' stage cache
