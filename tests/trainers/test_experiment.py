@@ -167,7 +167,7 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         for run in plans[path.stem].values():
             assert not run.error, f"{path.stem}: {run.variant}: {run.error}"
             assert run.eval.episodes_per_task >= 20 and run.eval.tasks
-    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout"}
+    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae"}
     assert len(ex.load_experiment("ablation").seeds) >= 2
     ablation, dropout, design, baselines = ({v: r.cfg.run_dir for v, r in plans[n].items()}
                                             for n in ("ablation", "history_dropout", "design_ablations", "baselines"))
@@ -177,6 +177,7 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     # design_ablations trains with history dropout, so it shares history_dropout.toml's ladder
     assert design[("Full", 0)] == dropout[("Full+drop0.5", 0)] == baselines[("aed+drop0.5", 0)]
     assert design[("no sampling (-MT)", 0)] == dropout[("-MT+drop0.5", 0)]
+    assert plans["vae"][("Full", 0)].cfg.run_dir == dropout[("Full+drop0.5", 0)]
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
