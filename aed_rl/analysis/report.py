@@ -5,14 +5,16 @@
 3. the exact window-sampling distributions of the MT interval samplers (App. D.3);
 4. direct vs composed transition predictions and Theorem 1's bound (App. E.1);
 5. open-loop reliance on the action history: chunk error with another window's history
-   (:mod:`aed_rl.analysis.history_reliance`; not in the paper).
+   (:mod:`aed_rl.analysis.history_reliance`; not in the paper);
+6. what the frozen video VAE keeps: reconstruction error on moving vs static pixels
+   (:mod:`aed_rl.analysis.reconstruction`; not in the paper).
 
 An analysis that does not apply to the checkpoint (no dictionary, no
 transition predictor, tasks without a skill family) is reported as skipped,
 with the reason, and the others still run. Files in ``--out``
 (default ``<checkpoint dir>/analysis``): ``analysis.json``, ``analysis.md``,
 ``retrieval_frequency.png``, ``skill_similarity.png``,
-``window_sampling_V{V}.png``, ``composition.png``.
+``window_sampling_V{V}.png``, ``composition.png``, ``reconstructions.png``.
 """
 from __future__ import annotations
 
@@ -28,10 +30,12 @@ from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoin
 from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
 from aed_rl.analysis.files import write_text_atomic
 from aed_rl.analysis.history_reliance import history_reliance
+from aed_rl.analysis.reconstruction import plot_reconstructions, reconstruction_errors
 from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SOURCES, cross_task_similarity, plot_skill_similarity
 from aed_rl.analysis.window_sampling import DEFAULT_SAMPLERS, plot_window_sampling, start_span_marginal
 from aed_rl.analysis.window_sampling import window_sampling_table
+from aed_rl.keys import IMAGE_KEY
 from aed_rl.modules import ActionExperienceDictionary
 from aed_rl.objectives import interval_distribution
 
@@ -96,11 +100,20 @@ def _composition(windows: CheckpointWindows, rows: torch.Tensor, figures: Path |
             **_draw(figures, "composition.png", plot_composition, errors)}
 
 
+def _reconstruction(windows: CheckpointWindows, figures: Path | None, seed: int) -> dict:
+    frames = windows.dataset.steps.get(IMAGE_KEY).as_subclass(torch.Tensor)
+    errors = reconstruction_errors(windows.prepared.vae, frames, windows.task_ids, seed=seed)
+    middles = torch.tensor([ep["start"] + ep["length"] // 2 for ep in windows.dataset.manifest.episodes])
+    shown = middles[torch.linspace(0, len(middles) - 1, min(6, len(middles))).long()]
+    return {**errors.summary(), **_draw(figures, "reconstructions.png", plot_reconstructions,
+                                        {"VAE": windows.prepared.vae}, frames[shown])}
+
+
 def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | None = None,
                  out: str | os.PathLike | None = None, windows_per_task: int = 32, top_ids: int = 20,
                  families: dict[str, str] | None = None, seed: int = 0, batch_size: int = 64,
                  figures: bool = True) -> dict:
-    """Run the five analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
+    """Run the six analyses on ``checkpoint`` and write ``analysis.json``, ``analysis.md`` and the PNGs to ``out``.
 
     Retrieval frequency counts every full-history window of the dataset; the model-based analyses
     (similarity, composition, history reliance) use ``windows_per_task`` of them per task, drawn with ``seed``.
@@ -128,6 +141,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
         "window_sampling": _window_sampling(windows, drawn),
         "composition": _composition(windows, sample, drawn, seed, batch_size),
         "history_reliance": history_reliance(windows, sample, seed=seed, batch_size=batch_size),
+        "reconstruction": _reconstruction(windows, drawn, seed),
     }
     report["files"] = ["analysis.json", "analysis.md", *_figures(report)]
     report["out"] = str(out)
@@ -249,7 +263,8 @@ def render_markdown(report: dict) -> str:
              "## 3. Window-sampling distributions (App. D.3)", "", *_window_sampling_md(report["window_sampling"]),
              "## 4. Direct vs composed transition predictions (App. E.1)", "",
              *_composition_md(report["composition"]),
-             "## 5. Reliance on the action history (open loop)", "", *_history_reliance_md(report["history_reliance"])]
+             "## 5. Reliance on the action history (open loop)", "", *_history_reliance_md(report["history_reliance"]),
+             "## 6. What the frozen VAE keeps", "", *_reconstruction_md(report["reconstruction"])]
     return "\n".join(lines)
 
 
@@ -261,6 +276,14 @@ def _history_reliance_md(section: dict) -> list[str]:
     for name, value in section["mse"].items():
         lines.append(f"| {name} | {_number(value)} | {_number(section['ratio'][name], 2)} |")
     return lines + [""]
+
+
+def _reconstruction_md(section: dict) -> list[str]:
+    return [f"Reconstruction MSE ([-1, 1] pixels) of {section['frames']} training frames through the frozen VAE "
+            f"(R = {section['latent_tokens']} tokens per frame): {_number(section['all'])} over all pixels, "
+            f"{_number(section['moving'])} over the moving ones (far from their task's median frame: the arm "
+            f"and the objects, {100 * section['moving_fraction']:.1f} % of the pixels), "
+            f"{_number(section['static'])} over the static ones.", "", *_image(section, "reconstructions")]
 
 
 def parse_families(text: str | None) -> dict[str, str] | None:

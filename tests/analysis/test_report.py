@@ -7,7 +7,7 @@ from aed_rl.analysis.report import parse_families, run_analyses
 from aed_rl.cli import COMMANDS, main
 
 FIGURES = ("retrieval_frequency.png", "skill_similarity.png", "window_sampling_V4.png", "window_sampling_V8.png",
-           "composition.png")
+           "composition.png", "reconstructions.png")
 
 
 def _strict_json(path):
@@ -35,8 +35,13 @@ def test_analyze_command_end_to_end(runs, tmp_path, capsys):
                                                     "e_v/window"}
     assert report["window_sampling"]["intervals"]["8"]["start_span_matches_eq_app_window_marginal"]
     assert report["composition"]["theorem1"]["holds"] and report["composition"]["windows"] > 0
+    rec = report["reconstruction"]
+    assert rec["frames"] == report["dataset"]["steps"] and 0 < rec["moving_fraction"] < 1  # all of a tiny dataset
+    f = rec["moving_fraction"]
+    assert rec["all"] == pytest.approx(f * rec["moving"] + (1 - f) * rec["static"], rel=1e-4)
     markdown = (out / "analysis.md").read_text()
-    for heading in ("## 1. Retrieval", "## 2. Cross-task", "## 3. Window-sampling", "## 4. Direct vs composed"):
+    for heading in ("## 1. Retrieval", "## 2. Cross-task", "## 3. Window-sampling", "## 4. Direct vs composed",
+                    "## 6. What the frozen VAE keeps"):
         assert heading in markdown
     assert "| 1 | 37.04 % | 14.29 % | 0.00 % |" in markdown and "(composition.png)" in markdown
 
