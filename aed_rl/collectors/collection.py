@@ -7,6 +7,12 @@ worker processes with one torch thread each (two 2-thread processes on two
 cores thrash) and written by the parent through the public
 :class:`aed_rl.data.DatasetWriter`: collectors know the writer's API, never
 the storage format.
+
+With ``action_noise`` the experts' actions are executed with Gaussian noise
+while their clean actions are recorded (DART, Laskey et al. 2017): the
+episodes then visit states a little off the experts' own paths, labelled
+with the experts' corrections, which is what an imitating policy meets in
+closed loop once it drifts.
 """
 from __future__ import annotations
 
@@ -44,6 +50,7 @@ class _Job:
     image_size: int
     max_steps: int | None
     post_success_steps: int
+    action_noise: float = 0.0
 
 
 @dataclass
@@ -103,15 +110,38 @@ def _close_worker_env() -> None:
         _worker_env = None
 
 
+#: Where a noisy rollout keeps the expert's clean action (the one recorded).
+_CLEAN_ACTION_KEY = "expert_action"
+
+
+def _with_action_noise(expert, std: float, low: torch.Tensor, high: torch.Tensor, generator: torch.Generator):
+    """``expert`` whose action is executed plus ``N(0, std^2)`` noise, clipped to ``[low, high]``;
+    the clean action stays under :data:`_CLEAN_ACTION_KEY`."""
+    def act(td):
+        clean = expert(td).get(ACTION_KEY)
+        td.set(_CLEAN_ACTION_KEY, clean)
+        noise = std * torch.randn(clean.shape, generator=generator, dtype=clean.dtype)
+        return td.set(ACTION_KEY, torch.maximum(torch.minimum(clean + noise, high), low))
+    return act
+
+
 def _run_job(job: _Job) -> list[tuple[int, dict[str, np.ndarray] | None]]:
     """Rolls out the job's episodes; per episode ``(steps, rows or None if failed)``."""
     env, expert = _env_for(job)
     out = []
     for episode in job.episodes:
-        env.set_seed(_episode_seed(job.seed, job.task_id, episode))
+        seed = _episode_seed(job.seed, job.task_id, episode)
+        env.set_seed(seed)
+        policy = expert
+        if job.action_noise:
+            spec = env.action_spec
+            policy = _with_action_noise(expert, job.action_noise, spec.low, spec.high,
+                                        torch.Generator().manual_seed(seed))
         with torch.no_grad():
-            rollout = env.rollout(env.max_steps + job.post_success_steps, expert, break_when_any_done=True)
+            rollout = env.rollout(env.max_steps + job.post_success_steps, policy, break_when_any_done=True)
         ok = bool(rollout.get(("next", SUCCESS_KEY)).any())
+        if job.action_noise:
+            rollout.set(ACTION_KEY, rollout.get(_CLEAN_ACTION_KEY))
         rows = {str(key): rollout.get(key).numpy() for key in _ROW_KEYS} if ok else None
         out.append((rollout.shape[0], rows))
     return out
@@ -137,6 +167,7 @@ def collect_demonstrations(
     image_size: int = 64,
     max_steps: int | None = None,
     post_success_steps: int = 5,
+    action_noise: float = 0.0,
     seed: int = 0,
     workers: int | None = None,
     progress: bool = True,
@@ -155,6 +186,8 @@ def collect_demonstrations(
         image_size: side of each camera view (default 64).
         max_steps: env step limit (``None``: the env's default).
         post_success_steps: steps recorded after the first success (default 5).
+        action_noise: std of the Gaussian noise added to the executed expert actions (clipped to the
+            action bounds); the recorded actions stay the clean ones (DART; default 0: none).
         seed: collection seed (episode ``e`` of task ``i`` uses a seed derived from ``(seed, i, e)``).
         workers: processes (default: one per core, or this process alone for
             fewer than 20 episodes in all; 1 runs in this process).
@@ -173,6 +206,8 @@ def collect_demonstrations(
     tasks = resolve_tasks(tasks)
     if not isinstance(episodes_per_task, int) or episodes_per_task < 1:
         raise ValueError(f"collect_demonstrations: episodes_per_task must be a positive int, got {episodes_per_task!r}")
+    if not action_noise >= 0:
+        raise ValueError(f"collect_demonstrations: action_noise must be >= 0, got {action_noise!r}")
     start = time.perf_counter()
     # Every Meta-World task has the same sizes and cameras: build one env for them all.
     first_mw = next((t for t in tasks if t in METAWORLD_INSTRUCTIONS), None)
@@ -187,7 +222,8 @@ def collect_demonstrations(
                              "collect one suite per dataset")
     chunk = min(episodes_per_task, 5)
     jobs = [_Job(task, i, tuple(range(e, min(e + chunk, episodes_per_task))), seed, image_size, max_steps,
-                 post_success_steps) for i, task in enumerate(tasks) for e in range(0, episodes_per_task, chunk)]
+                 post_success_steps, action_noise)
+            for i, task in enumerate(tasks) for e in range(0, episodes_per_task, chunk)]
     if workers is None:
         # A spawned worker costs seconds of start-up (imports, GL context): small jobs run here.
         few = len(tasks) * episodes_per_task < _MIN_EPISODES_FOR_WORKERS
@@ -242,6 +278,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=64, help="side of each camera view")
     parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
     parser.add_argument("--post-success-steps", type=int, default=5, help="steps recorded after success")
+    parser.add_argument("--action-noise", type=float, default=0.0,
+                        help="std of Gaussian noise on the executed expert actions; clean ones are recorded (DART)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=None,
                         help="processes (default: one per core; in-process below 20 episodes)")
@@ -251,7 +289,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
 def run_collect(args: argparse.Namespace) -> int:
     report = collect_demonstrations(
         args.tasks, args.episodes, args.out, image_size=args.image_size, max_steps=args.max_steps,
-        post_success_steps=args.post_success_steps, seed=args.seed, workers=args.workers,
+        post_success_steps=args.post_success_steps, action_noise=args.action_noise, seed=args.seed,
+        workers=args.workers,
         progress=not args.no_progress,
     )
     print(report.table())

@@ -81,6 +81,8 @@ class DatasetSpec:
     Examples:
         >>> DatasetSpec(tasks=("mt10",)).key() == DatasetSpec(tasks=("reach-v3",)).key()
         False
+        >>> DatasetSpec(action_noise=0.2).key() == DatasetSpec().key()
+        False
     """
 
     tasks: tuple[str, ...] = ("mt10",)
@@ -88,18 +90,23 @@ class DatasetSpec:
     image_size: int = 64
     seed: int = 0
     max_steps: int | None = None  # the experts' step limit (None: the env's, 500 for Meta-World)
+    action_noise: float = 0.0  # DART noise on the executed expert actions (collect_demonstrations)
 
     def __post_init__(self) -> None:
         _check_positive("DatasetSpec", episodes_per_task=self.episodes_per_task, image_size=self.image_size,
                         max_steps=1 if self.max_steps is None else self.max_steps)
+        if not self.action_noise >= 0:
+            raise ValueError(f"DatasetSpec: action_noise must be >= 0, got {self.action_noise!r}")
 
     def resolved_tasks(self) -> tuple[str, ...]:
         return _resolve_tasks(self.tasks)
 
     def key(self) -> str:
         """The dataset's cache key (groups expanded, so ``mt10`` and its ten names share one)."""
-        limit = () if self.max_steps is None else (self.max_steps,)  # keeps the keys of earlier datasets
-        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed, *limit)
+        # fields at their defaults stay out: the keys of earlier datasets do not change
+        limit = () if self.max_steps is None else (self.max_steps,)
+        noise = (("action_noise", self.action_noise),) if self.action_noise else ()
+        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed, *limit, *noise)
 
 
 @dataclass(frozen=True)
@@ -259,7 +266,7 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
         shutil.rmtree(path)
     report = collect_demonstrations(list(spec.resolved_tasks()), spec.episodes_per_task, path,
                                     image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
-                                    progress=progress)
+                                    action_noise=spec.action_noise, progress=progress)
     print(report.table())
     return path
 

@@ -35,6 +35,34 @@ def test_collection_is_seeded(tmp_path):
                        DemonstrationDataset(tmp_path / "b").steps["action"])
 
 
+def test_action_noise_executes_a_perturbed_action_and_keeps_the_clean_one():
+    from tensordict import TensorDict
+
+    from aed_rl.collectors.collection import _with_action_noise
+
+    clean = torch.tensor([0.95, -0.5])
+    policy = _with_action_noise(lambda td: td.set("action", clean.clone()), 0.1, -torch.ones(2), torch.ones(2),
+                                torch.Generator().manual_seed(3))
+    td = policy(TensorDict({}, []))
+    noise = 0.1 * torch.randn(2, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(td["expert_action"], clean)
+    assert torch.equal(td["action"], (clean + noise).clamp(-1, 1)) and not torch.equal(td["action"], clean)
+
+
+@pytest.mark.render
+def test_noisy_collection_records_the_experts_actions_on_other_states(tmp_path):
+    kw = dict(image_size=8, workers=1, progress=False)
+    collect_demonstrations("point_mass-easy", 1, tmp_path / "clean", **kw)
+    collect_demonstrations("point_mass-easy", 1, tmp_path / "noisy", action_noise=0.5, **kw)
+    clean, noisy = (DemonstrationDataset(tmp_path / name).steps for name in ("clean", "noisy"))
+    # the same first state and clean first action; the noise then moves the states away
+    assert torch.equal(clean["observation", "state"][0], noisy["observation", "state"][0])
+    assert torch.equal(clean["action"][0], noisy["action"][0])
+    assert not torch.equal(clean["observation", "state"][1], noisy["observation", "state"][1])
+    with pytest.raises(ValueError, match="action_noise must be >= 0, got -1"):
+        collect_demonstrations("point_mass-easy", 1, tmp_path / "never", action_noise=-1, **kw)
+
+
 @pytest.mark.render
 def test_collect_command(tmp_path, capsys):
     assert main(["collect", "--tasks", "reacher-easy", "--episodes", "2", "--out", str(tmp_path / "ds"),

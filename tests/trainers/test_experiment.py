@@ -167,7 +167,7 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         for run in plans[path.stem].values():
             assert not run.error, f"{path.stem}: {run.variant}: {run.error}"
             assert run.eval.episodes_per_task >= 20 and run.eval.tasks
-    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae"}
+    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae", "dart"}
     assert len(ex.load_experiment("ablation").seeds) >= 2
     ablation, dropout, design, baselines = ({v: r.cfg.run_dir for v, r in plans[n].items()}
                                             for n in ("ablation", "history_dropout", "design_ablations", "baselines"))
@@ -178,6 +178,9 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     assert design[("Full", 0)] == dropout[("Full+drop0.5", 0)] == baselines[("aed+drop0.5", 0)]
     assert design[("no sampling (-MT)", 0)] == dropout[("-MT+drop0.5", 0)]
     assert plans["vae"][("Full", 0)].cfg.run_dir == dropout[("Full+drop0.5", 0)]
+    dart = plans["dart"]
+    assert dart[("Full", 0)].cfg.run_dir == dropout[("Full+drop0.5", 0)]
+    assert dart[("DART 0.2", 0)].data.action_noise == 0.2 and dart[("DART 0.2", 0)].cfg.dataset != dart[("Full", 0)].cfg.dataset
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
