@@ -290,8 +290,7 @@ def run_collect(args: argparse.Namespace) -> int:
     report = collect_demonstrations(
         args.tasks, args.episodes, args.out, image_size=args.image_size, max_steps=args.max_steps,
         post_success_steps=args.post_success_steps, action_noise=args.action_noise, seed=args.seed,
-        workers=args.workers,
-        progress=not args.no_progress,
+        workers=args.workers, progress=not args.no_progress,
     )
     print(report.table())
     print(f"dataset: {args.out}")

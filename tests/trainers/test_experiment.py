@@ -178,9 +178,9 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     assert design[("Full", 0)] == dropout[("Full+drop0.5", 0)] == baselines[("aed+drop0.5", 0)]
     assert design[("no sampling (-MT)", 0)] == dropout[("-MT+drop0.5", 0)]
     assert plans["vae"][("Full", 0)].cfg.run_dir == dropout[("Full+drop0.5", 0)]
-    dart = plans["dart"]
-    assert dart[("Full", 0)].cfg.run_dir == dropout[("Full+drop0.5", 0)]
-    assert dart[("DART 0.2", 0)].data.action_noise == 0.2 and dart[("DART 0.2", 0)].cfg.dataset != dart[("Full", 0)].cfg.dataset
+    clean, noisy = plans["dart"][("Full", 0)], plans["dart"][("DART 0.2", 0)]
+    assert clean.cfg.run_dir == dropout[("Full+drop0.5", 0)]
+    assert noisy.data.action_noise == 0.2 and noisy.cfg.dataset != clean.cfg.dataset
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
