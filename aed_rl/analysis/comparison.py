@@ -6,8 +6,8 @@ each seed's mean over tasks, and its 95 % Wilson interval pools every
 episode of every seed (``successes / episodes`` in all). The pooled interval
 counts episodes, not seeds: it says how well the episodes pin the rate down
 and leaves out the spread between training seeds, which the per-seed means
-show beside it. Every variant is also tested against the first one on the
-seeds both have evaluated (:mod:`aed_rl.analysis.significance`): the
+show beside it. Every variant is also tested against the first one that has
+been evaluated, on the seeds both have evaluated (:mod:`aed_rl.analysis.significance`): the
 z-test, and the exact McNemar test where the two ran the same episodes.
 """
 from __future__ import annotations
@@ -99,8 +99,9 @@ def pool_evaluations(summaries: Sequence[Mapping]) -> dict:
             "episodes": pooled["episodes"], "seeds": len(per_seed), "tasks": tasks}
 
 
-def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome]) -> dict | None:
-    """``runs`` against ``reference`` on the seeds both have evaluated, seed s pairing with seed s."""
+def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome], name: str) -> dict | None:
+    """``runs`` against ``reference`` (variant ``name``) on the seeds both have evaluated, seed s pairing
+    with seed s."""
     def by_seed(outcomes):
         return {o.seed: o.evaluation["records"] for o in outcomes if o.evaluation and o.evaluation.get("records")}
 
@@ -109,23 +110,24 @@ def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome]) -> dic
     if not seeds:
         return None
     c = compare_evaluations(*[[dict(r, run=s) for s in seeds for r in records[s]] for records in (own, ref)])
-    return {"seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
+    return {"reference": name, "seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
             "p_unpaired": c.p_unpaired, "paired": c.paired, "only_variant": c.only_a, "only_reference": c.only_b,
             "p_paired": c.p_paired}
 
 
 def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) -> dict:
     """Per variant (in ``variants``' order): :func:`pool_evaluations` of its evaluated runs, every run's row
-    and, but for the first variant, ``vs_reference``: the tests against the first variant (``None``
-    without a seed that both have evaluated)."""
+    and, after the reference (the first variant with an evaluated run), ``vs_reference``: the tests
+    against it (``None`` without a seed that both have evaluated)."""
     out = {}
-    reference = [o for o in outcomes if o.variant == variants[0]] if variants else []
-    for i, variant in enumerate(variants):
+    evaluated = [v for v in variants if any(o.variant == v and o.evaluation for o in outcomes)]
+    reference = evaluated[0] if evaluated else None
+    for variant in variants:
         runs = [o for o in outcomes if o.variant == variant]
         out[variant] = pool_evaluations([o.evaluation for o in runs if o.evaluation is not None])
         out[variant]["runs"] = [o.row() for o in runs]
-        if i:
-            out[variant]["vs_reference"] = _against(runs, reference)
+        if reference is not None and variants.index(variant) > variants.index(reference):
+            out[variant]["vs_reference"] = _against(runs, [o for o in outcomes if o.variant == reference], reference)
     return out
 
 
@@ -171,7 +173,7 @@ def _markdown(results: Mapping) -> str:
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
     tested = {name: t for name, v in variants.items() if (t := v.get("vs_reference"))}
     if tested:
-        reference = next(iter(variants))
+        reference = next(iter(tested.values()))["reference"]
         lines += ["", f"## Against {reference} (same seeds; paired: the same episodes)", "",
                   f"| variant | seeds | success vs {reference} | z-test p | solved by it alone / by {reference} alone "
                   "| exact McNemar p |", "|---|---|---|---|---|---|"]
