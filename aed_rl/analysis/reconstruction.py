@@ -18,7 +18,7 @@ import torch
 
 from aed_rl.modules.video_vae import ConvVideoVAE, frames_to_float
 
-__all__ = ["ReconstructionErrors", "moving_pixels", "reconstruction_errors", "plot_reconstructions"]
+__all__ = ["ReconstructionErrors", "moving_pixels", "reconstruction_errors", "episode_middles", "plot_reconstructions"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,18 @@ def reconstruction_errors(vae: ConvVideoVAE, frames: torch.Tensor, groups: torch
     return ReconstructionErrors(all=mean(squared), moving=mean(squared[moving]), static=mean(squared[~moving]),
                                 moving_fraction=float(moving.float().mean()), frames=len(rows),
                                 latent_tokens=vae.latent_tokens(frames.shape[-1]))
+
+
+def episode_middles(episodes: list[dict], count: int = 6) -> torch.Tensor:
+    """Rows of the middle steps of ``count`` evenly spaced episodes (a manifest's ``episodes``), where the
+    gripper is usually at the object: the frames worth showing.
+
+    Examples:
+        >>> episode_middles([{"start": 0, "length": 4}, {"start": 4, "length": 10}, {"start": 14, "length": 2}], 2)
+        tensor([ 2, 15])
+    """
+    middles = torch.tensor([ep["start"] + ep["length"] // 2 for ep in episodes])
+    return middles[torch.linspace(0, len(middles) - 1, min(count, len(middles))).long()]
 
 
 @torch.no_grad()

@@ -30,7 +30,7 @@ from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoin
 from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
 from aed_rl.analysis.files import write_text_atomic
 from aed_rl.analysis.history_reliance import history_reliance
-from aed_rl.analysis.reconstruction import plot_reconstructions, reconstruction_errors
+from aed_rl.analysis.reconstruction import episode_middles, plot_reconstructions, reconstruction_errors
 from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SOURCES, cross_task_similarity, plot_skill_similarity
 from aed_rl.analysis.window_sampling import DEFAULT_SAMPLERS, plot_window_sampling, start_span_marginal
@@ -103,8 +103,7 @@ def _composition(windows: CheckpointWindows, rows: torch.Tensor, figures: Path |
 def _reconstruction(windows: CheckpointWindows, figures: Path | None, seed: int) -> dict:
     frames = windows.dataset.steps.get(IMAGE_KEY).as_subclass(torch.Tensor)
     errors = reconstruction_errors(windows.prepared.vae, frames, windows.task_ids, seed=seed)
-    middles = torch.tensor([ep["start"] + ep["length"] // 2 for ep in windows.dataset.manifest.episodes])
-    shown = middles[torch.linspace(0, len(middles) - 1, min(6, len(middles))).long()]
+    shown = episode_middles(windows.dataset.manifest.episodes)
     return {**errors.summary(), **_draw(figures, "reconstructions.png", plot_reconstructions,
                                         {"VAE": windows.prepared.vae}, frames[shown])}
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from aed_rl.analysis.reconstruction import plot_reconstructions, reconstruction_errors
+from aed_rl.analysis.reconstruction import episode_middles, plot_reconstructions, reconstruction_errors
 from aed_rl.data import DemonstrationDataset
 from aed_rl.keys import IMAGE_KEY, TASK_ID_KEY
 from aed_rl.trainers import StageCache
@@ -52,10 +52,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {setting} | {e.latent_tokens} | {e.all:.4f} | {e.moving:.4f} | {e.static:.4f} | "
               f"{seconds:.0f} s |", flush=True)
     print(f"moving pixels: {100 * e.moving_fraction:.1f} % of {e.frames} frames")
-    # the middle frame of six evenly spaced episodes (the gripper near the object)
-    shown = dataset.manifest.episodes[::max(1, dataset.num_episodes // 6)][:6]
-    middles = torch.tensor([ep["start"] + ep["length"] // 2 for ep in shown])
-    figure = plot_reconstructions(vaes, frames[middles], Path(args.out) / "vae_quality.png")
+    shown = episode_middles(dataset.manifest.episodes)
+    figure = plot_reconstructions(vaes, frames[shown], Path(args.out) / "vae_quality.png")
     print(f"figure: {figure}")
 
 
