@@ -120,13 +120,13 @@ def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) ->
     and, after the reference (the first variant with an evaluated run), ``vs_reference``: the tests
     against it (``None`` without a seed that both have evaluated)."""
     out = {}
-    evaluated = [v for v in variants if any(o.variant == v and o.evaluation for o in outcomes)]
-    reference = evaluated[0] if evaluated else None
-    for variant in variants:
+    first = next((i for i, v in enumerate(variants) if any(o.variant == v and o.evaluation for o in outcomes)), None)
+    for i, variant in enumerate(variants):
         runs = [o for o in outcomes if o.variant == variant]
         out[variant] = pool_evaluations([o.evaluation for o in runs if o.evaluation is not None])
         out[variant]["runs"] = [o.row() for o in runs]
-        if reference is not None and variants.index(variant) > variants.index(reference):
+        if first is not None and i > first:
+            reference = variants[first]
             out[variant]["vs_reference"] = _against(runs, [o for o in outcomes if o.variant == reference], reference)
     return out
 

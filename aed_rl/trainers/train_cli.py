@@ -25,15 +25,12 @@ def _refused(err: Exception) -> int:
 
 def run_train(args: argparse.Namespace) -> int:
     """Exit 2 with the message, not a traceback, for a bad config, dataset or checkpoint."""
-    from aed_rl.data import DemonstrationDataset
     from aed_rl.trainers.configuration import TrainConfig
     from aed_rl.trainers.overrides import load_config
     from aed_rl.trainers.trainer import RunRefused, train
 
     try:
         cfg = load_config(TrainConfig, args.config, args.overrides)
-        if cfg.dataset:
-            DemonstrationDataset(cfg.dataset)  # named before any stage runs
     except (FileNotFoundError, TypeError, ValueError) as err:
         return _refused(err)
     try:

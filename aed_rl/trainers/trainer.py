@@ -55,7 +55,8 @@ CHECKPOINT_NAME = "checkpoint.pt"
 
 
 class RunRefused(ValueError):
-    """:func:`train` will not run ``cfg``: no dataset, a checkpoint it would overwrite, or one it cannot resume."""
+    """:func:`train` will not run ``cfg``: no (valid) dataset, a checkpoint it would overwrite, or one it cannot
+    resume."""
 
 
 @dataclass
@@ -141,7 +142,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     saved_state = _resumable_state(checkpoint_path, cfg, info) if resume else None  # refused before any stage runs
 
     # -- data: cached stages (rank 0 builds, the others then read the cache) and the buffer
-    dataset = DemonstrationDataset(cfg.dataset)
+    try:
+        dataset = DemonstrationDataset(cfg.dataset)
+    except ValueError as err:  # missing, interrupted or foreign: its message names the file
+        raise RunRefused(str(err)) from err
     if info.is_main:
         prepared = prepare_stages(dataset, cfg)
     barrier(info)
