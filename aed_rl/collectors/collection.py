@@ -34,7 +34,10 @@ from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_
 from aed_rl.data import DatasetManifest, DatasetWriter
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect"]
+__all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect", "POST_SUCCESS_STEPS"]
+
+#: Expert steps recorded after an episode's first success, by default.
+POST_SUCCESS_STEPS = 5
 
 _ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
 #: Below this many episodes in all, ``workers=None`` collects in this process.
@@ -166,7 +169,7 @@ def collect_demonstrations(
     *,
     image_size: int = 64,
     max_steps: int | None = None,
-    post_success_steps: int = 5,
+    post_success_steps: int = POST_SUCCESS_STEPS,
     action_noise: float = 0.0,
     seed: int = 0,
     workers: int | None = None,
@@ -185,7 +188,8 @@ def collect_demonstrations(
     Keyword Args:
         image_size: side of each camera view (default 64).
         max_steps: env step limit (``None``: the env's default).
-        post_success_steps: steps recorded after the first success (default 5).
+        post_success_steps: expert steps recorded after the first success (default
+            :data:`POST_SUCCESS_STEPS`).
         action_noise: std of the Gaussian noise added to the executed expert actions (clipped to the
             action bounds); the recorded actions stay the clean ones (DART; default 0: none).
         seed: collection seed (episode ``e`` of task ``i`` uses a seed derived from ``(seed, i, e)``).
@@ -277,7 +281,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="a new dataset directory")
     parser.add_argument("--image-size", type=int, default=64, help="side of each camera view")
     parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
-    parser.add_argument("--post-success-steps", type=int, default=5, help="steps recorded after success")
+    parser.add_argument("--post-success-steps", type=int, default=POST_SUCCESS_STEPS,
+                        help="steps recorded after the first success")
     parser.add_argument("--action-noise", type=float, default=0.0,
                         help="std of Gaussian noise on the executed expert actions; clean ones are recorded (DART)")
     parser.add_argument("--seed", type=int, default=0)

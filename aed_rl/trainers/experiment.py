@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
+from aed_rl.collectors.collection import POST_SUCCESS_STEPS
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
@@ -83,6 +84,8 @@ class DatasetSpec:
         False
         >>> DatasetSpec(action_noise=0.2).key() == DatasetSpec().key()
         False
+        >>> DatasetSpec(post_success_steps=20).key() == DatasetSpec().key()
+        False
     """
 
     tasks: tuple[str, ...] = ("mt10",)
@@ -91,12 +94,16 @@ class DatasetSpec:
     seed: int = 0
     max_steps: int | None = None  # the experts' step limit (None: the env's, 500 for Meta-World)
     action_noise: float = 0.0  # DART noise on the executed expert actions (collect_demonstrations)
+    post_success_steps: int = POST_SUCCESS_STEPS  # expert steps recorded after the first success
 
     def __post_init__(self) -> None:
         _check_positive("DatasetSpec", episodes_per_task=self.episodes_per_task, image_size=self.image_size,
                         max_steps=1 if self.max_steps is None else self.max_steps)
         if not self.action_noise >= 0:
             raise ValueError(f"DatasetSpec: action_noise must be >= 0, got {self.action_noise!r}")
+        if isinstance(self.post_success_steps, bool) or not isinstance(self.post_success_steps, int) \
+                or self.post_success_steps < 0:
+            raise ValueError(f"DatasetSpec: post_success_steps must be an int >= 0, got {self.post_success_steps!r}")
 
     def resolved_tasks(self) -> tuple[str, ...]:
         return _resolve_tasks(self.tasks)
@@ -106,7 +113,10 @@ class DatasetSpec:
         # fields at their defaults stay out: the keys of earlier datasets do not change
         limit = () if self.max_steps is None else (self.max_steps,)
         noise = (("action_noise", self.action_noise),) if self.action_noise else ()
-        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed, *limit, *noise)
+        tail = (("post_success_steps", self.post_success_steps),) \
+            if self.post_success_steps != POST_SUCCESS_STEPS else ()
+        return fingerprint(self.resolved_tasks(), self.episodes_per_task, self.image_size, self.seed, *limit, *noise,
+                           *tail)
 
 
 @dataclass(frozen=True)
@@ -266,7 +276,8 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
         shutil.rmtree(path)
     report = collect_demonstrations(list(spec.resolved_tasks()), spec.episodes_per_task, path,
                                     image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
-                                    action_noise=spec.action_noise, progress=progress)
+                                    action_noise=spec.action_noise, post_success_steps=spec.post_success_steps,
+                                    progress=progress)
     print(report.table())
     return path
 

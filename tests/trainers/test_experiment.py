@@ -159,6 +159,18 @@ def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_p
     assert report["variants"]["full"]["runs"][0]["status"] == "not started"
 
 
+def test_dataset_keys_change_only_with_a_non_default_collection_setting():
+    base = ex.DatasetSpec().key()
+    # earlier datasets keep their keys: a field at its default is left out of the key
+    assert ex.DatasetSpec(post_success_steps=5, action_noise=0.0).key() == base
+    keys = {ex.DatasetSpec(post_success_steps=20).key(), ex.DatasetSpec(post_success_steps=0).key(),
+            ex.DatasetSpec(action_noise=0.2).key(), base}
+    assert len(keys) == 4
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match=f"post_success_steps must be an int >= 0, got {bad!r}"):
+            ex.DatasetSpec(post_success_steps=bad)
+
+
 def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     plans = {}
     for path in sorted(ex.EXPERIMENTS_DIR.glob("*.toml")):
@@ -167,7 +179,8 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         for run in plans[path.stem].values():
             assert not run.error, f"{path.stem}: {run.variant}: {run.error}"
             assert run.eval.episodes_per_task >= 20 and run.eval.tasks
-    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae", "dart"}
+    assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae", "dart",
+                          "tail"}
     assert len(ex.load_experiment("ablation").seeds) >= 2
     ablation, dropout, design, baselines = ({v: r.cfg.run_dir for v, r in plans[n].items()}
                                             for n in ("ablation", "history_dropout", "design_ablations", "baselines"))
@@ -181,6 +194,10 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     clean, noisy = plans["dart"][("Full", 0)], plans["dart"][("DART 0.2", 0)]
     assert clean.cfg.run_dir == dropout[("Full+drop0.5", 0)]
     assert noisy.data.action_noise == 0.2 and noisy.cfg.dataset != clean.cfg.dataset
+    for seed in (0, 1):
+        usual, tail = plans["tail"][("Full", seed)], plans["tail"][("Tail 20", seed)]
+        assert usual.cfg.run_dir == plans["history_dropout"][("Full+drop0.5", seed)].cfg.run_dir
+        assert tail.data.post_success_steps == 20 and tail.cfg.dataset != usual.cfg.dataset
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
