@@ -5,12 +5,14 @@
   action embeddings, same vs different skill (App. F.1);
 - :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. D.3);
 - :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. E.1, Theorem 1);
+- :mod:`~aed_rl.analysis.end_states`: where a policy's Meta-World episodes end, against the goal;
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
 - :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``;
 - :mod:`~aed_rl.analysis.significance`: two evaluations compared, episode by episode where they
   ran the same episodes (``aed-rl compare``).
 """
 from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
+from aed_rl.analysis.end_states import EndState, end_state_table, end_states, plot_end_states
 from aed_rl.analysis.retrieval import RetrievalFrequency, group_coverage, plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SkillSimilarity, cross_task_similarity, plot_skill_similarity, skill_similarity
 from aed_rl.analysis.skills import SKILLS, label_dataset, label_episode, skill_family
@@ -36,6 +38,7 @@ def __getattr__(name: str):
 __all__ = [
     "CheckpointWindows", "load_checkpoint_windows",
     "CompositionErrors", "composition_analysis", "composition_errors",
+    "EndState", "end_state_table", "end_states", "plot_end_states",
     "RetrievalFrequency", "group_coverage", "plot_retrieval_heatmap", "retrieval_frequency",
     "SkillSimilarity", "cross_task_similarity", "plot_skill_similarity", "skill_similarity",
     "SKILLS", "label_dataset", "label_episode", "skill_family",

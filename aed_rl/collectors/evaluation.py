@@ -44,7 +44,7 @@ from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
 from aed_rl.keys import IMAGE_KEY, SUCCESS_KEY
 
-__all__ = ["evaluate", "evaluation_seed", "EpisodeRecord", "EVAL_TASK_SET_SEED"]
+__all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "EpisodeRecord", "EVAL_TASK_SET_SEED"]
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
@@ -102,26 +102,35 @@ def _policy_for(policy: nn.Module | Callable[[str], Policy], task: str) -> Polic
     return policy if isinstance(policy, nn.Module) else policy(task)
 
 
-def _build_env(env_factory: Callable[..., EnvBase], job: _Job) -> tuple[EnvBase, int]:
-    env = env_factory(job.task, task_set_seed=job.task_set_seed, max_steps=job.max_steps, **job.env_kwargs)
-    limit = job.max_steps or getattr(env, "max_steps", None)
+def evaluation_env(task: str, *, task_set_seed: int = EVAL_TASK_SET_SEED, max_steps: int | None = None,
+                   env_factory: Callable[..., EnvBase] = make_env, **env_kwargs) -> tuple[EnvBase, int]:
+    """``(env, step limit)`` of ``task`` as :func:`evaluate` builds it: with an ``InitTracker``."""
+    env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
+    limit = max_steps or getattr(env, "max_steps", None)
     if limit is None:
         env.close()
-        raise ValueError(f"evaluate: the env of {job.task!r} has no max_steps attribute; pass max_steps")
+        raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
     if isinstance(env, TransformedEnv):
         env.append_transform(InitTracker())
         return env, limit
     return TransformedEnv(env, InitTracker()), limit
 
 
-def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
-    """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
+def run_episode(env: EnvBase, policy: Policy, limit: int, seed: int) -> TensorDictBase:
+    """One episode ``[T]`` (``env.rollout``) with the env and the policy's own randomness seeded by ``seed``.
+
+    The policy's randomness (flow-matching noise) is seeded on a forked RNG: an episode gives the
+    same result in any order, in any worker, and the caller's torch RNG is left alone.
+    """
     env.set_seed(seed)
-    # The policy's own randomness (flow-matching noise) is seeded too, on a forked RNG: an episode
-    # gives the same result in any order, in any worker, and the caller's torch RNG is left alone.
     with torch.random.fork_rng(devices=[]), torch.no_grad():
         torch.manual_seed(seed)
-        rollout = env.rollout(limit, policy, break_when_any_done=True)
+        return env.rollout(limit, policy, break_when_any_done=True)
+
+
+def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
+    """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
+    rollout = run_episode(env, policy, limit, seed)
     success = rollout.get(("next", SUCCESS_KEY), None)
     if success is None:
         raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
@@ -143,7 +152,9 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
             frames = None
             try:
                 if env is None:
-                    env, limit = _build_env(env_factory, job)
+                    env, limit = evaluation_env(job.task, task_set_seed=job.task_set_seed,
+                                                max_steps=job.max_steps, env_factory=env_factory,
+                                                **job.env_kwargs)
                 record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
             except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
                 message = str(err).strip().splitlines()
