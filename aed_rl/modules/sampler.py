@@ -27,10 +27,11 @@ def tau_grid(steps: int, shift: float) -> torch.Tensor:
 
 def _cached_step(model: AEDWorldActionModel, x: torch.Tensor, time: tuple[torch.Tensor, torch.Tensor],
                  layer_mods: list[torch.Tensor], keys: list[torch.Tensor], values: list[torch.Tensor],
-                 action_context: list[tuple[torch.Tensor, torch.Tensor]], injected: torch.Tensor | None) -> torch.Tensor:
+                 action_context: list[tuple[torch.Tensor, torch.Tensor]], injected: torch.Tensor | None,
+                 action_offset: torch.Tensor | float) -> torch.Tensor:
     """One Euler-step velocity after the first, on plain tensors (what ``compile=True`` compiles)."""
     emb, _ = time
-    h = model.action_embed(x) + model.action_pos
+    h = model.embed_actions(x, action_offset)
     past = KVCache(keys=keys, values=values, action_context=action_context)
     return model.action_head(model.mot.cached_action_step(h, layer_mods, past, injected=injected)[0], emb)
 
@@ -117,7 +118,7 @@ class FlowMatchingSampler(TensorDictModuleBase):
                 layer_mods = [g[i] for g in grid]
                 if cache.pending_prefix is None:
                     v = self._step(model, x, time, layer_mods, cache.kv.keys, cache.kv.values,
-                                   cache.kv.action_context, cache.injected)
+                                   cache.kv.action_context, cache.injected, cache.action_offset)
                 else:  # the first step also caches the prefix (eager: it runs once per chunk)
                     v = model.cached_action_velocity(cache, x, tau, time=time, layer_mods=layer_mods)
             else:

@@ -30,6 +30,7 @@ __all__ = [
     "INJECTION_MODES",
     "ACTION_ENCODINGS",
     "MEMORY_SOURCES",
+    "STATE_CONDITIONINGS",
 ]
 
 #: ``aed``: the paper (dictionary + visual conditioning); ``action_only``: f*
@@ -45,6 +46,10 @@ ACTION_ENCODINGS = ("tokens", "mlp")
 #: by the VAE"); ``video_tokens``: the video expert's embedded ``d_v`` tokens
 #: (Eq. 5's ``z_v^h in R^{R x d_v}``), ~``d_v / c_z`` times costlier.
 MEMORY_SOURCES = ("latent", "video_tokens")
+#: Where the proprio enters: ``token``: one context token (the paper's conditioning); ``token+actions``:
+#: also a learned projection added to every action token, so the action expert reads the state (the
+#: goal, in Meta-World) directly, as a diffusion policy's global conditioning does.
+STATE_CONDITIONINGS = ("token", "token+actions")
 
 
 @dataclass
@@ -81,6 +86,8 @@ class InferenceCache:
     injected: torch.Tensor | None
     #: ``(e_v [B, V, d_a], its tau=0 modulation)`` until the first step has cached its K/V
     pending_prefix: tuple[torch.Tensor, torch.Tensor] | None = None
+    #: what every action token gets added besides its position: ``[B, 1, d_a]``, or ``0.0``
+    action_offset: torch.Tensor | float = 0.0
 
 
 class OutputHead(nn.Module):
@@ -131,6 +138,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         mlp_ratio: FFN expansion.
         prefix: one of :data:`PREFIX_MODES`. injection: one of :data:`INJECTION_MODES`.
         action_encoding: one of :data:`ACTION_ENCODINGS`. memory_source: one of :data:`MEMORY_SOURCES`.
+        state_conditioning: one of :data:`STATE_CONDITIONINGS`.
 
     Examples:
         >>> import torch
@@ -178,6 +186,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         injection: str = "prefix",
         action_encoding: str = "tokens",
         memory_source: str = "latent",
+        state_conditioning: str = "token",
     ) -> None:
         super().__init__()
         for name, value, allowed in (
@@ -185,6 +194,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
             ("injection", injection, INJECTION_MODES),
             ("action_encoding", action_encoding, ACTION_ENCODINGS),
             ("memory_source", memory_source, MEMORY_SOURCES),
+            ("state_conditioning", state_conditioning, STATE_CONDITIONINGS),
         ):
             if value not in allowed:
                 raise ValueError(f"AEDWorldActionModel: {name}={value!r}; expected one of {allowed}")
@@ -207,6 +217,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         self.action_embed = nn.Linear(action_dim, model_dim)
         self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
+        self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
 
         uses_actions = prefix in ("aed", "action_only")
         uses_vision = prefix in ("aed", "vision_only")
@@ -295,8 +306,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
         frames = self.frame_pos[first_frame : first_frame + latents.shape[1]]
         return self.video_embed(latents) + self.spatial_pos + frames[:, None]
 
-    def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or ``None``)."""
+    def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                                         torch.Tensor | float]:
+        """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or
+        ``None``, the action tokens' state offset ``[B, 1, d_a]`` or ``0.0``)."""
         k, V, R = self.keys, self.intervals, self.latent_tokens
         history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels))
         B = history.shape[0]
@@ -307,7 +320,8 @@ class AEDWorldActionModel(TensorDictModuleBase):
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
         first = history_tokens[:, V] if history_tokens is not None else self._embed_video(history[:, V:], 0)[:, 0]
         stages = self._prefix_stages(td, history, history_tokens)
-        return first, context, stages.get("e_v", stages.get("f_star"))
+        offset = self.state_to_actions(state)[:, None] if self.state_to_actions is not None else 0.0
+        return first, context, stages.get("e_v", stages.get("f_star")), offset
 
     def _prefix_stages(self, td: TensorDictBase, history: torch.Tensor,
                        history_tokens: torch.Tensor | None) -> dict[str, torch.Tensor]:
@@ -349,8 +363,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
             stages["content"] = stages["f_star"] - self.action_encoder.position
         return stages
 
-    def _action_stream(self, noisy_action: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor | None) -> Stream:
-        x = self.action_embed(noisy_action) + self.action_pos
+    def embed_actions(self, noisy_action: torch.Tensor, offset: torch.Tensor | float) -> torch.Tensor:
+        """``noisy_action [B, H, d_f]`` -> action tokens ``[B, H, d_a]``: embedding, position and the state offset."""
+        return self.action_embed(noisy_action) + self.action_pos + offset
+
+    def _action_stream(self, noisy_action: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor | None,
+                       offset: torch.Tensor | float) -> Stream:
+        x = self.embed_actions(noisy_action, offset)
         mod = self.mot.action_time(tau)[1]
         if prefix is not None and self.injection == "prefix":
             zero = self.mot.action_time(torch.zeros_like(tau))[1]  # prefix tokens are clean: tau = 0
@@ -364,7 +383,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Joint flow-matching predictions; see the class docstring for keys and shapes."""
         k, V, R, H = self.keys, self.intervals, self.latent_tokens, self.horizon
-        first, context, prefix = self._conditioning(tensordict)
+        first, context, prefix, offset = self._conditioning(tensordict)
         B = first.shape[0]
         noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels))
         video_tau = get_input(tensordict, k.video_tau, (B,))
@@ -375,7 +394,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         v_emb, v_mod = self.mot.video_time(video_tau)
         v_zero = self.mot.video_time(torch.zeros_like(video_tau))[1]  # the clean first frame: tau = 0
         video = Stream(torch.cat([first, future], 1), [(FIRST_FRAME, R), (FUTURE_VIDEO, V * R)], [v_zero, v_mod])
-        action = self._action_stream(noisy_action, action_tau, prefix)
+        action = self._action_stream(noisy_action, action_tau, prefix, offset)
         xv, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
 
         hidden = xa[:, -H:]
@@ -390,7 +409,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     # -- inference --------------------------------------------------------------------------------
     def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
         """Run the video expert once on the clean current frame and cache its per-layer K/V (and the conditioning)."""
-        first, context, prefix = self._conditioning(tensordict)
+        first, context, prefix, offset = self._conditioning(tensordict)
         B = first.shape[0]
         v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
         video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
@@ -398,7 +417,8 @@ class AEDWorldActionModel(TensorDictModuleBase):
         pending = None
         if prefix is not None and self.injection == "prefix":
             pending = (prefix, self.mot.action_time(torch.zeros(B, device=first.device))[1])
-        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix), pending_prefix=pending)
+        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix), pending_prefix=pending,
+                              action_offset=offset)
 
     def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
                                time: tuple[torch.Tensor, torch.Tensor] | None = None,
@@ -410,7 +430,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         ``layer_mods``: ``self.mot.step_modulations(time[1])`` if already computed (likewise).
         """
         emb, mod = self.mot.action_time(tau) if time is None else time
-        x = self.action_embed(noisy_action) + self.action_pos
+        x = self.embed_actions(noisy_action, cache.action_offset)
         if layer_mods is None:
             layer_mods = self.mot.step_modulations(mod)
         if cache.pending_prefix is None:
@@ -439,10 +459,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""
-        first, context, prefix = self._conditioning(tensordict)
+        first, context, prefix, offset = self._conditioning(tensordict)
         B = first.shape[0]
         v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
         video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
-        action = self._action_stream(noisy_action, tau, prefix)
+        action = self._action_stream(noisy_action, tau, prefix, offset)
         _, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
         return self.action_head(xa[:, -self.horizon:], self.mot.action_time(tau)[0])

@@ -16,7 +16,7 @@ Examples:
     >>> TrainConfig(preset="tiny", model={"depth": 3})
     Traceback (most recent call last):
         ...
-    ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix']
+    ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix', 'state_conditioning']
     >>> TrainConfig(policy="bc")
     Traceback (most recent call last):
         ...
@@ -39,7 +39,7 @@ __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "Featur
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
                   "logger")
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
-MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source")
+MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source", "state_conditioning")
 #: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines
 #: (:mod:`aed_rl.trainers.policy_kinds`).
 POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")

@@ -76,6 +76,20 @@ class TestAblations:
         assert latent.visual_memory.token_dim == DIMS["latent_channels"] and latent.memory_pos is not None
         assert video.visual_memory.token_dim == get_preset("tiny").video_dim and video.memory_pos is None
 
+    @pytest.mark.parametrize("conditioning, reads_state", [("token", False), ("token+actions", True)])
+    def test_the_action_tokens_read_the_state_only_where_asked(self, make_model, make_batch, conditioning,
+                                                               reads_state):
+        model = make_model(state_conditioning=conditioning)
+        with torch.no_grad():
+            model.state_embed.weight.zero_()  # close the context-token path: only the action-token one is left
+            model.state_embed.bias.zero_()
+            td = make_batch()
+            moved = td.clone()
+            moved[K.STATE_KEY] = td[K.STATE_KEY] + 1.0
+            a, b = (model(x.clone())[K.ACTION_VELOCITY_KEY] for x in (td, moved))
+        assert (model.state_to_actions is not None) == reads_state
+        assert (not torch.allclose(a, b)) == reads_state
+
     def test_memory_query_count(self):
         cfg = get_preset("tiny", memory_queries=7)
         model = AEDWorldActionModel.from_config(cfg, **DIMS)
@@ -84,7 +98,8 @@ class TestAblations:
     @pytest.mark.parametrize(
         "switches",
         [dict(prefix="none"), dict(prefix="action_only"), dict(prefix="vision_only"),
-         dict(injection="cross_attention"), dict(action_encoding="mlp"), dict(memory_source="video_tokens")],
+         dict(injection="cross_attention"), dict(action_encoding="mlp"), dict(memory_source="video_tokens"),
+         dict(state_conditioning="token+actions"), dict(prefix="none", state_conditioning="token+actions")],
     )
     def test_every_ablation_runs_and_samples(self, make_model, make_batch, switches):
         model = make_model(**switches)

@@ -180,7 +180,7 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
             assert not run.error, f"{path.stem}: {run.variant}: {run.error}"
             assert run.eval.episodes_per_task >= 20 and run.eval.tasks
     assert set(plans) >= {"ablation", "design_ablations", "transfer", "baselines", "history_dropout", "vae", "dart",
-                          "tail"}
+                          "tail", "state_conditioning"}
     assert len(ex.load_experiment("ablation").seeds) >= 2
     ablation, dropout, design, baselines = ({v: r.cfg.run_dir for v, r in plans[n].items()}
                                             for n in ("ablation", "history_dropout", "design_ablations", "baselines"))
@@ -198,6 +198,9 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         usual, tail = plans["tail"][("Full", seed)], plans["tail"][("Tail 20", seed)]
         assert usual.cfg.run_dir == plans["history_dropout"][("Full+drop0.5", seed)].cfg.run_dir
         assert tail.data.post_success_steps == 20 and tail.cfg.dataset != usual.cfg.dataset
+        token, actions = (plans["state_conditioning"][(v, seed)] for v in ("Full", "state on actions"))
+        assert token.cfg.run_dir == usual.cfg.run_dir != actions.cfg.run_dir
+        assert actions.cfg.model_switches()["state_conditioning"] == "token+actions"
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
