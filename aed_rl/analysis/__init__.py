@@ -22,7 +22,7 @@ from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_mar
 #: Names imported on first use so that ``aed_rl.analysis.success`` stays light for the collectors:
 #: those that need the trainers (checkpoint loading) or scipy.stats.
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
-         "history_reliance": "history_reliance", "run_analyses": "report",
+         "history_reliance": "history_reliance", "input_reliance": "history_reliance", "run_analyses": "report",
          "compare_evaluations": "significance", "mcnemar_exact_p": "significance",
          "two_proportion_z_test": "significance"}
 
@@ -43,7 +43,7 @@ __all__ = [
     "SkillSimilarity", "cross_task_similarity", "plot_skill_similarity", "skill_similarity",
     "SKILLS", "label_dataset", "label_episode", "skill_family",
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
-    "history_reliance", "run_analyses",
+    "history_reliance", "input_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
     "compare_evaluations", "mcnemar_exact_p", "two_proportion_z_test",
 ]

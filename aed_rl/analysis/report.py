@@ -4,8 +4,8 @@
 2. cross-task cosine similarity of action embeddings, same vs different skill (App. F.1);
 3. the exact window-sampling distributions of the MT interval samplers (App. D.3);
 4. direct vs composed transition predictions and Theorem 1's bound (App. E.1);
-5. open-loop reliance on the action history: chunk error with another window's history
-   (:mod:`aed_rl.analysis.history_reliance`; not in the paper);
+5. open-loop reliance on the action history, and on the state, the instruction and the frames:
+   chunk error with another window's (:mod:`aed_rl.analysis.history_reliance`; not in the paper);
 6. what the frozen video VAE keeps: reconstruction error on moving vs static pixels
    (:mod:`aed_rl.analysis.reconstruction`; not in the paper).
 
@@ -29,7 +29,7 @@ import torch
 from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
 from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
 from aed_rl.analysis.files import write_text_atomic
-from aed_rl.analysis.history_reliance import history_reliance
+from aed_rl.analysis.history_reliance import history_reliance, input_reliance
 from aed_rl.analysis.reconstruction import episode_middles, plot_reconstructions, reconstruction_errors
 from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SOURCES, cross_task_similarity, plot_skill_similarity
@@ -140,6 +140,7 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
         "window_sampling": _window_sampling(windows, drawn),
         "composition": _composition(windows, sample, drawn, seed, batch_size),
         "history_reliance": history_reliance(windows, sample, seed=seed, batch_size=batch_size),
+        "input_reliance": input_reliance(windows, sample, seed=seed, batch_size=batch_size),
         "reconstruction": _reconstruction(windows, drawn, seed),
     }
     report["files"] = ["analysis.json", "analysis.md", *_figures(report)]
@@ -262,7 +263,8 @@ def render_markdown(report: dict) -> str:
              "## 3. Window-sampling distributions (App. D.3)", "", *_window_sampling_md(report["window_sampling"]),
              "## 4. Direct vs composed transition predictions (App. E.1)", "",
              *_composition_md(report["composition"]),
-             "## 5. Reliance on the action history (open loop)", "", *_history_reliance_md(report["history_reliance"]),
+             "## 5. Reliance on the action history and the other inputs (open loop)", "",
+             *_history_reliance_md(report["history_reliance"]), *_input_reliance_md(report["input_reliance"]),
              "## 6. What the frozen VAE keeps", "", *_reconstruction_md(report["reconstruction"])]
     return "\n".join(lines)
 
@@ -274,6 +276,15 @@ def _history_reliance_md(section: dict) -> list[str]:
              "| history | MSE | / own |", "|---|---|---|"]
     for name, value in section["mse"].items():
         lines.append(f"| {name} | {_number(value)} | {_number(section['ratio'][name], 2)} |")
+    return lines + [""]
+
+
+def _input_reliance_md(section: dict) -> list[str]:
+    lines = ["The same windows and noise with one other input taken from another window (chunk MSE / own; "
+             "near 1: the model ignores that input).", "",
+             "| input | another window of the same task | of another task |", "|---|---|---|"]
+    for name, row in section["ratio"].items():
+        lines.append(f"| {name} | {_number(row['same_task'], 2)} | {_number(row['other_task'], 2)} |")
     return lines + [""]
 
 

@@ -3,7 +3,7 @@ import torch
 
 from aed_rl import keys as K
 from aed_rl.analysis.checkpoint_windows import load_checkpoint_windows
-from aed_rl.analysis.history_reliance import _chunk_error, _donors, history_reliance
+from aed_rl.analysis.history_reliance import _chunk_error, _donors, history_reliance, input_reliance
 from aed_rl.modules import FlowMatchingSampler
 
 
@@ -42,3 +42,20 @@ def test_history_free_model_is_unaffected(runs, train_run, tmp_path):
     result = history_reliance(windows, windows.select_rows(6, seed=0), steps=2)
     assert result["mse"]["same_task"] == pytest.approx(result["mse"]["own"], rel=1e-6)
     assert result["mse"]["other_task"] == pytest.approx(result["mse"]["own"], rel=1e-6)
+
+
+def test_an_input_the_model_cannot_read_has_a_ratio_of_one(runs):
+    windows = load_checkpoint_windows(runs["full"], runs["dataset"])
+    rows = windows.select_rows(6, seed=0)
+    with torch.no_grad():  # cut the only path of the proprio into the model: its context token
+        windows.model.state_embed.weight.zero_()
+        windows.model.state_embed.bias.zero_()
+    result = input_reliance(windows, rows, steps=2, seed=0)
+    assert set(result["mse"]) == {"state", "instruction", "frames"} and result["windows"] == len(rows)
+    assert result["ratio"]["state"] == {"same_task": pytest.approx(1.0), "other_task": pytest.approx(1.0)}
+    assert result["ratio"]["frames"]["same_task"] != pytest.approx(1.0, rel=1e-4)
+    # the frames of another task's window, and its instruction, change the chunk
+    assert result["ratio"]["instruction"]["other_task"] != pytest.approx(1.0, rel=1e-4)
+    assert result["own"] == pytest.approx(history_reliance(windows, rows, steps=2, seed=0)["mse"]["own"])
+    with pytest.raises(ValueError, match=r"unknown inputs \['goal'\]"):
+        input_reliance(windows, rows, inputs=("goal",))

@@ -41,8 +41,10 @@ def test_analyze_command_end_to_end(runs, tmp_path, capsys):
     assert rec["all"] == pytest.approx(f * rec["moving"] + (1 - f) * rec["static"], rel=1e-4)
     markdown = (out / "analysis.md").read_text()
     for heading in ("## 1. Retrieval", "## 2. Cross-task", "## 3. Window-sampling", "## 4. Direct vs composed",
-                    "## 6. What the frozen VAE keeps"):
+                    "## 5. Reliance on the action history and the other inputs", "## 6. What the frozen VAE keeps"):
         assert heading in markdown
+    assert set(report["input_reliance"]["ratio"]) == {"state", "instruction", "frames"}
+    assert "| instruction | " in markdown
     assert "| 1 | 37.04 % | 14.29 % | 0.00 % |" in markdown and "(composition.png)" in markdown
 
 
