@@ -113,7 +113,7 @@ def _eval(args: argparse.Namespace) -> int:
     evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
              max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
              progress=not args.no_progress, policy_settings=policy_settings,
-             env_kwargs={"image_size": getattr(policy, "image_size", None) or policy.vae.image_size})
+             env_kwargs={"image_size": policy.image_size})  # load_policy records it
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")
     return 0

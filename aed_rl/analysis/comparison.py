@@ -121,13 +121,14 @@ def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) ->
     against it (``None`` without a seed that both have evaluated)."""
     out = {}
     first = next((i for i, v in enumerate(variants) if any(o.variant == v and o.evaluation for o in outcomes)), None)
+    reference = variants[first] if first is not None else None
+    reference_runs = [o for o in outcomes if o.variant == reference]
     for i, variant in enumerate(variants):
         runs = [o for o in outcomes if o.variant == variant]
         out[variant] = pool_evaluations([o.evaluation for o in runs if o.evaluation is not None])
         out[variant]["runs"] = [o.row() for o in runs]
         if first is not None and i > first:
-            reference = variants[first]
-            out[variant]["vs_reference"] = _against(runs, [o for o in outcomes if o.variant == reference], reference)
+            out[variant]["vs_reference"] = _against(runs, reference_runs, reference)
     return out
 
 

@@ -33,9 +33,8 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     for i, checkpoint in enumerate(args.checkpoints):
         policy = load_policy(checkpoint)
-        image_size = getattr(policy, "image_size", None) or policy.vae.image_size
         states = end_states(policy, args.tasks.split(","), args.episodes, seed=args.seed, max_steps=args.max_steps,
-                            image_size=image_size, progress=not args.no_progress)
+                            image_size=policy.image_size, progress=not args.no_progress)
         figure = out if len(args.checkpoints) == 1 else out.with_name(f"{out.stem}_{i}{out.suffix}")
         plot_end_states(states, figure, title=f"final hand positions: {Path(checkpoint).parent.name}")
         print(f"## {checkpoint}\n\n{end_state_table(states)}\n\nfigure: {figure}\n")
