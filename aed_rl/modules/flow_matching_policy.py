@@ -27,7 +27,7 @@ from torch import nn
 from aed_rl import keys as K
 from aed_rl.modules._checks import get_input
 from aed_rl.modules.experts import ACTION, ExpertLayer, Stream, TimeEmbedding, _context_embedding
-from aed_rl.modules.world_action_model import OutputHead
+from aed_rl.modules.world_action_model import STATE_CONDITIONINGS, OutputHead
 
 __all__ = ["ActionTransformer", "FlowMatchingActionModel"]
 
@@ -38,12 +38,15 @@ class ActionTransformer(nn.Module):
     Action tokens ``x W + p`` (learned positions) pass ``layers`` action-expert
     layers modulated by ``tau`` (``[0, 1]``); each layer cross-attends to
     ``[MLP(text ; W_s state) ; W_z latents + p_z]`` (``T_c + 1 + R`` tokens of
-    width ``d_a``); an adaLN head reads out ``d_f`` per step.
+    width ``d_a``); an adaLN head reads out ``d_f`` per step. With
+    ``state_conditioning="token+actions"`` every action token also gets
+    ``W_a state``, as in :class:`~aed_rl.modules.AEDWorldActionModel`.
 
     Keyword Args:
         action_dim: ``d_f``. state_dim: ``d_s``. latent_channels: ``c_z``. latent_tokens: ``R``.
         text_dim: ``d_c``. model_dim: ``d_a``. layers, heads, head_dim: the layers' sizes.
         horizon: ``H``. mlp_ratio: FFN expansion.
+        state_conditioning: one of :data:`~aed_rl.modules.world_action_model.STATE_CONDITIONINGS`.
 
     Examples:
         >>> import torch
@@ -54,14 +57,19 @@ class ActionTransformer(nn.Module):
     """
 
     def __init__(self, *, action_dim: int, state_dim: int, latent_channels: int, latent_tokens: int, text_dim: int,
-                 model_dim: int, layers: int, heads: int, head_dim: int, horizon: int, mlp_ratio: float = 4.0) -> None:
+                 model_dim: int, layers: int, heads: int, head_dim: int, horizon: int, mlp_ratio: float = 4.0,
+                 state_conditioning: str = "token") -> None:
         super().__init__()
+        if state_conditioning not in STATE_CONDITIONINGS:
+            raise ValueError(f"ActionTransformer: state_conditioning={state_conditioning!r}; "
+                             f"expected one of {STATE_CONDITIONINGS}")
         self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
         self.latent_channels, self.latent_tokens, self.horizon = latent_channels, latent_tokens, horizon
         self.time = TimeEmbedding(model_dim)
         self.action_embed = nn.Linear(action_dim, model_dim)
         self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra text-width token, as in AED
+        self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
         self.text_context = _context_embedding(text_dim, model_dim)
         self.latent_embed = nn.Linear(latent_channels, model_dim)
         self.latent_pos = nn.Parameter(torch.randn(latent_tokens, model_dim) * 0.02)
@@ -79,7 +87,10 @@ class ActionTransformer(nn.Module):
                 text: torch.Tensor) -> torch.Tensor:
         context = self.context(latents, state, text)
         emb, mod = self.time(tau)
-        stream = Stream(self.action_embed(x) + self.action_pos, [(ACTION, self.horizon)], [mod])
+        tokens = self.action_embed(x) + self.action_pos
+        if self.state_to_actions is not None:
+            tokens = tokens + self.state_to_actions(state)[:, None]
+        stream = Stream(tokens, [(ACTION, self.horizon)], [mod])
         for layer in self.layers:
             mods = layer.layer_mods(stream)
             q, k, v = layer.project(stream, mods)

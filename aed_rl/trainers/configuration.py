@@ -32,7 +32,7 @@ from aed_rl.modules import AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
 __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
-           "MODEL_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS", "TOKENIZER_AGGREGATIONS"]
+           "MODEL_SWITCHES", "ACTION_TRANSFORMER_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS", "TOKENIZER_AGGREGATIONS"]
 
 #: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
 #: left out of an experiment's run key, and free to change when a run resumes.
@@ -40,6 +40,8 @@ RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log
                   "logger")
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
 MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source", "state_conditioning")
+#: The switches that the baselines on :class:`~aed_rl.modules.ActionTransformer` take as well.
+ACTION_TRANSFORMER_SWITCHES = {"flow_matching": ("state_conditioning",), "diffusion": ("state_conditioning",)}
 #: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines
 #: (:mod:`aed_rl.trainers.policy_kinds`).
 POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")
@@ -249,7 +251,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.policy not in POLICY_KINDS:
             raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
-        switches = sorted(set(self.model) & set(MODEL_SWITCHES))
+        allowed = () if self.policy == "aed" else ACTION_TRANSFORMER_SWITCHES.get(self.policy, ())
+        switches = sorted(set(self.model) & set(MODEL_SWITCHES) - set(allowed))
         if self.policy != "aed" and (self.ablation != "full" or switches):
             raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
                              f"policy={self.policy!r} takes neither")

@@ -28,8 +28,9 @@ Sizes come from the same :class:`~aed_rl.config.ModelConfig`: width
 horizon ``H`` and ``execute_steps``; the flow-matching baseline samples with
 the same ``euler_steps`` and ``tau_shift``. The flow-matching and diffusion
 baselines share one network (:class:`~aed_rl.modules.ActionTransformer`: AED's
-action-expert layers, cross-attending to the inputs); ACT has ``layers``
-encoder and ``layers`` decoder layers. Trainable parameters at the ``cpu``
+action-expert layers, cross-attending to the inputs), which also takes AED's
+``model.state_conditioning`` switch (``ACTION_TRANSFORMER_SWITCHES``); ACT
+has ``layers`` encoder and ``layers`` decoder layers. Trainable parameters at the ``cpu``
 preset (Meta-World: ``d_f=4``, ``d_s=39``; ``R=32`` latent tokens of ``c_z=16``;
 hashing instructions ``T_c=16, d_c=64``), printed by ``aed-rl train``:
 
@@ -64,7 +65,7 @@ from aed_rl.modules import (
     make_diffusion_actor,
 )
 from aed_rl.objectives import make_act_loss, make_aed_loss, make_diffusion_loss
-from aed_rl.trainers.configuration import POLICY_KINDS, BaselineConfig, TrainConfig
+from aed_rl.trainers.configuration import ACTION_TRANSFORMER_SWITCHES, POLICY_KINDS, BaselineConfig, TrainConfig
 from aed_rl.trainers.deployment import build_world_model, model_dims
 
 __all__ = ["network_dims", "build_network", "make_policy_loss", "make_planner"]
@@ -107,7 +108,10 @@ def build_network(kind: str, model_config: dict, dims: dict, *, switches: dict, 
     _check(kind)
     if kind == "aed":
         return build_world_model(model_config, switches, dims)
-    sizes, b = _sizes(model_config, dims), BaselineConfig(**baseline)
+    # the baselines on ActionTransformer take its switches; checkpoints from before them have none
+    sizes = {**_sizes(model_config, dims), **{k: switches[k] for k in ACTION_TRANSFORMER_SWITCHES.get(kind, ())
+                                               if k in switches}}
+    b = BaselineConfig(**baseline)
     if kind == "flow_matching":
         return FlowMatchingActionModel(**sizes)
     if kind == "act":

@@ -1,4 +1,5 @@
 """The baselines' networks: every input conditions them, and the diffusion score network reads the flat layout."""
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -42,3 +43,23 @@ def test_the_diffusion_score_network_reads_what_flat_observation_writes():
     expected = transformer(x.unflatten(-1, (8, 4)), t / 10, td[K.CURRENT_LATENT_KEY], td[K.STATE_KEY],
                            td[K.INSTRUCTION_EMBEDDING_KEY])
     torch.testing.assert_close(got, expected.flatten(1))
+
+
+@pytest.mark.parametrize("conditioning, reads_state", [("token", False), ("token+actions", True)])
+def test_the_baseline_action_tokens_read_the_state_only_where_asked(conditioning, reads_state):
+    torch.manual_seed(0)
+    net = ActionTransformer(**DIMS, **SIZES, state_conditioning=conditioning)
+    with torch.no_grad():
+        net.state_embed.weight.zero_()  # close the context-token path: only the action-token one is left
+        net.state_embed.bias.zero_()
+        td, x, tau = _make_inputs(), torch.randn(3, 8, 4), torch.rand(3)
+        inputs = (td[K.CURRENT_LATENT_KEY], td[K.STATE_KEY], td[K.INSTRUCTION_EMBEDDING_KEY])
+        a = net(x, tau, *inputs)
+        b = net(x, tau, inputs[0], inputs[1] + 1.0, inputs[2])
+    assert (net.state_to_actions is not None) == reads_state
+    assert (not torch.allclose(a, b)) == reads_state
+
+
+def test_an_unknown_state_conditioning_is_refused_with_the_valid_ones():
+    with pytest.raises(ValueError, match=r"state_conditioning='actions'; expected one of \('token', 'token\+actions'\)"):
+        ActionTransformer(**DIMS, **SIZES, state_conditioning="actions")

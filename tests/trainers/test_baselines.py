@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aed_rl.cli import main
-from aed_rl.modules import ACTPlanner, ChunkPolicy, DiffusionPlanner, FlowMatchingSampler
+from aed_rl.modules import ACTPlanner, ActionTransformer, ChunkPolicy, DiffusionPlanner, FlowMatchingSampler
 from aed_rl.trainers import (
     POLICY_KINDS,
     BaselineConfig,
@@ -56,6 +56,8 @@ def test_unknown_policy_kinds_are_refused_with_the_valid_ones():
         TrainConfig(policy="act", ablation="-MT")
     with pytest.raises(ValueError, match="AED's; policy='diffusion' takes neither"):
         TrainConfig(policy="diffusion", model={"prefix": "none"})
+    with pytest.raises(ValueError, match=r"switches \['state_conditioning'\] are AED's; policy='act'"):
+        TrainConfig(policy="act", model={"state_conditioning": "token+actions"})  # ACT's state is in its flat input
     assert POLICY_KINDS == ("aed", "flow_matching", "act", "diffusion")
 
 
@@ -79,3 +81,13 @@ def test_train_command_picks_a_baseline(tmp_path, tiny_dataset, capsys):
     out = capsys.readouterr().out
     assert "trained 2 steps" in out and "policy: flow_matching" in out and "M trainable parameters" in out
     assert load_policy(tmp_path / "run" / "checkpoint.pt").kind == "flow_matching"
+
+
+@pytest.mark.parametrize("kind", ["flow_matching", "diffusion"])
+def test_the_action_transformer_baselines_keep_their_state_conditioning_in_the_checkpoint(tiny_dataset, tiny_config,
+                                                                                        kind):
+    result = train(tiny_config(policy=kind, model={"state_conditioning": "token+actions"},
+                               baseline=BaselineConfig(diffusion_steps=10), optim=OptimConfig(steps=2, batch_size=8)))
+    assert load_checkpoint(result.checkpoint)["deployment"]["switches"]["state_conditioning"] == "token+actions"
+    (transformer,) = [m for m in load_policy(result.checkpoint).modules() if isinstance(m, ActionTransformer)]
+    assert isinstance(transformer.state_to_actions, torch.nn.Linear)  # rebuilt with the switch, weights loaded
