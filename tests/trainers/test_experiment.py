@@ -201,6 +201,9 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         token, actions = (plans["state_conditioning"][(v, seed)] for v in ("Full", "state on actions"))
         assert token.cfg.run_dir == usual.cfg.run_dir != actions.cfg.run_dir
         assert actions.cfg.model_switches()["state_conditioning"] == "token+actions"
+        for variant, ablation in (("-MT, state on actions", "-MT"), ("-MT-VC-AED, state on actions", "-AED")):
+            ladder = plans["state_conditioning"][(variant, seed)].cfg
+            assert ladder.ablation == ablation and ladder.model_switches()["state_conditioning"] == "token+actions"
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
