@@ -251,11 +251,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.policy not in POLICY_KINDS:
             raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
-        allowed = () if self.policy == "aed" else ACTION_TRANSFORMER_SWITCHES.get(self.policy, ())
+        allowed = ACTION_TRANSFORMER_SWITCHES.get(self.policy, ())
         switches = sorted(set(self.model) & set(MODEL_SWITCHES) - set(allowed))
         if self.policy != "aed" and (self.ablation != "full" or switches):
             raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
-                             f"policy={self.policy!r} takes neither")
+                             f"policy={self.policy!r} takes neither"
+                             + (f" (its switches: {list(allowed)})" if allowed else ""))
         if not 0.0 <= self.history_dropout <= 1.0:
             raise ValueError(f"TrainConfig: history_dropout={self.history_dropout}; expected a probability in [0, 1]")
         if self.policy != "aed" and self.history_dropout:
