@@ -214,7 +214,7 @@ def _plot(results: Mapping, path: Path) -> None:
         ax.bar(i, mean, color="C0", alpha=0.8)
         ax.errorbar(i, mean, yerr=[[max(mean - 100 * low, 0)], [max(100 * high - mean, 0)]], color="k", capsize=4)
         ax.scatter([i] * len(v["per_seed"]), [100 * r for r in v["per_seed"]], color="k", s=10, zorder=3)
-    tilt = len(names) > 4
+    tilt = len(names) > 4 or max(map(len, names), default=0) > 12  # long names would overlap
     ax.set_xticks(range(len(names)), names, rotation=25 if tilt else 0, ha="right" if tilt else "center")
     ax.set_ylim(0, 100)
     ax.set_ylabel("success (%)")
