@@ -30,9 +30,9 @@ the same ``euler_steps`` and ``tau_shift``. The flow-matching and diffusion
 baselines share one network (:class:`~aed_rl.modules.ActionTransformer`: AED's
 action-expert layers, cross-attending to the inputs), which also takes AED's
 ``model.state_conditioning`` switch (``ACTION_TRANSFORMER_SWITCHES``); ACT
-has ``layers`` encoder and ``layers`` decoder layers. Trainable parameters at the ``cpu``
-preset (Meta-World: ``d_f=4``, ``d_s=39``; ``R=32`` latent tokens of ``c_z=16``;
-hashing instructions ``T_c=16, d_c=64``), printed by ``aed-rl train``:
+has ``layers`` encoder and ``layers`` decoder layers. Trainable parameters at
+the ``cpu`` preset (Meta-World: ``d_f=4``, ``d_s=39``; ``R=32`` latent tokens
+of ``c_z=16``; hashing instructions ``T_c=16, d_c=64``), printed by ``aed-rl train``:
 
 =================  ==========  ===================================================
 kind               parameters
@@ -109,8 +109,8 @@ def build_network(kind: str, model_config: dict, dims: dict, *, switches: dict, 
     if kind == "aed":
         return build_world_model(model_config, switches, dims)
     # the baselines on ActionTransformer take its switches; checkpoints from before them have none
-    sizes = {**_sizes(model_config, dims), **{k: switches[k] for k in ACTION_TRANSFORMER_SWITCHES.get(kind, ())
-                                               if k in switches}}
+    taken = ACTION_TRANSFORMER_SWITCHES.get(kind, ())
+    sizes = {**_sizes(model_config, dims), **{k: v for k, v in switches.items() if k in taken}}
     b = BaselineConfig(**baseline)
     if kind == "flow_matching":
         return FlowMatchingActionModel(**sizes)
