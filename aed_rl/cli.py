@@ -7,8 +7,12 @@ thin dispatcher.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Callable
+
+#: Set to 1 to see the traceback behind a refusal.
+TRACEBACK_ENV = "AED_RL_TRACEBACK"
 
 __all__ = ["main", "COMMANDS"]
 
@@ -192,7 +196,23 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if extra:
         args.overrides += extra
-    return COMMANDS[args.command][1](args)
+    return _run(args.command, COMMANDS[args.command][1], args)
+
+
+def _run(command: str, run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run one sub-command; bad input (``ValueError``, a missing file) and a full disk end in one line on
+    stderr naming the file, key or argument, with exit 2 (1 for a full disk), never a traceback
+    (unless ``AED_RL_TRACEBACK=1``)."""
+    from aed_rl.files import DiskFull
+
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, DiskFull) as err:
+        if os.environ.get(TRACEBACK_ENV) == "1":
+            raise
+        message = str(err).strip().replace("\n", " ") or type(err).__name__
+        print(f"aed-rl {command}: {message}", file=sys.stderr)
+        return 1 if isinstance(err, DiskFull) else 2
 
 
 if __name__ == "__main__":

@@ -54,5 +54,5 @@ def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_pa
         tasks, image_size = ["task-0"], 16  # a synthetic dataset's task: no env of that name
 
     monkeypatch.setattr(aed_rl.trainers, "load_policy", lambda path: Policy())
-    with pytest.raises(ValueError, match="unknown task 'task-0'"):
-        main(["eval", str(tmp_path / "ckpt.pt"), "--no-progress"])
+    assert main(["eval", str(tmp_path / "ckpt.pt"), "--no-progress"]) == 2
+    assert "unknown task 'task-0'" in capsys.readouterr().err

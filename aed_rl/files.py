@@ -1,0 +1,116 @@
+"""Safe writes to the directories a run owns: one writer at a time, and a full disk said plainly.
+
+* :func:`exclusive_directory` takes an advisory lock (``flock``) on ``<dir>/.lock``
+  for the length of a run, so a second ``train`` or ``collect`` into the same
+  directory is refused instead of silently overwriting the first. The lock dies
+  with its process: a killed run leaves no stale lock.
+* :func:`require_free_space` refuses a write that cannot fit before it starts.
+* :func:`disk_full_as_error` turns the errors a full disk raises deep inside
+  NumPy, tensordict or ``torch.save`` (``ENOSPC``, ``EFBIG``, torch's
+  ``PytorchStreamWriter failed writing``) into one :class:`DiskFull` naming the path.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import os
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "require_free_space",
+           "disk_full_as_error"]
+
+LOCK_NAME = ".lock"
+_FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+
+
+class DirectoryBusy(ValueError):
+    """Another process holds the directory's lock."""
+
+
+class DiskFull(OSError):
+    """A write failed for want of space (or of the file-size limit); the message names the path."""
+
+
+@contextmanager
+def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
+    """Hold an exclusive lock on directory ``path`` (created if absent) while the block runs.
+
+    Args:
+        path: the directory a run writes into.
+        what: what writes there, for the message (``"aed-rl train"``).
+
+    Raises:
+        DirectoryBusy: another process holds the lock; the message names it and its pid.
+
+    Examples:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()
+        >>> with exclusive_directory(root, "demo"):
+        ...     try:
+        ...         with exclusive_directory(root, "demo"):
+        ...             pass
+        ...     except DirectoryBusy as err:
+        ...         print("refused")
+        refused
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    lock_file = path / LOCK_NAME
+    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise DirectoryBusy(f"{path} is in use by another {what} (pid {holder}); wait for it to finish "
+                                f"or choose another directory") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield path
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def require_free_space(path: str | os.PathLike, nbytes: int, what: str) -> None:
+    """Raise :class:`DiskFull` when the file system of ``path`` (or its nearest existing parent) has
+    fewer than ``nbytes`` free.
+
+    Examples:
+        >>> require_free_space(".", 1, "a test")
+        >>> try:
+        ...     require_free_space(".", 10**30, "a test")
+        ... except DiskFull as err:
+        ...     print(str(err).split(",")[0])
+        disk full: a test needs 1e+21 GB in .
+    """
+    probe = Path(path).absolute()
+    while not probe.exists():
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if free < nbytes:
+        raise DiskFull(f"disk full: {what} needs {nbytes / 1e9:.3g} GB in {path}, "
+                                     f"{free / 1e9:.3g} GB are free")
+
+
+def _is_disk_full(err: BaseException) -> bool:
+    if isinstance(err, OSError) and err.errno in _FULL_ERRNOS:
+        return True
+    # torch.save reports a failed write as a RuntimeError from its zip writer, without the errno
+    return isinstance(err, RuntimeError) and "PytorchStreamWriter failed writing" in str(err)
+
+
+@contextmanager
+def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise a full-disk failure of the block as :class:`DiskFull` naming ``path``; other errors pass."""
+    try:
+        yield
+    except DiskFull:
+        raise
+    except (OSError, RuntimeError) as err:
+        if not _is_disk_full(err):
+            raise
+        raise DiskFull(f"disk full (or file-size limit) while writing {path}: "
+                                     f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from err
