@@ -2,8 +2,12 @@
 
 Layout of a dataset directory::
 
-    manifest.json          DatasetManifest, written last and atomically
+    manifest.json          DatasetManifest, written last and atomically (with each step file's SHA-256)
     steps/                 TorchRL ``LazyMemmapStorage`` (tensordict memmap: meta.json + .memmap files)
+
+Loading checks every step file against its recorded shape and dtype, maps it
+read-only and refuses NaN or infinite states and actions
+(:func:`~aed_rl.data.memmap.open_memmap`).
 
 One row per step ``t`` of every kept episode, episodes back to back:
 
@@ -23,6 +27,7 @@ No pickle anywhere: tensordict's memmap format is JSON metadata + raw arrays.
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -31,6 +36,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorStorage
 
 from aed_rl.data.manifest import MANIFEST_NAME, DatasetManifest
+from aed_rl.data.memmap import content_hashes, first_nonfinite_row, open_memmap
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
 from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
 
@@ -59,8 +65,9 @@ class DatasetWriter:
 
     Rows go into a ``LazyMemmapStorage`` of ``capacity`` rows (its files are
     sparse: unused capacity costs no disk). The manifest, with the min–max
-    action statistics of everything written, is written by :meth:`close`
-    only, so an interrupted collection leaves a directory that is refused.
+    action statistics of everything written and the SHA-256 of each step
+    file, is written by :meth:`close` only, so an interrupted collection
+    leaves a directory that is refused.
 
     Args:
         path: the dataset directory (must not hold a dataset yet).
@@ -115,6 +122,7 @@ class DatasetWriter:
             action_min=[0.0] * action_dim, action_max=[0.0] * action_dim, action_scale_floor=scale_floor,
             episodes=[], num_steps=0,
         )
+        self.manifest.validate("DatasetWriter")
         self._schema = step_schema(self.manifest)
         self._storage = LazyMemmapStorage(capacity, scratch_dir=self.path / self.manifest.storage)
         self._action_min = torch.full((action_dim,), float("inf"))
@@ -129,6 +137,10 @@ class DatasetWriter:
                 ``ACTION_KEY`` and ``SUCCESS_KEY`` (shapes and dtypes as in the
                 module table; the ids are filled in here).
             task_id: index into ``tasks``.
+
+        Raises:
+            ValueError: a key is missing or of another shape, the rows exceed the capacity, or a state or
+                action is NaN or infinite (naming the key and row).
         """
         if episode.batch_dims != 1 or episode.shape[0] < 1:
             raise ValueError(f"DatasetWriter.add_episode: expected a [T] TensorDict with T >= 1, got {episode.shape}")
@@ -147,6 +159,8 @@ class DatasetWriter:
                     f"DatasetWriter.add_episode: {key!r} must be ({T}, *{tuple(shape)}) {dtype}, got {found}"
                 )
             rows.set(key, value.to(dtype))
+            if dtype.is_floating_point and (row := first_nonfinite_row(rows.get(key))) is not None:
+                raise ValueError(f"DatasetWriter.add_episode: {key!r} holds NaN or infinity in row {row}")
         episode_id = len(self.manifest.episodes)
         rows.set(EPISODE_ID_KEY, torch.full((T,), episode_id, dtype=torch.int64))
         rows.set(TASK_ID_KEY, torch.full((T,), task_id, dtype=torch.int64))
@@ -159,12 +173,13 @@ class DatasetWriter:
         self.manifest.num_steps = n + T
 
     def close(self, expert_success: dict[str, dict[str, int]] | None = None) -> DatasetManifest:
-        """Writes the manifest (atomically, last): the dataset becomes loadable."""
+        """Writes the manifest (atomically, last), with each step file's hash: the dataset becomes loadable."""
         if not self.manifest.episodes:
             raise ValueError(f"DatasetWriter.close: no episodes were added to {self.path}; nothing to save")
         self.manifest.action_min = self._action_min.tolist()
         self.manifest.action_max = self._action_max.tolist()
         self.manifest.expert_success = dict(expert_success or {})
+        self.manifest.step_hashes = content_hashes(self.path / self.manifest.storage, self.manifest.num_steps)
         self.manifest.write(self.path)
         return self.manifest
 
@@ -177,12 +192,13 @@ class DemonstrationDataset:
 
     Raises:
         ValueError: naming the file and what was expected, when the manifest
-            is missing (interrupted collection) or foreign, or the step storage
-            does not match it.
+            is missing (interrupted collection), foreign or of the wrong field
+            types, or a step file is truncated, does not match the manifest or
+            holds NaN or infinity (naming the row).
 
     Attributes:
         manifest: the :class:`~aed_rl.data.manifest.DatasetManifest`.
-        steps: the memmapped step TensorDict ``[N]`` (see the module table).
+        steps: the step TensorDict ``[N]`` (see the module table), mapped read-only from disk.
         normalizer: the :class:`MinMaxNormalizer` of the actions.
 
     Examples:
@@ -203,19 +219,15 @@ class DemonstrationDataset:
         self.path = Path(path)
         self.manifest = DatasetManifest.read(self.path)
         storage_dir = self.path / self.manifest.storage
-        try:
-            steps = TensorDict.load_memmap(storage_dir)
-        except Exception as err:  # tensordict raises several types for missing/short files
-            raise ValueError(f"{storage_dir}: cannot load the step storage ({type(err).__name__}: {err})") from err
-        n = self.manifest.num_steps
-        if steps.batch_dims != 1 or steps.shape[0] < n:
-            raise ValueError(f"{storage_dir}: holds {tuple(steps.shape)} rows, manifest expects at least {n}")
+        steps = open_memmap(storage_dir, rows=self.manifest.num_steps)
+        if steps.batch_dims != 1:
+            raise ValueError(f"{storage_dir}: holds a batch of {list(steps.shape)}, expected one dimension of rows")
         for key, (dtype, shape) in step_schema(self.manifest).items():
             value = steps.get(key, None)
             if value is None or value.dtype != dtype or tuple(value.shape[1:]) != tuple(shape):
                 found = None if value is None else (value.dtype, tuple(value.shape[1:]))
                 raise ValueError(f"{storage_dir}: {key!r} is {found}, manifest expects {(dtype, tuple(shape))}")
-        self.steps = steps[:n]
+        self.steps = steps
         lengths = torch.tensor([ep["length"] for ep in self.manifest.episodes])
         expected = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
         if not torch.equal(self.steps.get(EPISODE_ID_KEY), expected):
@@ -237,6 +249,31 @@ class DemonstrationDataset:
             raise ValueError(f"DemonstrationDataset.episode: index {index} not in [0, {self.num_episodes})")
         ep = self.manifest.episodes[index]
         return self.steps[ep["start"]:ep["start"] + ep["length"]]
+
+    def content_hashes(self, memo: str | os.PathLike | None = None) -> dict[str, str]:
+        """SHA-256 of each step file's ``num_steps`` rows, checked against the manifest's ``step_hashes``.
+
+        A dataset written before aed_rl recorded them (``step_hashes`` empty) is hashed, not checked.
+
+        Args:
+            memo: a sidecar remembering the hashes of unchanged files (see
+                :func:`~aed_rl.data.memmap.content_hashes`).
+
+        Returns:
+            step file path under ``storage`` -> hex digest.
+
+        Raises:
+            ValueError: naming the step file whose content is not what the collection recorded.
+        """
+        storage_dir = self.path / self.manifest.storage
+        hashes = content_hashes(storage_dir, self.manifest.num_steps, memo)
+        recorded = self.manifest.step_hashes
+        for name in sorted(set(hashes) | set(recorded)) if recorded else ():
+            if hashes.get(name) != recorded.get(name):
+                raise ValueError(f"{storage_dir / name}: content differs from the SHA-256 that "
+                                 f"{self.path / MANIFEST_NAME} recorded at collection; the step data changed "
+                                 "after collection (restore it, or collect again)")
+        return hashes
 
     def storage(self, keys: Sequence | None = None) -> TensorStorage:
         """A TorchRL storage over the steps (no copy), for ``TensorDictReplayBuffer``.

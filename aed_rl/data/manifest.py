@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import typing
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 __all__ = ["DatasetManifest", "MANIFEST_NAME", "FORMAT_NAME", "FORMAT_VERSION"]
 
@@ -40,7 +42,9 @@ class DatasetManifest:
             are stored back to back, ``start`` is the first row.
         num_steps: rows in the step storage that belong to the dataset.
         expert_success: per task ``{"attempted", "succeeded"}`` of the collection.
-        storage: sub-directory holding the memmapped step TensorDict.
+        storage: sub-directory holding the memmapped step TensorDict (relative, inside the dataset).
+        step_hashes: SHA-256 of each step file's first ``num_steps`` rows, by path under ``storage``
+            (recorded at collection; empty in datasets written before aed_rl recorded them).
         format: always :data:`FORMAT_NAME`.
         format_version: :data:`FORMAT_VERSION`.
     """
@@ -59,6 +63,7 @@ class DatasetManifest:
     num_steps: int
     expert_success: dict[str, dict[str, int]] = field(default_factory=dict)
     storage: str = "steps"
+    step_hashes: dict[str, str] = field(default_factory=dict)
     format: str = FORMAT_NAME
     format_version: int = FORMAT_VERSION
 
@@ -68,20 +73,32 @@ class DatasetManifest:
         return (3, self.image_size, len(self.cameras) * self.image_size)
 
     def validate(self, where: str = "manifest") -> None:
-        """Raises ``ValueError`` naming ``where`` and the first inconsistent field."""
+        """Raises ``ValueError`` naming ``where`` and the first field of the wrong type or inconsistent."""
 
         def fail(message: str) -> None:
             raise ValueError(f"{where}: {message}")
 
+        for name, hint in typing.get_type_hints(type(self)).items():
+            value = getattr(self, name)
+            if not _conforms(value, hint):
+                fail(f"{name} is {_preview(value)}, expected {_describe(hint)}")
+        storage = PurePosixPath(self.storage)
+        if storage.is_absolute() or not storage.parts or ".." in storage.parts or "\\" in self.storage:
+            fail(f"storage is {self.storage!r}, expected a sub-directory of the dataset directory (like 'steps')")
         if self.format != FORMAT_NAME:
             fail(f"format is {self.format!r}, expected {FORMAT_NAME!r} (not an aed_rl dataset)")
         if self.format_version != FORMAT_VERSION:
             fail(f"format_version is {self.format_version}, this aed_rl reads version {FORMAT_VERSION}")
+        for name in ("image_size", "action_dim", "state_dim"):
+            if getattr(self, name) < 1:
+                fail(f"{name} is {getattr(self, name)}, expected >= 1")
         if len(self.instructions) != len(self.tasks):
             fail(f"{len(self.instructions)} instructions for {len(self.tasks)} tasks")
         for name in ("arm_mask", "action_min", "action_max"):
             if len(getattr(self, name)) != self.action_dim:
                 fail(f"{name} has {len(getattr(self, name))} entries, expected action_dim={self.action_dim}")
+        if below := [i for i, (lo, hi) in enumerate(zip(self.action_min, self.action_max)) if hi < lo]:
+            fail(f"action_max is below action_min in dimensions {below}")
         cursor = 0
         for i, ep in enumerate(self.episodes):
             if set(ep) != {"task_id", "start", "length"}:
@@ -136,3 +153,28 @@ class DatasetManifest:
         manifest = cls(**raw)
         manifest.validate(str(path))
         return manifest
+
+
+def _conforms(value: object, hint: object) -> bool:
+    """Whether JSON-read ``value`` is of type ``hint`` (``list[...]``, ``dict[...]``, a finite float, ...)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is list:
+        return isinstance(value, list) and all(_conforms(v, args[0]) for v in value)
+    if origin is dict:
+        return isinstance(value, dict) and all(_conforms(k, args[0]) and _conforms(v, args[1])
+                                               for k, v in value.items())
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _describe(hint: object) -> str:
+    text = str(hint) if typing.get_origin(hint) else hint.__name__
+    return text + " (finite numbers)" if "float" in text else text
+
+
+def _preview(value: object) -> str:
+    text = json.dumps(value, default=repr)
+    return text if len(text) <= 60 else text[:57] + "..."

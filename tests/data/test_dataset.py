@@ -1,9 +1,12 @@
+import hashlib
 import json
+import re
 import shutil
+import struct
 
 import pytest
 import torch
-from tensordict import MemoryMappedTensor, TensorDict
+from tensordict import TensorDict
 
 from aed_rl.data import DatasetWriter, DemonstrationDataset, MinMaxNormalizer, write_synthetic_dataset
 from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
@@ -39,7 +42,6 @@ def test_memmap_reload_is_identical(dataset):
     assert again.manifest == dataset.manifest
     for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY, EPISODE_ID_KEY, TASK_ID_KEY, STEP_KEY, SUCCESS_KEY):
         assert torch.equal(again.steps[key], dataset.steps[key]), key
-    assert isinstance(again.steps[IMAGE_KEY], MemoryMappedTensor)  # read lazily from disk
 
 
 def test_min_max_stats_match_the_data(dataset):
@@ -91,7 +93,7 @@ def test_foreign_and_mismatched_directories_are_refused(dataset, tmp_path):
         DemonstrationDataset(dataset.path)
     path.write_text(json.dumps(raw))
     shutil.rmtree(dataset.path / "steps" / "observation")
-    with pytest.raises(ValueError, match="steps: cannot load the step storage|steps: .*manifest expects"):
+    with pytest.raises(ValueError, match=r"steps/observation/meta.json: missing"):
         DemonstrationDataset(dataset.path)
 
 
@@ -116,3 +118,94 @@ def test_normalizer_validation():
         MinMaxNormalizer([1.0], [0.0])
     with pytest.raises(ValueError, match=r"expected \(\.\.\., 2\)"):
         MinMaxNormalizer([0.0, 0.0], [1.0, 1.0]).normalize(torch.zeros(3))
+
+
+def _patch(file, offset, data: bytes):
+    with open(file, "r+b") as f:
+        f.seek(offset)
+        f.write(data)
+
+
+def test_the_dataset_is_mapped_read_only(dataset):
+    file = dataset.path / "steps" / "action.memmap"
+    before = file.read_bytes()
+    again = DemonstrationDataset(dataset.path)
+    again.steps[ACTION_KEY][0] = 99.0  # an in-place write by mistake stays in memory
+    assert again.steps[ACTION_KEY][0, 0] == 99.0
+    assert file.read_bytes() == before and torch.equal(DemonstrationDataset(dataset.path).steps[ACTION_KEY],
+                                                       dataset.steps[ACTION_KEY])
+
+
+@pytest.mark.parametrize("name", ["action.memmap", "observation/image.memmap", "observation/state.memmap"])
+def test_a_truncated_step_file_is_refused_and_left_as_it_is(dataset, name):
+    file = dataset.path / "steps" / name
+    cut = file.read_bytes()[:-5]
+    file.write_bytes(cut)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: {len(cut)} bytes, expected {len(cut) + 5} "):
+        DemonstrationDataset(dataset.path)
+    assert file.read_bytes() == cut  # not regrown with zeros
+
+
+@pytest.mark.parametrize("key,name,width", [(STATE_KEY, "observation/state.memmap", 7), (ACTION_KEY, "action.memmap", 4)])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_non_finite_state_or_action_is_refused_naming_file_and_row(dataset, key, name, width, bad):
+    file = dataset.path / "steps" / name
+    _patch(file, (11 * width + 2) * 4, struct.pack("<f", bad))
+    _patch(file, (15 * width + 1) * 4, struct.pack("<f", -bad))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: row 11 holds NaN or infinity"):
+        DemonstrationDataset(dataset.path)
+
+
+def test_writer_refuses_non_finite_rows(tmp_path):
+    writer = _make_writer(tmp_path / "ds")
+    episode = _episode(5)
+    episode[STATE_KEY][3, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"'observation', 'state'.*NaN or infinity in row 3"):
+        writer.add_episode(episode, task_id=0)
+
+
+def test_close_records_the_hash_of_each_step_files_rows(tmp_path):
+    writer = _make_writer(tmp_path / "ds", capacity=50)  # 43 rows of capacity stay unused
+    writer.add_episode(_episode(4), task_id=0)
+    writer.add_episode(_episode(3, fill=2), task_id=1)
+    hashes = writer.close().step_hashes
+    assert sorted(hashes) == ["action.memmap", "episode_id.memmap", "observation/image.memmap",
+                              "observation/state.memmap", "step.memmap", "success.memmap", "task_id.memmap"]
+    image = (tmp_path / "ds" / "steps" / "observation" / "image.memmap").read_bytes()
+    assert len(image) == 50 * 3 * 4 * 8 and hashes["observation/image.memmap"] == hashlib.sha256(image[:7 * 96]).hexdigest()
+    ds = DemonstrationDataset(tmp_path / "ds")
+    assert ds.manifest.step_hashes == hashes == ds.content_hashes()
+
+
+def test_changed_step_data_is_refused_naming_the_file_and_an_older_dataset_is_hashed(dataset):
+    file = dataset.path / "steps" / "observation" / "image.memmap"
+    _patch(file, 100, bytes([7]))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: content differs from the SHA-256"):
+        DemonstrationDataset(dataset.path).content_hashes()
+    path = dataset.path / "manifest.json"
+    path.write_text(json.dumps({k: v for k, v in json.loads(path.read_text()).items() if k != "step_hashes"}))
+    older = DemonstrationDataset(dataset.path)  # written before aed_rl recorded hashes: still loads
+    assert older.manifest.step_hashes == {}
+    assert older.content_hashes()["observation/image.memmap"] == hashlib.sha256(file.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("storage", ["../elsewhere", "/tmp/elsewhere", ".", "", "steps/../../x", "..\\x"])
+def test_a_storage_outside_the_dataset_directory_is_refused(dataset, storage):
+    path = dataset.path / "manifest.json"
+    path.write_text(json.dumps(dict(json.loads(path.read_text()), storage=storage)))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: storage is .*expected a sub-directory"):
+        DemonstrationDataset(dataset.path)
+
+
+@pytest.mark.parametrize("field,value", [
+    ("image_size", "16"), ("image_size", True), ("image_size", 16.0), ("num_steps", None), ("tasks", ["task-0", 1]),
+    ("tasks", "task-0"), ("arm_mask", [1, 1, 1, 0]), ("action_min", [0.0, "a", 0.0, 0.0]),
+    ("action_max", [1.0, float("inf"), 1.0, 1.0]), ("action_scale_floor", float("nan")),
+    ("episodes", [{"task_id": 0, "start": "0", "length": 5}]), ("expert_success", []),
+    ("step_hashes", {"action.memmap": 3}), ("storage", ["steps"]),
+])
+def test_a_field_of_the_wrong_type_is_refused_naming_it(dataset, field, value):
+    path = dataset.path / "manifest.json"
+    path.write_text(json.dumps(dict(json.loads(path.read_text()), **{field: value})))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {field} is .*, expected "):
+        DemonstrationDataset(dataset.path)
