@@ -2,13 +2,14 @@
 
 Each artefact lives in ``<root>/<stage>-<fingerprint>/`` with a ``stage.json``
 naming its stage and full fingerprint. The fingerprint hashes everything the
-artefact depends on (the dataset's manifest, the stage's config, upstream
-fingerprints), so a changed config maps to a new directory and is recomputed,
+artefact depends on (the dataset's manifest and step data, the stage's config,
+upstream fingerprints), so a changed config maps to a new directory and is recomputed,
 while an unchanged one is found and skipped. Writes go to a temporary
 directory renamed into place, so a killed stage leaves no half artefact.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -17,9 +18,13 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
+from aed_rl.data import DemonstrationDataset
+
 __all__ = ["StageCache", "fingerprint", "dataset_fingerprint"]
 
 META_NAME = "stage.json"
+#: The sidecar in a cache's root remembering the step files' hashes (:func:`dataset_fingerprint`).
+HASH_MEMO_NAME = "dataset-hashes.json"
 
 
 def fingerprint(*parts: Any) -> str:
@@ -33,11 +38,17 @@ def fingerprint(*parts: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def dataset_fingerprint(dataset_path: str | os.PathLike) -> str:
-    """Hash of a dataset's manifest (episodes, statistics, tasks): changes whenever the dataset does."""
-    from aed_rl.data.manifest import MANIFEST_NAME
+def dataset_fingerprint(dataset: DemonstrationDataset, memo: str | os.PathLike | None = None) -> str:
+    """Hash of a dataset's manifest and step data: changes whenever either does.
 
-    return hashlib.sha256((Path(dataset_path) / MANIFEST_NAME).read_bytes()).hexdigest()[:16]
+    The step files' SHA-256 (:meth:`~aed_rl.data.DemonstrationDataset.content_hashes`) are checked
+    against those recorded at collection; ``memo`` remembers them for files unchanged since
+    (``StageCache.hash_memo``), so only the first run reads the data.
+
+    Raises:
+        ValueError: naming the step file whose content changed after collection.
+    """
+    return fingerprint(dataclasses.asdict(dataset.manifest), dataset.content_hashes(memo))
 
 
 class StageCache:
@@ -63,6 +74,11 @@ class StageCache:
 
     def path(self, stage: str, key: str) -> Path:
         return self.root / f"{stage}-{key}"
+
+    @property
+    def hash_memo(self) -> Path:
+        """The sidecar remembering datasets' step-file hashes (see :func:`dataset_fingerprint`)."""
+        return self.root / HASH_MEMO_NAME
 
     def lookup(self, stage: str, key: str) -> Path | None:
         """The cached artefact's directory, or ``None``.

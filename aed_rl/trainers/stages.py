@@ -13,7 +13,9 @@ c. :func:`feature_stage`: per-step frozen latents ``[N, R, c_z]``, MT target
    features ``[N, B_z, d_z]`` and per-task instruction embeddings ``[n_tasks, T_c, d_c]``.
 
 :func:`prepare_stages` runs the three in order and returns their products.
-Tensors are stored as tensordict memmaps (JSON + raw arrays, no pickle).
+Tensors are stored as tensordict memmaps (JSON + raw arrays, no pickle) and read
+back checked and read-only (:func:`~aed_rl.data.memmap.open_memmap`): a
+truncated file or a NaN in a cache is refused, naming the file.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
 from aed_rl.data import DemonstrationDataset, WindowSampler
+from aed_rl.data.memmap import open_memmap
 from aed_rl.keys import AGGREGATED_ACTION_KEY, IMAGE_KEY, TOKEN_IDS_KEY, TOKEN_MASK_KEY
 from aed_rl.modules import (
     AggregationMode,
@@ -80,8 +83,16 @@ class PreparedStages:
         return {TOKEN_IDS_KEY: self.token_ids, TOKEN_MASK_KEY: self.token_mask}
 
 
-def _plain(tensor: torch.Tensor) -> torch.Tensor:
-    return tensor.as_subclass(torch.Tensor)  # MemoryMappedTensor -> fast index_select on the same memory
+def _read_cached(directory: Path, rows: int) -> TensorDict:
+    """The ``[rows]`` memmap a stage cached in ``directory``, checked (see :func:`~aed_rl.data.memmap.open_memmap`).
+
+    Raises:
+        ValueError: naming the truncated, corrupt or non-finite file and the artefact to delete.
+    """
+    try:
+        return open_memmap(directory, rows=rows)
+    except ValueError as err:
+        raise ValueError(f"{err}; delete {directory.parent} to rebuild this stage") from err
 
 
 def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
@@ -104,7 +115,7 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
     FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
     """
     mc = cfg.model_config()
-    key = fingerprint("tokenizer", dataset_fingerprint(dataset.path), dataclasses.asdict(cfg.tokenizer),
+    key = fingerprint("tokenizer", dataset_fingerprint(dataset, cache.hash_memo), dataclasses.asdict(cfg.tokenizer),
                       mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
@@ -117,21 +128,21 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
         TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
 
     path = cache.get_or_build("tokenizer", key, build)
-    ids = TensorDict.load_memmap(path / "ids")
-    return FASTActionTokenizer.load(path / "tokenizer"), _plain(ids["ids"]), _plain(ids["mask"]), key
+    ids = _read_cached(path / "ids", len(dataset))
+    return FASTActionTokenizer.load(path / "tokenizer"), ids["ids"], ids["mask"], key
 
 
 def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache
                       ) -> tuple[torch.Tensor, str]:
     """Stage a (MLP encoding) -> ``(endpoints [N, V, d_f], fingerprint)``; no tokenizer is fitted."""
     mc = cfg.model_config()
-    key = fingerprint("aggregation", dataset_fingerprint(dataset.path), mc.history, mc.intervals)
+    key = fingerprint("aggregation", dataset_fingerprint(dataset, cache.hash_memo), mc.history, mc.intervals)
 
     def build(directory: Path) -> None:
         TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")
 
     path = cache.get_or_build("aggregation", key, build)
-    return _plain(TensorDict.load_memmap(path / "steps")["endpoints"]), key
+    return _read_cached(path / "steps", len(dataset))["endpoints"], key
 
 
 def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
@@ -142,13 +153,13 @@ def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
 
 def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache) -> tuple[ConvVideoVAE, str]:
     """Stage b -> ``(frozen VAE, fingerprint)``; Adam on uniformly drawn frames."""
-    key = fingerprint("vae", dataset_fingerprint(dataset.path), dataclasses.asdict(cfg.vae), cfg.seed)
+    key = fingerprint("vae", dataset_fingerprint(dataset, cache.hash_memo), dataclasses.asdict(cfg.vae), cfg.seed)
     image_size = dataset.manifest.image_size
 
     def build(directory: Path) -> None:
         torch.manual_seed(cfg.seed)
         vae = make_vae(image_size, cfg.vae)
-        frames = _plain(dataset.steps.get(IMAGE_KEY))
+        frames = dataset.steps.get(IMAGE_KEY)
         optimizer = torch.optim.Adam(vae.parameters(), lr=cfg.vae.lr)
         generator = torch.Generator().manual_seed(cfg.seed)
         bar = tqdm(range(cfg.vae.steps), desc="vae", disable=not cfg.progress, leave=False)
@@ -181,10 +192,10 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
                   vae_key: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
     """Stage c -> ``(latents [N, R, c_z], targets [N, B_z, d_z], instructions [n_tasks, T_c, d_c], fingerprint)``."""
     fc = cfg.features
-    key = fingerprint("features", dataset_fingerprint(dataset.path), vae_key, dataclasses.asdict(fc))
+    key = fingerprint("features", dataset_fingerprint(dataset, cache.hash_memo), vae_key, dataclasses.asdict(fc))
 
     def build(directory: Path) -> None:
-        frames = _plain(dataset.steps.get(IMAGE_KEY))
+        frames = dataset.steps.get(IMAGE_KEY)
         target = ConvTargetEncoder(dataset.manifest.image_size, feature_dim=fc.target_dim,
                                    stages=fc.target_stages, seed=cfg.seed) if fc.target_encoder == "conv" else None
         latents, targets = [], []
@@ -201,10 +212,10 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
         TensorDict({"instructions": instructions}, batch_size=[len(instructions)]).memmap(directory / "tasks")
 
     path = cache.get_or_build("features", key, build)
-    steps = TensorDict.load_memmap(path / "steps")
-    latents = _plain(steps["latents"])
-    targets = _plain(steps["targets"]) if "targets" in steps.keys() else latents
-    instructions = _plain(TensorDict.load_memmap(path / "tasks")["instructions"])
+    steps = _read_cached(path / "steps", len(dataset))
+    latents = steps["latents"]
+    targets = steps["targets"] if "targets" in steps.keys() else latents
+    instructions = _read_cached(path / "tasks", len(dataset.manifest.instructions))["instructions"]
     return latents, targets, instructions, key
 
 

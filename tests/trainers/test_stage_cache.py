@@ -1,4 +1,6 @@
 import json
+import re
+import struct
 
 import pytest
 import torch
@@ -66,3 +68,52 @@ def test_a_stage_built_meanwhile_by_another_run_wins_and_the_late_build_is_dropp
     path = cache.get_or_build("vae", "k", late)
     assert (path / "value.txt").read_text() == "first"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["vae-k"]  # no temporary directory left
+
+
+def _patch(file, offset, data: bytes):
+    with open(file, "r+b") as f:
+        f.seek(offset)
+        f.write(data)
+
+
+@pytest.mark.parametrize("pattern", ["tokenizer-*/ids/ids.memmap", "features-*/steps/latents.memmap",
+                                     "features-*/tasks/instructions.memmap"])
+def test_a_truncated_cache_file_is_refused_and_left_as_it_is(tiny_dataset, tiny_config, pattern):
+    cfg = tiny_config()
+    prepare_stages(tiny_dataset, cfg)
+    (file,) = (tiny_dataset.path / "cache").glob(pattern)
+    cut = file.read_bytes()[:-3]
+    file.write_bytes(cut)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: {len(cut)} bytes, expected .*; delete "
+                                         rf"{re.escape(str(file.parent.parent))} to rebuild this stage$"):
+        prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
+    assert file.read_bytes() == cut
+
+
+def test_a_non_finite_cached_latent_is_refused_naming_file_and_row(tiny_dataset, tiny_config):
+    cfg = tiny_config()
+    first = prepare_stages(tiny_dataset, cfg)
+    (file,) = (tiny_dataset.path / "cache").glob("features-*/steps/latents.memmap")
+    _patch(file, 13 * first.latents[0].numel() * 4 + 8, struct.pack("<f", float("nan")))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: row 13 holds NaN or infinity"):
+        prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
+
+
+def test_step_data_changed_under_an_unchanged_manifest_is_refused_naming_the_file(tiny_dataset, tiny_config):
+    cfg = tiny_config()
+    prepare_stages(tiny_dataset, cfg)
+    file = tiny_dataset.path / "steps" / "action.memmap"
+    _patch(file, 7 * 16, struct.pack("<f", 0.25))  # a finite action: loads, but is not the data collected
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: content differs from the SHA-256"):
+        prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
+
+
+def test_an_older_dataset_is_hashed_and_its_changed_step_data_rebuilds_every_stage(tiny_dataset, tiny_config):
+    manifest = tiny_dataset.path / "manifest.json"
+    manifest.write_text(json.dumps({k: v for k, v in json.loads(manifest.read_text()).items() if k != "step_hashes"}))
+    cfg = tiny_config()
+    first = prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
+    assert prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg).fingerprints == first.fingerprints
+    _patch(tiny_dataset.path / "steps" / "observation" / "image.memmap", 5000, bytes([200]))
+    again = prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
+    assert all(again.fingerprints[stage] != first.fingerprints[stage] for stage in first.fingerprints)
