@@ -20,6 +20,8 @@ truncated file or a NaN in a cache is refused, naming the file.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,16 +85,15 @@ class PreparedStages:
         return {TOKEN_IDS_KEY: self.token_ids, TOKEN_MASK_KEY: self.token_mask}
 
 
-def _read_cached(directory: Path, rows: int) -> TensorDict:
-    """The ``[rows]`` memmap a stage cached in ``directory``, checked (see :func:`~aed_rl.data.memmap.open_memmap`).
-
-    Raises:
-        ValueError: naming the truncated, corrupt or non-finite file and the artefact to delete.
-    """
+@contextmanager
+def _reading_cached(path: Path) -> Iterator[None]:
+    """Reads the cached artefact ``path``: a truncated, corrupt, non-finite or incomplete one is refused
+    with one ``ValueError`` naming the file and saying to delete ``path``."""
     try:
-        return open_memmap(directory, rows=rows)
-    except ValueError as err:
-        raise ValueError(f"{err}; delete {directory.parent} to rebuild this stage") from err
+        yield
+    except (ValueError, FileNotFoundError, KeyError) as err:
+        message = f"{path}: lacks the entry {err}" if isinstance(err, KeyError) else str(err).splitlines()[0]
+        raise ValueError(f"{message}; delete {path} to rebuild this stage") from err
 
 
 def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
@@ -128,8 +129,9 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
         TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
 
     path = cache.get_or_build("tokenizer", key, build)
-    ids = _read_cached(path / "ids", len(dataset))
-    return FASTActionTokenizer.load(path / "tokenizer"), ids["ids"], ids["mask"], key
+    with _reading_cached(path):
+        ids = open_memmap(path / "ids", rows=len(dataset))
+        return FASTActionTokenizer.load(path / "tokenizer"), ids["ids"], ids["mask"], key
 
 
 def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache
@@ -142,7 +144,8 @@ def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: St
         TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")
 
     path = cache.get_or_build("aggregation", key, build)
-    return _read_cached(path / "steps", len(dataset))["endpoints"], key
+    with _reading_cached(path):
+        return open_memmap(path / "steps", rows=len(dataset))["endpoints"], key
 
 
 def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
@@ -176,7 +179,8 @@ def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: Stag
 
     path = cache.get_or_build("vae", key, build)
     vae = make_vae(image_size, cfg.vae)
-    vae.load_state_dict(load_checkpoint(path / "vae.pt")["model"])
+    with _reading_cached(path):
+        vae.load_state_dict(load_checkpoint(path / "vae.pt")["model"])
     return vae.freeze(), key
 
 
@@ -212,10 +216,11 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
         TensorDict({"instructions": instructions}, batch_size=[len(instructions)]).memmap(directory / "tasks")
 
     path = cache.get_or_build("features", key, build)
-    steps = _read_cached(path / "steps", len(dataset))
-    latents = steps["latents"]
-    targets = steps["targets"] if "targets" in steps.keys() else latents
-    instructions = _read_cached(path / "tasks", len(dataset.manifest.instructions))["instructions"]
+    with _reading_cached(path):
+        steps = open_memmap(path / "steps", rows=len(dataset))
+        latents = steps["latents"]
+        targets = steps["targets"] if "targets" in steps.keys() else latents
+        instructions = open_memmap(path / "tasks", rows=len(dataset.manifest.instructions))["instructions"]
     return latents, targets, instructions, key
 
 

@@ -77,15 +77,16 @@ def _patch(file, offset, data: bytes):
 
 
 @pytest.mark.parametrize("pattern", ["tokenizer-*/ids/ids.memmap", "features-*/steps/latents.memmap",
-                                     "features-*/tasks/instructions.memmap"])
+                                     "features-*/tasks/instructions.memmap", "vae-*/vae.pt"])
 def test_a_truncated_cache_file_is_refused_and_left_as_it_is(tiny_dataset, tiny_config, pattern):
     cfg = tiny_config()
     prepare_stages(tiny_dataset, cfg)
     (file,) = (tiny_dataset.path / "cache").glob(pattern)
+    artefact = next(p for p in file.parents if p.parent.name == "cache")
     cut = file.read_bytes()[:-3]
     file.write_bytes(cut)
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: {len(cut)} bytes, expected .*; delete "
-                                         rf"{re.escape(str(file.parent.parent))} to rebuild this stage$"):
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}[ :].*; delete {re.escape(str(artefact))} "
+                                         "to rebuild this stage$"):
         prepare_stages(DemonstrationDataset(tiny_dataset.path), cfg)
     assert file.read_bytes() == cut
 
