@@ -44,7 +44,8 @@ def main() -> None:
         steps = ds.path / ds.manifest.storage
         mb = sum(f.stat().st_size for f in steps.rglob("*.memmap")) / 1e6
         print(f"dataset: {len(ds)} rows, {mb:.0f} MB of step files")
-        print(f"load (sizes, schema, finite states/actions): {seconds(lambda: DemonstrationDataset(ds.path)) * 1e3:.1f} ms")
+        loading = seconds(lambda: DemonstrationDataset(ds.path))
+        print(f"load (sizes, schema, finite states/actions): {loading * 1e3:.1f} ms")
         hashing = seconds(lambda: content_hashes(steps, len(ds)))
         print(f"SHA-256 of the step files (page cache warm): {hashing:.2f} s = {mb / hashing:.0f} MB/s")
         memo = tmp + "/memo.json"
@@ -52,7 +53,8 @@ def main() -> None:
         for file in steps.rglob("*.memmap"):
             os.utime(file, ns=(settled, settled))
         content_hashes(steps, len(ds), memo)
-        print(f"the same, remembered in the sidecar: {seconds(lambda: content_hashes(steps, len(ds), memo)) * 1e3:.1f} ms")
+        remembered = seconds(lambda: content_hashes(steps, len(ds), memo))
+        print(f"the same, remembered in the sidecar: {remembered * 1e3:.1f} ms")
         R, c_z, B_z, d_z = 32, 16, 32, 64  # the default VAE (4 stages, 16 channels) and conv targets at 64 px
         TensorDict({"latents": torch.randn(len(ds), R, c_z), "targets": torch.randn(len(ds), B_z, d_z)},
                    [len(ds)]).memmap(tmp + "/features")

@@ -115,7 +115,6 @@ class DatasetWriter:
             raise ValueError(f"DatasetWriter: {self.path} already holds a dataset; choose a new directory")
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(f"DatasetWriter: capacity must be a positive int, got {capacity!r}")
-        self.path.mkdir(parents=True, exist_ok=True)
         self.manifest = DatasetManifest(
             tasks=list(tasks), instructions=list(instructions), cameras=list(cameras), image_size=image_size,
             action_dim=action_dim, state_dim=state_dim, arm_mask=[bool(m) for m in arm_mask],
@@ -123,6 +122,7 @@ class DatasetWriter:
             episodes=[], num_steps=0,
         )
         self.manifest.validate("DatasetWriter")
+        self.path.mkdir(parents=True, exist_ok=True)
         self._schema = step_schema(self.manifest)
         self._storage = LazyMemmapStorage(capacity, scratch_dir=self.path / self.manifest.storage)
         self._action_min = torch.full((action_dim,), float("inf"))
@@ -268,11 +268,11 @@ class DemonstrationDataset:
         storage_dir = self.path / self.manifest.storage
         hashes = content_hashes(storage_dir, self.manifest.num_steps, memo)
         recorded = self.manifest.step_hashes
-        for name in sorted(set(hashes) | set(recorded)) if recorded else ():
-            if hashes.get(name) != recorded.get(name):
-                raise ValueError(f"{storage_dir / name}: content differs from the SHA-256 that "
-                                 f"{self.path / MANIFEST_NAME} recorded at collection; the step data changed "
-                                 "after collection (restore it, or collect again)")
+        if recorded and recorded != hashes:
+            name = min(n for n in set(hashes) | set(recorded) if hashes.get(n) != recorded.get(n))
+            raise ValueError(f"{storage_dir / name}: content differs from the SHA-256 that {self.path / MANIFEST_NAME} "
+                             "recorded at collection; the step data changed after collection (restore it, or "
+                             "collect again)")
         return hashes
 
     def storage(self, keys: Sequence | None = None) -> TensorStorage:

@@ -111,6 +111,10 @@ def test_writer_checks_its_input(tmp_path):
     writer.close()
     with pytest.raises(ValueError, match="already holds a dataset"):
         _make_writer(tmp_path / "ds")
+    with pytest.raises(ValueError, match=r"^DatasetWriter: image_size is 4.0, expected int$"):
+        DatasetWriter(tmp_path / "other", tasks=["a"], instructions=["Do a."], cameras=["l"], image_size=4.0,
+                      action_dim=1, state_dim=1, arm_mask=[True], capacity=5)
+    assert not (tmp_path / "other").exists()  # refused before anything is written
 
 
 def test_normalizer_validation():
@@ -141,14 +145,15 @@ def test_a_truncated_step_file_is_refused_and_left_as_it_is(dataset, name):
     file = dataset.path / "steps" / name
     cut = file.read_bytes()[:-5]
     file.write_bytes(cut)
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(file))}: {len(cut)} bytes, expected {len(cut) + 5} "):
+    expected = rf"^{re.escape(str(file))}: {len(cut)} bytes, expected {len(cut) + 5} "
+    with pytest.raises(ValueError, match=expected):
         DemonstrationDataset(dataset.path)
     assert file.read_bytes() == cut  # not regrown with zeros
 
 
-@pytest.mark.parametrize("key,name,width", [(STATE_KEY, "observation/state.memmap", 7), (ACTION_KEY, "action.memmap", 4)])
+@pytest.mark.parametrize("name,width", [("observation/state.memmap", 7), ("action.memmap", 4)])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
-def test_a_non_finite_state_or_action_is_refused_naming_file_and_row(dataset, key, name, width, bad):
+def test_a_non_finite_state_or_action_is_refused_naming_file_and_row(dataset, name, width, bad):
     file = dataset.path / "steps" / name
     _patch(file, (11 * width + 2) * 4, struct.pack("<f", bad))
     _patch(file, (15 * width + 1) * 4, struct.pack("<f", -bad))
@@ -172,7 +177,8 @@ def test_close_records_the_hash_of_each_step_files_rows(tmp_path):
     assert sorted(hashes) == ["action.memmap", "episode_id.memmap", "observation/image.memmap",
                               "observation/state.memmap", "step.memmap", "success.memmap", "task_id.memmap"]
     image = (tmp_path / "ds" / "steps" / "observation" / "image.memmap").read_bytes()
-    assert len(image) == 50 * 3 * 4 * 8 and hashes["observation/image.memmap"] == hashlib.sha256(image[:7 * 96]).hexdigest()
+    assert len(image) == 50 * 96  # ... and only the 7 rows in use are hashed
+    assert hashes["observation/image.memmap"] == hashlib.sha256(image[:7 * 96]).hexdigest()
     ds = DemonstrationDataset(tmp_path / "ds")
     assert ds.manifest.step_hashes == hashes == ds.content_hashes()
 

@@ -22,7 +22,8 @@ def saved(tmp_path):
 def test_open_memmap_round_trips_and_keeps_the_leading_rows(saved):
     path, td = saved
     loaded = open_memmap(path)
-    assert loaded.batch_size == (6,) and torch.equal(loaded["x"], td["x"]) and torch.equal(loaded["n", "ids"], td["n", "ids"])
+    assert loaded.batch_size == (6,) and torch.equal(loaded["x"], td["x"])
+    assert torch.equal(loaded["n", "ids"], td["n", "ids"])
     first = open_memmap(path, rows=4)
     assert first.batch_size == (4,) and torch.equal(first["x"], td["x"][:4])
     with pytest.raises(ValueError, match=r"td/meta.json: holds a batch of \[6\], expected at least 7 rows"):
