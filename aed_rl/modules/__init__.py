@@ -3,6 +3,7 @@ from aed_rl.modules.act_policy import ACTPlanner, make_act_actor
 from aed_rl.modules.action_tokenizer import ActionTokenizerModule
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator, aggregate_history, split_intervals
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
+from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
 from aed_rl.modules.diffusion_policy import ChunkDenoiser, DiffusionPlanner, make_diffusion_actor
@@ -66,6 +67,7 @@ __all__ = [
     "TransitionPredictor",
     "VisualMemoryCompressor",
     "joint_mask",
+    "reinitialize",
     # HFVisionEncoder lives in aed_rl.modules.hf_vision (needs the [hf] extra).
     "shift_tau",
     "tau_grid",

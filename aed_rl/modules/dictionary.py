@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from aed_rl.modules._checks import check_shape
+from aed_rl.modules._init import position_table, redraw_
 
 __all__ = ["ActionExperienceDictionary"]
 
@@ -43,11 +44,20 @@ class ActionExperienceDictionary(nn.Module):
         super().__init__()
         self.num_entries, self.dim, self.intervals = num_entries, dim, intervals
         self.table = nn.Embedding(num_entries + 1, dim, padding_idx=num_entries)
-        nn.init.normal_(self.table.weight, std=dim**-0.5)
-        with torch.no_grad():
-            self.table.weight[num_entries].zero_()
+        self._init_table()
         self.proj = nn.Linear(dim, dim)
-        self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
+        self.position = nn.Parameter(position_table(intervals, dim))
+
+    def _init_table(self) -> None:
+        """Rows ``N(0, 1/d_a)``, the PAD row zero."""
+        nn.init.normal_(self.table.weight, std=self.dim**-0.5)
+        with torch.no_grad():
+            self.table.weight[self.num_entries].zero_()
+
+    def reset_parameters(self) -> None:
+        """Re-draw the table and ``p`` (after ``nn.Embedding``'s own reset, which this overrides)."""
+        self._init_table()
+        redraw_(self.position, position_table(*self.position.shape))
 
     @property
     def pad_id(self) -> int:

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aed_rl.modules._init import modulation_table, redraw_
 from aed_rl.modules.attention import Attention, FeedForward
 
 __all__ = [
@@ -138,9 +139,7 @@ class ExpertLayer(nn.Module):
         inner = heads * head_dim
         # rows: shift, scale, gate (attention), shift, scale, gate (FFN); scales act as
         # ``x * scale`` (not ``1 + scale``), so they start near 1
-        init = torch.randn(6, dim) / dim**0.5
-        init[[1, 4]] += 1.0
-        self.modulation = nn.Parameter(init)
+        self.modulation = nn.Parameter(modulation_table(6, dim, scale_rows=(1, 4)))
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.qkv = nn.Linear(dim, 3 * inner)
         self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)  # per-head QK-norm
@@ -155,6 +154,10 @@ class ExpertLayer(nn.Module):
             self.injection_attn = None
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.ffn = FeedForward(dim, mlp_ratio)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the modulation (the layers reset themselves)."""
+        redraw_(self.modulation, modulation_table(6, self.modulation.shape[-1], scale_rows=(1, 4)))
 
     def _segments(self, x: torch.Tensor, stream: Stream) -> list[torch.Tensor]:
         return [x] if len(stream.mods) == 1 else list(x.split(stream.lengths, dim=1))

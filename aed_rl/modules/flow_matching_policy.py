@@ -26,6 +26,7 @@ from torch import nn
 
 from aed_rl import keys as K
 from aed_rl.modules._checks import get_input
+from aed_rl.modules._init import position_table, redraw_
 from aed_rl.modules.experts import ACTION, ExpertLayer, Stream, TimeEmbedding, _context_embedding
 from aed_rl.modules.world_action_model import STATE_CONDITIONINGS, OutputHead
 
@@ -67,16 +68,21 @@ class ActionTransformer(nn.Module):
         self.latent_channels, self.latent_tokens, self.horizon = latent_channels, latent_tokens, horizon
         self.time = TimeEmbedding(model_dim)
         self.action_embed = nn.Linear(action_dim, model_dim)
-        self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
+        self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra text-width token, as in AED
         self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
         self.text_context = _context_embedding(text_dim, model_dim)
         self.latent_embed = nn.Linear(latent_channels, model_dim)
-        self.latent_pos = nn.Parameter(torch.randn(latent_tokens, model_dim) * 0.02)
+        self.latent_pos = nn.Parameter(position_table(latent_tokens, model_dim))
         self.layers = nn.ModuleList(
             ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
         )
         self.head = OutputHead(model_dim, action_dim)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the positional tables (the layers reset themselves)."""
+        for table in (self.action_pos, self.latent_pos):
+            redraw_(table, position_table(*table.shape))
 
     def context(self, latents: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """The conditioning tokens ``[B, T_c + 1 + R, d_a]``."""

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from aed_rl.modules._checks import check_shape
+from aed_rl.modules._init import position_table, redraw_
 
 __all__ = ["MLPActionEncoder"]
 
@@ -31,7 +32,11 @@ class MLPActionEncoder(nn.Module):
         super().__init__()
         self.action_dim, self.intervals = action_dim, intervals
         self.mlp = nn.Sequential(nn.Linear(action_dim, dim), nn.GELU(), nn.Linear(dim, dim))
-        self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
+        self.position = nn.Parameter(position_table(intervals, dim))
+
+    def reset_parameters(self) -> None:
+        """Re-draw ``p`` (the MLP resets itself)."""
+        redraw_(self.position, position_table(*self.position.shape))
 
     def forward(self, aggregated: torch.Tensor) -> torch.Tensor:
         """``aggregated: [*B, V, d_f]`` -> ``f_star: [*B, V, d_a]``."""

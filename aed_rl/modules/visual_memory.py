@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from aed_rl.modules._checks import check_shape
+from aed_rl.modules._init import position_table, redraw_
 from aed_rl.modules.attention import QueryBlock
 
 __all__ = ["VisualMemoryCompressor"]
@@ -37,9 +38,13 @@ class VisualMemoryCompressor(nn.Module):
     def __init__(self, dim: int, token_dim: int, queries: int, heads: int, blocks: int, *, mlp_ratio: float = 4.0) -> None:
         super().__init__()
         self.token_dim = token_dim
-        self.queries = nn.Parameter(torch.randn(queries, dim) * 0.02)
+        self.queries = nn.Parameter(position_table(queries, dim))
         self.blocks = nn.ModuleList(QueryBlock(dim, token_dim, heads, mlp_ratio=mlp_ratio) for _ in range(blocks))
         self.norm = nn.LayerNorm(dim)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the queries (the blocks reset themselves)."""
+        redraw_(self.queries, position_table(*self.queries.shape))
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """``tokens: [B, T, d_v]`` (all history patches) -> ``memory: [B, L, d_a]``."""

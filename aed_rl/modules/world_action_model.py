@@ -13,6 +13,7 @@ from torch import nn
 from aed_rl import keys as K
 from aed_rl.config import ModelConfig
 from aed_rl.modules._checks import get_input
+from aed_rl.modules._init import modulation_table, position_table, redraw_
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
 from aed_rl.modules.experts import (
@@ -96,8 +97,12 @@ class OutputHead(nn.Module):
     def __init__(self, dim: int, out_dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.modulation = nn.Parameter(torch.randn(2, dim) / dim**0.5)
+        self.modulation = nn.Parameter(modulation_table(2, dim))
         self.linear = nn.Linear(dim, out_dim)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the modulation (the linear resets itself)."""
+        redraw_(self.modulation, modulation_table(2, self.modulation.shape[-1]))
 
     def forward(self, x: torch.Tensor, t_emb: torch.Tensor) -> torch.Tensor:
         shift, scale = (self.modulation + t_emb[:, None]).unbind(1)
@@ -211,11 +216,11 @@ class AEDWorldActionModel(TensorDictModuleBase):
         # Embeddings: latents -> d_v with spatial + frame positions: current frame, then the V
         # future ones; the V past frames come first when they too are video tokens.
         self.video_embed = nn.Linear(latent_channels, video_dim)
-        self.spatial_pos = nn.Parameter(torch.randn(latent_tokens, video_dim) * 0.02)
+        self.spatial_pos = nn.Parameter(position_table(latent_tokens, video_dim))
         self._current = intervals if memory_source == "video_tokens" else 0
-        self.frame_pos = nn.Parameter(torch.randn(self._current + intervals + 1, video_dim) * 0.02)
+        self.frame_pos = nn.Parameter(position_table(self._current + intervals + 1, video_dim))
         self.action_embed = nn.Linear(action_dim, model_dim)
-        self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
+        self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
         self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
 
@@ -226,7 +231,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
             self.action_encoder = ActionExperienceDictionary(vocab_size, model_dim, intervals)
         elif uses_actions:
             self.action_encoder = MLPActionEncoder(action_dim, model_dim, intervals)
-        self.vision_queries = nn.Parameter(torch.randn(intervals, model_dim) * 0.02) if prefix == "vision_only" else None
+        self.vision_queries = nn.Parameter(position_table(intervals, model_dim)) if prefix == "vision_only" else None
         self.visual_memory = self.memory_pos = None
         if uses_vision:
             token_dim = latent_channels if memory_source == "latent" else video_dim
@@ -234,7 +239,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
                 model_dim, token_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio
             )
             if memory_source == "latent":  # frame and patch positions in latent space
-                self.memory_pos = nn.Parameter(torch.randn(intervals + 1, latent_tokens, latent_channels) * 0.02)
+                self.memory_pos = nn.Parameter(position_table(intervals + 1, latent_tokens, latent_channels))
         self.dictionary_encoder = (
             DictionaryEncoder(model_dim, aed_heads, encoder_blocks, mlp_ratio=mlp_ratio) if uses_vision else None
         )
@@ -249,6 +254,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
             TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim, heads=aed_heads, blocks=transition_blocks)
             if transition_dim is not None else None
         )
+
+    def reset_parameters(self) -> None:
+        """Re-draw the model's own positional and query tables (its layers reset themselves; all of it:
+        :func:`~aed_rl.modules.reinitialize`)."""
+        for table in (self.spatial_pos, self.frame_pos, self.action_pos, self.vision_queries, self.memory_pos):
+            if table is not None:
+                redraw_(table, position_table(*table.shape))
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, *, action_dim: int, state_dim: int, latent_channels: int,

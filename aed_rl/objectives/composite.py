@@ -8,6 +8,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from aed_rl.objectives.common import AEDLossModule
 from aed_rl.objectives.flow_matching import FlowMatchingLoss
 from aed_rl.objectives.transition import MotionAwareTransitionLoss
 
@@ -17,6 +18,10 @@ __all__ = ["AEDLoss", "total_loss"]
 def total_loss(loss_td: TensorDictBase) -> torch.Tensor:
     """Sum of the trainable ``loss_*`` entries of a loss output (metrics are skipped).
 
+    Raises:
+        ValueError: no ``loss_*`` entry, or one that is not a scalar (a loss
+            built with ``reduction="none"``).
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -24,13 +29,17 @@ def total_loss(loss_td: TensorDictBase) -> torch.Tensor:
         ...                        "a_mse": torch.tensor(5.0)}, []))
         tensor(3.)
     """
-    terms = [value for key, value in loss_td.items() if isinstance(key, str) and key.startswith("loss_")]
+    terms = {key: value for key, value in loss_td.items() if isinstance(key, str) and key.startswith("loss_")}
     if not terms:
         raise ValueError(f"total_loss: no 'loss_*' entry among {sorted(map(str, loss_td.keys()))}")
-    return torch.stack([term.reshape(()) for term in terms]).sum()
+    for key, term in terms.items():
+        if term.numel() != 1:
+            raise ValueError(f"total_loss: {key!r} has shape {list(term.shape)}, expected a scalar "
+                             "(a loss with reduction 'mean' or 'sum')")
+    return torch.stack([term.reshape(()) for term in terms.values()]).sum()
 
 
-class AEDLoss(LossModule):
+class AEDLoss(AEDLossModule):
     """Flow matching then (optionally) MT on the same tensordict: one model forward.
 
     :class:`FlowMatchingLoss` writes the world model's outputs, among them
@@ -46,7 +55,9 @@ class AEDLoss(LossModule):
             should be the world model's (``model.transition_predictor``), so
             that the hidden states it reads carry gradients into the model.
 
-    ``set_keys(name=key)`` forwards to every sub-loss that accepts ``name``.
+    ``set_keys(name=key)`` and ``loss_mask_key`` forward to every sub-loss
+    (that accepts ``name``); ``reduction`` is the sub-losses' (they must
+    agree); ``reset_parameters_recursive`` resets both.
 
     Examples:
         >>> import torch
@@ -101,15 +112,25 @@ class AEDLoss(LossModule):
             raise TypeError(
                 f"AEDLoss: transition must be a MotionAwareTransitionLoss or None, got {type(transition).__name__}"
             )
-        super().__init__()
+        if transition is not None and transition.reduction != flow_matching.reduction:
+            raise ValueError(f"AEDLoss: the sub-losses' reductions differ: flow matching "
+                             f"{flow_matching.reduction!r}, transition {transition.reduction!r}")
+        super().__init__(reduction=flow_matching.reduction)
         self.flow_matching = flow_matching
         self.transition = transition
 
     def _losses(self) -> list[LossModule]:
         return [self.flow_matching] + ([self.transition] if self.transition is not None else [])
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
+    @property
+    def loss_mask_key(self) -> NestedKey | str | None:
+        """The sub-losses' :attr:`~torchrl.objectives.LossModule.loss_mask_key` (set on both)."""
+        return self.flow_matching.loss_mask_key
+
+    @loss_mask_key.setter
+    def loss_mask_key(self, value: NestedKey | str | None) -> None:
+        for loss in self._losses():
+            loss.loss_mask_key = value
 
     def set_keys(self, **kwargs) -> None:
         """Forward each ``name=key`` to the sub-losses that accept ``name``."""
@@ -126,8 +147,7 @@ class AEDLoss(LossModule):
         keys = [key for loss in self._losses() for key in loss.in_keys if key not in produced]
         return list(dict.fromkeys(keys))
 
-    @property
-    def out_keys(self) -> list[str]:
+    def _default_out_keys(self) -> list[str]:
         return [key for loss in self._losses() for key in loss.out_keys]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -8,15 +8,15 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from aed_rl import keys
+from aed_rl.objectives.common import AEDLossModule
 from aed_rl.objectives.flow_time import sample_flow_time
 
 __all__ = ["FlowMatchingLoss"]
 
 
-class FlowMatchingLoss(LossModule):
+class FlowMatchingLoss(AEDLossModule):
     """Flow-matching loss ``L_FM = lambda_v L_v + lambda_a L_a`` (paper Eq. 1).
 
     For each expert ``e`` (video ``v``, action ``a``) and each sample the loss
@@ -27,9 +27,14 @@ class FlowMatchingLoss(LossModule):
     ``L_e = sum w(tau_e) m ||v_e - (eps - x_e)||^2 / sum m``
 
     averaged over the unpadded elements ``m`` (padded action steps and padded
-    future frames carry no loss) with an optional per-time weight ``w``
+    future frames carry no loss, nor do the samples the loss mask drops) with
+    an optional per-time weight ``w``
     (:class:`~aed_rl.objectives.GaussianTimeWeight`, mean 1 under the
     schedule; ``w = 1`` by default).
+
+    TorchRL's loss contracts hold (:class:`~aed_rl.objectives.common.AEDLossModule`):
+    ``reduction``, ``loss_mask_key`` (``("collector", "mask")`` by default),
+    any batch size, ``select_out_keys``, ``reset_parameters_recursive``.
 
     **Side effect, by design.** The noisy inputs, the flow times and every
     output of the world model (velocities and ``ACTION_HIDDEN_KEY``) are
@@ -57,6 +62,9 @@ class FlowMatchingLoss(LossModule):
             Default 5 (Fast-WAM).
         time_weight (nn.Module, optional): maps ``tau [*B]`` to per-sample
             weights ``[*B]``; ``None`` weights all times equally.
+        reduction (str): ``"mean"`` (the formula above), ``"sum"`` (its
+            numerator) or ``"none"`` (the weighted squared errors
+            ``[*B, H, d_f]`` / ``[*B, V, R, c_z]``, zero where padded or masked).
 
     Keys (``set_keys``): see :class:`FlowMatchingLoss._AcceptedKeys`.
 
@@ -137,6 +145,7 @@ class FlowMatchingLoss(LossModule):
         video: bool = True,
         tau_shift: float = 5.0,
         time_weight: nn.Module | None = None,
+        reduction: str = "mean",
     ) -> None:
         for name, value in (("action_weight", action_weight), ("video_weight", video_weight)):
             if value < 0:
@@ -149,16 +158,13 @@ class FlowMatchingLoss(LossModule):
                 f"FlowMatchingLoss: time_weight was normalised for shift={time_weight.shift}, "
                 f"but tau_shift={tau_shift}"
             )
-        super().__init__()
+        super().__init__(reduction=reduction)
         self.convert_to_functional(world_model, "world_model")
         self.action_weight = float(action_weight)
         self.video_weight = float(video_weight)
         self.video = bool(video)
         self.tau_shift = float(tau_shift)
         self.time_weight = time_weight
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -167,8 +173,7 @@ class FlowMatchingLoss(LossModule):
         video = [k.latent, k.latent_is_pad] if self._video_inputs else []
         return list(dict.fromkeys([k.action, k.action_is_pad, *video, *model_in]))
 
-    @property
-    def out_keys(self) -> list[str]:
+    def _default_out_keys(self) -> list[str]:
         out = ["loss_action_fm", "action_fm_mse", "action_tau_mean"]
         if self.video:
             out += ["loss_video_fm", "video_fm_mse", "video_tau_mean"]
@@ -189,12 +194,12 @@ class FlowMatchingLoss(LossModule):
         clean = tensordict.get(clean_key, None)
         if clean is None:
             raise ValueError(f"FlowMatchingLoss: missing the clean target {clean_key!r} in the input")
-        if clean.ndim <= event_dims:
+        if clean.ndim != 1 + event_dims:
             raise ValueError(
-                f"FlowMatchingLoss: {clean_key!r} has shape {tuple(clean.shape)}; expected "
-                f"{event_dims} event dims after the batch dims"
+                f"FlowMatchingLoss: {clean_key!r} has shape {list(clean.shape[1:])} after the batch dims; "
+                f"expected {event_dims} dims"
             )
-        batch = clean.shape[:-event_dims]
+        batch = clean.shape[:1]
         tau = sample_flow_time(batch, shift=self.tau_shift, device=clean.device, dtype=clean.dtype)
         eps = torch.randn_like(clean)
         tau_b = tau.reshape(*batch, *(1,) * event_dims)
@@ -203,8 +208,9 @@ class FlowMatchingLoss(LossModule):
         return eps - clean, tau
 
     def _masked_error(self, tensordict: TensorDictBase, velocity_key: NestedKey, target: torch.Tensor,
-                      pad_key: NestedKey, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(time-weighted loss, plain MSE)`` over the unpadded elements."""
+                      pad_key: NestedKey, tau: torch.Tensor, keep: torch.Tensor | None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(time-weighted loss [reduced], plain MSE)`` over the unpadded elements of the ``keep`` samples."""
         velocity = tensordict.get(velocity_key, None)
         if velocity is None:
             raise ValueError(f"FlowMatchingLoss: the world model did not write {velocity_key!r}")
@@ -222,36 +228,40 @@ class FlowMatchingLoss(LossModule):
                     f"FlowMatchingLoss: {pad_key!r} has shape {tuple(pad.shape)}, expected {tuple(valid.shape)}"
                 )
             valid = ~pad
+        if keep is not None:
+            valid = valid & keep[:, None]
         valid = valid.reshape(*valid.shape, *(1,) * (error.ndim - valid.ndim)).expand_as(error)
         # select, not multiply: padded targets may hold garbage (nan * 0 = nan)
         error = torch.where(valid, error, torch.zeros_like(error))
-        count = valid.sum().clamp_min(1)
-        mse = error.sum() / count
-        if self.time_weight is None:
-            return mse, mse.detach()
-        weight = self.time_weight(tau).reshape(*tau.shape, *(1,) * (error.ndim - tau.ndim))
-        return (weight * error).sum() / count, mse.detach()
+        mse = (error.sum() / valid.sum().clamp_min(1)).detach()
+        if self.time_weight is not None:
+            error = self.time_weight(tau).reshape(*tau.shape, *(1,) * (error.ndim - tau.ndim)) * error
+        return self._reduce(error, valid), mse
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Noise the targets, run the world model once, return the FM terms.
 
         Args:
-            tensordict: a batch with the clean targets and the model's
-                conditioning entries; receives the noisy inputs, the flow
-                times and the model's outputs in place.
+            tensordict: a batch (any batch size) with the clean targets and the
+                model's conditioning entries; receives the noisy inputs, the
+                flow times and the model's outputs in place.
 
         Returns:
             A tensordict with batch size ``[]`` (see the class docstring).
         """
         k = self.tensor_keys
-        action_target, action_tau = self._noise(tensordict, k.action, k.noisy_action, k.action_tau, 2)
+        flat = self._flat(tensordict)
+        keep = self._sample_mask(flat)
+        action_target, action_tau = self._noise(flat, k.action, k.noisy_action, k.action_tau, 2)
         if self._video_inputs:
-            video_target, video_tau = self._noise(tensordict, k.latent, k.noisy_latent, k.video_tau, 3)
+            video_target, video_tau = self._noise(flat, k.latent, k.noisy_latent, k.video_tau, 3)
         with self.world_model_params.to_module(self.world_model, preserve_module_state=False):
-            self.world_model(tensordict)
+            self.world_model(flat)
+        if flat is not tensordict:  # the written entries, in the input's batch shape
+            tensordict.update(flat.reshape(tensordict.batch_size))
 
         action_loss, action_mse = self._masked_error(
-            tensordict, k.action_velocity, action_target, k.action_is_pad, action_tau
+            flat, k.action_velocity, action_target, k.action_is_pad, action_tau, keep
         )
         out = {
             "loss_action_fm": self.action_weight * action_loss,
@@ -260,11 +270,14 @@ class FlowMatchingLoss(LossModule):
         }
         if self.video:
             video_loss, video_mse = self._masked_error(
-                tensordict, k.video_velocity, video_target, k.latent_is_pad, video_tau
+                flat, k.video_velocity, video_target, k.latent_is_pad, video_tau, keep
             )
             out.update(
                 loss_video_fm=self.video_weight * video_loss,
                 video_fm_mse=video_mse,
                 video_tau_mean=video_tau.mean().detach(),
             )
+        if self.reduction == "none":
+            out.update({name: out[name].reshape(*tensordict.batch_size, *out[name].shape[1:])
+                        for name in ("loss_action_fm", "loss_video_fm") if name in out})
         return TensorDict(out, batch_size=[])

@@ -9,15 +9,15 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
 from aed_rl import keys
+from aed_rl.objectives.common import AEDLossModule
 from aed_rl.objectives.interval_samplers import IntervalSampler, StartSpanSampler
 
 __all__ = ["MotionAwareTransitionLoss"]
 
 
-class MotionAwareTransitionLoss(LossModule):
+class MotionAwareTransitionLoss(AEDLossModule):
     """``lambda_m L_MT``: predict frozen-feature changes from action hidden states.
 
     Per sample, an interval ``(r, Delta)`` is drawn by the interval sampler
@@ -34,8 +34,13 @@ class MotionAwareTransitionLoss(LossModule):
 
     Gradients reach ``G`` and, through ``u``, whatever wrote the hidden states
     (the action expert and the AED). Samples whose interval does not fit
-    their unpadded future frames, or whose actions in the span are all
-    padded, are left out of the mean (and ``G`` never sees them).
+    their unpadded future frames, whose actions in the span are all
+    padded, or that the loss mask drops are left out of the mean (and ``G``
+    never sees them).
+
+    TorchRL's loss contracts hold (:class:`~aed_rl.objectives.common.AEDLossModule`):
+    ``reduction``, ``loss_mask_key`` (``("collector", "mask")`` by default),
+    any batch size, ``select_out_keys``, ``reset_parameters_recursive``.
 
     The hidden states are *read*, not computed: run
     :class:`~aed_rl.objectives.FlowMatchingLoss` first on the same tensordict
@@ -55,6 +60,8 @@ class MotionAwareTransitionLoss(LossModule):
         loss_type (str): ``"mse"`` (the paper's Eq.) or ``"normalized_mse"``
             (the reference code: prediction and target L2-normalised per
             feature token over ``d_z`` before the MSE).
+        reduction (str): ``"mean"`` over the valid samples (the formula above),
+            ``"sum"``, or ``"none"`` (``[*B]``, zero for the samples left out).
 
     Keys (``set_keys``): see :class:`MotionAwareTransitionLoss._AcceptedKeys`.
 
@@ -112,8 +119,6 @@ class MotionAwareTransitionLoss(LossModule):
     transition_predictor_params: TensorDictParams
     target_transition_predictor_params: TensorDictParams
 
-    out_keys = ["loss_transition", "transition_mse", "transition_valid_fraction", "transition_span_mean"]
-
     def __init__(
         self,
         transition_predictor: nn.Module,
@@ -121,6 +126,7 @@ class MotionAwareTransitionLoss(LossModule):
         weight: float = 0.01,
         interval_sampler: IntervalSampler | None = None,
         loss_type: Literal["mse", "normalized_mse"] = "mse",
+        reduction: str = "mean",
     ) -> None:
         if weight < 0:
             raise ValueError(f"MotionAwareTransitionLoss: weight must be >= 0, got {weight}")
@@ -134,14 +140,14 @@ class MotionAwareTransitionLoss(LossModule):
                 f"MotionAwareTransitionLoss: interval_sampler must be an IntervalSampler, "
                 f"got {type(interval_sampler).__name__}"
             )
-        super().__init__()
+        super().__init__(reduction=reduction)
         self.convert_to_functional(transition_predictor, "transition_predictor")
         self.weight = float(weight)
         self.interval_sampler = interval_sampler
         self.loss_type = loss_type
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
+    def _default_out_keys(self) -> list[str]:
+        return ["loss_transition", "transition_mse", "transition_valid_fraction", "transition_span_mean"]
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -151,8 +157,9 @@ class MotionAwareTransitionLoss(LossModule):
     def _inputs(self, tensordict: TensorDictBase):
         """Flattened ``(features [B, V+1, B_z, d_z], hidden [B, H, d_a], action_pad [B, H], num_frames [B])``."""
         k = self.tensor_keys
-        features = tensordict.get(k.transition_features, None)
-        hidden = tensordict.get(k.action_hidden, None)
+        flat = self._flat(tensordict)
+        features = flat.get(k.transition_features, None)
+        hidden = flat.get(k.action_hidden, None)
         if features is None:
             raise ValueError(f"MotionAwareTransitionLoss: missing the frozen features {k.transition_features!r}")
         if hidden is None:
@@ -160,37 +167,39 @@ class MotionAwareTransitionLoss(LossModule):
                 f"MotionAwareTransitionLoss: missing the action hidden states {k.action_hidden!r}; "
                 "run FlowMatchingLoss on this tensordict first (it leaves the model outputs in it) or use AEDLoss"
             )
-        if features.ndim < 4 or hidden.ndim < 3 or features.shape[:-3] != hidden.shape[:-2]:
+        if features.ndim != 4 or hidden.ndim != 3:
             raise ValueError(
-                f"MotionAwareTransitionLoss: {k.transition_features!r} {tuple(features.shape)} and "
-                f"{k.action_hidden!r} {tuple(hidden.shape)} must be [*B, V+1, B_z, d_z] and [*B, H, d_a]"
+                f"MotionAwareTransitionLoss: {k.transition_features!r} {list(features.shape[1:])} and "
+                f"{k.action_hidden!r} {list(hidden.shape[1:])} after the batch dims must be "
+                "[V+1, B_z, d_z] and [H, d_a]"
             )
-        batch = features.shape[:-3]
-        features = features.detach().reshape(-1, *features.shape[-3:])  # frozen encoder: no gradient
-        hidden = hidden.reshape(-1, *hidden.shape[-2:])
+        features = features.detach()  # frozen encoder: no gradient
         intervals, horizon = features.shape[1] - 1, hidden.shape[1]
         if intervals < 1 or horizon % intervals:
             raise ValueError(
                 f"MotionAwareTransitionLoss: the chunk length H={horizon} ({k.action_hidden!r}) must be a "
                 f"multiple of V={intervals} (frames in {k.transition_features!r} minus one)"
             )
-        action_pad = self._mask(tensordict, k.action_is_pad, (*batch, horizon), hidden.device)
-        frame_pad = self._mask(tensordict, k.future_is_pad, (*batch, intervals), hidden.device)
-        # usable frames: those before the first padded one
+        action_pad = self._mask(flat, k.action_is_pad, (len(hidden), horizon), hidden.device)
+        frame_pad = self._mask(flat, k.future_is_pad, (len(hidden), intervals), hidden.device)
+        # usable frames: those before the first padded one, none in the samples the loss mask drops
         num_frames = (~frame_pad).long().cumprod(-1).sum(-1)
+        keep = self._sample_mask(flat)
+        if keep is not None:
+            num_frames = num_frames * keep.to(num_frames.device)
         return features, hidden, action_pad, num_frames
 
     @staticmethod
     def _mask(tensordict: TensorDictBase, key: NestedKey, shape: tuple[int, ...], device) -> torch.Tensor:
         mask = tensordict.get(key, None)
         if mask is None:
-            return torch.zeros(shape, dtype=torch.bool, device=device).reshape(-1, shape[-1])
+            return torch.zeros(shape, dtype=torch.bool, device=device)
         if tuple(mask.shape) != tuple(shape) or mask.dtype != torch.bool:
             raise ValueError(
-                f"MotionAwareTransitionLoss: {key!r} must be bool {tuple(shape)}, "
+                f"MotionAwareTransitionLoss: {key!r} must be bool {tuple(shape)} (batch flattened), "
                 f"got {mask.dtype} {tuple(mask.shape)}"
             )
-        return mask.reshape(-1, shape[-1])
+        return mask
 
     def num_frames(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Usable future frames per (flattened) sample, ``long [B]``."""
@@ -255,10 +264,15 @@ class MotionAwareTransitionLoss(LossModule):
         start, span = self.interval_sampler.sample(self.num_frames(tensordict))
         losses, valid = self.sample_losses(tensordict, start, span)
         mse = losses.mean() if losses.numel() else losses.new_zeros(())
+        per_sample = losses.new_zeros(valid.shape)
+        per_sample[valid] = losses
+        loss = self._reduce(per_sample, valid)
+        if self.reduction == "none":
+            loss = loss.reshape(tensordict.batch_size)
         span_mean = span[valid].float().mean() if valid.any() else torch.zeros((), device=span.device)
         return TensorDict(
             {
-                "loss_transition": self.weight * mse,
+                "loss_transition": self.weight * loss,
                 "transition_mse": mse.detach(),
                 "transition_valid_fraction": valid.float().mean(),
                 "transition_span_mean": span_mean,
