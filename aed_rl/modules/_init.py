@@ -33,9 +33,12 @@ def reinitialize(module: nn.Module) -> None:
     Children reset before their parents, so a parent's own init of a child's
     weights (e.g. the dictionary's table scale) wins, as in ``__init__``.
     Unlike ``TensorDictModuleBase.reset_parameters_recursive`` this reaches
-    plain ``nn.Module``s and the root's own tables.
+    plain ``nn.Module``s, the root's own tables and ``nn.MultiheadAttention``'s
+    projections (its reset is private).
     """
     for submodule in reversed(list(module.modules())):
+        if isinstance(submodule, nn.MultiheadAttention):
+            submodule._reset_parameters()
         reset = getattr(submodule, "reset_parameters", None)
         if callable(reset):
             reset()

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 from typing import Literal
 
+from contextlib import nullcontext
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torch import nn
 from torchrl.objectives import LossModule
 
 from aed_rl.modules import reinitialize
@@ -31,9 +34,12 @@ class AEDLossModule(LossModule):
       [*B]`` (or ``[*B, 1]``) entries; a masked sample contributes nothing.
     - any batch size (``[]``, ``[B]``, ``[2, 3]``): the loss is that of the
       batch flattened to ``[B]``.
-    - ``out_keys`` can be set, so ``select_out_keys`` works.
+    - ``select_out_keys`` / ``reset_out_keys`` pick the output entries (also
+      when optional inputs are absent, where tensordict's own hook fails).
     - ``reset_parameters_recursive`` re-draws every learned tensor of every
-      network (:func:`~aed_rl.modules.reinitialize`) and of every sub-loss.
+      network (:func:`~aed_rl.modules.reinitialize`), the sub-losses' too
+      (TorchRL's among them: its own reset misses e.g.
+      ``nn.MultiheadAttention``'s projections).
 
     Keyword Args:
         reduction (str): see above. Default ``"mean"``.
@@ -49,6 +55,7 @@ class AEDLossModule(LossModule):
         super().__init__()
         self.reduction = reduction
         self._selected_out_keys: list[NestedKey] | None = None
+        self.register_forward_hook(_keep_selected_out_keys)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator
@@ -63,25 +70,33 @@ class AEDLossModule(LossModule):
         return self._default_out_keys() if self._selected_out_keys is None else self._selected_out_keys
 
     @out_keys.setter
-    def out_keys(self, value: list[NestedKey]) -> None:  # what select_out_keys calls
-        self._selected_out_keys = list(value)
+    def out_keys(self, value: list[NestedKey]) -> None:
+        self.select_out_keys(*value)
+
+    def select_out_keys(self, *out_keys: NestedKey) -> AEDLossModule:
+        """Write only ``out_keys`` (a subset of :attr:`out_keys`) from now on; returns the loss."""
+        unknown = [key for key in out_keys if key not in self._default_out_keys()]
+        if unknown:
+            raise ValueError(f"{type(self).__name__}: cannot select {unknown}; its out_keys are {self._default_out_keys()}")
+        self._selected_out_keys = list(out_keys)
+        return self
 
     def reset_out_keys(self) -> AEDLossModule:
+        """Write every entry again; returns the loss."""
         self._selected_out_keys = None
-        return super().reset_out_keys()
+        return self
 
     # -- parameters -------------------------------------------------------------------------------
-    def _reset_module_parameters(self, module_name: str, module: torch.nn.Module) -> None:
-        """TorchRL's per-network hook: re-draw ``module``'s tensors in ``<module_name>_params``."""
-        with getattr(self, f"{module_name}_params").to_module(module, preserve_module_state=False):
-            reinitialize(module)
-
     def reset_parameters_recursive(self) -> None:
-        """Re-draw every learned tensor: this loss's networks', then each sub-loss's."""
-        super().reset_parameters_recursive()
-        for child in self.children():
-            if isinstance(child, LossModule):
-                child.reset_parameters_recursive()
+        """Re-draw every learned tensor of this loss's networks and of its sub-losses'."""
+        for loss in self.modules():
+            if not isinstance(loss, LossModule):
+                continue
+            for name, network in list(vars(loss).items()):  # TorchRL keeps the networks out of _modules
+                if isinstance(network, nn.Module):
+                    params = loss._modules.get(f"{name}_params")
+                    with nullcontext() if params is None else params.to_module(network, preserve_module_state=False):
+                        reinitialize(network)
 
     # -- batch, mask and reduction ----------------------------------------------------------------
     @staticmethod
@@ -112,3 +127,8 @@ class AEDLossModule(LossModule):
         if self.reduction == "sum":
             return loss.sum()
         return loss
+
+
+def _keep_selected_out_keys(loss: AEDLossModule, args, output: TensorDictBase) -> TensorDictBase | None:
+    """Forward hook: drop the entries ``select_out_keys`` left out."""
+    return None if loss._selected_out_keys is None else output.select(*loss._selected_out_keys)

@@ -132,7 +132,8 @@ def ablation_loss_config(name: str, base: LossConfig | None = None) -> LossConfi
 
 
 def make_aed_loss(
-    world_model: TensorDictModule, config: LossConfig, transition_predictor: nn.Module | None = None
+    world_model: TensorDictModule, config: LossConfig, transition_predictor: nn.Module | None = None, *,
+    reduction: str = "mean",
 ) -> AEDLoss:
     """Build the objective that ``config`` selects.
 
@@ -141,6 +142,9 @@ def make_aed_loss(
         config: which losses run and their weights.
         transition_predictor: ``G``; defaults to ``world_model.transition_predictor``
             (searched on the TensorDictModule, then on its ``.module``).
+
+    Keyword Args:
+        reduction: both losses' (TorchRL's ``"none"`` | ``"mean"`` | ``"sum"``).
 
     Examples:
         >>> from aed_rl.config import get_preset
@@ -164,6 +168,7 @@ def make_aed_loss(
         video=config.video,
         tau_shift=config.tau_shift,
         time_weight=time_weight,
+        reduction=reduction,
     )
     if not config.transition:
         return AEDLoss(flow_matching)
@@ -182,5 +187,6 @@ def make_aed_loss(
         weight=config.transition_weight,
         interval_sampler=make_interval_sampler(config.interval_sampler, **sampler_kwargs),
         loss_type=config.transition_loss,
+        reduction=reduction,
     )
     return AEDLoss(flow_matching, transition)
