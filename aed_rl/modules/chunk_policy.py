@@ -40,10 +40,21 @@ class ChunkPolicy(TensorDictModuleBase):
 
     Reads ``image_key`` (``uint8 [*B, 3, S, W]``), ``state_key`` (``[*B, d_s]``)
     and the instruction (``instruction_key``, text) unless
-    ``INSTRUCTION_EMBEDDING_KEY`` is present; ``is_init``/``done`` if present
-    (add TorchRL's ``InitTracker`` to the env). Writes ``action_key``
+    ``INSTRUCTION_EMBEDDING_KEY`` is present, and ``is_init`` (add TorchRL's
+    ``InitTracker`` to the env; ``done`` is read too). Writes ``action_key``
     (``[*B, d_f]`` in env units: the min-max normalisation ``[-1, 1]`` is
     undone with ``action_low``/``action_high``) and ``PLAN_STEP_KEY``.
+
+    Without ``is_init`` the policy cannot see an auto-reset (TorchRL's
+    collectors, ``env.rollout(..., break_when_any_done=False)``) and would
+    carry the old episode's chunk into the new one, so only a call that
+    starts every episode (the first, after :meth:`reset`, or a new batch
+    size) may omit it; any other raises ``ValueError``.
+
+    Sampling follows TorchRL's exploration type: under ``DETERMINISTIC``,
+    ``MODE`` or ``MEAN`` (``set_exploration_type``) the flow-matching and
+    diffusion planners start from zero noise, so the same inputs give the
+    same chunk (:func:`~aed_rl.modules.sampler.deterministic_sampling`).
 
     Args:
         planner: a :class:`ChunkPlanner` (eval mode is set when it is an ``nn.Module``).
@@ -160,14 +171,19 @@ class ChunkPolicy(TensorDictModuleBase):
             raise ValueError(f"{name}: {self.instruction_key!r}: expected {batch} instructions, got {len(texts)}")
         return self.instruction_encoder(texts)
 
-    def _episode_start(self, td: TensorDictBase, batch: int) -> torch.Tensor:
-        start = torch.zeros(batch, dtype=torch.bool)
+    def _episode_start(self, td: TensorDictBase, batch: int, fresh: bool) -> torch.Tensor:
+        """``bool [B]``: the envs starting an episode (all of them when ``fresh``)."""
+        if not fresh and "is_init" not in td.keys():
+            raise ValueError(
+                f"{type(self).__name__}: missing 'is_init' after the first step: an auto-reset episode would "
+                "continue the old one's chunk and history; add TorchRL's InitTracker to the env "
+                "(TransformedEnv(env, InitTracker())) or call reset() before each episode"
+            )
+        start = torch.full((batch,), fresh, dtype=torch.bool)
         for key in ("is_init", "done"):
             flag = td.get(key, None)
             if flag is not None:
                 start |= flag.reshape(batch, -1).any(-1).cpu()
-        if self._plan is None or self._plan.shape[0] != batch:
-            start[:] = True
         return start
 
     # -- the step -------------------------------------------------------------------------------
@@ -178,8 +194,8 @@ class ChunkPolicy(TensorDictModuleBase):
             raise ValueError(f"{type(self).__name__}: missing image key {self.image_key!r} (uint8 [*B, 3, S, W])")
         batch = max(tensordict.batch_size.numel(), 1)
         latent = self.vae.encode(image.reshape(batch, *image.shape[-3:]).to(self.action_low.device))
-        start = self._episode_start(tensordict, batch)
         fresh = self._plan is None or self._plan.shape[0] != batch
+        start = self._episode_start(tensordict, batch, fresh)
         if fresh:
             self._plan = latent.new_zeros(batch, self.horizon, self.action_dim)
             self._cursor = torch.zeros(batch, dtype=torch.long)

@@ -13,17 +13,21 @@ weaker denoiser.
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import DiffusionActor
 
 from aed_rl import keys as K
 from aed_rl.modules._checks import check_shape
 from aed_rl.modules.flat_observation import FlatObservation
 from aed_rl.modules.flow_matching_policy import ActionTransformer
+from aed_rl.modules.sampler import deterministic_sampling
 
 __all__ = ["ChunkDenoiser", "make_diffusion_actor", "DiffusionPlanner"]
 
@@ -109,8 +113,11 @@ class DiffusionPlanner(TensorDictModuleBase):
 
     @torch.no_grad()
     def sample(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The chunk ``[B, H, d_f]``."""
-        out = self.actor(self.observation(tensordict.copy()))
+        """The chunk ``[B, H, d_f]``: a DDPM chain from noise, or from zeros without noise injections under a
+        deterministic exploration type (``DETERMINISTIC`` for TorchRL's actor; ``MODE``/``MEAN`` too here)."""
+        deterministic = set_exploration_type(ExplorationType.DETERMINISTIC) if deterministic_sampling() else nullcontext()
+        with deterministic:
+            out = self.actor(self.observation(tensordict.copy()))
         return out.get(self.actor.out_keys[0]).unflatten(-1, (self.horizon, self.action_dim))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -28,12 +28,14 @@ class AEDPolicy(ChunkPolicy):
     ``k``-th feeds the model. At an episode start (``is_init`` or ``done``
     True, or the first call) the history is the current frame repeated and
     zero actions, and a new chunk is planned. Replanning runs only for the
-    envs that need it.
+    envs that need it. Under TorchRL's ``DETERMINISTIC`` (or ``MODE``/``MEAN``)
+    exploration type the sampler starts from zero noise: same inputs, same actions.
 
     Reads ``image_key`` (``uint8 [*B, 3, S, W]``), ``state_key`` (``[*B, d_s]``)
     and the instruction (``instruction_key``, text) unless
-    ``INSTRUCTION_EMBEDDING_KEY`` is present; ``is_init``/``done`` if present
-    (add TorchRL's ``InitTracker`` to the env). Writes ``action_key``
+    ``INSTRUCTION_EMBEDDING_KEY`` is present, and ``is_init`` (add TorchRL's
+    ``InitTracker`` to the env: without it only a call that starts every
+    episode is accepted, see :class:`~aed_rl.modules.ChunkPolicy`). Writes ``action_key``
     (``[*B, d_f]`` in env units: the min-max normalisation ``[-1, 1]`` is
     undone with ``action_low``/``action_high``), ``HISTORY_ACTION_KEY``
     (the normalised history the step saw) and ``PLAN_STEP_KEY``.

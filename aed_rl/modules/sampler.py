@@ -5,12 +5,25 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from aed_rl.keys import ACTION_CHUNK_KEY
 from aed_rl.modules.experts import KVCache
 from aed_rl.modules.world_action_model import AEDWorldActionModel
 
-__all__ = ["FlowMatchingSampler", "shift_tau", "tau_grid"]
+__all__ = ["FlowMatchingSampler", "deterministic_sampling", "shift_tau", "tau_grid"]
+
+#: TorchRL exploration types that ask for a repeatable action, not a sample.
+DETERMINISTIC_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
+
+
+def deterministic_sampling() -> bool:
+    """Whether TorchRL's current exploration type (``set_exploration_type``) is one of ``DETERMINISTIC_TYPES``.
+
+    The samplers then start from zero noise instead of ``N(0, I)`` (as TorchRL's ``DiffusionActor`` does under
+    ``DETERMINISTIC``); unset (the default) or ``RANDOM`` samples.
+    """
+    return exploration_type() in DETERMINISTIC_TYPES
 
 
 def shift_tau(u: torch.Tensor, shift: float) -> torch.Tensor:
@@ -39,7 +52,8 @@ def _cached_step(model: AEDWorldActionModel, x: torch.Tensor, time: tuple[torch.
 class FlowMatchingSampler(TensorDictModuleBase):
     """Sample an action chunk with K Euler steps of ``dx/dtau = v(x, tau)``.
 
-    ``x_{i+1} = x_i + (tau_{i+1} - tau_i) v(x_i, tau_i)``, ``x_0 ~ N(0, I)``,
+    ``x_{i+1} = x_i + (tau_{i+1} - tau_i) v(x_i, tau_i)``, ``x_0 ~ N(0, I)``
+    (``x_0 = 0`` under a deterministic exploration type, :func:`deterministic_sampling`),
     ``tau`` on the shifted grid of :func:`tau_grid`. Video is never denoised:
     with ``cached=True`` the video expert runs once on the clean current
     frame and the K steps reuse its per-layer keys/values and the prefix's
@@ -97,12 +111,14 @@ class FlowMatchingSampler(TensorDictModuleBase):
 
     @torch.inference_mode()  # cheaper per op than no_grad: no version counters
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``."""
+        """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``
+        (default: ``N(0, I)``, zeros under a deterministic exploration type)."""
         model = self.model
         batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
         shape = (batch, model.horizon, model.action_dim)
         if noise is None:
-            noise = torch.randn(shape, device=self.taus.device)
+            draw = torch.zeros if deterministic_sampling() else torch.randn
+            noise = draw(shape, device=self.taus.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
         x = noise

@@ -3,7 +3,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from torchrl.envs import EnvBase, ExplorationType, InitTracker, TransformedEnv, set_exploration_type
 
 from aed_rl import keys as K
 from aed_rl.config import get_preset
@@ -261,3 +261,44 @@ def test_act_plans_at_the_prior_mean_and_diffusion_samples_its_chunk():
         policy.reset()
         # ACT: z = 0 and no dropout, the same chunk again; diffusion: a fresh DDPM chain from fresh noise
         assert torch.allclose(first, policy(obs.clone())["action"]) is same
+
+
+def _make_any_policy(kind, execute_steps=3):
+    return _make_policy(execute_steps=execute_steps) if kind == "aed" else _make_chunk_policy(kind, execute_steps)
+
+
+@pytest.mark.parametrize("kind", ["aed", "flow_matching"])
+def test_an_auto_reset_without_init_tracker_is_refused(kind):
+    policy = _make_any_policy(kind)
+    # env 0 auto-resets after 2 steps; without is_init the policy would go on with the old chunk and history
+    with pytest.raises(ValueError, match=r"missing 'is_init' after the first step.*InitTracker"):
+        PointPixelEnv(lengths=(2, 3)).rollout(5, policy, break_when_any_done=False)
+    policy.reset()
+    rollout = TransformedEnv(PointPixelEnv(lengths=(2, 3)), InitTracker()).rollout(5, policy, break_when_any_done=False)
+    assert rollout[K.PLAN_STEP_KEY][0].tolist() == _expected_plan_steps(2, 5, 3)
+
+
+@pytest.mark.parametrize("kind", ["aed", "flow_matching", "diffusion"])
+def test_deterministic_exploration_gives_the_same_actions_whatever_the_seed(kind):
+    policy = _make_any_policy(kind)
+    obs = TransformedEnv(PointPixelEnv(lengths=(3, 3)), InitTracker()).reset()
+
+    def act(seed, mode):
+        policy.reset()
+        torch.manual_seed(seed)
+        with set_exploration_type(mode):
+            return policy(obs.clone())["action"]
+
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN):
+        assert torch.equal(act(0, mode), act(1, mode)), mode
+    assert not torch.allclose(act(0, ExplorationType.RANDOM), act(1, ExplorationType.RANDOM))
+
+
+def test_deterministic_sampler_starts_from_zero_noise():
+    policy = _make_policy()
+    td = TransformedEnv(PointPixelEnv(lengths=(3, 3)), InitTracker()).reset()
+    policy(td)
+    inputs = policy._inputs(td, torch.arange(2), 2)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chunk = policy.sampler.sample(inputs)
+    torch.testing.assert_close(chunk, policy.sampler.sample(inputs, torch.zeros_like(chunk)))
