@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from aed_rl.keys import AGGREGATED_ACTION_KEY, HISTORY_ACTION_KEY
+from aed_rl.modules._checks import check_positive_int
 
 __all__ = ["AggregationMode", "HistoryActionAggregator", "aggregate_history", "split_intervals"]
 
@@ -105,6 +106,9 @@ class HistoryActionAggregator(TensorDictModuleBase):
             ``HISTORY_ACTION_KEY``.
         out_key: defaults to ``AGGREGATED_ACTION_KEY``.
 
+    Raises:
+        ValueError: ``intervals`` not a positive int, an unknown ``mode``, an ``arm_mask`` not 1-D.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -123,6 +127,7 @@ class HistoryActionAggregator(TensorDictModuleBase):
         in_key: NestedKey = HISTORY_ACTION_KEY,
         out_key: NestedKey = AGGREGATED_ACTION_KEY,
     ) -> None:
+        intervals = check_positive_int("HistoryActionAggregator", "intervals", intervals)
         super().__init__()
         try:
             self.mode = AggregationMode(mode)

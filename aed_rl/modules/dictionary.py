@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from aed_rl.modules._checks import check_shape
+from aed_rl.modules._checks import check_positive_int, check_shape
 from aed_rl.modules._init import position_table, redraw_
 
 __all__ = ["ActionExperienceDictionary"]
@@ -31,6 +31,9 @@ class ActionExperienceDictionary(nn.Module):
         dim: embedding width ``d_a``.
         intervals: history intervals ``V`` (rows of the positional table ``p``).
 
+    Raises:
+        ValueError: a size that is not a positive int.
+
     Examples:
         >>> import torch
         >>> aed = ActionExperienceDictionary(num_entries=64, dim=32, intervals=4)
@@ -41,6 +44,8 @@ class ActionExperienceDictionary(nn.Module):
     """
 
     def __init__(self, num_entries: int, dim: int, intervals: int) -> None:
+        num_entries, dim, intervals = (check_positive_int("ActionExperienceDictionary", name, value) for name, value
+                                       in (("num_entries", num_entries), ("dim", dim), ("intervals", intervals)))
         super().__init__()
         self.num_entries, self.dim, self.intervals = num_entries, dim, intervals
         self.table = nn.Embedding(num_entries + 1, dim, padding_idx=num_entries)

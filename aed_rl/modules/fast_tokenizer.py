@@ -189,9 +189,15 @@ class FASTActionTokenizer:
             ``ids: long [..., M]`` padded with :attr:`pad_id`, and
             ``mask: bool [..., M]``, True on real ids. Sequences longer than
             ``M`` are truncated with a warning; they do not decode.
+
+        Raises:
+            ValueError: a wrong trailing shape, no sequence at all (an empty
+                batch), or non-finite values.
         """
         x = _as_numpy(actions)
         lead = self._check_shape(x.shape)
+        if x.size == 0:
+            raise ValueError(f"encode: actions of shape {tuple(x.shape)} hold no sequence; expected at least one")
         if not np.isfinite(x).all():
             raise ValueError(f"encode: actions contain non-finite values (shape {x.shape})")
         x = x.reshape(-1, self.time_steps, self.action_dim)

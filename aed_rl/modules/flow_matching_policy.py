@@ -149,13 +149,18 @@ class FlowMatchingActionModel(TensorDictModuleBase):
     def action_dim(self) -> int:
         return self.transformer.action_dim
 
+    @property
+    def param_dtype(self) -> torch.dtype:
+        """The parameters' dtype: every float input must have it (else a ``ValueError`` naming the key)."""
+        return self.transformer.action_embed.weight.dtype
+
     def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        net = self.transformer
+        net, dtype = self.transformer, self.param_dtype
         latent_key, state_key, text_key = self.condition_keys
-        latents = get_input(td, latent_key, ("B", net.latent_tokens, net.latent_channels))
+        latents = get_input(td, latent_key, ("B", net.latent_tokens, net.latent_channels), dtype)
         batch = latents.shape[0]
-        return (latents, get_input(td, state_key, (batch, net.state_dim)),
-                get_input(td, text_key, (batch, "T_c", net.text_dim)))
+        return (latents, get_input(td, state_key, (batch, net.state_dim), dtype),
+                get_input(td, text_key, (batch, "T_c", net.text_dim), dtype))
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``."""
@@ -164,7 +169,7 @@ class FlowMatchingActionModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         conditioning = self._conditioning(tensordict)
         batch = conditioning[0].shape[0]
-        noisy = get_input(tensordict, self.in_keys[3], (batch, self.horizon, self.action_dim))
-        tau = get_input(tensordict, self.in_keys[4], (batch,))
+        noisy = get_input(tensordict, self.in_keys[3], (batch, self.horizon, self.action_dim), self.param_dtype)
+        tau = get_input(tensordict, self.in_keys[4], (batch,), self.param_dtype)
         tensordict.set(self.out_keys[0], self.transformer(noisy, tau, *conditioning))
         return tensordict

@@ -127,7 +127,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
       ``[B, V, M]`` (``aggregated_action [B, V, d_f]`` with ``action_encoding="mlp"``);
     - writes ``action_velocity [B, H, d_f]``, ``video_velocity [B, V, R, c_z]``,
       ``action_hidden [B, H, d_a]`` (final hidden states of the action tokens,
-      the MT loss's ``u``) and, with a prefix, ``prefix`` = ``e_v [B, V, d_a]``.
+      the MT loss's ``u``) and, with a prefix, ``prefix`` = ``e_v [B, V, d_a]``;
+    - raises ``ValueError`` naming the key for a missing input, a wrong shape,
+      a float input of another dtype than the parameters' (:attr:`param_dtype`)
+      or token ids that are not int64/int32.
 
     Inference (:class:`~aed_rl.modules.FlowMatchingSampler`) uses
     :meth:`prefill` once per chunk and :meth:`cached_action_velocity` per Euler step.
@@ -255,6 +258,11 @@ class AEDWorldActionModel(TensorDictModuleBase):
             if transition_dim is not None else None
         )
 
+    @property
+    def param_dtype(self) -> torch.dtype:
+        """The parameters' dtype: every float input must have it (else a ``ValueError`` naming the key)."""
+        return self.action_embed.weight.dtype
+
     def reset_parameters(self) -> None:
         """Re-draw the model's own positional and query tables (its layers reset themselves; all of it:
         :func:`~aed_rl.modules.reinitialize`)."""
@@ -322,11 +330,11 @@ class AEDWorldActionModel(TensorDictModuleBase):
                                                          torch.Tensor | float]:
         """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or
         ``None``, the action tokens' state offset ``[B, 1, d_a]`` or ``0.0``)."""
-        k, V, R = self.keys, self.intervals, self.latent_tokens
-        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels))
+        k, V, R, dtype = self.keys, self.intervals, self.latent_tokens, self.param_dtype
+        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels), dtype)
         B = history.shape[0]
-        state = get_input(td, k.state, (B, self.state_dim))
-        text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim))
+        state = get_input(td, k.state, (B, self.state_dim), dtype)
+        text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim), dtype)
         context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
         # only the current frame enters the video expert; the rest feed the memory
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
@@ -342,9 +350,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
         stages = {}
         if self.action_encoder is not None:
             if self.action_encoding == "mlp":
-                stages["f_star"] = self.action_encoder(get_input(td, k.aggregated_action, (B, V, self.action_dim)))
+                stages["f_star"] = self.action_encoder(
+                    get_input(td, k.aggregated_action, (B, V, self.action_dim), self.param_dtype))
             else:
-                ids = get_input(td, k.token_ids, (B, V, "M"))
+                ids = get_input(td, k.token_ids, (B, V, "M"), (torch.int64, torch.int32))
                 stages["f_star"] = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
         if self.visual_memory is not None:
             source = history + self.memory_pos if self.memory_source == "latent" else history_tokens
@@ -368,7 +377,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         """
         V = self.intervals
         history = get_input(tensordict, self.keys.history_latent,
-                            ("B", V + 1, self.latent_tokens, self.latent_channels))
+                            ("B", V + 1, self.latent_tokens, self.latent_channels), self.param_dtype)
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
         stages = self._prefix_stages(tensordict, history, history_tokens)
         if "f_star" in stages:
@@ -394,13 +403,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
     # -- training ---------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Joint flow-matching predictions; see the class docstring for keys and shapes."""
-        k, V, R, H = self.keys, self.intervals, self.latent_tokens, self.horizon
+        k, V, R, H, dtype = self.keys, self.intervals, self.latent_tokens, self.horizon, self.param_dtype
         first, context, prefix, offset = self._conditioning(tensordict)
         B = first.shape[0]
-        noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels))
-        video_tau = get_input(tensordict, k.video_tau, (B,))
-        noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim))
-        action_tau = get_input(tensordict, k.action_tau, (B,))
+        noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels), dtype)
+        video_tau = get_input(tensordict, k.video_tau, (B,), dtype)
+        noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim), dtype)
+        action_tau = get_input(tensordict, k.action_tau, (B,), dtype)
 
         future = self._embed_video(noisy_latent, self._current + 1).flatten(1, 2)
         v_emb, v_mod = self.mot.video_time(video_tau)

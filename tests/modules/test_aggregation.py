@@ -55,6 +55,11 @@ class TestAggregateHistory:
 
 
 class TestHistoryActionAggregator:
+    @pytest.mark.parametrize("intervals", [0, -2, 1.5, True])
+    def test_intervals_must_be_a_positive_int(self, intervals):
+        with pytest.raises(ValueError, match=rf"HistoryActionAggregator: intervals must be a positive int, got {intervals!r}"):
+            HistoryActionAggregator([True, False], intervals)
+
     def test_module_matches_function_and_keys_are_configurable(self):
         h = torch.randn(4, 8, 3)
         agg = HistoryActionAggregator([True, True, False], intervals=2, in_key="past", out_key=("x", "y"))

@@ -56,6 +56,12 @@ class TestActionExperienceDictionary:
         with pytest.raises(TypeError, match="integer"):
             aed(torch.zeros(1, 3, 2), torch.ones(1, 3, 2, dtype=torch.bool))
 
+    @pytest.mark.parametrize("name, sizes", [("num_entries", (0, 8, 3)), ("num_entries", (-1, 8, 3)),
+                                             ("dim", (16, 0, 3)), ("intervals", (16, 8, 2.5))])
+    def test_bad_sizes(self, name, sizes):
+        with pytest.raises(ValueError, match=rf"ActionExperienceDictionary: {name} must be a positive int"):
+            ActionExperienceDictionary(*sizes)
+
 
 def test_mlp_encoder_matches_dictionary_interface():
     enc = MLPActionEncoder(action_dim=4, dim=8, intervals=3)

@@ -186,6 +186,10 @@ class TestFitAndPersistence:
             chunk_tok.encode(torch.zeros(3, 3))
         with pytest.raises(ValueError, match="non-finite"):
             point_tok.encode(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
+        with pytest.raises(ValueError, match=r"actions of shape \(0, 4\) hold no sequence"):
+            point_tok.encode(torch.zeros(0, 4))
+        with pytest.raises(ValueError, match=r"actions of shape \(2, 0, 8, 3\) hold no sequence"):
+            chunk_tok.encode(torch.zeros(2, 0, 8, 3))
         with pytest.raises(ValueError, match="same shape"):
             point_tok.decode(torch.zeros(2, 8, dtype=torch.long), torch.zeros(2, 7, dtype=torch.bool))
 

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 import torch
 
@@ -194,6 +196,18 @@ class TestBadInput:
         td[K.HISTORY_LATENT_KEY] = torch.randn(2, 4, 6, 8)
         with pytest.raises(ValueError, match=r"\('history', 'latent'\): expected shape \[B, 5, 6, 8\]"):
             model(td)
+
+    @pytest.mark.parametrize("key, dtype, expected", [
+        (K.HISTORY_LATENT_KEY, torch.float64, "torch.float32"), (K.STATE_KEY, torch.int64, "torch.float32"),
+        (K.INSTRUCTION_EMBEDDING_KEY, torch.float16, "torch.float32"), (K.NOISY_ACTION_KEY, torch.float64, "torch.float32"),
+        (K.ACTION_TAU_KEY, torch.int64, "torch.float32"), (K.NOISY_LATENT_KEY, torch.bfloat16, "torch.float32"),
+        (K.TOKEN_IDS_KEY, torch.float32, "torch.int64 or torch.int32"),
+    ])
+    def test_wrong_dtype_names_the_key(self, make_model, make_batch, key, dtype, expected):
+        td = make_batch()
+        td[key] = td[key].to(dtype)
+        with pytest.raises(ValueError, match=re.escape(f"{key!r}: expected dtype {expected}, got {dtype}")):
+            make_model()(td)
 
     def test_ids_out_of_range(self, make_model, make_batch):
         td = make_batch()
