@@ -1,9 +1,8 @@
 """What TorchRL's ``LossModule`` contracts ask of the aed_rl losses, written once for all of them."""
 from __future__ import annotations
 
-from typing import Literal
-
 from contextlib import nullcontext
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase

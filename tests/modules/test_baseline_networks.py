@@ -1,4 +1,6 @@
 """The baselines' networks: every input conditions them, and the diffusion score network reads the flat layout."""
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -63,3 +65,14 @@ def test_the_baseline_action_tokens_read_the_state_only_where_asked(conditioning
 def test_an_unknown_state_conditioning_is_refused_with_the_valid_ones():
     with pytest.raises(ValueError, match=r"state_conditioning='actions'; expected one of \('token', 'token\+actions'\)"):
         ActionTransformer(**DIMS, **SIZES, state_conditioning="actions")
+
+
+@pytest.mark.parametrize("key", [K.CURRENT_LATENT_KEY, K.STATE_KEY, K.INSTRUCTION_EMBEDDING_KEY, K.NOISY_ACTION_KEY,
+                                 K.ACTION_TAU_KEY])
+def test_an_input_of_another_dtype_is_refused_naming_the_key(key):
+    model = FlowMatchingActionModel(**DIMS, **SIZES)
+    td = _make_inputs()
+    td.update({K.NOISY_ACTION_KEY: torch.randn(3, 8, 4), K.ACTION_TAU_KEY: torch.rand(3)})
+    td[key] = td[key].double()
+    with pytest.raises(ValueError, match=re.escape(f"{key!r}: expected dtype torch.float32, got torch.float64")):
+        model(td)
