@@ -4,7 +4,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from aed_rl.modules._checks import check_shape
+from aed_rl.modules._checks import check_positive_int, check_shape
+from aed_rl.modules._init import position_table, redraw_
 
 __all__ = ["ActionExperienceDictionary"]
 
@@ -30,6 +31,9 @@ class ActionExperienceDictionary(nn.Module):
         dim: embedding width ``d_a``.
         intervals: history intervals ``V`` (rows of the positional table ``p``).
 
+    Raises:
+        ValueError: a size that is not a positive int.
+
     Examples:
         >>> import torch
         >>> aed = ActionExperienceDictionary(num_entries=64, dim=32, intervals=4)
@@ -40,14 +44,25 @@ class ActionExperienceDictionary(nn.Module):
     """
 
     def __init__(self, num_entries: int, dim: int, intervals: int) -> None:
+        num_entries, dim, intervals = (check_positive_int("ActionExperienceDictionary", name, value) for name, value
+                                       in (("num_entries", num_entries), ("dim", dim), ("intervals", intervals)))
         super().__init__()
         self.num_entries, self.dim, self.intervals = num_entries, dim, intervals
         self.table = nn.Embedding(num_entries + 1, dim, padding_idx=num_entries)
-        nn.init.normal_(self.table.weight, std=dim**-0.5)
-        with torch.no_grad():
-            self.table.weight[num_entries].zero_()
+        self._init_table()
         self.proj = nn.Linear(dim, dim)
-        self.position = nn.Parameter(torch.randn(intervals, dim) * 0.02)
+        self.position = nn.Parameter(position_table(intervals, dim))
+
+    def _init_table(self) -> None:
+        """Rows ``N(0, 1/d_a)``, the PAD row zero."""
+        nn.init.normal_(self.table.weight, std=self.dim**-0.5)
+        with torch.no_grad():
+            self.table.weight[self.num_entries].zero_()
+
+    def reset_parameters(self) -> None:
+        """Re-draw the table and ``p`` (after ``nn.Embedding``'s own reset, which this overrides)."""
+        self._init_table()
+        redraw_(self.position, position_table(*self.position.shape))
 
     @property
     def pad_id(self) -> int:

@@ -26,6 +26,7 @@ from torch import nn
 
 from aed_rl import keys as K
 from aed_rl.modules._checks import get_input
+from aed_rl.modules._init import position_table, redraw_
 from aed_rl.modules.experts import ACTION, ExpertLayer, Stream, TimeEmbedding, _context_embedding
 from aed_rl.modules.world_action_model import STATE_CONDITIONINGS, OutputHead
 
@@ -67,16 +68,21 @@ class ActionTransformer(nn.Module):
         self.latent_channels, self.latent_tokens, self.horizon = latent_channels, latent_tokens, horizon
         self.time = TimeEmbedding(model_dim)
         self.action_embed = nn.Linear(action_dim, model_dim)
-        self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
+        self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra text-width token, as in AED
         self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
         self.text_context = _context_embedding(text_dim, model_dim)
         self.latent_embed = nn.Linear(latent_channels, model_dim)
-        self.latent_pos = nn.Parameter(torch.randn(latent_tokens, model_dim) * 0.02)
+        self.latent_pos = nn.Parameter(position_table(latent_tokens, model_dim))
         self.layers = nn.ModuleList(
             ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
         )
         self.head = OutputHead(model_dim, action_dim)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the positional tables (the layers reset themselves)."""
+        for table in (self.action_pos, self.latent_pos):
+            redraw_(table, position_table(*table.shape))
 
     def context(self, latents: torch.Tensor, state: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """The conditioning tokens ``[B, T_c + 1 + R, d_a]``."""
@@ -143,13 +149,18 @@ class FlowMatchingActionModel(TensorDictModuleBase):
     def action_dim(self) -> int:
         return self.transformer.action_dim
 
+    @property
+    def param_dtype(self) -> torch.dtype:
+        """The parameters' dtype: every float input must have it (else a ``ValueError`` naming the key)."""
+        return self.transformer.action_embed.weight.dtype
+
     def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        net = self.transformer
+        net, dtype = self.transformer, self.param_dtype
         latent_key, state_key, text_key = self.condition_keys
-        latents = get_input(td, latent_key, ("B", net.latent_tokens, net.latent_channels))
+        latents = get_input(td, latent_key, ("B", net.latent_tokens, net.latent_channels), dtype)
         batch = latents.shape[0]
-        return (latents, get_input(td, state_key, (batch, net.state_dim)),
-                get_input(td, text_key, (batch, "T_c", net.text_dim)))
+        return (latents, get_input(td, state_key, (batch, net.state_dim), dtype),
+                get_input(td, text_key, (batch, "T_c", net.text_dim), dtype))
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``."""
@@ -158,7 +169,7 @@ class FlowMatchingActionModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         conditioning = self._conditioning(tensordict)
         batch = conditioning[0].shape[0]
-        noisy = get_input(tensordict, self.in_keys[3], (batch, self.horizon, self.action_dim))
-        tau = get_input(tensordict, self.in_keys[4], (batch,))
+        noisy = get_input(tensordict, self.in_keys[3], (batch, self.horizon, self.action_dim), self.param_dtype)
+        tau = get_input(tensordict, self.in_keys[4], (batch,), self.param_dtype)
         tensordict.set(self.out_keys[0], self.transformer(noisy, tau, *conditioning))
         return tensordict

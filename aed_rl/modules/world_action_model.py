@@ -13,6 +13,7 @@ from torch import nn
 from aed_rl import keys as K
 from aed_rl.config import ModelConfig
 from aed_rl.modules._checks import get_input
+from aed_rl.modules._init import modulation_table, position_table, redraw_
 from aed_rl.modules.dictionary import ActionExperienceDictionary
 from aed_rl.modules.dictionary_encoder import DictionaryEncoder
 from aed_rl.modules.experts import (
@@ -96,8 +97,12 @@ class OutputHead(nn.Module):
     def __init__(self, dim: int, out_dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.modulation = nn.Parameter(torch.randn(2, dim) / dim**0.5)
+        self.modulation = nn.Parameter(modulation_table(2, dim))
         self.linear = nn.Linear(dim, out_dim)
+
+    def reset_parameters(self) -> None:
+        """Re-draw the modulation (the linear resets itself)."""
+        redraw_(self.modulation, modulation_table(2, self.modulation.shape[-1]))
 
     def forward(self, x: torch.Tensor, t_emb: torch.Tensor) -> torch.Tensor:
         shift, scale = (self.modulation + t_emb[:, None]).unbind(1)
@@ -122,7 +127,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
       ``[B, V, M]`` (``aggregated_action [B, V, d_f]`` with ``action_encoding="mlp"``);
     - writes ``action_velocity [B, H, d_f]``, ``video_velocity [B, V, R, c_z]``,
       ``action_hidden [B, H, d_a]`` (final hidden states of the action tokens,
-      the MT loss's ``u``) and, with a prefix, ``prefix`` = ``e_v [B, V, d_a]``.
+      the MT loss's ``u``) and, with a prefix, ``prefix`` = ``e_v [B, V, d_a]``;
+    - raises ``ValueError`` naming the key for a missing input, a wrong shape,
+      a float input of another dtype than the parameters' (:attr:`param_dtype`)
+      or token ids that are not int64/int32.
 
     Inference (:class:`~aed_rl.modules.FlowMatchingSampler`) uses
     :meth:`prefill` once per chunk and :meth:`cached_action_velocity` per Euler step.
@@ -211,11 +219,11 @@ class AEDWorldActionModel(TensorDictModuleBase):
         # Embeddings: latents -> d_v with spatial + frame positions: current frame, then the V
         # future ones; the V past frames come first when they too are video tokens.
         self.video_embed = nn.Linear(latent_channels, video_dim)
-        self.spatial_pos = nn.Parameter(torch.randn(latent_tokens, video_dim) * 0.02)
+        self.spatial_pos = nn.Parameter(position_table(latent_tokens, video_dim))
         self._current = intervals if memory_source == "video_tokens" else 0
-        self.frame_pos = nn.Parameter(torch.randn(self._current + intervals + 1, video_dim) * 0.02)
+        self.frame_pos = nn.Parameter(position_table(self._current + intervals + 1, video_dim))
         self.action_embed = nn.Linear(action_dim, model_dim)
-        self.action_pos = nn.Parameter(torch.randn(horizon, model_dim) * 0.02)
+        self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
         self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
 
@@ -226,7 +234,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
             self.action_encoder = ActionExperienceDictionary(vocab_size, model_dim, intervals)
         elif uses_actions:
             self.action_encoder = MLPActionEncoder(action_dim, model_dim, intervals)
-        self.vision_queries = nn.Parameter(torch.randn(intervals, model_dim) * 0.02) if prefix == "vision_only" else None
+        self.vision_queries = nn.Parameter(position_table(intervals, model_dim)) if prefix == "vision_only" else None
         self.visual_memory = self.memory_pos = None
         if uses_vision:
             token_dim = latent_channels if memory_source == "latent" else video_dim
@@ -234,7 +242,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
                 model_dim, token_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio
             )
             if memory_source == "latent":  # frame and patch positions in latent space
-                self.memory_pos = nn.Parameter(torch.randn(intervals + 1, latent_tokens, latent_channels) * 0.02)
+                self.memory_pos = nn.Parameter(position_table(intervals + 1, latent_tokens, latent_channels))
         self.dictionary_encoder = (
             DictionaryEncoder(model_dim, aed_heads, encoder_blocks, mlp_ratio=mlp_ratio) if uses_vision else None
         )
@@ -249,6 +257,18 @@ class AEDWorldActionModel(TensorDictModuleBase):
             TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim, heads=aed_heads, blocks=transition_blocks)
             if transition_dim is not None else None
         )
+
+    @property
+    def param_dtype(self) -> torch.dtype:
+        """The parameters' dtype: every float input must have it (else a ``ValueError`` naming the key)."""
+        return self.action_embed.weight.dtype
+
+    def reset_parameters(self) -> None:
+        """Re-draw the model's own positional and query tables (its layers reset themselves; all of it:
+        :func:`~aed_rl.modules.reinitialize`)."""
+        for table in (self.spatial_pos, self.frame_pos, self.action_pos, self.vision_queries, self.memory_pos):
+            if table is not None:
+                redraw_(table, position_table(*table.shape))
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, *, action_dim: int, state_dim: int, latent_channels: int,
@@ -310,11 +330,11 @@ class AEDWorldActionModel(TensorDictModuleBase):
                                                          torch.Tensor | float]:
         """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or
         ``None``, the action tokens' state offset ``[B, 1, d_a]`` or ``0.0``)."""
-        k, V, R = self.keys, self.intervals, self.latent_tokens
-        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels))
+        k, V, R, dtype = self.keys, self.intervals, self.latent_tokens, self.param_dtype
+        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels), dtype)
         B = history.shape[0]
-        state = get_input(td, k.state, (B, self.state_dim))
-        text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim))
+        state = get_input(td, k.state, (B, self.state_dim), dtype)
+        text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim), dtype)
         context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
         # only the current frame enters the video expert; the rest feed the memory
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
@@ -330,9 +350,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
         stages = {}
         if self.action_encoder is not None:
             if self.action_encoding == "mlp":
-                stages["f_star"] = self.action_encoder(get_input(td, k.aggregated_action, (B, V, self.action_dim)))
+                stages["f_star"] = self.action_encoder(
+                    get_input(td, k.aggregated_action, (B, V, self.action_dim), self.param_dtype))
             else:
-                ids = get_input(td, k.token_ids, (B, V, "M"))
+                ids = get_input(td, k.token_ids, (B, V, "M"), (torch.int64, torch.int32))
                 stages["f_star"] = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
         if self.visual_memory is not None:
             source = history + self.memory_pos if self.memory_source == "latent" else history_tokens
@@ -356,7 +377,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         """
         V = self.intervals
         history = get_input(tensordict, self.keys.history_latent,
-                            ("B", V + 1, self.latent_tokens, self.latent_channels))
+                            ("B", V + 1, self.latent_tokens, self.latent_channels), self.param_dtype)
         history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
         stages = self._prefix_stages(tensordict, history, history_tokens)
         if "f_star" in stages:
@@ -382,13 +403,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
     # -- training ---------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Joint flow-matching predictions; see the class docstring for keys and shapes."""
-        k, V, R, H = self.keys, self.intervals, self.latent_tokens, self.horizon
+        k, V, R, H, dtype = self.keys, self.intervals, self.latent_tokens, self.horizon, self.param_dtype
         first, context, prefix, offset = self._conditioning(tensordict)
         B = first.shape[0]
-        noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels))
-        video_tau = get_input(tensordict, k.video_tau, (B,))
-        noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim))
-        action_tau = get_input(tensordict, k.action_tau, (B,))
+        noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels), dtype)
+        video_tau = get_input(tensordict, k.video_tau, (B,), dtype)
+        noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim), dtype)
+        action_tau = get_input(tensordict, k.action_tau, (B,), dtype)
 
         future = self._embed_video(noisy_latent, self._current + 1).flatten(1, 2)
         v_emb, v_mod = self.mot.video_time(video_tau)
