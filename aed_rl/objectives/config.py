@@ -80,8 +80,8 @@ class LossConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < float("inf"):
                 raise ValueError(f"LossConfig: {name} must be a finite float >= 0, got {value!r}")
-        if not self.tau_shift > 0:
-            raise ValueError(f"LossConfig: tau_shift must be > 0, got {self.tau_shift!r}")
+        if not 0 < self.tau_shift < float("inf"):
+            raise ValueError(f"LossConfig: tau_shift must be a finite float > 0, got {self.tau_shift!r}")
         if not 0 <= self.time_weight_center <= 1 or not self.time_weight_width > 0:
             raise ValueError(
                 "LossConfig: time_weight_center must be in [0, 1] and time_weight_width > 0, got "

@@ -21,7 +21,9 @@ class MotionAwareTransitionLoss(LossModule):
     """``lambda_m L_MT``: predict frozen-feature changes from action hidden states.
 
     Per sample, an interval ``(r, Delta)`` is drawn by the interval sampler
-    (default Start->Span); with ``k = H / V`` action steps per visual interval:
+    (default Start->Span); with ``k = H / V`` action steps per visual interval
+    (so the feature frames must be ``k`` steps apart: :class:`~aed_rl.data.WindowSampler`
+    spaces them by ``history / V``, which is ``k`` when ``horizon == history``):
 
     - ``h_{t'} = features[:, r]``, target ``Delta h = features[:, r + Delta] - features[:, r]``
       (frozen-encoder features, detached: no gradient reaches the encoder);

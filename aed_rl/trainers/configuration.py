@@ -25,6 +25,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from aed_rl.config import ModelConfig, get_preset
@@ -51,10 +52,26 @@ _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "
 TOKENIZER_AGGREGATIONS = (AggregationMode.AGG_TOK.value, AggregationMode.TOK_AGG.value)
 
 
-def _positive(owner: str, **values) -> None:
+def _check_range(owner: str, low: float, high: float, values: dict, *, closed: bool = False) -> None:
+    """Refuse a value of ``values`` (name -> number) that is not a number in ``(low, high)`` (``[low, high)``
+    when ``closed``): NaN and infinities never pass, so a bad number is refused here, not as a NaN loss."""
     for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-            raise ValueError(f"{owner}: {name} must be > 0, got {value!r}")
+        number = not isinstance(value, bool) and isinstance(value, (int, float))
+        if not number or not (low <= value if closed else low < value) or not value < high:
+            expected = f"{'[' if closed else '('}{low:g}, {high:g})"
+            raise ValueError(f"{owner}: {name} must be a number in {expected}, got {value!r}")
+
+
+def _positive(owner: str, **values) -> None:
+    _check_range(owner, 0, math.inf, values)
+
+
+def _non_negative(owner: str, **values) -> None:
+    _check_range(owner, 0, math.inf, values, closed=True)
+
+
+def _fraction(owner: str, **values) -> None:
+    _check_range(owner, 0, 1, values, closed=True)
 
 
 @dataclass(frozen=True)
@@ -87,13 +104,9 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         _positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
-        if not all(0 <= b < 1 for b in self.betas) or not 0 <= self.warmup_fraction < 1:
-            raise ValueError(f"OptimConfig: betas {self.betas} and warmup_fraction {self.warmup_fraction} "
-                             "must lie in [0, 1)")
-        if self.weight_decay < 0 or self.final_lr < 0:
-            raise ValueError("OptimConfig: weight_decay and final_lr must be >= 0")
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"OptimConfig: ema_decay must lie in [0, 1) (0 = no EMA), got {self.ema_decay}")
+        _fraction("OptimConfig", warmup_fraction=self.warmup_fraction, ema_decay=self.ema_decay,
+                  **{f"betas[{i}]": beta for i, beta in enumerate(self.betas)})
+        _non_negative("OptimConfig", weight_decay=self.weight_decay, final_lr=self.final_lr)
 
 
 @dataclass(frozen=True)
@@ -111,6 +124,7 @@ class VAEConfig:
     def __post_init__(self) -> None:
         _positive("VAEConfig", latent_channels=self.latent_channels, width=self.width, stages=self.stages,
                   steps=self.steps, batch_size=self.batch_size, lr=self.lr)
+        _non_negative("VAEConfig", kl_weight=self.kl_weight)
 
 
 @dataclass(frozen=True)
@@ -185,9 +199,8 @@ class BaselineConfig:
 
     def __post_init__(self) -> None:
         _positive("BaselineConfig", act_latent_dim=self.act_latent_dim, diffusion_steps=self.diffusion_steps)
-        if self.act_kl_weight < 0 or not 0 <= self.act_dropout < 1:
-            raise ValueError(f"BaselineConfig: act_kl_weight={self.act_kl_weight} must be >= 0 and "
-                             f"act_dropout={self.act_dropout} in [0, 1)")
+        _non_negative("BaselineConfig", act_kl_weight=self.act_kl_weight)
+        _fraction("BaselineConfig", act_dropout=self.act_dropout)
 
 
 @dataclass(frozen=True)
@@ -208,10 +221,13 @@ class TrainConfig:
         preset: model size preset (``tiny``, ``cpu``, ``paper``).
         model: overrides of the preset's :class:`~aed_rl.config.ModelConfig`
             fields and (AED only) the architecture switches :data:`MODEL_SWITCHES`.
+            With the MT loss, ``horizon`` must equal ``history`` (the windows space
+            their frames by ``history / V``, MT's action spans by ``horizon / V``).
         ablation: one of :data:`~aed_rl.objectives.ABLATIONS` (AED only); sets the loss
             side and the model's ``prefix`` (unless ``model.prefix`` is given).
         loss: the objective (``interval_sampler="none"`` = -MT); the flow-matching
             baseline uses its action terms (``action_weight``, ``tau_shift``, time weighting).
+            ``loss.tau_shift`` must equal ``model.tau_shift``, the deployed sampler's.
         baseline: the ACT / diffusion settings.
         optim, vae, tokenizer, features: the stages' settings.
         history_dropout: chance that a training window's action history is
@@ -273,9 +289,16 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"TrainConfig.model: unknown key(s) {unknown}; valid: ModelConfig fields and "
                              f"{sorted(MODEL_SWITCHES)}")
-        self.model_config()  # validates the sizes
+        mc = self.model_config()  # validates the sizes
         if self.ablation not in ABLATIONS:
             raise ValueError(f"TrainConfig: ablation={self.ablation!r}; expected one of {ABLATIONS}")
+        if self.policy == "aed" and self.loss_config().transition and mc.horizon != mc.history:
+            raise ValueError(f"TrainConfig: model.horizon={mc.horizon} must equal model.history={mc.history} while "
+                             f"the MT loss runs (its frames are history / V = {mc.interval} steps apart, its action "
+                             f"spans horizon / V = {mc.horizon / mc.intervals:g}); set both, or ablation='-MT'")
+        if self.loss.tau_shift != mc.tau_shift:
+            raise ValueError(f"TrainConfig: loss.tau_shift={self.loss.tau_shift} (the flow times training samples) "
+                             f"must equal model.tau_shift={mc.tau_shift} (the deployed sampler's); set both")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"TrainConfig: logger={self.logger!r}; expected 'csv', 'tensorboard' or 'none'")
         for name in ("threads", "checkpoint_every"):

@@ -27,3 +27,28 @@ def test_overrides_reach_nested_sections_and_ablations():
         load_config(TrainConfig, None, ["optim.learning_rate=1"])
     with pytest.raises(ValueError, match="ablation"):
         TrainConfig(ablation="-XYZ")
+
+
+@pytest.mark.parametrize("override, key", [
+    ("optim.lr=inf", "lr"), ("optim.lr=nan", "lr"), ("optim.grad_clip=inf", "grad_clip"),
+    ("optim.weight_decay=nan", "weight_decay"), ("optim.weight_decay=inf", "weight_decay"),
+    ("optim.final_lr=nan", "final_lr"), ("optim.betas=[0.9, nan]", "betas"), ("optim.ema_decay=nan", "ema_decay"),
+    ("vae.lr=inf", "lr"), ("vae.kl_weight=nan", "kl_weight"), ("vae.kl_weight=-1.0", "kl_weight"),
+    ("tokenizer.scale=inf", "scale"), ("baseline.act_kl_weight=nan", "act_kl_weight"),
+    ("loss.tau_shift=inf", "tau_shift"), ("history_dropout=nan", "history_dropout"),
+])
+def test_non_finite_or_out_of_range_numbers_are_refused_naming_the_key(override, key):
+    with pytest.raises(ValueError, match=rf"\b{key}\b.*\b(nan|inf|-1.0)\b"):
+        load_config(TrainConfig, CONFIGS / "tiny.toml", [override])
+
+
+def test_the_mt_stride_and_the_flow_time_shift_have_one_value_each():
+    # the windows space frames by k = history / V, the MT loss reads k = horizon / V actions per interval
+    with pytest.raises(ValueError, match=r"model.horizon=4 .* model.history=8"):
+        TrainConfig(preset="tiny", model={"horizon": 4, "execute_steps": 4})
+    assert not TrainConfig(preset="tiny", model={"horizon": 4, "execute_steps": 4}, ablation="-MT").loss_config().transition
+    # training samples flow times with loss.tau_shift, the deployed sampler integrates with model.tau_shift
+    with pytest.raises(ValueError, match=r"loss.tau_shift=2.0 .* model.tau_shift=5.0"):
+        load_config(TrainConfig, CONFIGS / "tiny.toml", ["loss.tau_shift=2.0"])
+    cfg = load_config(TrainConfig, CONFIGS / "tiny.toml", ["loss.tau_shift=2.0", "model.tau_shift=2.0"])
+    assert cfg.loss_config().tau_shift == cfg.model_config().tau_shift == 2.0
