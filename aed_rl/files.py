@@ -95,11 +95,17 @@ def require_free_space(path: str | os.PathLike, nbytes: int, what: str) -> None:
                                      f"{free / 1e9:.3g} GB are free")
 
 
-def _is_disk_full(err: BaseException) -> bool:
-    if isinstance(err, OSError) and err.errno in _FULL_ERRNOS:
-        return True
-    # torch.save reports a failed write as a RuntimeError from its zip writer, without the errno
-    return isinstance(err, RuntimeError) and "PytorchStreamWriter failed writing" in str(err)
+def _disk_full_error(err: BaseException | None) -> BaseException | None:
+    """The error in ``err``'s chain that says the disk is full, or ``None``."""
+    # torch.save reports a failed write as a RuntimeError from its zip writer, without the errno, or (into a
+    # file object) as an ``inline_container.cc`` one raised while handling the write's OSError: follow the chain
+    while err is not None:
+        if isinstance(err, OSError) and err.errno in _FULL_ERRNOS:
+            return err
+        if isinstance(err, RuntimeError) and "PytorchStreamWriter failed writing" in str(err):
+            return err
+        err = err.__cause__ or err.__context__
+    return None
 
 
 @contextmanager
@@ -110,7 +116,8 @@ def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
     except DiskFull:
         raise
     except (OSError, RuntimeError) as err:
-        if not _is_disk_full(err):
+        full = _disk_full_error(err)
+        if full is None:
             raise
         raise DiskFull(f"disk full (or file-size limit) while writing {path}: "
-                                     f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from err
+                                     f"{str(full).splitlines()[0] if str(full) else type(full).__name__}") from err

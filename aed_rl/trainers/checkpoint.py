@@ -14,6 +14,7 @@ intact and never a half-written one.
 from __future__ import annotations
 
 import os
+import pickle
 import random
 import tempfile
 from pathlib import Path
@@ -21,6 +22,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from aed_rl.files import disk_full_as_error
 
 __all__ = ["save_checkpoint", "load_checkpoint", "get_rng_state", "set_rng_state", "CheckpointError"]
 
@@ -67,6 +70,10 @@ def save_checkpoint(path: str | os.PathLike, *, step: int, model: dict, **extra:
             ``config`` (a dict), ``tokenizer`` (``FASTActionTokenizer.state_dict()``),
             ``normalization`` (dict of tensors), ...
 
+    Raises:
+        DiskFull: the disk (or the file-size limit) is full; ``path`` keeps its previous content
+            and no temporary file is left.
+
     Examples:
         >>> import tempfile, torch
         >>> net = torch.nn.Linear(2, 2)
@@ -79,7 +86,7 @@ def save_checkpoint(path: str | os.PathLike, *, step: int, model: dict, **extra:
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "step": int(step), "model": model, **extra}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with disk_full_as_error(path), os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
@@ -103,7 +110,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise FileNotFoundError(f"checkpoint {path} not found")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # truncated zip, pickled objects, not a torch file at all
+    except pickle.UnpicklingError as err:  # torch's own message would advise weights_only=False: never
+        raise CheckpointError(f"{path} is not a loadable aed_rl checkpoint: not a torch file of plain tensors "
+                              "(corrupted, or holding pickled objects, which are never loaded)") from err
+    except Exception as err:  # truncated zip, not a torch file at all
         raise CheckpointError(f"{path} is not a loadable aed_rl checkpoint: {type(err).__name__}: "
                               f"{str(err).splitlines()[0] if str(err) else ''}") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

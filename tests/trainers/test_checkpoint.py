@@ -1,5 +1,8 @@
 import argparse
 import random
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,3 +115,27 @@ def test_schedule_warms_up_then_decays_to_the_final_lr():
     assert lrs[-1] == pytest.approx(1e-6) and lrs[55] == pytest.approx((1e-3 + 1e-6) / 2, rel=0.05)
     defaults = opt.defaults
     assert defaults["betas"] == (0.9, 0.95) and defaults["weight_decay"] == 0.01
+
+
+_FULL_DISK_SAVE = """
+import resource, signal, sys, torch
+from aed_rl.files import DiskFull
+from aed_rl.trainers import save_checkpoint
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))  # files of at most 64 kB
+try:
+    save_checkpoint(sys.argv[1], step=2, model={"w": torch.zeros(1 << 16)})  # 256 kB of weights
+except DiskFull as err:
+    print(err)
+    sys.exit(3)
+"""
+
+
+def test_a_save_on_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_path):
+    target = save_checkpoint(tmp_path / "ckpt.pt", step=1, model={"w": torch.ones(2)})
+    run = subprocess.run([sys.executable, "-c", _FULL_DISK_SAVE, str(target)], capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).parents[2])
+    assert run.returncode == 3, run.stderr
+    assert run.stdout.startswith("disk full") and str(target) in run.stdout
+    assert load_checkpoint(target)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]  # no temporary file left behind
