@@ -15,7 +15,7 @@ from aed_rl.trainers.policy_loading import load_policy
 from aed_rl.trainers.schedule import make_optimizer, warmup_cosine_schedule
 from aed_rl.trainers.stage_cache import StageCache, fingerprint
 from aed_rl.trainers.stages import PreparedStages, prepare_stages
-from aed_rl.trainers.trainer import CHECKPOINT_NAME, RunRefused, TrainResult, train, train_step
+from aed_rl.trainers.trainer import CHECKPOINT_NAME, NonFiniteLoss, RunRefused, TrainResult, train, train_step
 from aed_rl.trainers.training_buffer import make_training_buffer, make_window_sampler
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "BaselineConfig",
     "CheckpointError",
     "FeatureConfig",
+    "NonFiniteLoss",
     "OptimConfig",
     "PreparedStages",
     "StageCache",

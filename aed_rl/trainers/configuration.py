@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from aed_rl.config import ModelConfig, get_preset
@@ -52,26 +53,24 @@ _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "
 TOKENIZER_AGGREGATIONS = (AggregationMode.AGG_TOK.value, AggregationMode.TOK_AGG.value)
 
 
-def _check_range(owner: str, low: float, high: float, values: dict, *, closed: bool = False) -> None:
-    """Refuse a value of ``values`` (name -> number) that is not a number in ``(low, high)`` (``[low, high)``
-    when ``closed``): NaN and infinities never pass, so a bad number is refused here, not as a NaN loss."""
+def _check(owner: str, values: dict, ok: Callable[[float], bool], expected: str) -> None:
+    """Refuse a value of ``values`` (name -> number) that is not a number for which ``ok`` holds: NaN fails
+    every comparison, so a bad number is refused here, not found later as a NaN loss."""
     for name, value in values.items():
-        number = not isinstance(value, bool) and isinstance(value, (int, float))
-        if not number or not (low <= value if closed else low < value) or not value < high:
-            expected = f"{'[' if closed else '('}{low:g}, {high:g})"
-            raise ValueError(f"{owner}: {name} must be a number in {expected}, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not ok(value):
+            raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
 
 
 def _positive(owner: str, **values) -> None:
-    _check_range(owner, 0, math.inf, values)
+    _check(owner, values, lambda v: 0 < v < math.inf, "a finite number > 0")
 
 
 def _non_negative(owner: str, **values) -> None:
-    _check_range(owner, 0, math.inf, values, closed=True)
+    _check(owner, values, lambda v: 0 <= v < math.inf, "a finite number >= 0")
 
 
 def _fraction(owner: str, **values) -> None:
-    _check_range(owner, 0, 1, values, closed=True)
+    _check(owner, values, lambda v: 0 <= v < 1, "a number in [0, 1)")
 
 
 @dataclass(frozen=True)

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import csv
+import os
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, Logger
 
-__all__ = ["make_logger", "plot_loss_curve"]
+__all__ = ["make_logger", "plot_loss_curve", "discard_rows_after"]
 
 EXPERIMENT = "train"
 
@@ -63,3 +64,16 @@ def plot_loss_curve(run_dir: str | Path, out: str | Path, names: tuple[str, ...]
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def discard_rows_after(run_dir: str | Path, step: int) -> None:
+    """Drop the CSV logger's rows past ``step`` (and an unfinished last line) from every scalar file of ``run_dir``,
+    each rewritten atomically: a run killed after its last checkpoint logged them, and resuming from the
+    checkpoint at ``step`` (0: starting afresh) logs them again."""
+    for path in sorted((Path(run_dir) / EXPERIMENT / "scalars").glob("*.csv")):
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if line.endswith("\n") and int(line.split(",", 1)[0]) <= step]
+        if kept != lines:
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text("".join(kept))
+            os.replace(tmp, path)

@@ -18,25 +18,20 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="config overrides, e.g. optim.steps=2000 model.layers=2 dataset=data/mt10")
 
 
-def _refused(err: Exception) -> int:
-    print(f"aed-rl train: {err}", file=sys.stderr)
-    return 2
-
-
 def run_train(args: argparse.Namespace) -> int:
-    """Exit 2 with the message, not a traceback, for a bad config, dataset or checkpoint."""
+    """Train. A bad config, dataset or checkpoint, a busy run_dir, a non-finite loss (``ValueError``s, raised
+    before anything is overwritten) or a missing file ends in one line and exit 2 (:func:`aed_rl.cli.main`), a
+    config value of the wrong type (``TypeError``) here; never a traceback."""
     from aed_rl.trainers.configuration import TrainConfig
     from aed_rl.trainers.overrides import load_config
-    from aed_rl.trainers.trainer import RunRefused, train
+    from aed_rl.trainers.trainer import train
 
     try:
         cfg = load_config(TrainConfig, args.config, args.overrides)
-    except (FileNotFoundError, TypeError, ValueError) as err:
-        return _refused(err)
-    try:
-        result = train(cfg, resume=args.resume)
-    except (FileNotFoundError, RunRefused) as err:
-        return _refused(err)
+    except TypeError as err:
+        print(f"aed-rl train: {err}", file=sys.stderr)
+        return 2
+    result = train(cfg, resume=args.resume)
     print(f"trained {result.steps} steps: final loss {result.losses[-1] if result.losses else float('nan'):.4f}, "
           f"{result.samples_per_second:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f} %")
     print(f"policy: {cfg.policy}, {result.parameters / 1e6:.2f} M trainable parameters")

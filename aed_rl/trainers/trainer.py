@@ -11,8 +11,11 @@ the defaults.
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 import random
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,14 +26,16 @@ from torchrl.data import ReplayBuffer
 from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
-from aed_rl.data import DemonstrationDataset, HistoryDropout
+from aed_rl.data import DemonstrationDataset, HistoryDropout, WindowSampler
+from aed_rl.files import exclusive_directory
 from aed_rl.objectives import total_loss
-from aed_rl.trainers.checkpoint import get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
+from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
 from aed_rl.trainers.deployment import deployment_state
 from aed_rl.trainers.ema import make_ema
 from aed_rl.trainers.distributed import (
     DistInfo,
+    any_rank,
     barrier,
     init_distributed,
     make_distributed_optimizer,
@@ -39,7 +44,7 @@ from aed_rl.trainers.distributed import (
 )
 from aed_rl.trainers.overrides import config_differences, config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
-from aed_rl.trainers.run_logging import make_logger, plot_loss_curve
+from aed_rl.trainers.run_logging import discard_rows_after, make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
 from aed_rl.trainers.stages import PreparedStages, prepare_stages
 from aed_rl.trainers.training_buffer import (
@@ -49,14 +54,21 @@ from aed_rl.trainers.training_buffer import (
     state_normalizer,
 )
 
-__all__ = ["train", "train_step", "TrainResult", "RunRefused", "CHECKPOINT_NAME"]
+__all__ = ["train", "train_step", "TrainResult", "RunRefused", "NonFiniteLoss", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+#: What a checkpoint needs besides the weights to resume a run.
+RESUME_KEYS = ("optimizer", "scheduler", "rng", "config")
 
 
 class RunRefused(ValueError):
     """:func:`train` will not run ``cfg``: no (valid) dataset, a checkpoint it would overwrite, or one it cannot
-    resume."""
+    resume, stage settings the dataset's frames do not fit, a batch the dataset or the memory cannot hold."""
+
+
+class NonFiniteLoss(ValueError):
+    """A step's loss or gradient norm is not finite: training stopped before that step's update (a
+    ``ValueError``, like every refusal of bad input: here bad data or settings, found while training)."""
 
 
 @dataclass
@@ -79,8 +91,14 @@ def seed_everything(seed: int) -> None:
 
 
 def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: torch.optim.Optimizer,
-               params: list[torch.nn.Parameter], *, grad_clip: float = 1.0, bf16: bool = False) -> dict[str, float]:
-    """One update: forward (optionally bf16 autocast), backward, clip, step; returns scalar metrics."""
+               params: list[torch.nn.Parameter], *, grad_clip: float = 1.0, bf16: bool = False,
+               info: DistInfo = DistInfo()) -> dict[str, float]:
+    """One update: forward (optionally bf16 autocast), backward, clip, step; returns scalar metrics.
+
+    Raises:
+        NonFiniteLoss: the loss, a ``loss_*`` term or the gradient norm is NaN or infinite, on this process
+            or (``info``) any other, so that all stop at the same step; the optimiser has not stepped.
+    """
     device_type = batch.device.type if batch.device is not None else "cpu"
     with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
         out = loss_module(batch)
@@ -88,9 +106,16 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    metrics = {"loss": float(loss.detach())}
+    metrics.update({key: float(value.detach()) for key, value in out.items()
+                    if isinstance(key, str) and value.numel() == 1})
+    metrics["grad_norm"] = float(grad_norm)
+    bad = {name: value for name, value in metrics.items()
+           if (name.startswith("loss") or name == "grad_norm") and not math.isfinite(value)}
+    if any_rank(bool(bad), info):
+        listed = ", ".join(f"{name}={value}" for name, value in bad.items()) or "loss on another process"
+        raise NonFiniteLoss(f"non-finite {listed}")
     optimizer.step()
-    metrics = {key: float(value.detach()) for key, value in out.items() if isinstance(key, str) and value.numel() == 1}
-    metrics.update(loss=float(loss.detach()), grad_norm=float(grad_norm))
     return metrics
 
 
@@ -116,26 +141,46 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
           buffer: ReplayBuffer | None = None) -> TrainResult:
     """Run the stages (cached) and train the world model; write ``<run_dir>/checkpoint.pt``.
 
+    The run holds ``run_dir``'s lock (:func:`~aed_rl.files.exclusive_directory`, rank 0 under DDP)
+    from start to end: a second run into it is refused, not interleaved.
+
     Args:
         cfg: the run's configuration.
 
     Keyword Args:
         resume: continue from ``<run_dir>/checkpoint.pt`` (model, optimiser, schedule, RNG):
-            the next losses equal those of an uninterrupted run. The checkpoint's ``train_seconds``
-            counts the loop's seconds over every sitting.
+            the next losses equal those of an uninterrupted run, and the CSV log drops the rows
+            logged past the checkpoint first. The checkpoint's ``train_seconds`` counts the loop's
+            seconds over every sitting.
         loss_module: a ``LossModule`` over the network (default: ``cfg.policy``'s,
             :func:`~aed_rl.trainers.policy_kinds.make_policy_loss`);
             it must own the network built here, so pass a factory's result only with ``buffer`` too.
         buffer: any TorchRL buffer whose ``sample()`` gives training windows (default
             :func:`~aed_rl.trainers.training_buffer.make_training_buffer`).
+
+    Raises:
+        RunRefused: see the class; raised before any stage runs, except for a batch too large for the
+            memory (after the cached stages, before the first batch).
+        DirectoryBusy: another run holds ``run_dir``.
+        FileNotFoundError: ``resume`` without a checkpoint.
+        CheckpointError: ``resume`` from a corrupt checkpoint or one that does not fit this run.
+        NonFiniteLoss: a step's loss or gradient norm is not finite; that step's update is not applied and
+            the last periodic checkpoint stays as it was.
+        DiskFull: a checkpoint did not fit on the disk (the previous one stays).
     """
     if not cfg.dataset:
         raise RunRefused("TrainConfig.dataset is empty: give the demonstration dataset's directory")
     info = init_distributed()
+    with exclusive_directory(cfg.run_dir, "aed-rl train") if info.is_main else nullcontext():
+        return _train(cfg, info, resume, loss_module, buffer)
+
+
+def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModule | None,
+           buffer: ReplayBuffer | None) -> TrainResult:
+    """:func:`train`'s run, in the locked ``run_dir``."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / CHECKPOINT_NAME
     if not resume and info.is_main and checkpoint_path.exists():
         raise RunRefused(f"{checkpoint_path} exists: pass resume=True (--resume) or choose another run_dir")
@@ -146,6 +191,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         dataset = DemonstrationDataset(cfg.dataset)
     except ValueError as err:  # missing, interrupted or foreign: its message names the file
         raise RunRefused(str(err)) from err
+    _check_stage_settings(cfg, dataset, batch=buffer is None)
     if info.is_main:
         prepared = prepare_stages(dataset, cfg)
     barrier(info)
@@ -159,9 +205,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     model = build_network(cfg.policy, dataclasses.asdict(cfg.model_config()), dims, switches=cfg.model_switches(),
                           baseline=dataclasses.asdict(cfg.baseline))
     if buffer is None:
-        buffer = make_training_buffer(dataset, make_window_sampler(dataset, cfg, prepared, states),
-                                      cfg.optim.batch_size, history_dropout=_history_dropout(cfg, model, dataset,
-                                                                                             prepared))
+        sampler = make_window_sampler(dataset, cfg, prepared, states)
+        _check_batch_memory(cfg, sampler)
+        buffer = make_training_buffer(dataset, sampler, cfg.optim.batch_size,
+                                      history_dropout=_history_dropout(cfg, model, dataset, prepared))
     if loss_module is None:
         loss_module = make_policy_loss(cfg, model, dims)
     params = [p for p in loss_module.parameters() if p.requires_grad]
@@ -175,8 +222,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
                                      scheduler, info, ema) if resume else (0, 0.0))
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
+    saved_step = start if resume else None  # what checkpoint_path holds
 
     def save(step: int) -> None:
+        nonlocal saved_step
         state = optimizer_state(optimizer, info)
         if info.is_main:
             save_checkpoint(checkpoint_path, step=step, model=model.state_dict(), optimizer=state,
@@ -184,8 +233,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
                             deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
                             train_seconds=seconds_before + wait + compute,
                             **({"ema": ema.state_dict()} if ema is not None else {}))
+        saved_step = step
 
     # -- loop
+    if info.is_main and cfg.logger == "csv":
+        discard_rows_after(run_dir, start)  # a killed run's rows past its checkpoint are logged again
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
     result = TrainResult(checkpoint=checkpoint_path, steps=start, parameters=sum(p.numel() for p in params))
     bar = tqdm(range(start, cfg.optim.steps), desc="train", initial=start, total=cfg.optim.steps,
@@ -197,7 +249,15 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         t0 = time.perf_counter()
         batch = buffer.sample()
         t1 = time.perf_counter()
-        metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip, bf16=cfg.optim.bf16)
+        try:
+            metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip,
+                                 bf16=cfg.optim.bf16, info=info)
+        except NonFiniteLoss as err:
+            bar.close()
+            kept = (f"{checkpoint_path} keeps step {saved_step}" if saved_step is not None
+                    else "no checkpoint was written")
+            raise NonFiniteLoss(f"step {step + 1}: {err}; stopped before its update, {kept} (check the data "
+                                f"and optim.lr)") from None
         scheduler.step()
         if ema is not None:
             ema.update_parameters(model)
@@ -224,13 +284,59 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     return result
 
 
+def _check_stage_settings(cfg: TrainConfig, dataset: DemonstrationDataset, *, batch: bool) -> None:
+    """Refuse what the stages or the default buffer (``batch``) would fail on, before any of them runs: stride-2
+    stages that do not divide the dataset's frames, a batch larger than its training windows (one per step)."""
+    size = dataset.manifest.image_size
+    stages = {"vae.stages": cfg.vae.stages}
+    if cfg.features.target_encoder == "conv":
+        stages["features.target_stages"] = cfg.features.target_stages
+    for key, value in stages.items():
+        if size % 2**value:
+            raise RunRefused(f"{key}={value}: the dataset's {size} px frames are not a multiple of 2**{value}; "
+                             f"lower it ({dataset.path})")
+    if batch and cfg.optim.batch_size > len(dataset):
+        raise RunRefused(f"optim.batch_size={cfg.optim.batch_size} exceeds the {len(dataset)} training windows "
+                         f"(steps) of {dataset.path}; use at most {len(dataset)}")
+
+
+def _available_memory() -> int:
+    """Bytes of memory available to a new allocation (``MemAvailable`` of ``/proc/meminfo``, else the free
+    physical pages)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def _check_batch_memory(cfg: TrainConfig, sampler: WindowSampler) -> None:
+    """Refuse ``optim.batch_size`` when its windows alone (latents, targets, ids, actions: one window, sampled
+    without touching the RNG, times the batch) exceed the available memory; the model's activations come on
+    top, so this is a lower bound."""
+    needed = sampler(torch.zeros(1, dtype=torch.long)).bytes() * cfg.optim.batch_size
+    available = _available_memory()
+    if needed > available:
+        raise RunRefused(f"optim.batch_size={cfg.optim.batch_size}: its windows alone need {needed / 1e9:.3g} GB, "
+                         f"more than the {available / 1e9:.3g} GB of memory available; lower it")
+
+
 def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     """The checkpoint at ``path``, refused when it was trained with other settings: only
     :data:`RUNTIME_FIELDS` and ``optim.steps`` may change (a longer run continues the cosine schedule
     stretched to the new length)."""
     if not path.exists():
         raise FileNotFoundError(f"resume: {path} not found (nothing to resume; drop --resume)")
-    state = load_checkpoint(path)
+    try:
+        state = load_checkpoint(path)
+    except CheckpointError as err:
+        raise CheckpointError(f"resume: {err}") from err
+    missing = [key for key in RESUME_KEYS if key not in state]
+    if missing:
+        raise CheckpointError(f"resume: {path} lacks {missing}: not the checkpoint of a training run")
     differences = {key: values for key, values in config_differences(
         state.get("config", {}), config_to_dict(cfg), config_to_dict(TrainConfig())).items()
         if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
@@ -254,13 +360,17 @@ def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
                          f"run's: is {cfg.dataset} the dataset it was trained on?")
-    model.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
-    scheduler.load_state_dict(state["scheduler"])
-    if ema is not None:
-        if "ema" not in state:
-            raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
-        ema.load_state_dict(state["ema"])
-    if info.rank == 0:
-        set_rng_state(state["rng"])
+    if ema is not None and "ema" not in state:
+        raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
+    try:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        if info.rank == 0:
+            set_rng_state(state["rng"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as err:  # a corrupt entry: torch's messages span lines
+        raise CheckpointError(f"resume: {path} does not fit this run's model, optimiser or schedule: "
+                              f"{' '.join(str(err).split())[:300]}") from err
     return int(state["step"]), float(state.get("train_seconds", 0.0))

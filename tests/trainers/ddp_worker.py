@@ -14,6 +14,8 @@ def main(root: str) -> None:
     sys.path.insert(0, os.path.dirname(__file__))  # a fresh process: this folder's conftest is the only one
     from conftest import make_tiny_config
     from ddp_common import WORLD, half_loss, loss_module, training_batches
+    from aed_rl import keys
+    from aed_rl.trainers import NonFiniteLoss, train_step
     from aed_rl.trainers.distributed import init_distributed, make_distributed_optimizer, wrap_ddp
 
     torch.set_num_threads(1)
@@ -29,6 +31,19 @@ def main(root: str) -> None:
     optimizer.step()
     if info.rank == 0:
         torch.save({"grads": grads, "params": [p.detach().clone() for p in params]}, f"{root}/ddp.pt")
+
+    # a NaN in rank 1's batch only: both ranks stop at this step, before the update (neither waits for the other)
+    poisoned = batches[info.rank].clone()
+    if info.rank == 1:
+        poisoned.set(keys.STATE_KEY, torch.full_like(poisoned.get(keys.STATE_KEY), float("nan")))
+    before = [p.detach().clone() for p in params]
+    try:
+        train_step(ddp, poisoned, optimizer, params, info=info)
+        stopped = ""
+    except NonFiniteLoss as err:
+        stopped = str(err)
+    torch.save({"stopped": stopped, "unchanged": all(torch.equal(p, q) for p, q in zip(params, before))},
+               f"{root}/nan_{info.rank}.pt")
     dist.destroy_process_group()
 
 

@@ -38,7 +38,7 @@ def test_overrides_reach_nested_sections_and_ablations():
     ("loss.tau_shift=inf", "tau_shift"), ("history_dropout=nan", "history_dropout"),
 ])
 def test_non_finite_or_out_of_range_numbers_are_refused_naming_the_key(override, key):
-    with pytest.raises(ValueError, match=rf"\b{key}\b.*\b(nan|inf|-1.0)\b"):
+    with pytest.raises(ValueError, match=rf"\b{key}\b.*(nan|inf|-1\.0)"):
         load_config(TrainConfig, CONFIGS / "tiny.toml", [override])
 
 

@@ -1,5 +1,5 @@
 """DDP on 2 gloo processes launched by torchrun: averaged gradients and the ZeRO-1 step equal
-single-process training on both halves of the batch."""
+single-process training on both halves of the batch; a NaN loss on one rank stops both."""
 import os
 import subprocess
 import sys
@@ -37,3 +37,6 @@ def test_ddp_gradients_and_zero_step_equal_single_process_training(tmp_path, tin
     optimizer.step()
     for p, q in zip(params, ddp["params"]):
         torch.testing.assert_close(q, p.detach(), rtol=1e-4, atol=1e-6)
+    # rank 1's NaN loss: rank 0 sees it through the averaged gradients, both stop without updating
+    nan = [torch.load(tmp_path / f"nan_{rank}.pt") for rank in range(WORLD)]
+    assert all(r["unchanged"] for r in nan) and "loss=nan" in nan[1]["stopped"] and "grad_norm=nan" in nan[0]["stopped"]

@@ -4,6 +4,7 @@ from torchrl.data import TensorDictReplayBuffer
 
 from aed_rl.data import write_synthetic_dataset
 from aed_rl.trainers import OptimConfig, load_checkpoint, train
+from aed_rl.trainers.run_logging import discard_rows_after
 
 
 class Killed(Exception):
@@ -33,6 +34,9 @@ def test_resume_continues_with_the_losses_of_an_uninterrupted_run(tmp_path, tiny
     resumed = train(cfg, resume=True)
     assert resumed.steps == 6
     assert resumed.losses == full.losses[3:]
+    # the killed run had logged step 4 past its checkpoint: the resumed log holds each step once, as the full one
+    logged = [(tmp_path / run / "train" / "scalars" / "loss.csv").read_text() for run in ("full", "killed")]
+    assert logged[1] == logged[0] and [int(row.split(",")[0]) for row in logged[1].splitlines()] == [2, 4, 6]
     ema = [load_checkpoint(tmp_path / run / "checkpoint.pt")["ema"] for run in ("full", "killed")]
     for name, value in ema[0].items():
         torch.testing.assert_close(ema[1][name], value, rtol=0, atol=0)
@@ -55,3 +59,17 @@ def test_resume_refuses_other_settings_or_data_but_not_a_longer_budget(tmp_path,
         train(cfg.replace(dataset=str(other.path)), resume=True)
     longer = train(cfg.replace(optim=OptimConfig(steps=3, batch_size=4), log_every=1), resume=True)
     assert longer.steps == 3 and len(longer.losses) == 1
+
+
+def test_the_log_keeps_the_complete_rows_up_to_the_checkpoint(tmp_path):
+    scalars = tmp_path / "train" / "scalars"
+    scalars.mkdir(parents=True)
+    (scalars / "loss.csv").write_text("2,0.5\n4,0.25\n6,0.125\n8,0.0")  # killed while writing step 8's row
+    (scalars / "lr.csv").write_text("2,0.001\n4,0.0005\n")
+    discard_rows_after(tmp_path, 6)
+    assert (scalars / "loss.csv").read_text() == "2,0.5\n4,0.25\n6,0.125\n"
+    discard_rows_after(tmp_path, 2)
+    assert (scalars / "loss.csv").read_text() == "2,0.5\n" and (scalars / "lr.csv").read_text() == "2,0.001\n"
+    discard_rows_after(tmp_path, 0)  # a fresh run where a killed one left no checkpoint
+    assert (scalars / "loss.csv").read_text() == (scalars / "lr.csv").read_text() == ""
+    assert sorted(p.name for p in scalars.iterdir()) == ["loss.csv", "lr.csv"]  # no temporary file left

@@ -3,6 +3,7 @@ from pathlib import Path
 from aed_rl import demo
 from aed_rl.cli import main
 from aed_rl.data import write_synthetic_dataset
+from aed_rl.trainers import load_checkpoint, save_checkpoint
 
 CONFIGS = Path(__file__).parents[2] / "configs"
 
@@ -47,3 +48,39 @@ def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, capsy
     assert Path(first["checkpoint"]).is_file() and set(first["timings"]) == {"collect", "train (stages + world model)"}
     second = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
     assert second["checkpoint"] == first["checkpoint"] and "reused" in capsys.readouterr().out
+
+
+def test_bad_stage_settings_and_corrupt_checkpoints_are_refused_before_any_stage_runs(tmp_path, capsys):
+    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25))
+    base = ["train", "--config", str(CONFIGS / "tiny.toml"), f"dataset={tmp_path / 'ds'}", f"run_dir={tmp_path / 'run'}",
+            "progress=false", "vae.steps=2", "optim.steps=2"]
+    for bad, message in [("vae.stages=5", "vae.stages=5: the dataset's 16 px frames are not a multiple of 2**5"),
+                         ("features.target_stages=5", "features.target_stages=5: the dataset's 16 px frames"),
+                         ("optim.batch_size=100000", "optim.batch_size=100000 exceeds the 55 training windows")]:
+        assert main(base + [bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("aed-rl train: ") and message in err and err.count("\n") == 1
+        assert not (tmp_path / "ds" / "cache").exists()  # refused before the first stage
+
+    assert main(base) == 0
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    good = load_checkpoint(checkpoint)
+    corrupt = {
+        "random bytes": lambda: checkpoint.write_bytes(bytes(range(256)) * 8),
+        "no optimiser state": lambda: save_checkpoint(checkpoint, **_without(good, "optimizer")),
+        "other weight shapes": lambda: save_checkpoint(checkpoint, **{**_without(good), "model": {
+            name: value[..., :1] for name, value in good["model"].items()}}),
+    }
+    messages = {"random bytes": "is not a loadable aed_rl checkpoint", "no optimiser state": "lacks ['optimizer']",
+                "other weight shapes": "does not fit this run's model"}
+    for name, write in corrupt.items():
+        write()
+        assert main(base + ["--resume"]) == 2, name
+        err = capsys.readouterr().err
+        assert err.startswith(f"aed-rl train: resume: {checkpoint}") and messages[name] in err, err
+        assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def _without(state: dict, *names: str) -> dict:
+    """``state``'s entries as ``save_checkpoint`` keywords, less ``names``."""
+    return {k: v for k, v in state.items() if k not in ("format", "format_version", *names)}
