@@ -1,13 +1,14 @@
 import argparse
 import random
-import subprocess
-import sys
-from pathlib import Path
+import resource
+import signal
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
 import torch
 
+from aed_rl.files import DiskFull
 from aed_rl.trainers import (
     CheckpointError,
     get_rng_state,
@@ -117,25 +118,23 @@ def test_schedule_warms_up_then_decays_to_the_final_lr():
     assert defaults["betas"] == (0.9, 0.95) and defaults["weight_decay"] == 0.01
 
 
-_FULL_DISK_SAVE = """
-import resource, signal, sys, torch
-from aed_rl.files import DiskFull
-from aed_rl.trainers import save_checkpoint
-signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
-resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))  # files of at most 64 kB
-try:
-    save_checkpoint(sys.argv[1], step=2, model={"w": torch.zeros(1 << 16)})  # 256 kB of weights
-except DiskFull as err:
-    print(err)
-    sys.exit(3)
-"""
+
+@contextmanager
+def _file_size_limit(nbytes: int):
+    """A disk that takes no file past ``nbytes``, for this process: writes past it fail with EFBIG."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel kills the process
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, handler)
 
 
 def test_a_save_on_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_path):
     target = save_checkpoint(tmp_path / "ckpt.pt", step=1, model={"w": torch.ones(2)})
-    run = subprocess.run([sys.executable, "-c", _FULL_DISK_SAVE, str(target)], capture_output=True, text=True,
-                         timeout=60, cwd=Path(__file__).parents[2])
-    assert run.returncode == 3, run.stderr
-    assert run.stdout.startswith("disk full") and str(target) in run.stdout
+    with _file_size_limit(64 * 1024), pytest.raises(DiskFull, match=rf"^disk full .*{target}: .*File too large"):
+        save_checkpoint(target, step=2, model={"w": torch.zeros(1 << 16)})  # 256 kB of weights
     assert load_checkpoint(target)["step"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]  # no temporary file left behind
