@@ -106,10 +106,9 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
-    metrics = {"loss": float(loss.detach())}
-    metrics.update({key: float(value.detach()) for key, value in out.items()
-                    if isinstance(key, str) and value.numel() == 1})
-    metrics["grad_norm"] = float(grad_norm)
+    metrics = {"loss": float(loss.detach()), **{key: float(value.detach()) for key, value in out.items()
+                                                if isinstance(key, str) and value.numel() == 1},
+               "grad_norm": float(grad_norm)}
     bad = {name: value for name, value in metrics.items()
            if (name.startswith("loss") or name == "grad_norm") and not math.isfinite(value)}
     if any_rank(bool(bad), info):
@@ -191,7 +190,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
         dataset = DemonstrationDataset(cfg.dataset)
     except ValueError as err:  # missing, interrupted or foreign: its message names the file
         raise RunRefused(str(err)) from err
-    _check_stage_settings(cfg, dataset, batch=buffer is None)
+    _check_fits_dataset(cfg, dataset, batch=buffer is None)
     if info.is_main:
         prepared = prepare_stages(dataset, cfg)
     barrier(info)
@@ -284,7 +283,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
     return result
 
 
-def _check_stage_settings(cfg: TrainConfig, dataset: DemonstrationDataset, *, batch: bool) -> None:
+def _check_fits_dataset(cfg: TrainConfig, dataset: DemonstrationDataset, *, batch: bool) -> None:
     """Refuse what the stages or the default buffer (``batch``) would fail on, before any of them runs: stride-2
     stages that do not divide the dataset's frames, a batch larger than its training windows (one per step)."""
     size = dataset.manifest.image_size

@@ -44,9 +44,10 @@ def test_non_finite_or_out_of_range_numbers_are_refused_naming_the_key(override,
 
 def test_the_mt_stride_and_the_flow_time_shift_have_one_value_each():
     # the windows space frames by k = history / V, the MT loss reads k = horizon / V actions per interval
+    shorter = {"horizon": 4, "execute_steps": 4}  # the tiny preset's history is 8
     with pytest.raises(ValueError, match=r"model.horizon=4 .* model.history=8"):
-        TrainConfig(preset="tiny", model={"horizon": 4, "execute_steps": 4})
-    assert not TrainConfig(preset="tiny", model={"horizon": 4, "execute_steps": 4}, ablation="-MT").loss_config().transition
+        TrainConfig(preset="tiny", model=shorter)
+    assert TrainConfig(preset="tiny", model=shorter, ablation="-MT").model_config().horizon == 4  # no MT: no k
     # training samples flow times with loss.tau_shift, the deployed sampler integrates with model.tau_shift
     with pytest.raises(ValueError, match=r"loss.tau_shift=2.0 .* model.tau_shift=5.0"):
         load_config(TrainConfig, CONFIGS / "tiny.toml", ["loss.tau_shift=2.0"])

@@ -52,8 +52,8 @@ def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, capsy
 
 def test_bad_stage_settings_and_corrupt_checkpoints_are_refused_before_any_stage_runs(tmp_path, capsys):
     write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25))
-    base = ["train", "--config", str(CONFIGS / "tiny.toml"), f"dataset={tmp_path / 'ds'}", f"run_dir={tmp_path / 'run'}",
-            "progress=false", "vae.steps=2", "optim.steps=2"]
+    base = ["train", "--config", str(CONFIGS / "tiny.toml"), f"dataset={tmp_path / 'ds'}",
+            f"run_dir={tmp_path / 'run'}", "progress=false", "vae.steps=2", "optim.steps=2"]
     for bad, message in [("vae.stages=5", "vae.stages=5: the dataset's 16 px frames are not a multiple of 2**5"),
                          ("features.target_stages=5", "features.target_stages=5: the dataset's 16 px frames"),
                          ("optim.batch_size=100000", "optim.batch_size=100000 exceeds the 55 training windows")]:
