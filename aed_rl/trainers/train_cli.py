@@ -19,9 +19,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """Train. A bad config, dataset or checkpoint, a busy run_dir, a non-finite loss (``ValueError``s, raised
-    before anything is overwritten) or a missing file ends in one line and exit 2 (:func:`aed_rl.cli.main`), a
-    config value of the wrong type (``TypeError``) here; never a traceback."""
+    """Train. A bad config, dataset or checkpoint, a busy run_dir, a non-finite loss (``ValueError``s) or a
+    missing file end in one line and exit 2 through :func:`aed_rl.cli.main`, a config value of the wrong type
+    (``TypeError``) here; never in a traceback."""
     from aed_rl.trainers.configuration import TrainConfig
     from aed_rl.trainers.overrides import load_config
     from aed_rl.trainers.trainer import train

@@ -314,13 +314,15 @@ def _available_memory() -> int:
 
 def _check_batch_memory(cfg: TrainConfig, sampler: WindowSampler) -> None:
     """Refuse ``optim.batch_size`` when its windows alone (latents, targets, ids, actions: one window, sampled
-    without touching the RNG, times the batch) exceed the available memory; the model's activations come on
-    top, so this is a lower bound."""
-    needed = sampler(torch.zeros(1, dtype=torch.long)).bytes() * cfg.optim.batch_size
+    without touching the RNG, times the batch, times torchrun's processes on this machine) exceed the available
+    memory; the model's activations come on top, so this is a lower bound."""
+    processes = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    needed = sampler(torch.zeros(1, dtype=torch.long)).bytes() * cfg.optim.batch_size * processes
     available = _available_memory()
     if needed > available:
-        raise RunRefused(f"optim.batch_size={cfg.optim.batch_size}: its windows alone need {needed / 1e9:.3g} GB, "
-                         f"more than the {available / 1e9:.3g} GB of memory available; lower it")
+        raise RunRefused(f"optim.batch_size={cfg.optim.batch_size}: its windows alone need {needed / 1e9:.3g} GB"
+                         f"{f' over {processes} processes' if processes > 1 else ''}, more than the "
+                         f"{available / 1e9:.3g} GB of memory available; lower it")
 
 
 def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
