@@ -1,10 +1,14 @@
 import argparse
 import random
+import resource
+import signal
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
 import torch
 
+from aed_rl.files import DiskFull
 from aed_rl.trainers import (
     CheckpointError,
     get_rng_state,
@@ -112,3 +116,25 @@ def test_schedule_warms_up_then_decays_to_the_final_lr():
     assert lrs[-1] == pytest.approx(1e-6) and lrs[55] == pytest.approx((1e-3 + 1e-6) / 2, rel=0.05)
     defaults = opt.defaults
     assert defaults["betas"] == (0.9, 0.95) and defaults["weight_decay"] == 0.01
+
+
+
+@contextmanager
+def _file_size_limit(nbytes: int):
+    """A disk that takes no file past ``nbytes``, for this process: writes past it fail with EFBIG."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel kills the process
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, handler)
+
+
+def test_a_save_on_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_path):
+    target = save_checkpoint(tmp_path / "ckpt.pt", step=1, model={"w": torch.ones(2)})
+    with _file_size_limit(64 * 1024), pytest.raises(DiskFull, match=rf"^disk full .*{target}: .*File too large"):
+        save_checkpoint(target, step=2, model={"w": torch.zeros(1 << 16)})  # 256 kB of weights
+    assert load_checkpoint(target)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]  # no temporary file left behind
