@@ -71,7 +71,7 @@ class CheckpointWindows:
     @property
     def task_ids(self) -> torch.Tensor:
         """``long [N]``: each step's task."""
-        return self.dataset.steps.get(TASK_ID_KEY).as_subclass(torch.Tensor)
+        return self.dataset.steps.get(TASK_ID_KEY)
 
     @property
     def trained_with_mt(self) -> bool:
@@ -80,7 +80,7 @@ class CheckpointWindows:
 
     def full_history_rows(self) -> torch.Tensor:
         """``long [n]``: the steps whose ``H_h`` past actions all lie inside their episode."""
-        steps = self.dataset.steps.get(STEP_KEY).as_subclass(torch.Tensor)
+        steps = self.dataset.steps.get(STEP_KEY)
         return (steps >= self.config.model_config().history).nonzero().squeeze(-1)
 
     def select_rows(self, per_task: int, *, seed: int = 0) -> torch.Tensor:

@@ -101,7 +101,7 @@ def _composition(windows: CheckpointWindows, rows: torch.Tensor, figures: Path |
 
 
 def _reconstruction(windows: CheckpointWindows, figures: Path | None, seed: int) -> dict:
-    frames = windows.dataset.steps.get(IMAGE_KEY).as_subclass(torch.Tensor)
+    frames = windows.dataset.steps.get(IMAGE_KEY)
     errors = reconstruction_errors(windows.prepared.vae, frames, windows.task_ids, seed=seed)
     shown = episode_middles(windows.dataset.manifest.episodes)
     return {**errors.summary(), **_draw(figures, "reconstructions.png", plot_reconstructions,

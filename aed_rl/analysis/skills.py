@@ -237,8 +237,8 @@ def label_dataset(dataset: DemonstrationDataset, families: Mapping[str, str] | N
     Raises:
         ValueError: a task without a family (see :func:`skill_family`), or not Meta-World-shaped steps.
     """
-    states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor)
-    actions = dataset.steps.get(ACTION_KEY).as_subclass(torch.Tensor)
+    states = dataset.steps.get(STATE_KEY)
+    actions = dataset.steps.get(ACTION_KEY)
     tasks = dataset.manifest.tasks
     labels = torch.empty(len(dataset), dtype=torch.long)
     for episode in dataset.manifest.episodes:

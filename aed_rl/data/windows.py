@@ -145,9 +145,8 @@ class WindowSampler:
         self.history, self.intervals, self.horizon = history, intervals, horizon
         self.interval = history // intervals
         self.with_images, self.with_instruction = with_images, with_instruction
-        # Plain-tensor views of the memmaps: indexing a MemoryMappedTensor with
-        # an index tensor is ~10x slower than index_select on the same memory.
-        steps = {key: dataset.steps.get(key).as_subclass(torch.Tensor)
+        # plain tensors over the mapped files (open_memmap): index_select reads only the rows asked for
+        steps = {key: dataset.steps.get(key)
                  for key in (ACTION_KEY, STATE_KEY, TASK_ID_KEY, EPISODE_ID_KEY, STEP_KEY, IMAGE_KEY)}
         # Small per-row arrays live in RAM; frames stay memmapped.
         starts = torch.tensor([ep["start"] for ep in dataset.manifest.episodes])

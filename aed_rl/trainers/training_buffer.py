@@ -67,7 +67,7 @@ __all__ = ["empty_history", "make_window_sampler", "make_training_buffer", "stat
 
 def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
     """Min-max statistics of the dataset's proprio (constant dims get the floor)."""
-    return MinMaxNormalizer.from_data(dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float(),
+    return MinMaxNormalizer.from_data(dataset.steps.get(STATE_KEY).float(),
                                       scale_floor=dataset.manifest.action_scale_floor)
 
 
@@ -77,7 +77,7 @@ def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepare
     embeddings, normalised state (a baseline's: the current frame's latents, instruction embeddings,
     normalised state)."""
     mc = cfg.model_config()
-    raw_states = dataset.steps.get(STATE_KEY).as_subclass(torch.Tensor).float()
+    raw_states = dataset.steps.get(STATE_KEY).float()
     features = [
         WindowFeature(INSTRUCTION_EMBEDDING_KEY, prepared.instructions, "task"),
         WindowFeature(STATE_KEY, states.normalize(raw_states), "step"),
@@ -100,7 +100,7 @@ def empty_history(dataset: DemonstrationDataset, features: dict[NestedKey, torch
                   ) -> dict[NestedKey, torch.Tensor]:
     """The dictionary input of an episode's first step (no past actions), by key, from the per-step
     ``features`` ``[N, ...]`` (``PreparedStages.history_features()``); every episode must agree on it."""
-    starts = (dataset.steps.get(STEP_KEY).as_subclass(torch.Tensor) == 0).nonzero().squeeze(-1)
+    starts = (dataset.steps.get(STEP_KEY) == 0).nonzero().squeeze(-1)
     if not len(starts):
         raise ValueError(f"{dataset.path}: no episode has a step 0, so there is no empty history to drop to")
     empty = {}
