@@ -77,6 +77,9 @@ def _eval_args(parser: argparse.ArgumentParser) -> None:
                         help="task names or groups, comma separated (default: the checkpoint's training tasks)")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
     parser.add_argument("--out", default=None, help="results directory (default: eval/ beside the checkpoint)")
+    parser.add_argument("--resume", action="store_true",
+                        help="finish the interrupted evaluation in --out (same checkpoint and settings): its "
+                             "finished episodes are kept, not rerun; without it, an --out holding episodes is refused")
     parser.add_argument("--videos", type=int, default=0, help="videos of the first N episodes of each task")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
     parser.add_argument("--task-set-seed", type=int, default=EVAL_TASK_SET_SEED,
@@ -94,6 +97,7 @@ def _eval_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    import hashlib
     from pathlib import Path
 
     import torch
@@ -101,22 +105,21 @@ def _eval(args: argparse.Namespace) -> int:
     from aed_rl.collectors.evaluation import evaluate
     from aed_rl.trainers import load_policy
 
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
                                                        ("steps", args.euler_steps)) if value is not None}
-    try:
-        policy = load_policy(args.checkpoint, **policy_settings)
-    except ValueError as err:  # a foreign checkpoint, or settings the policy does not take
-        print(f"aed-rl eval: {err}", file=sys.stderr)
-        return 2
+    policy = load_policy(args.checkpoint, **policy_settings)  # a foreign checkpoint, settings it does not take
     tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
     if not tasks:
-        print(f"aed-rl eval: {args.checkpoint} records no training tasks; pass --tasks", file=sys.stderr)
-        return 2
+        raise ValueError(f"{args.checkpoint} records no training tasks; pass --tasks")
     out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
+    with open(args.checkpoint, "rb") as f:  # which checkpoint: a resumed evaluation must be of the same one
+        policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
     evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
              max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
-             progress=not args.no_progress, policy_settings=policy_settings,
+             progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
              env_kwargs={"image_size": policy.image_size})  # load_policy records it
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")

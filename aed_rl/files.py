@@ -44,6 +44,7 @@ def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
 
     Raises:
         DirectoryBusy: another process holds the lock; the message names it and its pid.
+        ValueError: ``path`` is a file.
 
     Examples:
         >>> import tempfile
@@ -57,6 +58,8 @@ def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
         refused
     """
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path} is a file; {what} expected a directory")
     path.mkdir(parents=True, exist_ok=True)
     lock_file = path / LOCK_NAME
     fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)

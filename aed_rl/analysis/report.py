@@ -117,12 +117,18 @@ def run_analyses(checkpoint: str | os.PathLike, *, dataset: str | os.PathLike | 
     Retrieval frequency counts every full-history window of the dataset; the model-based analyses
     (similarity, composition, history reliance) use ``windows_per_task`` of them per task, drawn with ``seed``.
     Returns the report (the JSON's content).
+
+    Raises:
+        ValueError: an argument out of range, ``out`` naming a file, or what
+            :func:`~aed_rl.analysis.checkpoint_windows.load_checkpoint_windows` raises.
     """
     for name, value in (("windows_per_task", windows_per_task), ("top_ids", top_ids), ("batch_size", batch_size)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"run_analyses: {name} must be a positive int, got {value!r}")
+    out = Path(out) if out is not None else Path(checkpoint).parent / "analysis"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"run_analyses: out {out} is a file; expected a directory")
     windows = load_checkpoint_windows(checkpoint, dataset)
-    out = Path(out) if out is not None else windows.path.parent / "analysis"
     out.mkdir(parents=True, exist_ok=True)
     every = windows.full_history_rows()
     sample = windows.select_rows(windows_per_task, seed=seed)
@@ -331,6 +337,8 @@ def add_analyze_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
+    if args.threads < 0:
+        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
     report = run_analyses(args.checkpoint, dataset=args.dataset, out=args.out,

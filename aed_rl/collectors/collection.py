@@ -21,6 +21,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +32,9 @@ from tqdm.auto import tqdm
 
 from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
 from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_tasks
-from aed_rl.data import DatasetManifest, DatasetWriter
+from aed_rl.collectors.workers import worker_pool
+from aed_rl.data import DatasetManifest, DatasetWriter, step_schema
+from aed_rl.files import exclusive_directory, require_free_space
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect", "POST_SUCCESS_STEPS"]
@@ -65,6 +68,7 @@ class CollectionReport:
         attempted / succeeded: expert episodes per task.
         env_steps: env steps taken, failed episodes included.
         seconds: wall-clock time of the collection.
+        storage_bytes: size of the step files (every episode at its step limit), checked free before collecting.
     """
 
     manifest: DatasetManifest
@@ -72,6 +76,7 @@ class CollectionReport:
     succeeded: dict[str, int] = field(default_factory=dict)
     env_steps: int = 0
     seconds: float = 0.0
+    storage_bytes: int = 0
 
     @property
     def steps_per_second(self) -> float:
@@ -154,12 +159,39 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _probe_dims(task: str, image_size: int) -> dict:
-    env = make_env(task, image_size=image_size, max_steps=1)
+def _probe_dims(task: str, image_size: int, max_steps: int | None) -> dict:
+    env = make_env(task, image_size=image_size, max_steps=max_steps)
     dims = dict(action_dim=env.action_spec.shape[-1], state_dim=env.observation_spec[STATE_KEY].shape[-1],
-                cameras=list(env.cameras), instruction=env.instruction)
+                cameras=list(env.cameras), instruction=env.instruction, max_steps=env.max_steps)
     env.close()
     return dims
+
+
+def _row_bytes(manifest: DatasetManifest) -> int:
+    """Bytes one step row takes in the dataset's step files."""
+    return sum(dtype.itemsize * math.prod(shape) for dtype, shape in step_schema(manifest).values())
+
+
+def _check_arguments(episodes_per_task, image_size, max_steps, post_success_steps, action_noise, seed,
+                     workers) -> None:
+    """Raise ``ValueError`` naming the first argument of :func:`collect_demonstrations` out of its range."""
+    def is_int(value) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    checks = (("episodes_per_task", episodes_per_task, is_int(episodes_per_task) and episodes_per_task >= 1,
+               "a positive int"),
+              ("image_size", image_size, is_int(image_size) and image_size >= 1, "a positive int"),
+              ("max_steps", max_steps, max_steps is None or is_int(max_steps) and max_steps >= 1,
+               "None or a positive int"),
+              ("post_success_steps", post_success_steps, is_int(post_success_steps) and post_success_steps >= 0,
+               "an int >= 0"),
+              ("action_noise", action_noise, isinstance(action_noise, (int, float)) and 0 <= action_noise < math.inf,
+               "a finite float >= 0"),
+              ("seed", seed, is_int(seed) and seed >= 0, "an int >= 0"),
+              ("workers", workers, workers is None or is_int(workers) and workers >= 1, "None or a positive int"))
+    for name, value, ok, expected in checks:
+        if not ok:
+            raise ValueError(f"collect_demonstrations: {name} must be {expected}, got {value!r}")
 
 
 def collect_demonstrations(
@@ -176,6 +208,11 @@ def collect_demonstrations(
     progress: bool = True,
 ) -> CollectionReport:
     """Runs the scripted experts and writes their successful episodes to ``path``.
+
+    The directory is locked for the length of the collection (a second writer is refused), and the
+    space its step files take at most (every episode at its step limit) is checked free before the
+    first rollout. A collection that stops early leaves a directory without ``manifest.json``:
+    it never loads, and a new collection there is refused until it is deleted.
 
     Args:
         tasks: task names or groups (``"mt10"``, ``"reach-v3,push-v3"``, a list;
@@ -200,6 +237,13 @@ def collect_demonstrations(
     Returns:
         a :class:`CollectionReport` (per-task expert success, throughput).
 
+    Raises:
+        ValueError: an argument out of range, tasks of different suites, ``path`` holding a dataset or an
+            interrupted collection, ``path`` in use by another collection
+            (:class:`~aed_rl.files.DirectoryBusy`), or no expert episode succeeded (nothing is saved).
+        DiskFull: the step files would not fit on ``path``'s file system.
+        WorkerDied: a worker process died (a crash outside Python).
+
     Examples:
         >>> import tempfile
         >>> report = collect_demonstrations("point_mass-easy", 2, tempfile.mkdtemp() + "/pm",
@@ -208,22 +252,40 @@ def collect_demonstrations(
         {'point_mass-easy': 2}
     """
     tasks = resolve_tasks(tasks)
-    if not isinstance(episodes_per_task, int) or episodes_per_task < 1:
-        raise ValueError(f"collect_demonstrations: episodes_per_task must be a positive int, got {episodes_per_task!r}")
-    if not action_noise >= 0:
-        raise ValueError(f"collect_demonstrations: action_noise must be >= 0, got {action_noise!r}")
+    _check_arguments(episodes_per_task, image_size, max_steps, post_success_steps, action_noise, seed, workers)
+    path = Path(path)
+    with exclusive_directory(path, "aed-rl collect"):
+        return _collect(tasks, episodes_per_task, path, image_size=image_size, max_steps=max_steps,
+                        post_success_steps=post_success_steps, action_noise=action_noise, seed=seed,
+                        workers=workers, progress=progress)
+
+
+def _collect(tasks: list[str], episodes_per_task: int, path: Path, *, image_size: int, max_steps: int | None,
+             post_success_steps: int, action_noise: float, seed: int, workers: int | None,
+             progress: bool) -> CollectionReport:
+    """:func:`collect_demonstrations` once its arguments are checked and ``path`` is locked."""
     start = time.perf_counter()
-    # Every Meta-World task has the same sizes and cameras: build one env for them all.
+    # Every Meta-World task has the same sizes, cameras and step limit: build one env for them all.
     first_mw = next((t for t in tasks if t in METAWORLD_INSTRUCTIONS), None)
-    mw_dims = _probe_dims(first_mw, image_size) if first_mw else None
+    mw_dims = _probe_dims(first_mw, image_size, max_steps) if first_mw else None
     dims = [dict(mw_dims, instruction=METAWORLD_INSTRUCTIONS[t]) if t in METAWORLD_INSTRUCTIONS
-            else _probe_dims(t, image_size) for t in tasks]
+            else _probe_dims(t, image_size, max_steps) for t in tasks]
     for task, d in zip(tasks, dims):
         if (d["action_dim"], d["state_dim"]) != (dims[0]["action_dim"], dims[0]["state_dim"]):
             raise ValueError(f"collect_demonstrations: {task!r} has action/state dims "
                              f"{d['action_dim']}/{d['state_dim']}"
                              f" but {tasks[0]!r} has {dims[0]['action_dim']}/{dims[0]['state_dim']}; "
                              "collect one suite per dataset")
+    # an episode is rolled out for at most its env's step limit plus the post-success steps
+    capacity = episodes_per_task * sum(d["max_steps"] + post_success_steps for d in dims)
+    writer = DatasetWriter(path, tasks=tasks, instructions=[d["instruction"] for d in dims],
+                           cameras=dims[0]["cameras"], image_size=image_size, action_dim=dims[0]["action_dim"],
+                           state_dim=dims[0]["state_dim"], arm_mask=arm_mask(tasks[0], dims[0]["action_dim"]),
+                           capacity=capacity)
+    # The step files are memory-mapped sparse files: on a full disk a write into them kills the
+    # process with SIGBUS, without a message. Refuse up front instead.
+    storage_bytes = capacity * _row_bytes(writer.manifest)
+    require_free_space(path, storage_bytes, f"collecting {len(tasks)} x {episodes_per_task} episodes")
     chunk = min(episodes_per_task, 5)
     jobs = [_Job(task, i, tuple(range(e, min(e + chunk, episodes_per_task))), seed, image_size, max_steps,
                  post_success_steps, action_noise)
@@ -232,23 +294,17 @@ def collect_demonstrations(
         # A spawned worker costs seconds of start-up (imports, GL context): small jobs run here.
         few = len(tasks) * episodes_per_task < _MIN_EPISODES_FOR_WORKERS
         workers = 1 if few else min(os.cpu_count() or 1, len(jobs))
-    if workers < 1:
-        raise ValueError(f"collect_demonstrations: workers must be >= 1, got {workers}")
-    limit = (max_steps or 500) + post_success_steps
-    writer = DatasetWriter(path, tasks=tasks, instructions=[d["instruction"] for d in dims],
-                           cameras=dims[0]["cameras"], image_size=image_size, action_dim=dims[0]["action_dim"],
-                           state_dim=dims[0]["state_dim"], arm_mask=arm_mask(tasks[0], dims[0]["action_dim"]),
-                           capacity=len(tasks) * episodes_per_task * limit)
     report = CollectionReport(manifest=writer.manifest, attempted=dict.fromkeys(tasks, 0),
-                              succeeded=dict.fromkeys(tasks, 0))
+                              succeeded=dict.fromkeys(tasks, 0), storage_bytes=storage_bytes)
     bar = tqdm(total=len(tasks) * episodes_per_task, desc="collect", unit="ep", disable=not progress)
-    if workers == 1:
-        results = map(_run_job, jobs)
-        pool = None
-    else:
-        pool = torch.multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker)
-        results = pool.imap(_run_job, jobs)  # ordered: the dataset does not depend on timing
-    try:
+    with ExitStack() as stack:
+        stack.callback(bar.close)
+        if workers == 1:
+            stack.callback(_close_worker_env)
+            results = map(_run_job, jobs)
+        else:
+            pool = stack.enter_context(worker_pool(workers, "collect_demonstrations", _init_worker))
+            results = pool.map(_run_job, jobs)  # ordered: the dataset does not depend on timing
         for job, episodes in zip(jobs, results):
             for steps, rows in episodes:
                 report.attempted[job.task] += 1
@@ -260,14 +316,9 @@ def collect_demonstrations(
                     writer.add_episode(episode, job.task_id)
             bar.update(len(episodes))
             bar.set_postfix(kept=sum(report.succeeded.values()))
-    finally:
-        bar.close()
-        if pool is not None:
-            pool.terminate()
-        else:
-            _close_worker_env()
     if not writer.manifest.episodes:
-        raise RuntimeError(f"collect_demonstrations: the experts solved none of {report.attempted}; nothing saved")
+        raise ValueError(f"collect_demonstrations: the experts solved none of {report.attempted} episodes "
+                         f"within {dims[0]['max_steps']} steps; nothing saved")
     report.manifest = writer.close(
         {t: {"attempted": report.attempted[t], "succeeded": report.succeeded[t]} for t in tasks}
     )

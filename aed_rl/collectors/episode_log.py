@@ -2,7 +2,8 @@
 
 ``evaluate(..., out_dir=D)`` appends one JSON line per finished episode to
 ``D/episodes.jsonl`` (after a first line with the evaluation's settings), and
-``evaluate(..., resume=True)`` skips the episodes it already holds. Every
+``evaluate(..., resume=True)`` skips the episodes it already holds (without it,
+a log that holds episodes is refused, never overwritten). Every
 episode is seeded on its own (``evaluation_seed``), so a resumed evaluation
 gives the results an uninterrupted one would. A line cut short by a kill
 does not parse and is dropped: its episode simply runs again. The file also
@@ -43,19 +44,26 @@ class EpisodeLog:
         Raises:
             ValueError: the log was written under other settings.
         """
-        if not self.path.exists():
-            return [], 0.0
-        lines = self.path.read_text().splitlines()
+        logged, records, seconds = self._read()
+        if logged is not None and logged != self.settings:
+            changed = sorted(k for k in set(logged) | set(self.settings) if logged.get(k) != self.settings.get(k))
+            raise ValueError(f"{self.path}: logged under other settings ({', '.join(changed)} differ); "
+                             "evaluate into another out dir, or delete it to start over")
+        return records, seconds
+
+    def held(self) -> int:
+        """How many finished episodes the log holds, under whatever settings (0 when there is no log)."""
+        return len(self._read()[1])
+
+    def _read(self) -> tuple[dict | None, list[dict], float]:
+        """``(settings, records, seconds)`` as logged; ``(None, [], 0.0)`` without a whole first line."""
+        lines = self.path.read_text().splitlines() if self.path.exists() else []
         try:
             logged = json.loads(lines[0])["settings"] if lines else None
         except (json.JSONDecodeError, KeyError, TypeError):
             logged = None
-        if logged is None:  # cut short before its first line was whole
-            return [], 0.0
-        if logged != self.settings:
-            changed = sorted(k for k in set(logged) | set(self.settings) if logged.get(k) != self.settings.get(k))
-            raise ValueError(f"{self.path}: logged under other settings ({', '.join(changed)} differ); "
-                             "delete it or evaluate without resume to start over")
+        if logged is None:  # no log, or cut short before its first line was whole
+            return None, [], 0.0
         records, seconds = [], 0.0
         for line in lines[1:]:
             try:
@@ -64,7 +72,7 @@ class EpisodeLog:
                 continue  # the last line, written when the evaluation was killed
             records.append(entry["record"])
             seconds = max(seconds, entry["seconds"])
-        return records, seconds
+        return logged, records, seconds
 
     def start(self, records: Sequence[dict] = (), seconds: float = 0.0) -> None:
         """(Re)write the log with the settings and ``records`` (those resumed from)."""

@@ -4,8 +4,11 @@ Each episode is one ``env.rollout`` of the policy in the task's TorchRL env
 (with an ``InitTracker``, so :class:`~aed_rl.modules.AEDPolicy` starts a
 fresh history — and replans — at every reset), stopped at the first success
 or the env's step limit. An episode whose env or policy raises (MuJoCo
-instability, a ``mujoco.FatalError``, a policy bug) counts as a failure with
-its reason recorded; the env is rebuilt and the evaluation goes on.
+instability, a ``mujoco.FatalError``, a policy bug), or whose policy returns a
+NaN or infinite action (refused before it reaches the simulator), counts as a
+failure with its reason recorded; the env is rebuilt and the evaluation goes on.
+A policy whose action, state or image sizes differ from a task's env is
+refused (``ValueError``) before its first episode of that task.
 
 Unseen variations: Meta-World envs are built with ``task_set_seed=1``
 (:data:`EVAL_TASK_SET_SEED`; collection uses the benchmark's set 0), and every
@@ -17,7 +20,9 @@ variations differs by 2.3 cm in object/goal position.) The policy's own
 randomness is seeded per episode on a forked torch RNG, so results do not
 depend on episode order or worker count, and the caller's RNG is untouched.
 That also lets an interrupted evaluation resume where it stopped
-(:mod:`~aed_rl.collectors.episode_log`).
+(:mod:`~aed_rl.collectors.episode_log`); without ``resume``, an ``out_dir``
+holding an earlier evaluation's episodes is refused, never wiped, and a second
+evaluation into one ``out_dir`` is refused while the first runs.
 """
 from __future__ import annotations
 
@@ -26,8 +31,8 @@ import time
 import warnings
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import as_completed
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,14 +40,16 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
 from aed_rl.analysis.success import TaskResult, summarize, write_results
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
-from aed_rl.keys import IMAGE_KEY, SUCCESS_KEY
+from aed_rl.collectors.workers import worker_pool
+from aed_rl.files import exclusive_directory
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "EpisodeRecord", "EVAL_TASK_SET_SEED"]
 
@@ -102,18 +109,53 @@ def _policy_for(policy: nn.Module | Callable[[str], Policy], task: str) -> Polic
     return policy if isinstance(policy, nn.Module) else policy(task)
 
 
+class PolicyMismatch(ValueError):
+    """The policy's action, state or image sizes are not the env's."""
+
+
+def _check_fits(policy: Policy, env: EnvBase, task: str) -> None:
+    """Raise :class:`PolicyMismatch` when ``policy`` (its ``action_dim``, ``state_dim``, ``image_size`` and
+    ``cameras``, those it has: :func:`~aed_rl.trainers.load_policy` sets them all) does not fit ``env``."""
+    sizes = {"action size": (getattr(policy, "action_dim", None), lambda: env.action_spec.shape[-1]),
+             "state size": (getattr(policy, "state_dim", None), lambda: env.observation_spec[STATE_KEY].shape[-1])}
+    if getattr(policy, "image_size", None) is not None and getattr(policy, "cameras", None) is not None:
+        size = policy.image_size
+        sizes["image shape"] = ((3, size, len(policy.cameras) * size),
+                                lambda: tuple(env.observation_spec[IMAGE_KEY].shape[-3:]))
+    for name, (wanted, found) in sizes.items():
+        if wanted is not None and wanted != found():
+            raise PolicyMismatch(f"evaluate: the policy was trained with {name} {wanted}, but the env of {task!r} "
+                                 f"has {found()}; evaluate it on tasks of the suite it was trained on")
+
+
+class FiniteActionCheck(Transform):
+    """Raises ``ValueError`` on a NaN or infinite ``action_key`` before it reaches the simulator."""
+
+    def __init__(self, action_key=ACTION_KEY) -> None:
+        super().__init__()
+        self.action_key = action_key
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key, None)
+        if action is not None and not torch.isfinite(action).all():
+            raise ValueError(f"the policy returned a non-finite action {action.tolist()}")
+        return tensordict
+
+
 def evaluation_env(task: str, *, task_set_seed: int = EVAL_TASK_SET_SEED, max_steps: int | None = None,
                    env_factory: Callable[..., EnvBase] = make_env, **env_kwargs) -> tuple[EnvBase, int]:
-    """``(env, step limit)`` of ``task`` as :func:`evaluate` builds it: with an ``InitTracker``."""
+    """``(env, step limit)`` of ``task`` as :func:`evaluate` builds it: with an ``InitTracker`` and a
+    :class:`FiniteActionCheck`."""
     env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
     limit = max_steps or getattr(env, "max_steps", None)
     if limit is None:
         env.close()
         raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
-    if isinstance(env, TransformedEnv):
-        env.append_transform(InitTracker())
-        return env, limit
-    return TransformedEnv(env, InitTracker()), limit
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    env.append_transform(InitTracker())
+    env.append_transform(FiniteActionCheck())
+    return env, limit
 
 
 def run_episode(env: EnvBase, policy: Policy, limit: int, seed: int) -> TensorDictBase:
@@ -155,7 +197,10 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
                     env, limit = evaluation_env(job.task, task_set_seed=job.task_set_seed,
                                                 max_steps=job.max_steps, env_factory=env_factory,
                                                 **job.env_kwargs)
+                    _check_fits(task_policy, env, job.task)
                 record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
+            except PolicyMismatch:  # not the episode's result: no episode of this task can run
+                raise
             except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
                 message = str(err).strip().splitlines()
                 record.error = f"{type(err).__name__}: {message[0] if message else ''}".strip()
@@ -235,9 +280,11 @@ def evaluate(
         progress: show a tqdm progress bar.
         resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
             settings, else ``ValueError``), and count the wall time they took in ``seconds``.
+            Without it, an ``out_dir`` whose log holds episodes is refused.
         env_kwargs: more keyword arguments of ``env_factory`` (e.g. ``image_size``).
-        policy_settings: how ``policy`` was set up when that is not its default (e.g.
-            ``{"execute_steps": 4}``): recorded in ``settings``, so a resumed log must match.
+        policy_settings: which policy this is and how it was set up when that is not its default (e.g.
+            ``{"checkpoint_sha256": ..., "execute_steps": 4}``): recorded in ``settings``, so a resumed
+            log must match.
         env_factory: ``(task, *, task_set_seed, max_steps, **env_kwargs) -> EnvBase`` (default
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
 
@@ -246,6 +293,13 @@ def evaluate(
         ``pooled_ci95``, ``episodes``) plus ``records`` (one :class:`EpisodeRecord` dict per
         episode), ``settings``, ``env_steps``, ``seconds`` and ``env_steps_per_second``.
 
+    Raises:
+        ValueError: an argument out of range; ``out_dir`` holding an earlier evaluation's episodes
+            (without ``resume``) or episodes logged under other settings (with it); ``out_dir`` in use
+            by another evaluation (:class:`~aed_rl.files.DirectoryBusy`); a policy that does not fit a
+            task's env (:class:`PolicyMismatch`).
+        WorkerDied: a worker process died (a crash outside Python).
+
     Examples:
         >>> from aed_rl.collectors import make_expert
         >>> out = evaluate(make_expert, "point_mass-easy", 2, env_kwargs={"image_size": 16}, progress=False)
@@ -253,10 +307,8 @@ def evaluate(
         (2, 2)
     """
     tasks = resolve_tasks(tasks)
-    if not isinstance(episodes_per_task, int) or isinstance(episodes_per_task, bool) or episodes_per_task < 1:
-        raise ValueError(f"evaluate: episodes_per_task must be a positive int, got {episodes_per_task!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"evaluate: workers must be a positive int, got {workers!r}")
+    _check_arguments(episodes_per_task=episodes_per_task, workers=workers, max_steps=max_steps,
+                     video_episodes=video_episodes, seed=seed, task_set_seed=task_set_seed)
     if video_episodes and out_dir is None:
         raise ValueError("evaluate: video_episodes > 0 needs an out_dir to write the videos to")
     if not isinstance(policy, nn.Module) and not callable(policy):
@@ -269,34 +321,38 @@ def evaluate(
                     max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
     if policy_settings:  # only when given: the logs of default evaluations keep resuming
         settings["policy_settings"] = dict(policy_settings)
-    log = None if out_dir is None else EpisodeLog(Path(out_dir) / EPISODE_LOG_NAME,
-                                                    dict(settings, video_episodes=video_episodes))
-    logged, earlier_seconds = log.load() if resume else ([], 0.0)
-    if log is not None:
-        log.start(logged, earlier_seconds)
-    records = [EpisodeRecord(**record) for record in logged]
-    done = {(r.task, r.episode) for r in records}
-    remaining = {task: [e for e in range(episodes_per_task) if (task, e) not in done] for task in tasks}
-    video_dir = str(Path(out_dir) / "videos") if video_episodes else None
-    # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
-    # workers, about four jobs per worker so that they finish together.
-    left = sum(map(len, remaining.values()))
-    chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
-    chunk = max(1, min(episodes_per_task, chunk))
-    jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
-                 settings["env_kwargs"], video_episodes, video_dir)
-            for task, episodes in remaining.items() for i in range(0, len(episodes), chunk)]
-    bar = tqdm(total=len(tasks) * episodes_per_task, initial=len(records), desc="evaluate", unit="ep",
-               disable=not progress)
-    pool = None
-    try:
+    with ExitStack() as stack:
+        log = None
+        if out_dir is not None:
+            stack.enter_context(exclusive_directory(out_dir, "aed-rl eval"))
+            log = EpisodeLog(Path(out_dir) / EPISODE_LOG_NAME, dict(settings, video_episodes=video_episodes))
+            earlier = 0 if resume else log.held()
+            if earlier:
+                raise ValueError(f"{log.path} holds {earlier} episodes of an earlier evaluation: resume it "
+                                 "(--resume, resume=True) or evaluate into another out dir (--out)")
+        logged, earlier_seconds = log.load() if resume else ([], 0.0)
+        if log is not None:
+            log.start(logged, earlier_seconds)
+        records = [EpisodeRecord(**record) for record in logged]
+        done = {(r.task, r.episode) for r in records}
+        remaining = {task: [e for e in range(episodes_per_task) if (task, e) not in done] for task in tasks}
+        video_dir = str(Path(out_dir) / "videos") if video_episodes else None
+        # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
+        # workers, about four jobs per worker so that they finish together.
+        left = sum(map(len, remaining.values()))
+        chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
+        chunk = max(1, min(episodes_per_task, chunk))
+        jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
+                     settings["env_kwargs"], video_episodes, video_dir)
+                for task, episodes in remaining.items() for i in range(0, len(episodes), chunk)]
+        bar = tqdm(total=len(tasks) * episodes_per_task, initial=len(records), desc="evaluate", unit="ep",
+                   disable=not progress)
+        stack.callback(bar.close)
         if workers == 1 or not jobs:  # nothing left to run after a resume: no pool
             batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
         else:
-            # concurrent.futures, not multiprocessing.Pool: a worker that dies (a MuJoCo abort, a
-            # script without a __main__ guard under spawn) raises here instead of hanging forever
-            pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=torch.multiprocessing.get_context("spawn"),
-                                       initializer=_init_worker, initargs=(policy, env_factory))
+            pool = stack.enter_context(worker_pool(min(workers, len(jobs)), "evaluate", _init_worker,
+                                                   (policy, env_factory)))
             batches = (future.result() for future in as_completed([pool.submit(_run_job_in_worker, job)
                                                                    for job in jobs]))
         for batch in batches:
@@ -305,21 +361,30 @@ def evaluate(
                 log.append([asdict(r) for r in batch], earlier_seconds + time.perf_counter() - start)
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
-    except BrokenProcessPool as err:
-        raise RuntimeError(f"evaluate: a worker process died after {len(records)} of {bar.total} episodes "
-                           "(a crash outside Python, or a script that calls evaluate(workers>1) without "
-                           "`if __name__ == '__main__':`); rerun with workers=1 to see the error") from err
-    finally:
-        bar.close()
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+        return _summary(records, tasks, episodes_per_task, settings, workers, earlier_seconds + time.perf_counter()
+                        - start, out_dir)
+
+
+def _check_arguments(**values) -> None:
+    """Raise ``ValueError`` naming the first of :func:`evaluate`'s integer arguments out of its range."""
+    least = dict(episodes_per_task=1, workers=1, max_steps=1, video_episodes=0, seed=0, task_set_seed=0)
+    for name, value in values.items():
+        if value is None and name == "max_steps":
+            continue
+        if not isinstance(value, int) or isinstance(value, bool) or value < least[name]:
+            expected = "None or " * (name == "max_steps") + f"an int >= {least[name]}"
+            raise ValueError(f"evaluate: {name} must be {expected}, got {value!r}")
+
+
+def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,
+             workers: int, seconds: float, out_dir: str | Path | None) -> dict:
+    """The results of the finished ``records`` (written to ``out_dir`` when given)."""
     order = {task: i for i, task in enumerate(tasks)}
     records.sort(key=lambda r: (order[r.task], r.episode))
     results = [TaskResult(task, successes=sum(r.success for r in records if r.task == task), episodes=episodes_per_task,
                           lengths=[r.length for r in records if r.task == task and r.length is not None],
                           failures=[f"episode {r.episode}: {r.error}" for r in records if r.task == task and r.error])
                for task in tasks]
-    seconds = earlier_seconds + time.perf_counter() - start
     env_steps = sum(r.length or 0 for r in records)
     summary = summarize(results)
     summary.update(

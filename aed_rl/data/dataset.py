@@ -104,8 +104,11 @@ class DatasetWriter:
         scale_floor: float = DEFAULT_SCALE_FLOOR,
     ) -> None:
         self.path = Path(path)
-        if (self.path / MANIFEST_NAME).exists() or (self.path / "steps").exists():
+        if (self.path / MANIFEST_NAME).exists():
             raise ValueError(f"DatasetWriter: {self.path} already holds a dataset; choose a new directory")
+        if (self.path / "steps").exists():
+            raise ValueError(f"DatasetWriter: {self.path} holds an interrupted collection (steps/ without "
+                             f"{MANIFEST_NAME}); delete it to collect there again, or choose a new directory")
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(f"DatasetWriter: capacity must be a positive int, got {capacity!r}")
         self.path.mkdir(parents=True, exist_ok=True)

@@ -145,4 +145,5 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
         policy = ChunkPolicy(make_planner(kind, network, mc, deploy["dims"], **options), **kwargs)
     policy.kind = kind
     policy.image_size, policy.cameras, policy.tasks = deploy["image_size"], deploy["cameras"], deploy["tasks"]
+    policy.state_dim = deploy["dims"]["state_dim"]  # evaluate checks it against the env's
     return policy

@@ -1,3 +1,10 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -59,7 +66,7 @@ def test_noisy_collection_records_the_experts_actions_on_other_states(tmp_path):
     assert torch.equal(clean["observation", "state"][0], noisy["observation", "state"][0])
     assert torch.equal(clean["action"][0], noisy["action"][0])
     assert not torch.equal(clean["observation", "state"][1], noisy["observation", "state"][1])
-    with pytest.raises(ValueError, match="action_noise must be >= 0, got -1"):
+    with pytest.raises(ValueError, match="action_noise must be a finite float >= 0, got -1"):
         collect_demonstrations("point_mass-easy", 1, tmp_path / "never", action_noise=-1, **kw)
 
 
@@ -78,3 +85,92 @@ def test_task_names_are_checked():
         resolve_tasks("reach-v2,push-v3")
     with pytest.raises(ValueError, match="one suite per dataset"):
         collect_demonstrations("reach-v3,point_mass-easy", 1, "/nonexistent/never-written", progress=False)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(episodes_per_task=0), "episodes_per_task must be a positive int, got 0"),
+    (dict(image_size=0), "image_size must be a positive int, got 0"),
+    (dict(max_steps=0), "max_steps must be None or a positive int, got 0"),
+    (dict(post_success_steps=-1), "post_success_steps must be an int >= 0, got -1"),
+    (dict(action_noise=float("inf")), "action_noise must be a finite float >= 0, got inf"),
+    (dict(action_noise=float("nan")), "action_noise must be a finite float >= 0, got nan"),
+    (dict(seed=-1), "seed must be an int >= 0, got -1"),
+    (dict(workers=0), "workers must be None or a positive int, got 0"),
+])
+def test_arguments_are_checked_before_anything_is_written(tmp_path, kwargs, match):
+    args = dict(tasks="point_mass-easy", episodes_per_task=1, path=tmp_path / "ds", progress=False) | kwargs
+    with pytest.raises(ValueError, match=f"collect_demonstrations: {match}"):
+        collect_demonstrations(**args)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_a_second_writer_is_refused_while_a_collection_holds_the_directory(tmp_path):
+    from aed_rl.files import DirectoryBusy, exclusive_directory
+
+    with exclusive_directory(tmp_path / "ds", "aed-rl collect"):  # what a running collection holds
+        with pytest.raises(DirectoryBusy, match=f"{tmp_path / 'ds'} is in use by another aed-rl collect"):
+            collect_demonstrations("point_mass-easy", 1, tmp_path / "ds", progress=False)
+    assert [p.name for p in (tmp_path / "ds").iterdir()] == [".lock"]
+
+
+@pytest.mark.render
+def test_an_interrupted_directory_is_named_as_such_and_a_complete_one_as_a_dataset(tmp_path):
+    (tmp_path / "cut" / "steps").mkdir(parents=True)  # what a killed collection leaves: no manifest.json
+    kw = dict(image_size=8, workers=1, progress=False)
+    with pytest.raises(ValueError, match=r"cut holds an interrupted collection \(steps/ without manifest.json\); "
+                                         "delete it"):
+        collect_demonstrations("point_mass-easy", 1, tmp_path / "cut", **kw)
+    collect_demonstrations("point_mass-easy", 1, tmp_path / "done", **kw)
+    with pytest.raises(ValueError, match="done already holds a dataset"):
+        collect_demonstrations("point_mass-easy", 1, tmp_path / "done", **kw)
+    with pytest.raises(ValueError, match="is a file; aed-rl collect expected a directory"):
+        collect_demonstrations("point_mass-easy", 1, tmp_path / "done" / "manifest.json", **kw)
+
+
+@pytest.mark.render
+def test_the_space_checked_up_front_is_the_size_of_the_step_files(tmp_path):
+    report = collect_demonstrations("point_mass-easy", 2, tmp_path / "ds", image_size=8, max_steps=150,
+                                    post_success_steps=2, workers=1, progress=False)
+    written = sum(f.stat().st_size for f in (tmp_path / "ds" / "steps").rglob("*.memmap"))
+    row = 3 * 8 * 16 + 4 * 4 + 2 * 4 + 3 * 8 + 1  # image, state, action, three int64 ids, success
+    assert report.storage_bytes == written == 2 * (150 + 2) * row
+
+
+@pytest.mark.render
+@pytest.mark.timeout(60)
+def test_a_dataset_that_cannot_fit_is_refused_before_any_rollout(tmp_path):
+    from aed_rl.files import DiskFull
+
+    # 10^9 episodes of 200 steps of 64 px: ~2.5e15 bytes, more than any disk here
+    with pytest.raises(DiskFull, match=f"disk full: collecting 1 x 1000000000 episodes needs .* GB in {tmp_path}"):
+        collect_demonstrations("point_mass-easy", 10**9, tmp_path / "ds", progress=False)
+    assert not (tmp_path / "ds" / "steps").exists()
+
+
+def _spawned_workers(pid: int) -> list[int]:
+    """Pids of ``pid``'s children that are multiprocessing spawn workers (not its resource tracker)."""
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    cmdlines = {int(c): Path(f"/proc/{c}/cmdline").read_bytes() for c in children if Path(f"/proc/{c}").exists()}
+    return [c for c, cmd in cmdlines.items() if b"spawn_main" in cmd and b"resource_tracker" not in cmd]
+
+
+@pytest.mark.slow
+@pytest.mark.render
+@pytest.mark.timeout(180)
+def test_a_killed_collection_worker_is_an_error_within_seconds_not_a_hang(tmp_path):
+    command = [sys.executable, "-m", "aed_rl.cli", "collect", "--tasks", "point_mass-easy", "--episodes", "60",
+               "--image-size", "8", "--workers", "2", "--out", str(tmp_path / "ds"), "--no-progress"]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        # the first episodes are written once a job is done: the workers are then in their next jobs
+        while not (tmp_path / "ds" / "steps").exists() and proc.poll() is None:
+            time.sleep(0.1)
+        os.kill(_spawned_workers(proc.pid)[0], signal.SIGKILL)  # what the OOM killer or a MuJoCo abort does
+        killed = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert time.monotonic() - killed < 30
+    assert proc.returncode != 0 and "collect_demonstrations: a worker process died" in err
+    assert not (tmp_path / "ds" / "manifest.json").exists()

@@ -76,6 +76,28 @@ def _make_dying_policy(task):
     return _ExitOnFirstAction()
 
 
+class _NonFiniteAtCall(torch.nn.Module):
+    """Zero point-mass actions, but ``[nan, 0]`` at the ``call``-th call."""
+
+    def __init__(self, call):
+        super().__init__()
+        self.call, self.calls = call, 0
+
+    def forward(self, td):
+        self.calls += 1
+        return td.set(K.ACTION_KEY, torch.tensor([float("nan") if self.calls == self.call else 0.0, 0.0]))
+
+
+class _RecordActions(Transform):
+    def __init__(self, actions):
+        super().__init__()
+        self.actions = actions
+
+    def _inv_call(self, tensordict):
+        self.actions.append(tensordict.get(K.ACTION_KEY).clone())
+        return tensordict
+
+
 class TestEvaluate:
     def test_expert_succeeds_and_writes_results(self, tmp_path):
         out = evaluate(make_expert, ["reach-v3", "point_mass-easy"], 3, out_dir=tmp_path, env_kwargs=SMALL,
@@ -180,8 +202,54 @@ class TestEvaluate:
 
         with pytest.raises(ValueError, match=r"episodes.jsonl: logged under other settings \(episodes_per_task differ"):
             evaluate(**(args | dict(episodes_per_task=5)), out_dir=log.parent, resume=True)
-        evaluate(**(args | dict(episodes_per_task=1)), out_dir=log.parent)  # without resume: starts over
-        assert len(log.read_text().splitlines()) == 1 + 1
+        with pytest.raises(ValueError, match=r"policy_settings differ"):  # another checkpoint
+            evaluate(**args, out_dir=log.parent, resume=True, policy_settings={"checkpoint_sha256": "0" * 64})
+        # without resume: refused, the finished episodes are kept
+        with pytest.raises(ValueError, match=f"{log} holds 4 episodes of an earlier evaluation: resume it"):
+            evaluate(**(args | dict(episodes_per_task=1)), out_dir=log.parent)
+        assert len(log.read_text().splitlines()) == 1 + 4
+
+    def test_a_second_evaluation_into_a_busy_out_dir_is_refused(self, tmp_path):
+        from aed_rl.files import DirectoryBusy, exclusive_directory
+
+        with exclusive_directory(tmp_path, "aed-rl eval"):  # what a running evaluation holds
+            with pytest.raises(DirectoryBusy, match="is in use by another aed-rl eval"):
+                evaluate(make_expert, "point_mass-easy", 1, out_dir=tmp_path, progress=False)
+        assert not (tmp_path / EPISODE_LOG_NAME).exists()
+
+    def test_a_non_finite_action_is_an_episode_error_and_never_reaches_the_simulator(self):
+        executed = []
+
+        def recording(task, **kwargs):  # the inner env: what the simulator is sent
+            return TransformedEnv(make_env(task, **kwargs), _RecordActions(executed))
+
+        with pytest.warns(RuntimeWarning, match=r"episode 0 failed: ValueError: the policy returned a non-finite"):
+            out = evaluate(_NonFiniteAtCall(3), "point_mass-easy", 2, max_steps=5, env_kwargs=SMALL,
+                           env_factory=recording, progress=False)
+        first, second = out["records"]
+        assert first["error"] == "ValueError: the policy returned a non-finite action [nan, 0.0]"
+        assert first["length"] is None and not first["success"]
+        assert second["error"] is None and second["length"] == 5
+        assert len(executed) == 2 + 5 and all(torch.isfinite(a).all() for a in executed)
+
+    def test_a_policy_of_other_sizes_is_refused_before_any_episode(self):
+        envs = []
+
+        def counting(task, **kwargs):
+            envs.append(TransformedEnv(make_env(task, **kwargs), _RaiseAtStep(RuntimeError, episode=-1)))
+            return envs[-1]
+
+        policy = _make_tiny_policy()  # Meta-World's 4-D actions and 7-D states
+        with pytest.raises(ValueError, match=r"trained with action size 4, but the env of 'point_mass-easy' has 2"):
+            evaluate(policy, "point_mass-easy", 2, max_steps=5, env_kwargs=SMALL, env_factory=counting,
+                     progress=False)
+        policy.state_dim = 9  # as load_policy records it
+        with pytest.raises(ValueError, match=r"trained with state size 9, but the env of 'reach-v3' has 7"):
+            evaluate(policy, "reach-v3", 2, max_steps=5, env_kwargs=SMALL, env_factory=counting, progress=False)
+        policy.state_dim, policy.image_size, policy.cameras = 7, 16, ["corner"]
+        with pytest.raises(ValueError, match=r"image shape \(3, 16, 16\), but the env of 'reach-v3' has \(3, 16, 32\)"):
+            evaluate(policy, "reach-v3", 2, max_steps=5, env_kwargs=SMALL, env_factory=counting, progress=False)
+        assert sum(env.transform[0].resets for env in envs) == 0
 
     def test_evaluation_seeds_differ_from_collection(self):
         seeds = {evaluation_seed(0, task, e) for task in ("reach-v3", "push-v3") for e in range(50)}
@@ -189,8 +257,13 @@ class TestEvaluate:
         assert evaluation_seed(1, "reach-v3", 0) != evaluation_seed(0, "reach-v3", 0)
 
     @pytest.mark.parametrize("kwargs, match", [
-        (dict(episodes_per_task=0), "episodes_per_task"),
-        (dict(workers=0), "workers"),
+        (dict(episodes_per_task=0), "episodes_per_task must be an int >= 1, got 0"),
+        (dict(workers=0), "workers must be an int >= 1, got 0"),
+        (dict(max_steps=0), "max_steps must be None or an int >= 1, got 0"),
+        (dict(max_steps=-1), "max_steps must be None or an int >= 1, got -1"),
+        (dict(video_episodes=-1), "video_episodes must be an int >= 0, got -1"),
+        (dict(seed=-1), "seed must be an int >= 0, got -1"),
+        (dict(task_set_seed=-1), "task_set_seed must be an int >= 0, got -1"),
         (dict(video_episodes=1), "out_dir"),
         (dict(resume=True), "resume=True needs the out_dir"),
     ])

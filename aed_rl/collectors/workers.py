@@ -1,0 +1,48 @@
+"""Worker processes that fail loudly: a worker that dies raises :class:`WorkerDied` instead of hanging.
+
+``multiprocessing.Pool`` replaces a worker killed outside Python (a MuJoCo
+abort, ``os._exit``, the OOM killer's SIGKILL) and waits forever for the job it
+took along; ``concurrent.futures.ProcessPoolExecutor`` marks itself broken and
+fails every pending job at once. Collection and evaluation both run their
+workers through :func:`worker_pool`.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+
+import torch
+
+__all__ = ["WorkerDied", "worker_pool"]
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without returning its job's result."""
+
+
+@contextmanager
+def worker_pool(workers: int, what: str, initializer: Callable[..., None],
+                initargs: tuple = ()) -> Iterator[ProcessPoolExecutor]:
+    """A ``spawn`` :class:`~concurrent.futures.ProcessPoolExecutor` of ``workers`` processes for the block.
+
+    Each worker runs ``initializer(*initargs)`` first. Pending jobs are cancelled when the block ends.
+
+    Args:
+        workers: processes.
+        what: who runs them, for the message (``"evaluate"``).
+
+    Raises:
+        WorkerDied: a worker died during the block (its jobs' results are lost); the message names ``what``.
+    """
+    pool = ProcessPoolExecutor(workers, mp_context=torch.multiprocessing.get_context("spawn"),
+                               initializer=initializer, initargs=initargs)
+    try:
+        yield pool
+    except BrokenProcessPool as err:
+        raise WorkerDied(f"{what}: a worker process died (a crash outside Python such as a MuJoCo abort or a "
+                         "kill, or a script that starts workers without `if __name__ == '__main__':`); "
+                         "rerun with one worker to see the error") from err
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
