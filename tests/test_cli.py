@@ -1,3 +1,4 @@
+import hashlib
 import json
 import subprocess
 import sys
@@ -18,32 +19,39 @@ def test_console_entry_point_runs_as_a_module():
     assert out.returncode == 0 and "info" in out.stdout
 
 
-def test_eval_of_a_trained_checkpoint_prints_the_table(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A checkpoint trained for one step on a Meta-World-shaped dataset (4-D actions, 7-D state, 16 px)."""
     from aed_rl.data import write_synthetic_dataset
     from aed_rl.trainers import FeatureConfig, OptimConfig, TrainConfig, VAEConfig, train
 
-    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25))  # Meta-World-shaped: 4-D actions, 7-D state, 16 px
-    run = train(TrainConfig(
-        dataset=str(tmp_path / "ds"), run_dir=str(tmp_path / "run"), preset="tiny",
+    root = tmp_path_factory.mktemp("trained")
+    write_synthetic_dataset(root / "ds", lengths=(30, 25))
+    return train(TrainConfig(
+        dataset=str(root / "ds"), run_dir=str(root / "run"), preset="tiny",
         vae=VAEConfig(latent_channels=8, width=16, stages=2, steps=1, batch_size=4),
         features=FeatureConfig(target_dim=8, target_stages=2, text_dim=16),
         optim=OptimConfig(steps=1, batch_size=2), progress=False, threads=1,
-    ))
-    code = main(["eval", str(run.checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5",
+    )).checkpoint
+
+
+def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, capsys):
+    code = main(["eval", str(checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5",
                  "--videos", "1", "--no-progress"])
     assert code == 0
     out = capsys.readouterr().out
     assert "| reach-v3 | 0 % |" in out and "**mean**" in out
-    results = run.checkpoint.parent / "eval"
+    results = checkpoint.parent / "eval"
     assert (results / "results.json").is_file() and len(list((results / "videos").iterdir())) == 1
 
     # replanning every action with one Euler step: recorded with the results
     replan = tmp_path / "replan"
-    assert main(["eval", str(run.checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "3",
+    assert main(["eval", str(checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "3",
                  "--execute-steps", "1", "--euler-steps", "1", "--out", str(replan), "--no-progress"]) == 0
     settings = json.loads((replan / "results.json").read_text())["settings"]
-    assert settings["policy_settings"] == {"execute_steps": 1, "steps": 1}
-    assert main(["eval", str(run.checkpoint), "--execute-steps", "99", "--no-progress"]) == 2
+    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    assert settings["policy_settings"] == {"execute_steps": 1, "steps": 1, "checkpoint_sha256": digest}
+    assert main(["eval", str(checkpoint), "--execute-steps", "99", "--no-progress"]) == 2
     assert "execute_steps=99 must lie in [1, horizon=" in capsys.readouterr().err
 
 
@@ -54,5 +62,87 @@ def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_pa
         tasks, image_size = ["task-0"], 16  # a synthetic dataset's task: no env of that name
 
     monkeypatch.setattr(aed_rl.trainers, "load_policy", lambda path: Policy())
+    (tmp_path / "ckpt.pt").write_bytes(b"")  # hashed to tell checkpoints apart
     assert main(["eval", str(tmp_path / "ckpt.pt"), "--no-progress"]) == 2
     assert "unknown task 'task-0'" in capsys.readouterr().err
+
+
+def test_eval_resume_finishes_an_interrupted_evaluation_of_the_same_checkpoint_only(checkpoint, tmp_path, capsys):
+    import torch
+
+    out = tmp_path / "eval"
+    args = ["eval", str(checkpoint), "--tasks", "reach-v3", "--episodes", "3", "--max-steps", "3", "--no-progress",
+            "--out", str(out)]
+    assert main(args) == 0
+    whole = json.loads((out / "results.json").read_text())["records"]
+    log = out / "episodes.jsonl"
+    log.write_text("".join(log.read_text().splitlines(keepends=True)[:2]))  # killed after its first episode
+    capsys.readouterr()
+
+    assert main(args) == 2  # a rerun without --resume would lose the finished episode: refused
+    assert capsys.readouterr().err == (f"aed-rl eval: {log} holds 1 episodes of an earlier evaluation: resume it "
+                                       "(--resume, resume=True) or evaluate into another out dir (--out)\n")
+    assert main(args + ["--resume"]) == 0
+    assert json.loads((out / "results.json").read_text())["records"] == whole
+    assert len(log.read_text().splitlines()) == 1 + 3
+
+    state = torch.load(checkpoint, weights_only=True)
+    state["step"] += 1  # another checkpoint: loads the same, hashes otherwise
+    torch.save(state, tmp_path / "other.pt")
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "other.pt")] + args[2:] + ["--resume"]) == 2
+    assert "logged under other settings (policy_settings differ)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--threads", "0"], "--threads must be >= 1, got 0"),
+    (["--episodes", "0"], "episodes_per_task must be an int >= 1, got 0"),
+    (["--max-steps", "0"], "max_steps must be None or an int >= 1, got 0"),
+    (["--videos", "-1"], "video_episodes must be an int >= 0, got -1"),
+    (["--workers", "0"], "workers must be an int >= 1, got 0"),
+    (["--seed", "-1"], "seed must be an int >= 0, got -1"),
+    (["--task-set-seed", "-1"], "task_set_seed must be an int >= 0, got -1"),
+    (["--tasks", "point_mass-easy"], "trained with action size 4, but the env of 'point_mass-easy' has 2"),
+    (["--out", "FILE"], "is a file; aed-rl eval expected a directory"),
+])
+def test_eval_refuses_bad_arguments_in_one_line(checkpoint, tmp_path, capsys, argv, message):
+    (tmp_path / "FILE").write_text("")
+    argv = [str(tmp_path / "FILE") if a == "FILE" else a for a in argv]
+    defaults = ["--tasks", "reach-v3", "--out", str(tmp_path / "eval")]
+    assert main(["eval", str(checkpoint), *defaults, *argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aed-rl eval: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "eval" / "results.json").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--out", "FILE"], "is a file; aed-rl collect expected a directory"),
+    (["--seed", "-1"], "seed must be an int >= 0, got -1"),
+    (["--action-noise", "inf"], "action_noise must be a finite float >= 0, got inf"),
+    (["--image-size", "0"], "image_size must be an int >= 1, got 0"),
+    (["--max-steps", "0"], "max_steps must be None or an int >= 1, got 0"),
+    (["--post-success-steps", "-1"], "post_success_steps must be an int >= 0, got -1"),
+    (["--episodes", "0"], "episodes_per_task must be an int >= 1, got 0"),
+    (["--workers", "0"], "workers must be None or an int >= 1, got 0"),
+    (["--tasks", "reach-v2"], "unknown task 'reach-v2'"),
+])
+def test_collect_refuses_bad_arguments_in_one_line(tmp_path, capsys, argv, message):
+    (tmp_path / "FILE").write_text("")
+    argv = [str(tmp_path / "FILE") if a == "FILE" else a for a in argv]
+    assert main(["collect", "--tasks", "point_mass-easy", "--out", str(tmp_path / "ds"), *argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aed-rl collect: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--threads", "-1"], "--threads must be >= 0 (0: torch's default), got -1"),
+    (["--out", "FILE"], "is a file; expected a directory"),
+    (["--windows-per-task", "0"], "windows_per_task must be a positive int, got 0"),
+])
+def test_analyze_refuses_bad_arguments_in_one_line(checkpoint, tmp_path, capsys, argv, message):
+    (tmp_path / "FILE").write_text("")
+    argv = [str(tmp_path / "FILE") if a == "FILE" else a for a in argv]
+    assert main(["analyze", str(checkpoint), "--no-figures", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aed-rl analyze: ") and message in err and err.count("\n") == 1

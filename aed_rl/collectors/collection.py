@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from aed_rl.collectors._arguments import check_int
 from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
 from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_tasks
 from aed_rl.collectors.workers import worker_pool
@@ -175,23 +176,14 @@ def _row_bytes(manifest: DatasetManifest) -> int:
 def _check_arguments(episodes_per_task, image_size, max_steps, post_success_steps, action_noise, seed,
                      workers) -> None:
     """Raise ``ValueError`` naming the first argument of :func:`collect_demonstrations` out of its range."""
-    def is_int(value) -> bool:
-        return isinstance(value, int) and not isinstance(value, bool)
-
-    checks = (("episodes_per_task", episodes_per_task, is_int(episodes_per_task) and episodes_per_task >= 1,
-               "a positive int"),
-              ("image_size", image_size, is_int(image_size) and image_size >= 1, "a positive int"),
-              ("max_steps", max_steps, max_steps is None or is_int(max_steps) and max_steps >= 1,
-               "None or a positive int"),
-              ("post_success_steps", post_success_steps, is_int(post_success_steps) and post_success_steps >= 0,
-               "an int >= 0"),
-              ("action_noise", action_noise, isinstance(action_noise, (int, float)) and 0 <= action_noise < math.inf,
-               "a finite float >= 0"),
-              ("seed", seed, is_int(seed) and seed >= 0, "an int >= 0"),
-              ("workers", workers, workers is None or is_int(workers) and workers >= 1, "None or a positive int"))
-    for name, value, ok, expected in checks:
-        if not ok:
-            raise ValueError(f"collect_demonstrations: {name} must be {expected}, got {value!r}")
+    what = "collect_demonstrations"
+    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("image_size", image_size, 1),
+                               ("post_success_steps", post_success_steps, 0), ("seed", seed, 0)):
+        check_int(what, name, value, least)
+    check_int(what, "max_steps", max_steps, 1, optional=True)
+    check_int(what, "workers", workers, 1, optional=True)
+    if not (isinstance(action_noise, (int, float)) and 0 <= action_noise < math.inf):
+        raise ValueError(f"{what}: action_noise must be a finite float >= 0, got {action_noise!r}")
 
 
 def collect_demonstrations(

@@ -44,6 +44,7 @@ from torchrl.envs import EnvBase, InitTracker, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
 from aed_rl.analysis.success import TaskResult, summarize, write_results
+from aed_rl.collectors._arguments import check_int
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
@@ -307,8 +308,11 @@ def evaluate(
         (2, 2)
     """
     tasks = resolve_tasks(tasks)
-    _check_arguments(episodes_per_task=episodes_per_task, workers=workers, max_steps=max_steps,
-                     video_episodes=video_episodes, seed=seed, task_set_seed=task_set_seed)
+    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("workers", workers, 1),
+                               ("video_episodes", video_episodes, 0), ("seed", seed, 0),
+                               ("task_set_seed", task_set_seed, 0)):
+        check_int("evaluate", name, value, least)
+    check_int("evaluate", "max_steps", max_steps, 1, optional=True)
     if video_episodes and out_dir is None:
         raise ValueError("evaluate: video_episodes > 0 needs an out_dir to write the videos to")
     if not isinstance(policy, nn.Module) and not callable(policy):
@@ -363,17 +367,6 @@ def evaluate(
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
         return _summary(records, tasks, episodes_per_task, settings, workers, earlier_seconds + time.perf_counter()
                         - start, out_dir)
-
-
-def _check_arguments(**values) -> None:
-    """Raise ``ValueError`` naming the first of :func:`evaluate`'s integer arguments out of its range."""
-    least = dict(episodes_per_task=1, workers=1, max_steps=1, video_episodes=0, seed=0, task_set_seed=0)
-    for name, value in values.items():
-        if value is None and name == "max_steps":
-            continue
-        if not isinstance(value, int) or isinstance(value, bool) or value < least[name]:
-            expected = "None or " * (name == "max_steps") + f"an int >= {least[name]}"
-            raise ValueError(f"evaluate: {name} must be {expected}, got {value!r}")
 
 
 def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,

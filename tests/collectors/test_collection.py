@@ -88,14 +88,14 @@ def test_task_names_are_checked():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(episodes_per_task=0), "episodes_per_task must be a positive int, got 0"),
-    (dict(image_size=0), "image_size must be a positive int, got 0"),
-    (dict(max_steps=0), "max_steps must be None or a positive int, got 0"),
+    (dict(episodes_per_task=0), "episodes_per_task must be an int >= 1, got 0"),
+    (dict(image_size=0), "image_size must be an int >= 1, got 0"),
+    (dict(max_steps=0), "max_steps must be None or an int >= 1, got 0"),
     (dict(post_success_steps=-1), "post_success_steps must be an int >= 0, got -1"),
     (dict(action_noise=float("inf")), "action_noise must be a finite float >= 0, got inf"),
     (dict(action_noise=float("nan")), "action_noise must be a finite float >= 0, got nan"),
     (dict(seed=-1), "seed must be an int >= 0, got -1"),
-    (dict(workers=0), "workers must be None or a positive int, got 0"),
+    (dict(workers=0), "workers must be None or an int >= 1, got 0"),
 ])
 def test_arguments_are_checked_before_anything_is_written(tmp_path, kwargs, match):
     args = dict(tasks="point_mass-easy", episodes_per_task=1, path=tmp_path / "ds", progress=False) | kwargs
