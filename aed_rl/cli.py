@@ -111,9 +111,11 @@ def _eval(args: argparse.Namespace) -> int:
     policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
                                                        ("steps", args.euler_steps)) if value is not None}
     policy = load_policy(args.checkpoint, **policy_settings)  # a foreign checkpoint, settings it does not take
-    tasks = args.tasks or list(getattr(policy, "tasks", None) or [])
-    if not tasks:
-        raise ValueError(f"{args.checkpoint} records no training tasks; pass --tasks")
+    tasks = args.tasks
+    if tasks is None:
+        tasks = list(getattr(policy, "tasks", None) or [])
+        if not tasks:
+            raise ValueError(f"{args.checkpoint} records no training tasks; pass --tasks")
     out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
     with open(args.checkpoint, "rb") as f:  # which checkpoint: a resumed evaluation must be of the same one
         policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
@@ -203,19 +205,20 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(command: str, run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
-    """Run one sub-command; bad input (``ValueError``, a missing file) and a full disk end in one line on
-    stderr naming the file, key or argument, with exit 2 (1 for a full disk), never a traceback
-    (unless ``AED_RL_TRACEBACK=1``)."""
+    """Run one sub-command; bad input (``ValueError``, a missing file), a full disk and a dead worker
+    process end in one line on stderr naming the file, key or argument, with exit 2 (1 for a full disk
+    or a dead worker), never a traceback (unless ``AED_RL_TRACEBACK=1``)."""
+    from aed_rl.collectors.workers import WorkerDied
     from aed_rl.files import DiskFull
 
     try:
         return run(args)
-    except (ValueError, FileNotFoundError, DiskFull) as err:
+    except (ValueError, FileNotFoundError, DiskFull, WorkerDied) as err:
         if os.environ.get(TRACEBACK_ENV) == "1":
             raise
         message = str(err).strip().replace("\n", " ") or type(err).__name__
         print(f"aed-rl {command}: {message}", file=sys.stderr)
-        return 1 if isinstance(err, DiskFull) else 2
+        return 1 if isinstance(err, (DiskFull, WorkerDied)) else 2
 
 
 if __name__ == "__main__":

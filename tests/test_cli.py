@@ -104,6 +104,7 @@ def test_eval_resume_finishes_an_interrupted_evaluation_of_the_same_checkpoint_o
     (["--task-set-seed", "-1"], "task_set_seed must be an int >= 0, got -1"),
     (["--tasks", "point_mass-easy"], "trained with action size 4, but the env of 'point_mass-easy' has 2"),
     (["--out", "FILE"], "is a file; aed-rl eval expected a directory"),
+    (["--tasks", ""], "no task given"),
 ])
 def test_eval_refuses_bad_arguments_in_one_line(checkpoint, tmp_path, capsys, argv, message):
     (tmp_path / "FILE").write_text("")

@@ -172,5 +172,6 @@ def test_a_killed_collection_worker_is_an_error_within_seconds_not_a_hang(tmp_pa
     finally:
         proc.kill()
     assert time.monotonic() - killed < 30
-    assert proc.returncode != 0 and "collect_demonstrations: a worker process died" in err
+    assert proc.returncode == 1 and "aed-rl collect: collect_demonstrations: a worker process died" in err
+    assert "Traceback" not in err
     assert not (tmp_path / "ds" / "manifest.json").exists()
