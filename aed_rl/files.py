@@ -24,6 +24,8 @@ __all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "req
 
 LOCK_NAME = ".lock"
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+#: ``mkdir`` errors that are the caller's path, not the machine: refused as ``ValueError``.
+_CANNOT_CREATE = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EEXIST}
 
 
 class DirectoryBusy(ValueError):
@@ -44,7 +46,7 @@ def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
 
     Raises:
         DirectoryBusy: another process holds the lock; the message names it and its pid.
-        ValueError: ``path`` is a file.
+        ValueError: ``path`` is a file, or cannot be created (no permission, a read-only file system).
 
     Examples:
         >>> import tempfile
@@ -60,7 +62,12 @@ def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{path} is a file; {what} expected a directory")
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        if err.errno not in _CANNOT_CREATE:
+            raise
+        raise ValueError(f"{what} cannot create the directory {path}: {err.strerror}") from err
     lock_file = path / LOCK_NAME
     fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
     try:

@@ -52,7 +52,8 @@ from aed_rl.collectors.workers import worker_pool
 from aed_rl.files import exclusive_directory
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "EpisodeRecord", "EVAL_TASK_SET_SEED"]
+__all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "EpisodeRecord", "EVAL_TASK_SET_SEED",
+           "FiniteActionCheck", "PolicyMismatch"]
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1

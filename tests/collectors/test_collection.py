@@ -79,12 +79,13 @@ def test_collect_command(tmp_path, capsys):
     assert DemonstrationDataset(tmp_path / "ds").manifest.tasks == ["reacher-easy"]
 
 
-def test_task_names_are_checked():
+def test_task_names_are_checked(tmp_path):
     assert resolve_tasks("mt10")[0] == "reach-v3"
     with pytest.raises(ValueError, match=r"unknown task 'reach-v2'.*'reach-v3'.*'point_mass-easy'"):
         resolve_tasks("reach-v2,push-v3")
     with pytest.raises(ValueError, match="one suite per dataset"):
-        collect_demonstrations("reach-v3,point_mass-easy", 1, "/nonexistent/never-written", progress=False)
+        collect_demonstrations("reach-v3,point_mass-easy", 1, tmp_path / "ds", progress=False)
+    assert [p.name for p in (tmp_path / "ds").iterdir()] == [".lock"]
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -125,6 +126,8 @@ def test_an_interrupted_directory_is_named_as_such_and_a_complete_one_as_a_datas
         collect_demonstrations("point_mass-easy", 1, tmp_path / "done", **kw)
     with pytest.raises(ValueError, match="is a file; aed-rl collect expected a directory"):
         collect_demonstrations("point_mass-easy", 1, tmp_path / "done" / "manifest.json", **kw)
+    with pytest.raises(ValueError, match="aed-rl collect cannot create the directory .*/manifest.json/ds: Not a dir"):
+        collect_demonstrations("point_mass-easy", 1, tmp_path / "done" / "manifest.json" / "ds", **kw)
 
 
 @pytest.mark.render
