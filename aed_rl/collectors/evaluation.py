@@ -331,8 +331,7 @@ def evaluate(
         if out_dir is not None:
             stack.enter_context(exclusive_directory(out_dir, "aed-rl eval"))
             log = EpisodeLog(Path(out_dir) / EPISODE_LOG_NAME, dict(settings, video_episodes=video_episodes))
-            earlier = 0 if resume else log.held()
-            if earlier:
+            if not resume and (earlier := log.held()):
                 raise ValueError(f"{log.path} holds {earlier} episodes of an earlier evaluation: resume it "
                                  "(--resume, resume=True) or evaluate into another out dir (--out)")
         logged, earlier_seconds = log.load() if resume else ([], 0.0)
@@ -366,8 +365,8 @@ def evaluate(
                 log.append([asdict(r) for r in batch], earlier_seconds + time.perf_counter() - start)
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
-        return _summary(records, tasks, episodes_per_task, settings, workers, earlier_seconds + time.perf_counter()
-                        - start, out_dir)
+        seconds = earlier_seconds + time.perf_counter() - start
+        return _summary(records, tasks, episodes_per_task, settings, workers, seconds, out_dir)
 
 
 def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,
