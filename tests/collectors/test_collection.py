@@ -178,3 +178,24 @@ def test_a_killed_collection_worker_is_an_error_within_seconds_not_a_hang(tmp_pa
     assert proc.returncode == 1 and "aed-rl collect: collect_demonstrations: a worker process died" in err
     assert "Traceback" not in err
     assert not (tmp_path / "ds" / "manifest.json").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.render
+@pytest.mark.timeout(120)
+def test_a_running_collection_refuses_a_second_one_and_once_killed_is_named_interrupted(tmp_path):
+    out = tmp_path / "ds"
+    command = [sys.executable, "-m", "aed_rl.cli", "collect", "--tasks", "point_mass-easy", "--episodes", "40",
+               "--image-size", "8", "--workers", "1", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        while not (out / "steps").exists() and proc.poll() is None:  # writing its first episodes
+            time.sleep(0.1)
+        with pytest.raises(ValueError, match=f"in use by another aed-rl collect \\(pid {proc.pid}\\)"):
+            collect_demonstrations("point_mass-easy", 1, out, image_size=8, workers=1, progress=False)
+    finally:
+        proc.kill()
+        proc.wait()
+    with pytest.raises(ValueError, match="holds an interrupted collection"):
+        collect_demonstrations("point_mass-easy", 1, out, image_size=8, workers=1, progress=False)
