@@ -24,6 +24,7 @@ __all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "req
 
 LOCK_NAME = ".lock"
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+_FULL_MESSAGES = ("PytorchStreamWriter failed writing", "File too large", "No space left on device", "Disk quota exceeded")
 #: ``mkdir`` errors that are the caller's path, not the machine: refused as ``ValueError``.
 _CANNOT_CREATE = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EEXIST}
 
@@ -101,18 +102,18 @@ def require_free_space(path: str | os.PathLike, nbytes: int, what: str) -> None:
         probe = probe.parent
     free = shutil.disk_usage(probe).free
     if free < nbytes:
-        raise DiskFull(f"disk full: {what} needs {nbytes / 1e9:.3g} GB in {path}, "
-                                     f"{free / 1e9:.3g} GB are free")
+        raise DiskFull(f"disk full: {what} needs {nbytes / 1e9:.3g} GB in {path}, {free / 1e9:.3g} GB are free")
 
 
 def _disk_full_error(err: BaseException | None) -> BaseException | None:
     """The error in ``err``'s chain that says the disk is full, or ``None``."""
     # torch.save reports a failed write as a RuntimeError from its zip writer, without the errno, or (into a
-    # file object) as an ``inline_container.cc`` one raised while handling the write's OSError: follow the chain
+    # file object) as an ``inline_container.cc`` one raised while handling the write's OSError; a memmap that
+    # cannot grow as "unable to resize file ... File too large": follow the chain, read the message
     while err is not None:
         if isinstance(err, OSError) and err.errno in _FULL_ERRNOS:
             return err
-        if isinstance(err, RuntimeError) and "PytorchStreamWriter failed writing" in str(err):
+        if isinstance(err, RuntimeError) and any(text in str(err) for text in _FULL_MESSAGES):
             return err
         err = err.__cause__ or err.__context__
     return None
@@ -130,4 +131,4 @@ def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
         if full is None:
             raise
         raise DiskFull(f"disk full (or file-size limit) while writing {path}: "
-                                     f"{str(full).splitlines()[0] if str(full) else type(full).__name__}") from err
+                       f"{str(full).splitlines()[0] if str(full) else type(full).__name__}") from err

@@ -38,6 +38,7 @@ from torchrl.data import LazyMemmapStorage, TensorStorage
 from aed_rl.data.manifest import MANIFEST_NAME, DatasetManifest
 from aed_rl.data.memmap import content_hashes, first_nonfinite_row, open_memmap
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
+from aed_rl.files import disk_full_as_error
 from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
 
 __all__ = ["DatasetWriter", "DemonstrationDataset", "step_schema"]
@@ -168,12 +169,26 @@ class DatasetWriter:
         rows.set(EPISODE_ID_KEY, torch.full((T,), episode_id, dtype=torch.int64))
         rows.set(TASK_ID_KEY, torch.full((T,), task_id, dtype=torch.int64))
         rows.set(STEP_KEY, torch.arange(T))
+        if self._storage.initialized:
+            self._reserve(n, T)
         self._storage.set(torch.arange(n, n + T), rows)
         actions = rows.get(ACTION_KEY)
         self._action_min = torch.minimum(self._action_min, actions.amin(0))
         self._action_max = torch.maximum(self._action_max, actions.amax(0))
         self.manifest.episodes.append({"task_id": task_id, "start": n, "length": T})
         self.manifest.num_steps = n + T
+
+    def _reserve(self, start: int, rows: int) -> None:
+        """Allocate disk blocks for ``rows`` rows from ``start`` in every step file before they are written.
+
+        The files are sparse: a write through the memory map into a block the full disk cannot give is a
+        SIGBUS that kills the process without a word. Allocated first, the same shortage is a :class:`DiskFull`
+        naming the file. (The first episode creates the files; collection checks the free space up front.)
+        """
+        for _, tensor in self._storage._storage.items(include_nested=True, leaves_only=True):
+            row_bytes = tensor[0].numel() * tensor.element_size()
+            with disk_full_as_error(tensor.filename), open(tensor.filename, "r+b") as f:
+                os.posix_fallocate(f.fileno(), start * row_bytes, rows * row_bytes)
 
     def close(self, expert_success: dict[str, dict[str, int]] | None = None) -> DatasetManifest:
         """Writes the manifest (atomically, last), with each step file's hash: the dataset becomes loadable."""

@@ -215,3 +215,40 @@ def test_a_field_of_the_wrong_type_is_refused_naming_it(dataset, field, value):
     path.write_text(json.dumps(dict(json.loads(path.read_text()), **{field: value})))
     with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: {field} is .*, expected "):
         DemonstrationDataset(dataset.path)
+
+
+@pytest.fixture()
+def small_disk(tmp_path):
+    """A real 1 MiB file system (tmpfs; needs root, skipped where mounting is not allowed)."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=True)
+
+
+def test_a_disk_that_fills_during_collection_is_a_disk_full_error_not_a_sigbus(small_disk):
+    """The step files are sparse: without blocks allocated before each episode, the write that finds the disk
+    full is a SIGBUS (the old writer died of it, exit -7, without a word)."""
+    import subprocess
+    import sys
+
+    script = f"""
+import torch
+from tests.data.test_dataset import _episode, _make_writer
+from aed_rl.files import DiskFull
+writer = _make_writer({str(small_disk / 'ds')!r}, capacity=20_000)
+try:
+    for _ in range(200):
+        writer.add_episode(_episode(100), task_id=0)
+except DiskFull as err:
+    print(err)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    last = out.stdout.strip().splitlines()[-1]  # torchrl logs its storage's creation to stdout before it
+    assert last.startswith("disk full") and "image.memmap" in last, out.stdout
