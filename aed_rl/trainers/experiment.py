@@ -45,6 +45,7 @@ from pathlib import Path
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
 from aed_rl.collectors.collection import POST_SUCCESS_STEPS
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
+from aed_rl.files import LOCK_NAME, exclusive_directory
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict, load_config
@@ -272,8 +273,11 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
     if (path / MANIFEST_NAME).exists():
         print(f"dataset {path} exists: reused")
         return path
-    if path.exists():  # an interrupted collection: the writer refuses a non-empty directory
-        shutil.rmtree(path)
+    if path.exists():  # an interrupted collection (the writer refuses it), unless one is still running there
+        with exclusive_directory(path, "aed-rl collect"):
+            for entry in path.iterdir():
+                if entry.name != LOCK_NAME:
+                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
     report = collect_demonstrations(list(spec.resolved_tasks()), spec.episodes_per_task, path,
                                     image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
                                     action_noise=spec.action_noise, post_success_steps=spec.post_success_steps,

@@ -208,3 +208,18 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
     assert alone.data.resolved_tasks() == joint.data.resolved_tasks()[:5] == alone.eval.tasks
+
+
+def test_an_interrupted_dataset_is_redone_but_a_running_collection_is_left_alone(tmp_path):
+    from aed_rl.files import DirectoryBusy, exclusive_directory
+
+    spec = ex.DatasetSpec(tasks=("reacher-easy",), episodes_per_task=1, image_size=16, max_steps=200)
+    path = tmp_path / f"data-{spec.key()}"
+    (path / "steps").mkdir(parents=True)
+    (path / "steps" / "partial.memmap").write_bytes(b"x")
+    with exclusive_directory(path, "aed-rl collect"):  # a collection still running there
+        with pytest.raises(DirectoryBusy, match="in use by another aed-rl collect"):
+            ex.collect_dataset(spec, tmp_path, progress=False)
+        assert (path / "steps" / "partial.memmap").exists()
+    assert ex.collect_dataset(spec, tmp_path, progress=False) == path  # interrupted: redone
+    assert not (path / "steps" / "partial.memmap").exists() and (path / "manifest.json").exists()
