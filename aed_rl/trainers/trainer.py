@@ -360,7 +360,8 @@ def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
-                         f"run's: is {cfg.dataset} the dataset it was trained on?")
+                         f"run's: is {cfg.dataset} the dataset it was trained on? (a checkpoint from before "
+                         f"the stage fingerprints covered the step data cannot be resumed; it still deploys)")
     if ema is not None and "ema" not in state:
         raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
     try:
