@@ -36,6 +36,8 @@ def main() -> int:
         shared = Shared(f"{root}/shared")
         for i, case in enumerate(cases):
             verdict, seconds = run_case(case, shared, f"{root}/{i}")
+            print(f"[{i + 1}/{len(cases)}] {case.id}: {verdict.outcome.value} ({seconds:.1f} s)", file=sys.stderr,
+                  flush=True)
             results.append({"id": case.id, "item": case.item, "what": case.what, "slow": case.slow,
                             "outcome": verdict.outcome.value, "detail": verdict.detail, "seconds": round(seconds, 2)})
     wall = time.perf_counter() - start

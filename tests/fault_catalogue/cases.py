@@ -33,6 +33,7 @@ from .fixtures import (
     write_value,
 )
 from .judge import (
+    REPO_ROOT,
     Outcome,
     Run,
     Verdict,
@@ -325,39 +326,41 @@ def _with_lock_held(directory: Path, action: Callable[[], Verdict]) -> Verdict:
 @case("train-into-locked-run-dir", 3, "train into a run_dir that another running train holds")
 def _(ws):
     ds = ws.dataset()
-    return _with_lock_held(ws.path("run"), lambda: refused(ws.train_args(ds), "run",
-                                                           unwritten=(ws.path("run") / "checkpoint.pt",)))
+    run = ws.path("busy-run")
+    return _with_lock_held(run, lambda: refused(ws.train_args(ds, run.name), run.name,
+                                                unwritten=(run / "checkpoint.pt",)))
 
 
 @case("collect-into-locked-dir", 3, "collect into a directory that another running collect holds")
 def _(ws):
-    out = ws.path("new")
+    out = ws.path("busy-dataset")
     argv = ["collect", "--tasks", "reacher-easy", "--episodes", "1", "--image-size", "8", "--workers", "1",
             "--no-progress", "--out", out]
-    return _with_lock_held(out, lambda: refused(argv, "new", unwritten=(out / "manifest.json",)))
+    return _with_lock_held(out, lambda: refused(argv, out.name, unwritten=(out / "manifest.json",)))
 
 
 @case("two-trains-one-run-dir", 3, "a second train into the run_dir of a train still running", slow=True)
 def _(ws):
     ds = ws.dataset()
-    first = subprocess.Popen([sys.executable, "-m", "aed_rl.cli", *ws.train_args(ds, "run", "optim.steps=150")],
-                             env=dict(os.environ, PYTHONPATH=str(_repo()), OMP_NUM_THREADS="1"),
+    run = ws.path("shared-run")
+    first = subprocess.Popen([sys.executable, "-m", "aed_rl.cli", *ws.train_args(ds, run.name, "optim.steps=150")],
+                             env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while not ws.path("run").exists() and first.poll() is None and time.monotonic() < deadline:
+        while not run.exists() and first.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
-        second = run_cli(ws.train_args(ds, "run", "optim.steps=2"))
+        second = run_cli(ws.train_args(ds, run.name, "optim.steps=2"))
         first.communicate(timeout=120)
     finally:
         first.kill()
         first.wait()
-    verdict = judge_refusal(second, "run")
+    verdict = judge_refusal(second, run.name)
     if first.returncode != 0:
         return Verdict(Outcome.LOST, f"the first train failed (exit {first.returncode}); second: {verdict.detail}")
     import torch
 
-    steps = torch.load(ws.path("run") / "checkpoint.pt", weights_only=True)["step"]
+    steps = torch.load(run / "checkpoint.pt", weights_only=True)["step"]
     if steps != 150:
         return Verdict(Outcome.LOST, f"the first train's checkpoint was overwritten (step {steps}); {verdict.detail}")
     return verdict
@@ -403,7 +406,7 @@ def _(ws):
 
 @case("collect-into-complete-dataset", 3, "collect into a directory that holds a complete dataset")
 def _(ws):
-    ds = ws.dataset(cache=False)
+    ds = ws.dataset("complete-dataset", cache=False)
     argv = ["collect", "--tasks", "reacher-easy", "--episodes", "1", "--image-size", "8", "--workers", "1",
             "--no-progress", "--out", ds]
     return refused(argv, str(ds.name), watch=(ds,))
@@ -425,19 +428,13 @@ def _(ws):
 
 
 # == 4: a dead worker =======================================================================================
-def _repo() -> Path:
-    from .judge import REPO_ROOT
-
-    return REPO_ROOT
-
-
-def _kill_a_worker(cpu_seconds: float):
+def _kill_a_worker(cpu_seconds: float, killed: list):
     """``on_start`` of :func:`run_subprocess`: SIGKILL the first spawned worker of the process once it has
-    used ``cpu_seconds`` of CPU (past its imports: inside a job)."""
+    used ``cpu_seconds`` of CPU (past its imports: inside a job); its pid goes into ``killed``."""
     tick = os.sysconf("SC_CLK_TCK")
 
     def kill(process: subprocess.Popen) -> None:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180
         while time.monotonic() < deadline and process.poll() is None:
             for pid in filter(str.isdigit, os.listdir("/proc")):
                 try:
@@ -448,9 +445,19 @@ def _kill_a_worker(cpu_seconds: float):
                 if int(fields[1]) == process.pid and b"spawn_main" in cmdline \
                         and (int(fields[11]) + int(fields[12])) / tick >= cpu_seconds:
                     os.kill(int(pid), signal.SIGKILL)
+                    killed.append(int(pid))
                     return
             time.sleep(0.2)
     return kill
+
+
+def _worker_dies(argv: list) -> Verdict:
+    """A refusal naming the dead worker within 60 s of the kill."""
+    killed: list = []
+    run = run_subprocess(argv, timeout=60, on_start=_kill_a_worker(8.0, killed))
+    if not killed:
+        return Verdict(Outcome.UNCLEAR, f"the catalogue found no worker to kill (exit {run.code})")
+    return judge_refusal(run, "worker", code=None)
 
 
 @case("collect-worker-killed", 4, "collect --workers 2 while a worker is killed (OOM-killer): an error, no hang",
@@ -458,7 +465,7 @@ def _kill_a_worker(cpu_seconds: float):
 def _(ws):
     argv = ["-m", "aed_rl.cli", "collect", "--tasks", "reach-v3", "--episodes", "12", "--image-size", "8",
             "--max-steps", "60", "--workers", "2", "--no-progress", "--out", ws.path("ds")]
-    return judge_refusal(run_subprocess(argv, timeout=60, on_start=_kill_a_worker(8.0)), "worker", code=None)
+    return _worker_dies(argv)
 
 
 @case("eval-worker-killed", 4, "eval --workers 2 while a worker is killed: one line, no traceback", slow=True)
@@ -466,7 +473,7 @@ def _(ws):
     ckpt = ws.checkpoint("aed")
     argv = ["-m", "aed_rl.cli", "eval", ckpt, "--tasks", "reach-v3", "--episodes", "8", "--max-steps", "40",
             "--workers", "2", "--no-progress"]
-    return judge_refusal(run_subprocess(argv, timeout=60, on_start=_kill_a_worker(8.0)), "worker", code=None)
+    return _worker_dies(argv)
 
 
 # == 5: a full disk (RLIMIT_FSIZE: a write past the limit fails with EFBIG, as ENOSPC would) ================
@@ -857,7 +864,7 @@ case("tau-shift-baseline", 10, "train policy=flow_matching with loss.tau_shift=3
 
 # == 11: tracebacks and late checks ==========================================================================
 def _damaged_checkpoint(kind: str):
-    """A damage of checkpoint.pt: random bytes, cut short, empty, a foreign torch file, or a directory."""
+    """A damage of checkpoint.pt: random bytes, cut short, empty, or a foreign torch file."""
     def damage(ckpt: Path) -> None:
         import torch
 
@@ -899,11 +906,18 @@ case("eval-missing-checkpoint", 11, "eval a checkpoint path that does not exist"
                        "checkpoint.pt"))
 case("analyze-missing-checkpoint", 11, "analyze a checkpoint path that does not exist")(
     lambda ws: refused(["analyze", ws.path("run/checkpoint.pt"), "--no-figures"], "checkpoint.pt"))
-case("eval-directory-as-checkpoint", 11, "eval the run directory instead of its checkpoint")(
-    lambda ws: (ws.checkpoint("aed"), refused(["eval", ws.path("run"), "--tasks", "reach-v3", "--no-progress"],
-                                              "run"))[1])
-case("analyze-directory-as-checkpoint", 11, "analyze the run directory instead of its checkpoint")(
-    lambda ws: (ws.checkpoint("aed"), refused(["analyze", ws.path("run"), "--no-figures"], "run"))[1])
+@case("eval-directory-as-checkpoint", 11, "eval the run directory instead of its checkpoint")
+def _(ws):
+    run_dir = ws.checkpoint("aed", run="my-run").parent
+    return refused(["eval", run_dir, "--tasks", "reach-v3", "--no-progress"], "my-run")
+
+
+@case("analyze-directory-as-checkpoint", 11, "analyze the run directory instead of its checkpoint")
+def _(ws):
+    run_dir = ws.checkpoint("aed", run="my-run").parent
+    return refused(["analyze", run_dir, "--no-figures"], "my-run")
+
+
 case("analyze-missing-dataset", 11, "analyze --dataset of a directory that does not exist")(
     lambda ws: refused(["analyze", ws.checkpoint("aed"), "--dataset", ws.path("nowhere"), "--no-figures"],
                        "nowhere"))
@@ -1017,9 +1031,13 @@ def _empty_encode(shape: tuple[int, ...]):
 case("tokenizer-encode-empty", 11, "FASTActionTokenizer.encode of an empty batch [0, d_f]")(_empty_encode((0, 4)))
 case("tokenizer-encode-empty-intervals", 11, "FASTActionTokenizer.encode of an empty batch [0, V, d_f]")(
     _empty_encode((0, 4, 4)))
-case("tokenizer-fit-empty", 11, "FASTActionTokenizer.fit on no actions")(
-    lambda ws: expect_error(lambda: __import__("aed_rl.modules", fromlist=["x"]).FASTActionTokenizer.fit(
-        __import__("torch").zeros(0, 4)), "shape"))
+@case("tokenizer-fit-empty", 11, "FASTActionTokenizer.fit on no actions")
+def _(ws):
+    import torch
+
+    from aed_rl.modules import FASTActionTokenizer
+
+    return expect_error(lambda: FASTActionTokenizer.fit(torch.zeros(0, 4)), "shape")
 
 
 def _model_and_batch(batch=(2,), dtype=None):

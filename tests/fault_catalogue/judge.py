@@ -98,7 +98,8 @@ def run_subprocess(argv: Sequence[str], *, timeout: float, cwd: str | Path | Non
                    on_start: Callable[[subprocess.Popen], None] | None = None, env: dict | None = None) -> Run:
     """``python argv...`` with this checkout's ``aed_rl``, one torch thread, an optional ``RLIMIT_FSIZE`` /
     ``RLIMIT_AS`` (bytes) and a timeout (then the whole process group is killed and ``code`` is ``None``).
-    ``on_start(process)`` runs once the process is started (e.g. to kill one of its workers)."""
+    ``on_start(process)`` runs once the process is started (e.g. to kill one of its workers); the timeout
+    counts from its return."""
     import resource
 
     def limits() -> None:
@@ -116,7 +117,7 @@ def run_subprocess(argv: Sequence[str], *, timeout: float, cwd: str | Path | Non
     try:
         if on_start is not None:
             on_start(process)
-        out, err = process.communicate(timeout=max(timeout - (time.perf_counter() - start), 1))
+        out, err = process.communicate(timeout=timeout)
         code = process.returncode
     except subprocess.TimeoutExpired:
         with contextlib.suppress(ProcessLookupError):
