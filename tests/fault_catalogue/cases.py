@@ -190,19 +190,17 @@ def _(ws):
     return refused(ws.train_args(ds), "action", unwritten=(ds / "steps" / "action.memmap",))
 
 
-@case("dataset-opened-read-only", 1, "an in-place edit of a loaded dataset's actions does not reach the file")
-def _(ws):
-    from aed_rl.data import DemonstrationDataset
+_IN_PLACE_EDIT = ("import sys; from aed_rl.data import DemonstrationDataset; "
+                  "DemonstrationDataset(sys.argv[1]).steps.get('action').mul_(0.5)")  # a user's in-place scaling
 
+
+@case("dataset-opened-read-only", 1, "an in-place edit of a loaded dataset's actions does not reach the file",
+      slow=True)
+def _(ws):
     ds = ws.dataset(cache=False)
     before = snapshot(ds / "steps" / "action.memmap")
-    dataset = DemonstrationDataset(ds)
-    try:
-        dataset.steps.get("action").mul_(0.5)  # a user's in-place normalisation
-    except (RuntimeError, ValueError) as err:  # refused: read-only
-        return _after(Verdict(Outcome.CLEAR, f"refused: {type(err).__name__}: {str(err)[:200]}"), before)
-    del dataset
-    return _after(Verdict(Outcome.CLEAR, "the file is unchanged"), before)
+    run = run_subprocess(["-c", _IN_PLACE_EDIT, ds], timeout=120)  # a read-only mapping may end it by SIGSEGV
+    return _after(Verdict(Outcome.CLEAR, f"the file is unchanged (exit {run.code})"), before)
 
 
 CACHE_FILES = {  # name -> (stage directory prefix, path inside it)
@@ -291,6 +289,31 @@ def _(ws):
     before = snapshot(ws.path("run") / "checkpoint.pt")
     return _after(judge_refusal(train_cli(ws, ds, "optim.steps=4", resume=True), ("data", "dataset", "stage")),
                   before)
+
+
+@case("resume-after-frames-changed", 2, "train --resume after the frames changed under an unchanged manifest")
+def _(ws):
+    ds = ws.dataset()
+    ws.checkpoint("aed")
+    _reverse_rows(ds / "steps" / "observation" / "image.memmap", 0, 30, 3 * 16 * 32, "uint8")
+    before = snapshot(ws.path("run") / "checkpoint.pt")
+    return _after(judge_refusal(train_cli(ws, ds, "optim.steps=4", resume=True), ("data", "dataset", "stage")),
+                  before)
+
+
+@case("shared-cache-dir-two-datasets", 2, "two datasets with the same manifest but other actions share a "
+      "cache_dir: the second does not get the first's tokenizer")
+def _(ws):
+    first, second = ws.dataset("first", cache=False), ws.dataset("second", cache=False)
+    _reverse_rows(second / "steps" / "action.memmap", 0, 30, 4)
+    cache = f"cache_dir={ws.path('cache')}"
+    train_cli(ws, first, cache, run="run-first")
+    result = train_cli(ws, second, cache, run="run-second")
+
+    def fresh() -> str | None:
+        a, b = (_fingerprints(ws.path(run) / "checkpoint.pt")["tokenizer"] for run in ("run-first", "run-second"))
+        return "the second dataset reused the first's tokenizer cache" if a == b else None
+    return either(result, fresh, "cache")
 
 
 @case("unchanged-copy-reuses-cache", 2, "a byte-identical copy of a dataset reuses its stage caches")
@@ -532,7 +555,7 @@ def _(ws):
 def _(ws):
     argv = ["-m", "aed_rl.cli", "collect", "--tasks", "reach-v3", "--episodes", "100000", "--workers", "1",
             "--no-progress", "--out", ws.path("ds")]
-    return judge_refusal(run_subprocess(argv, timeout=30), "disk full", code=1)
+    return judge_refusal(run_subprocess(argv, timeout=20), "disk full", code=1)
 
 
 # == 6: the manifest's storage path and field types =========================================================
@@ -598,14 +621,19 @@ def _nan_free(run_dir: Path) -> str | None:
     return None if tensors_finite(ckpt) else f"{ckpt.name} holds non-finite weights"
 
 
+def _training_refused(ws: Workspace, ds: Path, *tokens) -> Verdict:
+    """Training on ``ds`` was to be refused naming ``tokens``; a silent run says whether it saved NaN weights."""
+    verdict = judge_refusal(train_cli(ws, ds), *tokens)
+    if verdict.outcome is Outcome.SILENT and (wrong := _nan_free(ws.path("run"))):
+        return Verdict(Outcome.SILENT, f"{wrong}; {verdict.detail}")
+    return verdict
+
+
 def _bad_data(relative: str, index: int, value: float, *tokens):
     def run(ws: Workspace) -> Verdict:
         ds = ws.dataset()
         write_value(ds / relative, index, value)
-        verdict = judge_refusal(train_cli(ws, ds), *tokens)
-        if verdict.outcome is Outcome.SILENT and (wrong := _nan_free(ws.path("run"))):
-            return Verdict(Outcome.SILENT, f"{wrong}; {verdict.detail}")
-        return verdict
+        return _training_refused(ws, ds, *tokens)
     return run
 
 
@@ -623,20 +651,14 @@ case("train-inf-action-row", 7, "train on a dataset with -inf in the action of r
 def _(ws):
     ds = ws.dataset()
     random_bytes(ds / "steps" / "observation" / "state.memmap")
-    verdict = judge_refusal(train_cli(ws, ds), "state")
-    if verdict.outcome is Outcome.SILENT and (wrong := _nan_free(ws.path("run"))):
-        return Verdict(Outcome.SILENT, f"{wrong}; {verdict.detail}")
-    return verdict
+    return _training_refused(ws, ds, "state")
 
 
 def _bad_cache(stage: str, inside: str, *tokens):
     def run(ws: Workspace) -> Verdict:
         ds = ws.dataset()
         write_value(_cache_file(ds, stage, inside), 10, math.nan)
-        verdict = judge_refusal(train_cli(ws, ds), *tokens)
-        if verdict.outcome is Outcome.SILENT and (wrong := _nan_free(ws.path("run"))):
-            return Verdict(Outcome.SILENT, f"{wrong}; {verdict.detail}")
-        return verdict
+        return _training_refused(ws, ds, *tokens)
     return run
 
 
@@ -774,25 +796,23 @@ def _(ws):
                                          env_kwargs={"image_size": 16}), ("action", "state", "dim"))
 
 
-def _eval_argument(*args: str, token, slow_ok: bool = False):
+def _with_argument(argv: list, name: str, value: str) -> list:
+    """``argv`` with ``--name value`` set (replaced when present)."""
+    flag = f"--{name}"
+    return argv[:argv.index(flag) + 1] + [value] + argv[argv.index(flag) + 2:] if flag in argv else argv + [flag, value]
+
+
+def _eval_argument(name: str, value: str, token=None):
     def run(ws: Workspace) -> Verdict:
-        ckpt = ws.checkpoint("aed")
         out = ws.path("eval")
-        argv = ["eval", ckpt, "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "2", "--out", out,
-                "--no-progress"]
-        for name, value in zip(args[::2], args[1::2]):
-            if name in argv:
-                argv[argv.index(name) + 1] = value
-            else:
-                argv += [name, value]
-        return refused(argv, token, unwritten=(out / "results.json",))
+        argv = ["eval", ws.checkpoint("aed"), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "2",
+                "--out", out, "--no-progress"]
+        return refused(_with_argument(argv, name, value), token or _arg(name), unwritten=(out / "results.json",))
     return run
 
 
-case("eval-max-steps-0", 8, "eval --max-steps 0")(_eval_argument("--max-steps", "0",
-                                                                            token=_arg("max-steps")))
-case("eval-max-steps-negative", 8, "eval --max-steps -3")(_eval_argument("--max-steps", "-3",
-                                                                         token=_arg("max-steps")))
+case("eval-max-steps-0", 8, "eval --max-steps 0")(_eval_argument("max-steps", "0"))
+case("eval-max-steps-negative", 8, "eval --max-steps -3")(_eval_argument("max-steps", "-3"))
 
 
 # == 9: unbounded batch sizes (a subprocess under a 6 GB address-space limit: never the machine's memory) ===
@@ -822,6 +842,11 @@ def _(ws):
     ws.dataset()
     return _bounded(ws, ["analyze", ckpt, "--dataset", ws.path("ds"), "--windows-per-task", "100000",
                          "--no-figures", "--threads", "1"], "windows")
+
+
+@case("train-features-batch-100000", 9, "train with features.batch_size=100000 on a 115-step dataset", slow=True)
+def _(ws):
+    return _bounded(ws, ws.train_args(ws.dataset(cache=False), "run", "features.batch_size=100000"), "batch_size")
 
 
 # == 10: one MT interval, one flow-time shift ===============================================================
@@ -863,49 +888,43 @@ case("tau-shift-baseline", 10, "train policy=flow_matching with loss.tau_shift=3
 
 
 # == 11: tracebacks and late checks ==========================================================================
-def _damaged_checkpoint(kind: str):
-    """A damage of checkpoint.pt: random bytes, cut short, empty, or a foreign torch file."""
-    def damage(ckpt: Path) -> None:
-        import torch
-
-        if kind == "random":
-            random_bytes(ckpt)
-        elif kind == "truncated":
-            truncate(ckpt, 0.5)
-        elif kind == "empty":
-            truncate(ckpt, 0.0)
-        elif kind == "foreign":
-            torch.save({"weights": torch.zeros(3)}, ckpt)
-    return damage
+def _checkpoint_argv(ws: Workspace, command: str, ckpt: Path) -> list:
+    """What reads a checkpoint: ``train --resume``, ``eval`` or ``analyze``."""
+    return {"resume": ws.train_args(None, "run", "optim.steps=5") + ["--resume"],
+            "eval": ["eval", ckpt, "--tasks", "reach-v3", "--episodes", "1", "--no-progress"],
+            "analyze": ["analyze", ckpt, "--no-figures"]}[command]
 
 
-CHECKPOINT_DAMAGE = ("random", "truncated", "empty", "foreign")
+def _foreign(ckpt: Path) -> None:
+    import torch
 
-for _kind in CHECKPOINT_DAMAGE:
-    def _resume_damaged(ws, kind=_kind):
+    torch.save({"weights": torch.zeros(3)}, ckpt)
+
+
+CHECKPOINT_DAMAGE = {"random": random_bytes, "truncated": lambda p: truncate(p, 0.5),
+                     "empty": lambda p: truncate(p, 0.0), "foreign": _foreign}
+
+
+def _damaged_checkpoint(command: str, damage: Callable[[Path], None]):
+    def run(ws: Workspace) -> Verdict:
         ckpt = ws.checkpoint("aed")
-        _damaged_checkpoint(kind)(ckpt)
-        return refused(ws.train_args(None, "run", "optim.steps=5") + ["--resume"], "checkpoint.pt", watch=(ckpt,))
+        damage(ckpt)
+        return refused(_checkpoint_argv(ws, command, ckpt), "checkpoint.pt", watch=(ckpt,))
+    return run
 
-    def _eval_damaged(ws, kind=_kind):
-        ckpt = ws.checkpoint("aed")
-        _damaged_checkpoint(kind)(ckpt)
-        return refused(["eval", ckpt, "--tasks", "reach-v3", "--episodes", "1", "--no-progress"], "checkpoint.pt")
 
-    def _analyze_damaged(ws, kind=_kind):
-        ckpt = ws.checkpoint("aed")
-        _damaged_checkpoint(kind)(ckpt)
-        return refused(["analyze", ckpt, "--no-figures"], "checkpoint.pt")
-
-    case(f"resume-{_kind}-checkpoint", 11, f"train --resume on a {_kind} checkpoint.pt")(_resume_damaged)
-    case(f"eval-{_kind}-checkpoint", 11, f"eval a {_kind} checkpoint.pt")(_eval_damaged)
-    case(f"analyze-{_kind}-checkpoint", 11, f"analyze a {_kind} checkpoint.pt")(_analyze_damaged)
+for _kind, _damage in CHECKPOINT_DAMAGE.items():
+    for _command in ("resume", "eval", "analyze"):
+        case(f"{_command}-{_kind}-checkpoint", 11, f"{'train --resume' if _command == 'resume' else _command} "
+             f"on a {_kind} checkpoint.pt")(_damaged_checkpoint(_command, _damage))
 
 case("eval-missing-checkpoint", 11, "eval a checkpoint path that does not exist")(
     lambda ws: refused(["eval", ws.path("run/checkpoint.pt"), "--tasks", "reach-v3", "--no-progress"],
                        "checkpoint.pt"))
 case("analyze-missing-checkpoint", 11, "analyze a checkpoint path that does not exist")(
     lambda ws: refused(["analyze", ws.path("run/checkpoint.pt"), "--no-figures"], "checkpoint.pt"))
+
+
 @case("eval-directory-as-checkpoint", 11, "eval the run directory instead of its checkpoint")
 def _(ws):
     run_dir = ws.checkpoint("aed", run="my-run").parent
@@ -941,12 +960,7 @@ _COLLECT = ["collect", "--tasks", "reacher-easy", "--episodes", "1", "--image-si
 def _collect_argument(name: str, value: str, token=None):
     def run(ws: Workspace) -> Verdict:
         out = ws.path("ds")
-        argv = list(_COLLECT) + ["--out", out]
-        if f"--{name}" in argv:
-            argv[argv.index(f"--{name}") + 1] = value
-        else:
-            argv += [f"--{name}", value]
-        return refused(argv, token or _arg(name), unwritten=(out,))
+        return refused(_with_argument(_COLLECT + ["--out", out], name, value), token or _arg(name), unwritten=(out,))
     return run
 
 
@@ -969,13 +983,12 @@ def _(ws):
     return refused(list(_COLLECT) + ["--out", target], "notes.txt", watch=(target,))
 
 
-EVAL_ARGUMENTS = [("--episodes", "0"), ("--episodes", "-2"), ("--workers", "0"), ("--videos", "-1"),
-                  ("--threads", "0"), ("--threads", "-1"), ("--seed", "-1"), ("--task-set-seed", "-1"),
-                  ("--euler-steps", "0"), ("--execute-steps", "0"), ("--execute-steps", "999")]
+EVAL_ARGUMENTS = [("episodes", "0"), ("episodes", "-2"), ("workers", "0"), ("videos", "-1"), ("threads", "0"),
+                  ("threads", "-1"), ("seed", "-1"), ("task-set-seed", "-1"), ("euler-steps", "0"),
+                  ("execute-steps", "0"), ("execute-steps", "999")]
 for _name, _value in EVAL_ARGUMENTS:
-    case(f"eval-{_name[2:]}-{_value}", 11, f"eval {_name} {_value}")(_eval_argument(_name, _value,
-                                                                                    token=_arg(_name[2:])))
-case("eval-tasks-unknown", 11, "eval --tasks reach-v9")(_eval_argument("--tasks", "reach-v9", token="reach-v9"))
+    case(f"eval-{_name}-{_value}", 11, f"eval --{_name} {_value}")(_eval_argument(_name, _value))
+case("eval-tasks-unknown", 11, "eval --tasks reach-v9")(_eval_argument("tasks", "reach-v9", "reach-v9"))
 
 
 @case("eval-out-is-a-file", 11, "eval --out naming an existing file")
@@ -1553,10 +1566,7 @@ def _malicious(command: str):
         marker = ws.path("code-ran")
         with open(ckpt, "wb") as f:
             pickle.dump({"format": "aed_rl.checkpoint", "model": _Payload(str(marker))}, f)
-        argv = {"resume": ws.train_args(None, "run", "optim.steps=5") + ["--resume"],
-                "eval": ["eval", ckpt, "--tasks", "reach-v3", "--no-progress"],
-                "analyze": ["analyze", ckpt, "--no-figures"]}[command]
-        verdict = refused(argv, "checkpoint.pt")
+        verdict = refused(_checkpoint_argv(ws, command, ckpt), "checkpoint.pt")
         if marker.exists():
             return Verdict(Outcome.LOST, f"the pickled code ran ({verdict.detail})")
         return verdict

@@ -29,6 +29,7 @@ import enum
 import hashlib
 import io
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -127,13 +128,30 @@ def run_subprocess(argv: Sequence[str], *, timeout: float, cwd: str | Path | Non
     return Run(code, out, err, seconds=time.perf_counter() - start)
 
 
+#: stderr lines that are no message: logging records (torchrl's, absl's) and ``warnings`` output.
+_NOISE = re.compile(r"\[(DEBUG|INFO|WARNING)\]|^(DEBUG|INFO|WARNING):|\w+Warning: ")
+
+
 def _message(stderr: str) -> list[str]:
-    """The lines of ``stderr`` that form its message: argparse's usage block and tqdm/warning noise dropped."""
+    """The lines of ``stderr`` that form its message: argparse's usage block, log records and warnings
+    (with the source line ``warnings`` prints under each) dropped.
+
+    Examples:
+        >>> _message("x.py:3: RuntimeWarning: slow\\n  slow()\\naed-rl eval: bad --seed\\n")
+        ['aed-rl eval: bad --seed']
+    """
     lines = [line for line in stderr.splitlines() if line.strip()]
     for i, line in enumerate(lines):  # argparse: "usage: ..." (wrapped) then "prog: error: ..."
         if ": error: " in line and any(previous.startswith("usage:") for previous in lines[:i]):
             return lines[i:]
-    return [line for line in lines if "Warning:" not in line and not line.startswith("  warnings.warn")]
+    kept, after_warning = [], False
+    for line in lines:
+        if _NOISE.search(line) or (after_warning and line.startswith(" ")):
+            after_warning = "Warning: " in line or (after_warning and line.startswith(" "))
+            continue
+        after_warning = False
+        kept.append(line)
+    return kept
 
 
 def _has_tokens(text: str, tokens: Sequence[str | tuple[str, ...]]) -> list:
