@@ -231,7 +231,8 @@ def _truncated_cache(stage: str, inside: str):
             now = target.read_bytes() if target.exists() else b""
             if now == original:
                 return None
-            zeros = len(now) == len(original) and now[len(original) // 2:].count(0) == len(original) - len(original) // 2
+            half = len(original) // 2
+            zeros = len(now) == len(original) and now[half:].count(0) == len(original) - half
             return f"trained on {target.name} {'regrown with zeros' if zeros else 'cut short'} ({len(now)} bytes)"
         return either(result, rebuilt, target.name)
     return run
@@ -1035,8 +1036,9 @@ def _empty_encode(shape: tuple[int, ...]):
             expected = (*shape[:-1], ids.shape[-1])
             return None if tuple(ids.shape) == expected == tuple(mask.shape) else f"ids {tuple(ids.shape)}"
         verdict = expect_works(empty)
-        if verdict.outcome is Outcome.TRACEBACK and verdict.detail.startswith("ValueError") and "empty" in verdict.detail:
-            return Verdict(Outcome.CLEAR, verdict.detail)  # a one-line refusal of the empty batch is fine too
+        said_empty = verdict.detail.startswith("ValueError") and "empty" in verdict.detail
+        if verdict.outcome is Outcome.TRACEBACK and said_empty:  # a one-line refusal of the empty batch is fine too
+            return Verdict(Outcome.CLEAR, verdict.detail)
         return verdict
     return run
 
@@ -1044,6 +1046,8 @@ def _empty_encode(shape: tuple[int, ...]):
 case("tokenizer-encode-empty", 11, "FASTActionTokenizer.encode of an empty batch [0, d_f]")(_empty_encode((0, 4)))
 case("tokenizer-encode-empty-intervals", 11, "FASTActionTokenizer.encode of an empty batch [0, V, d_f]")(
     _empty_encode((0, 4, 4)))
+
+
 @case("tokenizer-fit-empty", 11, "FASTActionTokenizer.fit on no actions")
 def _(ws):
     import torch

@@ -36,7 +36,7 @@ import sys
 import time
 import traceback
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -64,12 +64,11 @@ class Verdict:
 
 @dataclass
 class Run:
-    """One CLI run: exit code (``None``: killed by the timeout), output, warnings, exception that escaped."""
+    """One CLI run: exit code (``None``: killed by the timeout), output, the exception that escaped."""
 
     code: int | None
     stdout: str = ""
     stderr: str = ""
-    warnings: list[str] = field(default_factory=list)
     exception: BaseException | None = None
     seconds: float = 0.0
 
@@ -80,9 +79,8 @@ def run_cli(argv: Sequence[str]) -> Run:
 
     out, err = io.StringIO(), io.StringIO()
     start = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(out), \
-            contextlib.redirect_stderr(err):
-        warnings.simplefilter("always")
+    # warnings are recorded (and dropped), not printed: they are no part of a message
+    with warnings.catch_warnings(record=True), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             code, exception = main([str(a) for a in argv]), None
         except SystemExit as exit_:  # argparse
@@ -90,13 +88,12 @@ def run_cli(argv: Sequence[str]) -> Run:
         except Exception as raised:  # noqa: BLE001 — what reaches the user is the finding
             code, exception = 1, raised
             err.write("".join(traceback.format_exception(raised)))
-    return Run(code, out.getvalue(), err.getvalue(), [str(w.message) for w in caught], exception,
-               time.perf_counter() - start)
+    return Run(code, out.getvalue(), err.getvalue(), exception, time.perf_counter() - start)
 
 
-def run_subprocess(argv: Sequence[str], *, timeout: float, cwd: str | Path | None = None,
-                   file_size_limit: int | None = None, memory_limit: int | None = None,
-                   on_start: Callable[[subprocess.Popen], None] | None = None, env: dict | None = None) -> Run:
+def run_subprocess(argv: Sequence[str], *, timeout: float, file_size_limit: int | None = None,
+                   memory_limit: int | None = None,
+                   on_start: Callable[[subprocess.Popen], None] | None = None) -> Run:
     """``python argv...`` with this checkout's ``aed_rl``, one torch thread, an optional ``RLIMIT_FSIZE`` /
     ``RLIMIT_AS`` (bytes) and a timeout (then the whole process group is killed and ``code`` is ``None``).
     ``on_start(process)`` runs once the process is started (e.g. to kill one of its workers); the timeout
@@ -110,10 +107,10 @@ def run_subprocess(argv: Sequence[str], *, timeout: float, cwd: str | Path | Non
         if memory_limit is not None:
             resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
 
-    full_env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1", **(env or {}))
-    full_env.pop("AED_RL_TRACEBACK", None)
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
+    env.pop("AED_RL_TRACEBACK", None)
     start = time.perf_counter()
-    process = subprocess.Popen([sys.executable, *map(str, argv)], cwd=cwd or REPO_ROOT, env=full_env,
+    process = subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO_ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=limits)
     try:
         if on_start is not None:
@@ -191,7 +188,7 @@ def expect_error(call: Callable[[], object], *tokens: str | tuple[str, ...],
             return Verdict(Outcome.UNCLEAR, f"{type(err).__name__} lacks {missing}: {message[:300]}")
         return Verdict(Outcome.CLEAR, f"{type(err).__name__}: {message[:300]}")
     except Exception as err:  # noqa: BLE001
-        return Verdict(Outcome.TRACEBACK, f"{type(err).__name__}: {str(err).strip().splitlines()[0][:300] if str(err).strip() else ''}")
+        return Verdict(Outcome.TRACEBACK, _first_line(err))
     return Verdict(Outcome.SILENT, f"no error; returned {type(result).__name__}")
 
 
@@ -201,9 +198,13 @@ def expect_works(call: Callable[[], str | None]) -> Verdict:
     try:
         wrong = call()
     except Exception as err:  # noqa: BLE001
-        text = str(err).strip().splitlines()
-        return Verdict(Outcome.TRACEBACK, f"{type(err).__name__}: {text[0][:300] if text else ''}")
+        return Verdict(Outcome.TRACEBACK, _first_line(err))
     return Verdict(Outcome.SILENT, wrong) if wrong else Verdict(Outcome.CLEAR, "behaves as documented")
+
+
+def _first_line(err: BaseException) -> str:
+    lines = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {lines[0][:300] if lines else ''}"
 
 
 def snapshot(*roots: Path) -> dict[Path, str]:
