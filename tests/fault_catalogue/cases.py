@@ -365,6 +365,8 @@ def _(ws):
 
 @case("two-trains-one-run-dir", 3, "a second train into the run_dir of a train still running", slow=True)
 def _(ws):
+    from aed_rl.files import LOCK_NAME
+
     ds = ws.dataset()
     run = ws.path("shared-run")
     first = subprocess.Popen([sys.executable, "-m", "aed_rl.cli", *ws.train_args(ds, run.name, "optim.steps=150")],
@@ -373,6 +375,9 @@ def _(ws):
     try:
         deadline = time.monotonic() + 60
         while not run.exists() and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        settled = time.monotonic() + 1.0  # the first train holds its lock from its start, or is under way
+        while not (run / LOCK_NAME).exists() and time.monotonic() < settled:
             time.sleep(0.05)
         second = run_cli(ws.train_args(ds, run.name, "optim.steps=2"))
         first.communicate(timeout=120)
