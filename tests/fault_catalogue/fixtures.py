@@ -55,12 +55,6 @@ class Shared:
             self._built[key] = train(cfg).checkpoint
         return self._built[key]
 
-    def build(self) -> "Shared":
-        """Build the dataset and both checkpoints now (before timing the cases)."""
-        self.dataset()
-        self.checkpoint("flow_matching")
-        return self
-
 
 class Workspace:
     """One case's own directory, with copies of the shared material."""
