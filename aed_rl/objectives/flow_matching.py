@@ -62,9 +62,11 @@ class FlowMatchingLoss(AEDLossModule):
             Default 5 (Fast-WAM).
         time_weight (nn.Module, optional): maps ``tau [*B]`` to per-sample
             weights ``[*B]``; ``None`` weights all times equally.
-        reduction (str): ``"mean"`` (the formula above), ``"sum"`` (its
-            numerator) or ``"none"`` (the weighted squared errors
-            ``[*B, H, d_f]`` / ``[*B, V, R, c_z]``, zero where padded or masked).
+        reduction (str): ``"mean"`` (the formula above: the mean over every
+            unpadded element of the batch), or per sample as TorchRL's losses
+            reduce: ``"none"`` gives each sample's weighted mean squared error
+            over its unpadded elements, ``[*B]`` (0 where masked), ``"sum"``
+            their sum. Without padding ``"mean"`` is the mean of ``"none"``.
 
     Keys (``set_keys``): see :class:`FlowMatchingLoss._AcceptedKeys`.
 
@@ -236,7 +238,10 @@ class FlowMatchingLoss(AEDLossModule):
         mse = (error.sum() / valid.sum().clamp_min(1)).detach()
         if self.time_weight is not None:
             error = self.time_weight(tau).reshape(*tau.shape, *(1,) * (error.ndim - tau.ndim)) * error
-        return self._reduce(error, valid), mse
+        if self.reduction == "mean":  # over every unpadded element of the batch: the formula above
+            return error.sum() / valid.sum().clamp_min(1), mse
+        per_sample = error.flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)  # [B], 0 where masked
+        return self._reduce(per_sample, valid.flatten(1).any(1)), mse
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Noise the targets, run the world model once, return the FM terms.
@@ -278,6 +283,6 @@ class FlowMatchingLoss(AEDLossModule):
                 video_tau_mean=video_tau.mean().detach(),
             )
         if self.reduction == "none":
-            out.update({name: out[name].reshape(*tensordict.batch_size, *out[name].shape[1:])
+            out.update({name: out[name].reshape(tensordict.batch_size)
                         for name in ("loss_action_fm", "loss_video_fm") if name in out})
         return TensorDict(out, batch_size=[])

@@ -68,10 +68,12 @@ def test_flow_matching_reduction_and_mask_by_hand():
     frames = data[MASK][:, None, None, None].expand_as(latent)
     action_error = torch.where(valid, x**2, 0.0)
     video_error = torch.where(frames, latent**2, 0.0)
+    per_sample = [error.flatten(1).sum(1) / kept.flatten(1).sum(1).clamp_min(1)
+                  for error, kept in ((action_error, valid), (video_error, frames))]
     expected = {
         "mean": (action_error.sum() / valid.sum(), video_error.sum() / frames.sum()),
-        "sum": (action_error.sum(), video_error.sum()),
-        "none": (action_error, video_error),
+        "sum": (per_sample[0].sum(), per_sample[1].sum()),
+        "none": tuple(per_sample),  # [B], 0 for the masked sample
     }
     for reduction, (action, video) in expected.items():
         out = _offset_loss(reduction=reduction)(data.clone())
@@ -118,7 +120,7 @@ def test_flow_matching_batch_shapes_equal_the_flattened_batch(reduction):
         torch.testing.assert_close(value, flat[name])
     assert grid[K.NOISY_ACTION_KEY].shape == (2, 3, H, D_F)  # the side effect keeps the input's shape
     if reduction == "none":
-        assert out["loss_action_fm"].shape == (2, 3, H, D_F)
+        assert out["loss_action_fm"].shape == (2, 3)
     single = loss(data[1].clone())
     torch.testing.assert_close(single["loss_action_fm"].reshape(-1), loss(data[1:2].clone())["loss_action_fm"].reshape(-1))
 
