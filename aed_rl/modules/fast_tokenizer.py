@@ -188,16 +188,17 @@ class FASTActionTokenizer:
         Returns:
             ``ids: long [..., M]`` padded with :attr:`pad_id`, and
             ``mask: bool [..., M]``, True on real ids. Sequences longer than
-            ``M`` are truncated with a warning; they do not decode.
+            ``M`` are truncated with a warning; they do not decode. An empty
+            batch (``[0, ..., D]``) gives empty ids.
 
         Raises:
-            ValueError: a wrong trailing shape, no sequence at all (an empty
-                batch), or non-finite values.
+            ValueError: a wrong trailing shape, or non-finite values.
         """
         x = _as_numpy(actions)
         lead = self._check_shape(x.shape)
-        if x.size == 0:
-            raise ValueError(f"encode: actions of shape {tuple(x.shape)} hold no sequence; expected at least one")
+        if x.size == 0:  # an empty batch: empty ids, as decode takes them
+            shape = (*lead, self.max_tokens)
+            return torch.full(shape, self.pad_id, dtype=torch.int64), torch.zeros(shape, dtype=torch.bool)
         if not np.isfinite(x).all():
             raise ValueError(f"encode: actions contain non-finite values (shape {x.shape})")
         x = x.reshape(-1, self.time_steps, self.action_dim)
@@ -341,12 +342,16 @@ class FASTActionTokenizer:
         for path in (config, bpe):
             if not path.is_file():
                 raise FileNotFoundError(f"{path} not found: {directory} holds no saved FASTActionTokenizer")
-        try:
-            state = json.loads(config.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{config} is not valid JSON ({err})") from err
+        texts = {}
+        for path in (config, bpe):
+            try:
+                texts[path] = path.read_text()
+                json.loads(texts[path])
+            except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise ValueError(f"{path} is not valid JSON ({err}): a truncated or overwritten file") from err
+        state = json.loads(texts[config])
         if isinstance(state, dict):
-            state["bpe"] = bpe.read_text()
+            state["bpe"] = texts[bpe]
         return cls.from_state_dict(state, source=str(config))
 
     def __repr__(self) -> str:

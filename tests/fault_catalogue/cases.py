@@ -269,7 +269,7 @@ def _stale_cache(edit: Callable[[Path], None], stages: tuple[str, ...]):
         def fresh() -> str | None:
             stale = [s for s in stages if _fingerprints(ws.path("run") / "checkpoint.pt")[s] == shared[s]]
             return f"reused the stale {stale} cache of the unchanged manifest" if stale else None
-        return either(result, fresh, "cache")
+        return either(result, fresh, ("cache", "changed"))  # or refused: the data changed after collection
     return run
 
 
@@ -314,7 +314,7 @@ def _(ws):
     def fresh() -> str | None:
         a, b = (_fingerprints(ws.path(run) / "checkpoint.pt")["tokenizer"] for run in ("run-first", "run-second"))
         return "the second dataset reused the first's tokenizer cache" if a == b else None
-    return either(result, fresh, "cache")
+    return either(result, fresh, ("cache", "changed"))
 
 
 @case("unchanged-copy-reuses-cache", 2, "a byte-identical copy of a dataset reuses its stage caches")
@@ -1240,8 +1240,13 @@ def _(ws):
     kw = dict(max_steps=3, progress=False, env_kwargs={"image_size": 8}, out_dir=out)
 
     def resumed() -> str | None:
-        evaluate(make_expert, "point_mass-easy", 1, **kw)
-        again = evaluate(make_expert, "point_mass-easy", 2, **{**kw, "out_dir": out})
+        evaluate(make_expert, "point_mass-easy", 2, **kw)
+        log = out / "episodes.jsonl"
+        lines = log.read_text().splitlines(keepends=True)
+        log.write_text("".join(lines[:-1]))  # interrupted before its last episode was logged
+        again = evaluate(make_expert, "point_mass-easy", 2, resume=True, **kw)
+        if log.read_text().splitlines(keepends=True)[:-1] != lines[:-1]:
+            return "the logged episodes were rewritten"
         return None if again["tasks"]["point_mass-easy"]["episodes"] == 2 else "wrong episode count"
     return expect_works(resumed)
 

@@ -163,7 +163,7 @@ class TestFitAndPersistence:
             FASTActionTokenizer.load(tmp_path / "foreign")
         point_tok.save(tmp_path / "broken")
         (tmp_path / "broken" / "bpe.json").write_text("{not json")
-        with pytest.raises(ValueError, match="corrupted"):
+        with pytest.raises(ValueError, match=r"bpe\.json is not valid JSON"):
             FASTActionTokenizer.load(tmp_path / "broken")
 
     @pytest.mark.parametrize(
@@ -179,6 +179,14 @@ class TestFitAndPersistence:
         with pytest.raises(ValueError, match=match):
             FASTActionTokenizer.fit(data, **kwargs)
 
+    def test_an_empty_batch_encodes_to_empty_ids_and_decodes_back(self, point_tok, chunk_tok):
+        for tok, actions in ((point_tok, torch.zeros(0, 4)), (chunk_tok, torch.zeros(2, 0, 8, 3))):
+            ids, mask = tok.encode(actions)
+            assert ids.shape == mask.shape == (*actions.shape[:-1 if tok is point_tok else -2], tok.max_tokens)
+            assert not mask.any()
+            decoded, ok = tok.decode(ids, mask)
+            assert decoded.shape == actions.shape and ok.shape == actions.shape[:-1 if tok is point_tok else -2]
+
     def test_encode_bad_input(self, point_tok, chunk_tok):
         with pytest.raises(ValueError, match=r"trailing shape \(4,\)"):
             point_tok.encode(torch.zeros(3, 5))
@@ -186,10 +194,6 @@ class TestFitAndPersistence:
             chunk_tok.encode(torch.zeros(3, 3))
         with pytest.raises(ValueError, match="non-finite"):
             point_tok.encode(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
-        with pytest.raises(ValueError, match=r"actions of shape \(0, 4\) hold no sequence"):
-            point_tok.encode(torch.zeros(0, 4))
-        with pytest.raises(ValueError, match=r"actions of shape \(2, 0, 8, 3\) hold no sequence"):
-            chunk_tok.encode(torch.zeros(2, 0, 8, 3))
         with pytest.raises(ValueError, match="same shape"):
             point_tok.decode(torch.zeros(2, 8, dtype=torch.long), torch.zeros(2, 7, dtype=torch.bool))
 
