@@ -285,7 +285,8 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
 
 def _check_fits_dataset(cfg: TrainConfig, dataset: DemonstrationDataset, *, batch: bool) -> None:
     """Refuse what the stages or the default buffer (``batch``) would fail on, before any of them runs: stride-2
-    stages that do not divide the dataset's frames, a batch larger than its training windows (one per step)."""
+    stages that do not divide the dataset's frames, a VAE batch larger than its frames, a batch larger than its
+    training windows (one per step)."""
     size = dataset.manifest.image_size
     stages = {"vae.stages": cfg.vae.stages}
     if cfg.features.target_encoder == "conv":
@@ -294,6 +295,9 @@ def _check_fits_dataset(cfg: TrainConfig, dataset: DemonstrationDataset, *, batc
         if size % 2**value:
             raise RunRefused(f"{key}={value}: the dataset's {size} px frames are not a multiple of 2**{value}; "
                              f"lower it ({dataset.path})")
+    if cfg.vae.batch_size > len(dataset):  # the VAE stage draws its batches from the dataset's frames
+        raise RunRefused(f"vae.batch_size={cfg.vae.batch_size} exceeds the {len(dataset)} frames of {dataset.path}; "
+                         f"use at most {len(dataset)}")
     if batch and cfg.optim.batch_size > len(dataset):
         raise RunRefused(f"optim.batch_size={cfg.optim.batch_size} exceeds the {len(dataset)} training windows "
                          f"(steps) of {dataset.path}; use at most {len(dataset)}")

@@ -56,7 +56,8 @@ def test_bad_stage_settings_and_corrupt_checkpoints_are_refused_before_any_stage
             f"run_dir={tmp_path / 'run'}", "progress=false", "vae.steps=2", "optim.steps=2"]
     for bad, message in [("vae.stages=5", "vae.stages=5: the dataset's 16 px frames are not a multiple of 2**5"),
                          ("features.target_stages=5", "features.target_stages=5: the dataset's 16 px frames"),
-                         ("optim.batch_size=100000", "optim.batch_size=100000 exceeds the 55 training windows")]:
+                         ("optim.batch_size=100000", "optim.batch_size=100000 exceeds the 55 training windows"),
+                         ("vae.batch_size=100000", "vae.batch_size=100000 exceeds the 55 frames")]:
         assert main(base + [bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("aed-rl train: ") and message in err and err.count("\n") == 1
