@@ -207,18 +207,33 @@ def main(argv: list[str] | None = None) -> int:
 def _run(command: str, run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
     """Run one sub-command; bad input (``ValueError``, a missing file), a full disk and a dead worker
     process end in one line on stderr naming the file, key or argument, with exit 2 (1 for a full disk
-    or a dead worker), never a traceback (unless ``AED_RL_TRACEBACK=1``)."""
-    from aed_rl.collectors.workers import WorkerDied
-    from aed_rl.files import DiskFull
-
+    or a dead worker), never a traceback (unless ``AED_RL_TRACEBACK=1``); anything else is a bug and raises."""
     try:
         return run(args)
-    except (ValueError, FileNotFoundError, DiskFull, WorkerDied) as err:
-        if os.environ.get(TRACEBACK_ENV) == "1":
+    except Exception as err:
+        refusal = _refusal(err)
+        if refusal is None or os.environ.get(TRACEBACK_ENV) == "1":
             raise
-        message = str(err).strip().replace("\n", " ") or type(err).__name__
+        message, code = refusal
         print(f"aed-rl {command}: {message}", file=sys.stderr)
-        return 1 if isinstance(err, (DiskFull, WorkerDied)) else 2
+        return code
+
+
+def _refusal(err: Exception) -> tuple[str, int] | None:
+    """``(one-line message, exit code)`` for an error of the input or of the machine; ``None`` for a bug."""
+    from aed_rl.collectors.workers import WorkerDied
+    from aed_rl.files import DiskFull, disk_full_cause
+
+    def one_line(e: BaseException) -> str:
+        return str(e).strip().replace("\n", " ") or type(e).__name__
+
+    if isinstance(err, (DiskFull, WorkerDied)):
+        return one_line(err), 1
+    if (full := disk_full_cause(err)) is not None:
+        return f"disk full: {one_line(full)}", 1
+    if isinstance(err, (ValueError, FileNotFoundError)):
+        return one_line(err), 2
+    return None
 
 
 if __name__ == "__main__":

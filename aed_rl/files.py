@@ -20,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "require_free_space",
-           "disk_full_as_error"]
+           "disk_full_as_error", "disk_full_cause"]
 
 LOCK_NAME = ".lock"
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
@@ -105,7 +105,7 @@ def require_free_space(path: str | os.PathLike, nbytes: int, what: str) -> None:
         raise DiskFull(f"disk full: {what} needs {nbytes / 1e9:.3g} GB in {path}, {free / 1e9:.3g} GB are free")
 
 
-def _disk_full_error(err: BaseException | None) -> BaseException | None:
+def disk_full_cause(err: BaseException | None) -> BaseException | None:
     """The error in ``err``'s chain that says the disk is full, or ``None``."""
     # torch.save reports a failed write as a RuntimeError from its zip writer, without the errno, or (into a
     # file object) as an ``inline_container.cc`` one raised while handling the write's OSError; a memmap that
@@ -127,7 +127,7 @@ def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
     except DiskFull:
         raise
     except (OSError, RuntimeError) as err:
-        full = _disk_full_error(err)
+        full = disk_full_cause(err)
         if full is None:
             raise
         raise DiskFull(f"disk full (or file-size limit) while writing {path}: "

@@ -171,7 +171,8 @@ class DatasetWriter:
         rows.set(STEP_KEY, torch.arange(T))
         if self._storage.initialized:
             self._reserve(n, T)
-        self._storage.set(torch.arange(n, n + T), rows)
+        with disk_full_as_error(self.path / self.manifest.storage):  # the first episode creates the files
+            self._storage.set(torch.arange(n, n + T), rows)
         actions = rows.get(ACTION_KEY)
         self._action_min = torch.minimum(self._action_min, actions.amin(0))
         self._action_max = torch.maximum(self._action_max, actions.amax(0))
