@@ -70,27 +70,28 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval_args(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors._arguments import int_at_least
     from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
 
     parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
     parser.add_argument("--tasks", default=None,
                         help="task names or groups, comma separated (default: the checkpoint's training tasks)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
+    parser.add_argument("--episodes", type=int_at_least(1), default=10, help="evaluation episodes per task")
     parser.add_argument("--out", default=None, help="results directory (default: eval/ beside the checkpoint)")
     parser.add_argument("--resume", action="store_true",
                         help="finish the interrupted evaluation in --out (same checkpoint and settings): its "
                              "finished episodes are kept, not rerun; without it, an --out holding episodes is refused")
-    parser.add_argument("--videos", type=int, default=0, help="videos of the first N episodes of each task")
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
-    parser.add_argument("--task-set-seed", type=int, default=EVAL_TASK_SET_SEED,
+    parser.add_argument("--videos", type=int_at_least(0), default=0, help="videos of the first N episodes of each task")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="evaluation seed")
+    parser.add_argument("--task-set-seed", type=int_at_least(0), default=EVAL_TASK_SET_SEED,
                         help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
-    parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the env's)")
-    parser.add_argument("--execute-steps", type=int, default=None,
+    parser.add_argument("--max-steps", type=int_at_least(1), default=None, help="step limit (default: the env's)")
+    parser.add_argument("--execute-steps", type=int_at_least(1), default=None,
                         help="actions executed per predicted chunk before replanning (default: the training config's)")
-    parser.add_argument("--euler-steps", type=int, default=None,
+    parser.add_argument("--euler-steps", type=int_at_least(1), default=None,
                         help="flow-matching Euler steps K per chunk (default: the training config's)")
-    parser.add_argument("--workers", type=int, default=1, help="processes with one torch thread each")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--workers", type=int_at_least(1), default=1, help="processes with one torch thread each")
+    parser.add_argument("--threads", type=int_at_least(1), default=1,
                         help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
                              "and oversubscribed cores slow it down many times)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -105,8 +106,6 @@ def _eval(args: argparse.Namespace) -> int:
     from aed_rl.collectors.evaluation import evaluate
     from aed_rl.trainers import load_policy
 
-    if args.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
                                                        ("steps", args.euler_steps)) if value is not None}

@@ -94,14 +94,20 @@ def test_eval_resume_finishes_an_interrupted_evaluation_of_the_same_checkpoint_o
     assert "logged under other settings (policy_settings differ)" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flag, value, least", [
+    ("--threads", "0", 1), ("--episodes", "0", 1), ("--max-steps", "0", 1), ("--videos", "-1", 0),
+    ("--workers", "0", 1), ("--seed", "-1", 0), ("--task-set-seed", "-1", 0), ("--euler-steps", "0", 1),
+    ("--execute-steps", "0", 1), ("--episodes", "ten", 1),
+])
+def test_eval_refuses_out_of_range_flags_naming_them(tmp_path, capsys, flag, value, least):
+    with pytest.raises(SystemExit) as exit_:
+        main(["eval", str(tmp_path / "ckpt.pt"), flag, value])
+    assert exit_.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # argparse: the usage, then this line
+    assert last == f"aed-rl eval: error: argument {flag}: expected an int >= {least}, got {value!r}"
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["--threads", "0"], "--threads must be >= 1, got 0"),
-    (["--episodes", "0"], "episodes_per_task must be an int >= 1, got 0"),
-    (["--max-steps", "0"], "max_steps must be None or an int >= 1, got 0"),
-    (["--videos", "-1"], "video_episodes must be an int >= 0, got -1"),
-    (["--workers", "0"], "workers must be an int >= 1, got 0"),
-    (["--seed", "-1"], "seed must be an int >= 0, got -1"),
-    (["--task-set-seed", "-1"], "task_set_seed must be an int >= 0, got -1"),
     (["--tasks", "point_mass-easy"], "trained with action size 4, but the env of 'point_mass-easy' has 2"),
     (["--out", "FILE"], "is a file; aed-rl eval expected a directory"),
     (["--tasks", ""], "no task given"),

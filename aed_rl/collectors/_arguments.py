@@ -1,7 +1,9 @@
 """Argument checks shared by collection and evaluation: one ``ValueError`` naming the argument."""
 from __future__ import annotations
 
-__all__ = ["check_int"]
+import argparse
+
+__all__ = ["check_int", "int_at_least"]
 
 
 def check_int(what: str, name: str, value, least: int, *, optional: bool = False) -> None:
@@ -17,3 +19,25 @@ def check_int(what: str, name: str, value, least: int, *, optional: bool = False
         return
     if not isinstance(value, int) or isinstance(value, bool) or value < least:
         raise ValueError(f"{what}: {name} must be {'None or ' * optional}an int >= {least}, got {value!r}")
+
+
+def int_at_least(least: int):
+    """An ``argparse`` ``type=`` for ints ``>= least``: a bad value is refused naming the flag.
+
+    Examples:
+        >>> import argparse
+        >>> parser = argparse.ArgumentParser()
+        >>> _ = parser.add_argument("--videos", type=int_at_least(0))
+        >>> parser.parse_args(["--videos", "2"]).videos
+        2
+    """
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < least:
+            raise argparse.ArgumentTypeError(f"expected an int >= {least}, got {text!r}")
+        return value
+    parse.__name__ = f"int >= {least}"
+    return parse

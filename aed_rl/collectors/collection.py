@@ -245,18 +245,17 @@ def collect_demonstrations(
     """
     tasks = resolve_tasks(tasks)
     _check_arguments(episodes_per_task, image_size, max_steps, post_success_steps, action_noise, seed, workers)
+    start = time.perf_counter()
+    dims = _suite_dims(tasks, image_size, max_steps)  # refused before anything is written
     path = Path(path)
     with exclusive_directory(path, "aed-rl collect"):
-        return _collect(tasks, episodes_per_task, path, image_size=image_size, max_steps=max_steps,
+        return _collect(tasks, dims, episodes_per_task, path, image_size=image_size, max_steps=max_steps,
                         post_success_steps=post_success_steps, action_noise=action_noise, seed=seed,
-                        workers=workers, progress=progress)
+                        workers=workers, progress=progress, start=start)
 
 
-def _collect(tasks: list[str], episodes_per_task: int, path: Path, *, image_size: int, max_steps: int | None,
-             post_success_steps: int, action_noise: float, seed: int, workers: int | None,
-             progress: bool) -> CollectionReport:
-    """:func:`collect_demonstrations` once its arguments are checked and ``path`` is locked."""
-    start = time.perf_counter()
+def _suite_dims(tasks: list[str], image_size: int, max_steps: int | None) -> list[dict]:
+    """Each task's sizes, cameras and step limit; ``ValueError`` unless all share action and state sizes."""
     # Every Meta-World task has the same sizes, cameras and step limit: build one env for them all.
     first_mw = next((t for t in tasks if t in METAWORLD_INSTRUCTIONS), None)
     mw_dims = _probe_dims(first_mw, image_size, max_steps) if first_mw else None
@@ -268,6 +267,13 @@ def _collect(tasks: list[str], episodes_per_task: int, path: Path, *, image_size
                              f"{d['action_dim']}/{d['state_dim']}"
                              f" but {tasks[0]!r} has {dims[0]['action_dim']}/{dims[0]['state_dim']}; "
                              "collect one suite per dataset")
+    return dims
+
+
+def _collect(tasks: list[str], dims: list[dict], episodes_per_task: int, path: Path, *, image_size: int,
+             max_steps: int | None, post_success_steps: int, action_noise: float, seed: int, workers: int | None,
+             progress: bool, start: float) -> CollectionReport:
+    """:func:`collect_demonstrations` once its arguments and tasks are checked and ``path`` is locked."""
     # an episode is rolled out for at most its env's step limit plus the post-success steps
     capacity = episodes_per_task * sum(d["max_steps"] + post_success_steps for d in dims)
     writer = DatasetWriter(path, tasks=tasks, instructions=[d["instruction"] for d in dims],

@@ -121,9 +121,13 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
 
     def build(directory: Path) -> None:
         inputs = history_inputs(dataset, cfg)
-        tokenizer = FASTActionTokenizer.fit(inputs.flatten(0, 1), scale=cfg.tokenizer.scale,
-                                            vocab_size=mc.dictionary_size, max_tokens=mc.max_tokens,
-                                            min_frequency=cfg.tokenizer.min_frequency)
+        try:
+            tokenizer = FASTActionTokenizer.fit(inputs.flatten(0, 1), scale=cfg.tokenizer.scale,
+                                                vocab_size=mc.dictionary_size, max_tokens=mc.max_tokens,
+                                                min_frequency=cfg.tokenizer.min_frequency)
+        except ValueError as err:  # name the config keys behind fit's arguments
+            raise ValueError(f"tokenizer stage: {err} (vocab_size is model.dictionary_size={mc.dictionary_size}, "
+                             f"scale is tokenizer.scale={cfg.tokenizer.scale})") from err
         ids, mask = tokenizer.encode(inputs)
         tokenizer.save(directory / "tokenizer")
         TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
