@@ -542,10 +542,9 @@ def _(ws):
 def _(ws):
     ds = ws.dataset(cache=False)
     verdict = judge_refusal(_cli_subprocess(ws.train_args(ds), 60_000), "disk full", "cache", code=1)
-    partial = [p.name for p in (ds / "cache").glob("*")] if (ds / "cache").exists() else []
-    complete = [name for name in partial if not name.startswith(".")]
-    if any(not (ds / "cache" / name / "stage.json").exists() for name in complete):
-        return Verdict(Outcome.LOST, f"a cache directory without stage.json: {complete}")
+    stages = [p for p in (ds / "cache").glob("*") if p.is_dir() and not p.name.startswith(".")]  # not sidecars
+    if half := [p.name for p in stages if not (p / "stage.json").exists()]:
+        return Verdict(Outcome.LOST, f"a cache directory without stage.json: {half}")
     return verdict
 
 
@@ -1018,8 +1017,17 @@ case("train-vae-stages-5", 11, "train with vae.stages=5 on 16 px frames: refused
     _late_config("vae.stages=5", token="stages"))
 case("train-target-stages-9", 11, "train with features.target_stages=9 on 16 px frames: refused before any stage")(
     _late_config("features.target_stages=9", token="stages"))
-case("train-dictionary-too-small", 11, "train with model.dictionary_size=2 (FAST cannot fit): refused before "
-     "the VAE trains")(_late_config("model.dictionary_size=2", token="dictionary_size"))
+@case("train-dictionary-too-small", 11, "train with model.dictionary_size=2 (FAST cannot fit): refused before "
+      "the VAE trains, no stage artefact left")
+def _(ws):
+    # the symbols FAST must fit depend on the data (known once it is quantised): the tokenizer stage refuses it,
+    # first of the stages; only the cache's hash sidecar may be written by then
+    ds = ws.dataset(cache=False)
+    verdict = refused(ws.train_args(ds, "run", "model.dictionary_size=2"), "dictionary_size")
+    stages = [p.name for p in (ds / "cache").glob("*") if p.is_dir()] if (ds / "cache").exists() else []
+    if verdict.outcome is Outcome.CLEAR and stages:
+        return Verdict(Outcome.UNCLEAR, f"refused, but only after writing the stages {stages}: {verdict.detail}")
+    return verdict
 
 
 def _tokenizer():
@@ -1361,19 +1369,23 @@ for _mode in ("none", "sum", "mean"):
          "per-sample semantics")(_reduction(_mode))
 
 
+def _loss_and_batch(loss_kind: str):
+    """``(loss, batch [4])``: the stand-in flow-matching loss, or the AED loss over the tiny model."""
+    if loss_kind == "flow_matching":
+        loss, make = _stand_in_fm()
+        return loss, make(4)
+    from aed_rl.objectives import LossConfig, make_aed_loss
+
+    model, td = _model_and_batch((4,))
+    return make_aed_loss(model, LossConfig()), td
+
+
 def _mask_ignored(loss_kind: str):
     def run(ws: Workspace) -> Verdict:
         import torch
 
         def excluded() -> str | None:
-            if loss_kind == "flow_matching":
-                loss, make = _stand_in_fm()
-                td = make(4)
-            else:
-                from aed_rl.objectives import LossConfig, make_aed_loss
-
-                model, td = _model_and_batch((4,))
-                loss = make_aed_loss(model, LossConfig())
+            loss, td = _loss_and_batch(loss_kind)
             mask = torch.tensor([True, True, False, False])
             results = []
             for fill in (0.0, 1e3):
@@ -1399,14 +1411,7 @@ case("aed-loss-collector-mask", 14, "AEDLoss leaves rows with ('collector', 'mas
 def _select_out_keys(loss_kind: str):
     def run(ws: Workspace) -> Verdict:
         def selected() -> str | None:
-            if loss_kind == "flow_matching":
-                loss, make = _stand_in_fm()
-                td = make(4)
-            else:
-                from aed_rl.objectives import LossConfig, make_aed_loss
-
-                model, td = _model_and_batch((4,))
-                loss = make_aed_loss(model, LossConfig())
+            loss, td = _loss_and_batch(loss_kind)
             loss.select_out_keys("loss_action_fm")
             keys = sorted(map(str, loss(td).keys()))
             return None if keys == ["loss_action_fm"] else f"output keys {keys}"
