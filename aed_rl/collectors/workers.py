@@ -44,5 +44,11 @@ def worker_pool(workers: int, what: str, initializer: Callable[..., None],
         raise WorkerDied(f"{what}: a worker process died (a crash outside Python such as a MuJoCo abort or a "
                          "kill, or a script that starts workers without `if __name__ == '__main__':`); "
                          "rerun with one worker to see the error") from err
+    except BaseException:
+        # the block failed (an error, Ctrl-C): stop the workers' running jobs too, or the interpreter's exit
+        # would wait for them (Python 3.11 has no public ``terminate_workers``)
+        for process in list((pool._processes or {}).values()):
+            process.terminate()
+        raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)

@@ -134,8 +134,9 @@ def open_memmap(directory: str | os.PathLike, rows: int | None = None) -> Tensor
             ``None`` keeps all. Only the kept rows are checked for finite values.
 
     Returns:
-        TensorDict ``[rows, ...]``: each tensor maps its file copy-on-write (nothing is read up front,
-        nothing is ever written back).
+        TensorDict ``[rows, ...]``: each tensor maps its file copy-on-write (nothing is ever written back;
+        the frames, uint8, are paged in only when read, while the float tensors are read once for the
+        finite-value check).
 
     Raises:
         ValueError: as :func:`check_memmap`; when the directory holds fewer than ``rows`` rows; or naming
@@ -208,13 +209,13 @@ def content_hashes(directory: str | os.PathLike, rows: int, memo: str | os.PathL
         if time.time_ns() - stat.st_mtime_ns > _SETTLED_NS:
             remembered[where], changed = {"stat": ident, "sha256": hashes[name]}, True
     if memo_file is not None and changed:
+        tmp = memo_file.with_name(f".{memo_file.name}.{os.getpid()}.tmp")
         try:
             memo_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = memo_file.with_name(f".{memo_file.name}.{os.getpid()}.tmp")
             tmp.write_text(json.dumps(remembered, indent=1))
             os.replace(tmp, memo_file)
         except OSError:
-            pass
+            tmp.unlink(missing_ok=True)
     return hashes
 
 

@@ -342,16 +342,15 @@ class FASTActionTokenizer:
         for path in (config, bpe):
             if not path.is_file():
                 raise FileNotFoundError(f"{path} not found: {directory} holds no saved FASTActionTokenizer")
-        texts = {}
+        parsed = {}
         for path in (config, bpe):
             try:
-                texts[path] = path.read_text()
-                json.loads(texts[path])
+                parsed[path] = json.loads(path.read_text())
             except (UnicodeDecodeError, json.JSONDecodeError) as err:
                 raise ValueError(f"{path} is not valid JSON ({err}): a truncated or overwritten file") from err
-        state = json.loads(texts[config])
+        state = parsed[config]
         if isinstance(state, dict):
-            state["bpe"] = texts[bpe]
+            state["bpe"] = bpe.read_text()
         return cls.from_state_dict(state, source=str(config))
 
     def __repr__(self) -> str:

@@ -266,11 +266,14 @@ class MotionAwareTransitionLoss(AEDLossModule):
         start, span = self.interval_sampler.sample(self.num_frames(tensordict))
         losses, valid = self.sample_losses(tensordict, start, span)
         mse = losses.mean() if losses.numel() else losses.new_zeros(())
-        per_sample = losses.new_zeros(valid.shape)
-        per_sample[valid] = losses
-        loss = self._reduce(per_sample, valid)
-        if self.reduction == "none":
-            loss = loss.reshape(tensordict.batch_size)
+        if self.reduction == "mean":
+            loss = mse  # the mean over the valid samples, summed in their order (as before the reductions)
+        else:
+            per_sample = losses.new_zeros(valid.shape)
+            per_sample[valid] = losses
+            loss = self._reduce(per_sample, valid)
+            if self.reduction == "none":
+                loss = loss.reshape(tensordict.batch_size)
         span_mean = span[valid].float().mean() if valid.any() else torch.zeros((), device=span.device)
         return TensorDict(
             {

@@ -85,7 +85,7 @@ def test_task_names_are_checked(tmp_path):
         resolve_tasks("reach-v2,push-v3")
     with pytest.raises(ValueError, match="one suite per dataset"):
         collect_demonstrations("reach-v3,point_mass-easy", 1, tmp_path / "ds", progress=False)
-    assert [p.name for p in (tmp_path / "ds").iterdir()] == [".lock"]
+    assert not (tmp_path / "ds").exists()  # refused before the directory is made
 
 
 @pytest.mark.parametrize("kwargs, match", [
