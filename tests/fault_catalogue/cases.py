@@ -33,7 +33,7 @@ from .fixtures import (
     write_value,
 )
 from .judge import (
-    REPO_ROOT,
+    SUBPROCESS_PATH,
     Outcome,
     Run,
     Verdict,
@@ -370,7 +370,7 @@ def _(ws):
     ds = ws.dataset()
     run = ws.path("shared-run")
     first = subprocess.Popen([sys.executable, "-m", "aed_rl.cli", *ws.train_args(ds, run.name, "optim.steps=150")],
-                             env=dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1"),
+                             env=dict(os.environ, PYTHONPATH=SUBPROCESS_PATH, OMP_NUM_THREADS="1"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import hashlib
+import importlib.util
 import io
 import os
 import re
@@ -41,10 +42,13 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 __all__ = ["Outcome", "Verdict", "Run", "run_cli", "run_subprocess", "judge_refusal", "expect_error",
-           "expect_works", "snapshot", "changed_files", "REPO_ROOT"]
+           "expect_works", "snapshot", "changed_files", "REPO_ROOT", "SUBPROCESS_PATH"]
 
-#: The checkout whose ``aed_rl`` this catalogue tries (subprocesses import the same one).
+#: This catalogue's checkout, and the one whose ``aed_rl`` it tries (the one this process imported:
+#: another checkout's under ``PYTHONPATH``, to measure it); subprocesses import the same.
 REPO_ROOT = Path(__file__).resolve().parents[2]
+AED_RL_ROOT = Path(importlib.util.find_spec("aed_rl").origin).resolve().parents[1]
+SUBPROCESS_PATH = os.pathsep.join(dict.fromkeys(map(str, (AED_RL_ROOT, REPO_ROOT))))
 
 
 class Outcome(str, enum.Enum):
@@ -107,10 +111,10 @@ def run_subprocess(argv: Sequence[str], *, timeout: float, file_size_limit: int 
         if memory_limit is not None:
             resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
 
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), OMP_NUM_THREADS="1")
+    env = dict(os.environ, PYTHONPATH=SUBPROCESS_PATH, OMP_NUM_THREADS="1")
     env.pop("AED_RL_TRACEBACK", None)
     start = time.perf_counter()
-    process = subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO_ROOT, env=env,
+    process = subprocess.Popen([sys.executable, *map(str, argv)], cwd=AED_RL_ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=limits)
     try:
         if on_start is not None:
