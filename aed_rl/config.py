@@ -1,6 +1,6 @@
 """Typed, validated size presets for the AED world action model.
 
-Three presets (DESIGN.md Sec. 2):
+Three presets:
 
 - ``tiny``: unit tests, seconds on a CPU;
 - ``cpu``: the default job, minutes on 2 cores;

@@ -1,4 +1,4 @@
-"""Latency and peak memory of one action chunk (paper Tab. latency; DESIGN.md Sec. 1).
+"""Latency and peak memory of one action chunk (paper Tab. latency).
 
 At a preset (default ``cpu``), batch 1, for K Euler steps in {1, 4, 10, 15},
 with and without the AED prefix (``prefix="aed"`` vs ``"none"``, i.e. the

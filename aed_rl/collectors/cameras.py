@@ -7,7 +7,7 @@ was bound last, or black frames).
 
 Shadows, reflections and multisampling are switched off: on a CPU (Mesa) the
 4096-px shadow map and the multisampled buffer dominate the cost of a 64-px
-frame (DESIGN.md Sec. 5: 166 ms -> 11-15 ms for two views).
+frame (measured here: 166 ms -> 11-15 ms for two views).
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Experts run through the TorchRL envs with ``env.rollout``; only successful
 episodes are kept, each recorded a few steps past its first success (so the
-final approach is in the data, DESIGN.md Sec. 7). Episodes are collected in
+final approach is in the data). Episodes are collected in
 worker processes with one torch thread each (two 2-thread processes on two
 cores thrash) and written by the parent through the public
 :class:`aed_rl.data.DatasetWriter`: collectors know the writer's API, never

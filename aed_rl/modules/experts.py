@@ -1,4 +1,4 @@
-"""Video and action experts as a mixture of transformers (DESIGN.md Sec. 1, Fast-WAM).
+"""Video and action experts as a mixture of transformers (as in Fast-WAM).
 
 Each layer: each expert computes its own Q/K/V (adaLN-modulated pre-norm,
 per-head RMS QK-norm); ONE attention runs over the concatenated

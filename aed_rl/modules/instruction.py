@@ -1,6 +1,6 @@
 """Instruction encoders: text -> embeddings ``[T_c, d_c]``, cached per unique instruction.
 
-Frozen and precomputed (DESIGN.md Sec. 2): the dataset stores each task's
+Frozen and precomputed: the dataset stores each task's
 embedding; the policy looks live instructions up through the same cache.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Flow-matching sampler: K Euler steps from tau=1 (noise) to tau=0 (data) (DESIGN.md Sec. 1)."""
+"""Flow-matching sampler: K Euler steps from tau=1 (noise) to tau=0 (data)."""
 from __future__ import annotations
 
 import torch

@@ -2,7 +2,7 @@
 
 Trained on the dataset's frames (:meth:`ConvVideoVAE.loss`), then frozen
 (:meth:`ConvVideoVAE.freeze`); its latents are computed once and stored with
-the dataset (DESIGN.md Sec. 2), and the policy encodes live frames with it.
+the dataset, and the policy encodes live frames with it.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The assembled AED world action model (paper Sec. 3, Alg. 1; DESIGN.md Sec. 1)."""
+"""The assembled AED world action model (paper Sec. 3, Alg. 1)."""
 from __future__ import annotations
 
 import dataclasses

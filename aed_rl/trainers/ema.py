@@ -2,7 +2,7 @@
 
 Flow-matching and diffusion policies roll out markedly better from an EMA of
 their weights than from the last iterate (Diffusion Policy, Chi et al. 2023);
-the paper leaves it out, the reference recipe of DESIGN.md §7 used 0.999.
+the paper leaves it out; 0.999 is the usual decay of such recipes.
 Built on ``torch.optim.swa_utils.AveragedModel``; the decay is warmed up as
 ``min(decay, (1 + n) / (10 + n))`` after ``n`` updates, so the average is not
 dominated by the random initial weights in short runs.
