@@ -152,13 +152,13 @@ def _analyze(args: argparse.Namespace) -> int:
 
 
 def _experiment_args(parser: argparse.ArgumentParser) -> None:
-    from aed_rl.trainers.experiment import add_experiment_arguments
+    from aed_rl.experiment import add_experiment_arguments
 
     add_experiment_arguments(parser)
 
 
 def _experiment(args: argparse.Namespace) -> int:
-    from aed_rl.trainers.experiment import run_experiment_command
+    from aed_rl.experiment import run_experiment_command
 
     return run_experiment_command(args)
 

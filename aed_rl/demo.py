@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 
 from aed_rl.objectives import LossConfig
 from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TrainConfig, VAEConfig
-from aed_rl.trainers.experiment import DatasetSpec, EvalSpec, collect_dataset, evaluate_checkpoint, train_to_budget
+from aed_rl.experiment import DatasetSpec, EvalSpec, collect_dataset, evaluate_checkpoint, train_to_budget
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 

@@ -5,6 +5,8 @@
   directory is refused instead of silently overwriting the first. The lock dies
   with its process: a killed run leaves no stale lock.
 * :func:`require_free_space` refuses a write that cannot fit before it starts.
+* :func:`write_text_atomic` writes a text file through a temporary one renamed into place, so a killed
+  run never leaves half a file.
 * :func:`disk_full_as_error` turns the errors a full disk raises deep inside
   NumPy, tensordict or ``torch.save`` (``ENOSPC``, ``EFBIG``, torch's
   ``PytorchStreamWriter failed writing``) into one :class:`DiskFull` naming the path.
@@ -15,12 +17,13 @@ import errno
 import fcntl
 import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "require_free_space",
-           "disk_full_as_error", "disk_full_cause"]
+           "disk_full_as_error", "disk_full_cause", "write_text_atomic"]
 
 LOCK_NAME = ".lock"
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
@@ -132,3 +135,24 @@ def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
             raise
         raise DiskFull(f"disk full (or file-size limit) while writing {path}: "
                        f"{str(full).splitlines()[0] if str(full) else type(full).__name__}") from err
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same directory, then rename it into place.
+
+    Examples:
+        >>> import tempfile
+        >>> write_text_atomic(tempfile.mkdtemp() + "/a/b.txt", "hi").read_text()
+        'hi'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -11,16 +11,16 @@
 - :mod:`~aed_rl.analysis.significance`: two evaluations compared, episode by episode where they
   ran the same episodes (``aed-rl compare``).
 """
+from aed_rl.collectors.success import TaskResult, summarize, wilson_interval, write_results  # re-exported
 from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
 from aed_rl.analysis.end_states import EndState, end_state_table, end_states, plot_end_states
 from aed_rl.analysis.retrieval import RetrievalFrequency, group_coverage, plot_retrieval_heatmap, retrieval_frequency
 from aed_rl.analysis.similarity import SkillSimilarity, cross_task_similarity, plot_skill_similarity, skill_similarity
 from aed_rl.analysis.skills import SKILLS, label_dataset, label_episode, skill_family
-from aed_rl.analysis.success import TaskResult, summarize, wilson_interval, write_results
 from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_marginal, window_sampling_table
 
-#: Names imported on first use so that ``aed_rl.analysis.success`` stays light for the collectors:
-#: those that need the trainers (checkpoint loading) or scipy.stats.
+#: Names imported on first use, so that importing the package stays light: those that need the trainers
+#: (checkpoint loading) or scipy.stats.
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
          "history_reliance": "history_reliance", "input_reliance": "history_reliance", "run_analyses": "report",
          "compare_evaluations": "significance", "mcnemar_exact_p": "significance",

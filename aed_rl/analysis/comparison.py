@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aed_rl.analysis.significance import compare_evaluations, format_p
-from aed_rl.analysis.success import TaskResult, summarize
+from aed_rl.collectors.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
 

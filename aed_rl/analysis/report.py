@@ -28,7 +28,7 @@ import torch
 
 from aed_rl.analysis.checkpoint_windows import CheckpointWindows, load_checkpoint_windows
 from aed_rl.analysis.composition import composition_analysis, plot_composition, transition_status
-from aed_rl.analysis.files import write_text_atomic
+from aed_rl.files import write_text_atomic
 from aed_rl.analysis.history_reliance import history_reliance, input_reliance
 from aed_rl.analysis.reconstruction import episode_middles, plot_reconstructions, reconstruction_errors
 from aed_rl.analysis.retrieval import plot_retrieval_heatmap, retrieval_frequency

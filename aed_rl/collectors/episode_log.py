@@ -15,7 +15,7 @@ import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from aed_rl.analysis.files import write_text_atomic
+from aed_rl.files import write_text_atomic
 
 __all__ = ["EPISODE_LOG_NAME", "EpisodeLog"]
 

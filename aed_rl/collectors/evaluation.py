@@ -43,7 +43,7 @@ from torch import nn
 from torchrl.envs import EnvBase, InitTracker, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
-from aed_rl.analysis.success import TaskResult, summarize, write_results
+from aed_rl.collectors.success import TaskResult, summarize, write_results
 from aed_rl.collectors._arguments import check_int
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
@@ -291,7 +291,7 @@ def evaluate(
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
 
     Returns:
-        :func:`~aed_rl.analysis.success.summarize`'s dict (``tasks``, ``mean_success_rate``,
+        :func:`~aed_rl.collectors.success.summarize`'s dict (``tasks``, ``mean_success_rate``,
         ``pooled_ci95``, ``episodes``) plus ``records`` (one :class:`EpisodeRecord` dict per
         episode), ``settings``, ``env_steps``, ``seconds`` and ``env_steps_per_second``.
 

@@ -4,12 +4,12 @@ from pathlib import Path
 
 import pytest
 
+from aed_rl import experiment as ex
 from aed_rl.cli import main
 from aed_rl.trainers import load_checkpoint
-from aed_rl.trainers import experiment as ex
 from aed_rl.trainers import trainer
 
-CONFIGS = Path(__file__).parents[2] / "configs"
+CONFIGS = Path(__file__).parents[1] / "configs"
 class Killed(Exception):
     """The end of a sitting, in the middle of a run."""
 

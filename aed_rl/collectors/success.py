@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from aed_rl.analysis.files import write_text_atomic
+from aed_rl.files import write_text_atomic
 
 __all__ = ["wilson_interval", "TaskResult", "summarize", "write_results"]
 

@@ -57,7 +57,7 @@ __all__ = ["DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPE
            "add_experiment_arguments", "run_experiment_command"]
 
 #: Where ``aed-rl experiment NAME`` looks for ``NAME.toml``.
-EXPERIMENTS_DIR = Path(__file__).resolve().parents[2] / "configs" / "experiments"
+EXPERIMENTS_DIR = Path(__file__).resolve().parents[1] / "configs" / "experiments"
 
 
 class ExperimentError(ValueError):
