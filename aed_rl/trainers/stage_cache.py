@@ -71,6 +71,7 @@ class StageCache:
 
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)
+        self._dataset_keys: dict[Path, str] = {}
 
     def path(self, stage: str, key: str) -> Path:
         return self.root / f"{stage}-{key}"
@@ -79,6 +80,14 @@ class StageCache:
     def hash_memo(self) -> Path:
         """The sidecar remembering datasets' step-file hashes (see :func:`dataset_fingerprint`)."""
         return self.root / HASH_MEMO_NAME
+
+    def dataset_key(self, dataset: DemonstrationDataset) -> str:
+        """:func:`dataset_fingerprint` of ``dataset`` with this cache's :attr:`hash_memo`, computed once per
+        cache object (every stage of one :func:`~aed_rl.trainers.stages.prepare_stages` keys on it)."""
+        path = Path(dataset.path).resolve()
+        if path not in self._dataset_keys:
+            self._dataset_keys[path] = dataset_fingerprint(dataset, self.hash_memo)
+        return self._dataset_keys[path]
 
     def lookup(self, stage: str, key: str) -> Path | None:
         """The cached artefact's directory, or ``None``.

@@ -45,7 +45,7 @@ from aed_rl.modules import (
 )
 from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
 from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
-from aed_rl.trainers.stage_cache import StageCache, dataset_fingerprint, fingerprint
+from aed_rl.trainers.stage_cache import StageCache, fingerprint
 
 __all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "aggregation_stage", "train_vae_stage",
            "feature_stage", "make_vae", "make_instruction_encoder", "history_inputs"]
@@ -116,7 +116,7 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
     FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
     """
     mc = cfg.model_config()
-    key = fingerprint("tokenizer", dataset_fingerprint(dataset, cache.hash_memo), dataclasses.asdict(cfg.tokenizer),
+    key = fingerprint("tokenizer", cache.dataset_key(dataset), dataclasses.asdict(cfg.tokenizer),
                       mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
@@ -142,7 +142,7 @@ def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: St
                       ) -> tuple[torch.Tensor, str]:
     """Stage a (MLP encoding) -> ``(endpoints [N, V, d_f], fingerprint)``; no tokenizer is fitted."""
     mc = cfg.model_config()
-    key = fingerprint("aggregation", dataset_fingerprint(dataset, cache.hash_memo), mc.history, mc.intervals)
+    key = fingerprint("aggregation", cache.dataset_key(dataset), mc.history, mc.intervals)
 
     def build(directory: Path) -> None:
         TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")
@@ -160,7 +160,7 @@ def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
 
 def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache) -> tuple[ConvVideoVAE, str]:
     """Stage b -> ``(frozen VAE, fingerprint)``; Adam on uniformly drawn frames."""
-    key = fingerprint("vae", dataset_fingerprint(dataset, cache.hash_memo), dataclasses.asdict(cfg.vae), cfg.seed)
+    key = fingerprint("vae", cache.dataset_key(dataset), dataclasses.asdict(cfg.vae), cfg.seed)
     image_size = dataset.manifest.image_size
 
     def build(directory: Path) -> None:
@@ -200,7 +200,7 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
                   vae_key: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
     """Stage c -> ``(latents [N, R, c_z], targets [N, B_z, d_z], instructions [n_tasks, T_c, d_c], fingerprint)``."""
     fc = cfg.features
-    key = fingerprint("features", dataset_fingerprint(dataset, cache.hash_memo), vae_key, dataclasses.asdict(fc))
+    key = fingerprint("features", cache.dataset_key(dataset), vae_key, dataclasses.asdict(fc))
 
     def build(directory: Path) -> None:
         frames = dataset.steps.get(IMAGE_KEY)
