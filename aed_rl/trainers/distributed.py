@@ -20,7 +20,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from aed_rl.trainers.schedule import make_optimizer
 
-__all__ = ["DistInfo", "init_distributed", "wrap_ddp", "make_distributed_optimizer", "barrier", "any_rank"]
+__all__ = ["DistInfo", "init_distributed", "wrap_ddp", "make_distributed_optimizer", "barrier"]
 
 
 @dataclass(frozen=True)
@@ -84,14 +84,3 @@ def optimizer_state(optimizer: torch.optim.Optimizer, info: DistInfo) -> dict | 
     if isinstance(optimizer, ZeroRedundancyOptimizer):
         optimizer.consolidate_state_dict(to=0)
     return optimizer.state_dict() if info.is_main else None
-
-
-def any_rank(flag: bool, info: DistInfo) -> bool:
-    """Whether ``flag`` holds on any process (a max all-reduce; ``flag`` itself when not distributed), so that
-    all processes take the same branch and none waits in a collective for one that left."""
-    if not info.enabled:
-        return flag
-    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else None
-    value = torch.tensor(float(flag), device=device)
-    dist.all_reduce(value, op=dist.ReduceOp.MAX)
-    return bool(value.item())

@@ -35,7 +35,6 @@ from aed_rl.trainers.deployment import deployment_state
 from aed_rl.trainers.ema import make_ema
 from aed_rl.trainers.distributed import (
     DistInfo,
-    any_rank,
     barrier,
     init_distributed,
     make_distributed_optimizer,
@@ -91,13 +90,13 @@ def seed_everything(seed: int) -> None:
 
 
 def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: torch.optim.Optimizer,
-               params: list[torch.nn.Parameter], *, grad_clip: float = 1.0, bf16: bool = False,
-               info: DistInfo = DistInfo()) -> dict[str, float]:
+               params: list[torch.nn.Parameter], *, grad_clip: float = 1.0, bf16: bool = False) -> dict[str, float]:
     """One update: forward (optionally bf16 autocast), backward, clip, step; returns scalar metrics.
 
     Raises:
-        NonFiniteLoss: the loss, a ``loss_*`` term or the gradient norm is NaN or infinite, on this process
-            or (``info``) any other, so that all stop at the same step; the optimiser has not stepped.
+        NonFiniteLoss: the loss, a ``loss_*`` term or the gradient norm is NaN or infinite; the optimiser
+            has not stepped. Under DDP every process stops at the same step: a non-finite loss on one makes
+            the averaged gradients, and so every process's gradient norm, non-finite.
     """
     device_type = batch.device.type if batch.device is not None else "cpu"
     with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
@@ -111,9 +110,8 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
                "grad_norm": float(grad_norm)}
     bad = {name: value for name, value in metrics.items()
            if (name.startswith("loss") or name == "grad_norm") and not math.isfinite(value)}
-    if any_rank(bool(bad), info):
-        listed = ", ".join(f"{name}={value}" for name, value in bad.items()) or "loss on another process"
-        raise NonFiniteLoss(f"non-finite {listed}")
+    if bad:
+        raise NonFiniteLoss(f"non-finite {', '.join(f'{name}={value}' for name, value in bad.items())}")
     optimizer.step()
     return metrics
 
@@ -250,7 +248,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
         t1 = time.perf_counter()
         try:
             metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip,
-                                 bf16=cfg.optim.bf16, info=info)
+                                 bf16=cfg.optim.bf16)
         except NonFiniteLoss as err:
             bar.close()
             kept = (f"{checkpoint_path} keeps step {saved_step}" if saved_step is not None
@@ -343,7 +341,7 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     if missing:
         raise CheckpointError(f"resume: {path} lacks {missing}: not the checkpoint of a training run")
     differences = {key: values for key, values in config_differences(
-        state.get("config", {}), config_to_dict(cfg), config_to_dict(TrainConfig())).items()
+        state["config"], config_to_dict(cfg), config_to_dict(TrainConfig())).items()
         if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
     if differences:
         listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())

@@ -38,7 +38,7 @@ def main(root: str) -> None:
         poisoned.set(keys.STATE_KEY, torch.full_like(poisoned.get(keys.STATE_KEY), float("nan")))
     before = [p.detach().clone() for p in params]
     try:
-        train_step(ddp, poisoned, optimizer, params, info=info)
+        train_step(ddp, poisoned, optimizer, params)
         stopped = ""
     except NonFiniteLoss as err:
         stopped = str(err)
