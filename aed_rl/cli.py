@@ -32,7 +32,7 @@ def _info(args: argparse.Namespace) -> int:
     print(f"aed_rl {aed_rl.__version__}  torch {torch.__version__}  torchrl {torchrl.__version__}  "
           f"tensordict {tensordict.__version__}")
     for name, cfg in PRESETS.items():
-        print(f"preset {name:5s}: d_a={cfg.action_dim} d_v={cfg.video_dim} layers={cfg.layers} "
+        print(f"preset {name:5s}: d_a={cfg.model_dim} d_v={cfg.video_dim} layers={cfg.layers} "
               f"N={cfg.dictionary_size} L={cfg.memory_queries} V={cfg.intervals} H={cfg.horizon}")
     if not args.no_gl:
         from aed_rl.collectors.rendering import RenderingUnavailableError, select_mujoco_gl

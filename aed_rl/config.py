@@ -19,14 +19,19 @@ Examples:
     >>> get_preset("tiny", aed_heads=3)
     Traceback (most recent call last):
         ...
-    ValueError: ModelConfig: action_dim=32 must be divisible by aed_heads=3 (each AED head is d_a / psi wide)
+    ValueError: ModelConfig: model_dim=32 must be divisible by aed_heads=3 (each AED head is d_a / psi wide)
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["ModelConfig", "PRESETS", "get_preset"]
+__all__ = ["ModelConfig", "PRESETS", "RENAMED_FIELDS", "get_preset"]
+
+#: Old name -> new name of :class:`ModelConfig` fields. ``action_dim`` was the width ``d_a``, while every
+#: module's ``action_dim`` is the action size ``d_f``: saved configs of the old name are converted
+#: (:meth:`ModelConfig.from_dict`), overrides of it refused with the new name.
+RENAMED_FIELDS = {"action_dim": "model_dim"}
 
 
 @dataclass(frozen=True)
@@ -34,7 +39,8 @@ class ModelConfig:
     """Sizes of every AED-WAM component.
 
     Attributes:
-        action_dim: width ``d_a`` of the action expert and the dictionary.
+        model_dim: width ``d_a`` of the action expert and the dictionary (not the action size
+            ``d_f``, which the dataset gives; checkpoints from before the rename call it ``action_dim``).
         video_dim: width ``d_v`` of the video expert.
         layers: transformer layers per expert.
         heads: heads of the experts' joint attention (both experts use the
@@ -43,7 +49,7 @@ class ModelConfig:
             own width to ``heads * head_dim`` (the paper's 1024-wide action
             expert attends with the 5B video expert's 24 x 128 heads).
         aed_heads: heads ``psi`` of the AED attention blocks (visual memory,
-            dictionary encoder, transition predictor); divides ``action_dim``.
+            dictionary encoder, transition predictor); divides ``model_dim``.
         dictionary_size: requested number of valid dictionary entries ``N``
             (the FAST vocabulary size to fit; the fitted tokenizer's
             ``vocab_size`` is what the dictionary finally uses).
@@ -62,7 +68,7 @@ class ModelConfig:
         tau_shift: shift ``s`` of the shifted-uniform flow-time schedule.
     """
 
-    action_dim: int
+    model_dim: int
     video_dim: int
     layers: int
     heads: int
@@ -85,7 +91,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         positive = (
-            "action_dim video_dim layers heads head_dim aed_heads dictionary_size memory_queries "
+            "model_dim video_dim layers heads head_dim aed_heads dictionary_size memory_queries "
             "memory_blocks encoder_blocks transition_blocks intervals history "
             "horizon max_tokens image_size execute_steps euler_steps"
         ).split()
@@ -93,9 +99,9 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ModelConfig: {name} must be a positive int, got {value!r}")
-        if self.action_dim % self.aed_heads:
+        if self.model_dim % self.aed_heads:
             raise ValueError(
-                f"ModelConfig: action_dim={self.action_dim} must be divisible by "
+                f"ModelConfig: model_dim={self.model_dim} must be divisible by "
                 f"aed_heads={self.aed_heads} (each AED head is d_a / psi wide)"
             )
         if self.history % self.intervals:
@@ -116,26 +122,45 @@ class ModelConfig:
         return self.history // self.intervals
 
     def replace(self, **changes) -> "ModelConfig":
-        """A validated copy with some fields changed."""
+        """A validated copy with some fields changed (a renamed or unknown field is refused, naming it)."""
+        _refuse_unknown(changes)
         return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ModelConfig":
+        """The config of a saved ``dataclasses.asdict`` dict; old field names (:data:`RENAMED_FIELDS`,
+        as checkpoints written before the rename spell them) are converted."""
+        values = {RENAMED_FIELDS.get(name, name): value for name, value in values.items()}
+        _refuse_unknown(values)
+        return cls(**values)
+
+
+def _refuse_unknown(names) -> None:
+    for name in names:
+        if name in RENAMED_FIELDS:
+            raise ValueError(f"ModelConfig: {name!r} is now {RENAMED_FIELDS[name]!r} (the expert width d_a; the "
+                             f"action size d_f comes from the dataset): rename the key")
+    unknown = sorted(set(names) - {f.name for f in dataclasses.fields(ModelConfig)})
+    if unknown:
+        raise ValueError(f"ModelConfig: unknown field(s) {unknown}")
 
 
 PRESETS: dict[str, ModelConfig] = {
     "tiny": ModelConfig(
-        action_dim=32, video_dim=32, layers=2, heads=2, head_dim=16, aed_heads=2,
+        model_dim=32, video_dim=32, layers=2, heads=2, head_dim=16, aed_heads=2,
         dictionary_size=64,
         memory_queries=4, memory_blocks=1, transition_blocks=1, intervals=4,
         history=8, horizon=8, max_tokens=8, image_size=16, execute_steps=4,
         euler_steps=4,
     ),
     "cpu": ModelConfig(
-        action_dim=128, video_dim=192, layers=4, heads=4, head_dim=32, aed_heads=4,
+        model_dim=128, video_dim=192, layers=4, heads=4, head_dim=32, aed_heads=4,
         dictionary_size=512,
         memory_queries=32, intervals=8, history=32, horizon=32, max_tokens=32,
         image_size=64,
     ),
     "paper": ModelConfig(
-        action_dim=1024, video_dim=3072, layers=30, heads=24, head_dim=128,
+        model_dim=1024, video_dim=3072, layers=30, heads=24, head_dim=128,
         aed_heads=8, dictionary_size=2048,
         memory_queries=128, intervals=8, history=32, horizon=32, max_tokens=32,
         image_size=224,

@@ -50,7 +50,7 @@ QUICK = DemoSettings(tasks=("reach-v3", "window-close-v3"), episodes_per_task=3,
                      eval_max_steps=60)
 
 #: The demo's model: the ``cpu`` preset cut to its token budget (V=4 intervals, H=16, R=8 latents per frame).
-DEMO_MODEL = dict(action_dim=128, video_dim=128, layers=2, heads=4, head_dim=32, aed_heads=4, dictionary_size=256,
+DEMO_MODEL = dict(model_dim=128, video_dim=128, layers=2, heads=4, head_dim=32, aed_heads=4, dictionary_size=256,
                   memory_queries=8, memory_blocks=1, transition_blocks=1, intervals=4, history=16, horizon=16,
                   max_tokens=16, execute_steps=8, euler_steps=10)
 

@@ -108,7 +108,7 @@ def main() -> None:
     fp32_peak, bf16_peak = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     mc = cfg.model_config()
     print(f"{'demo' if args.demo else 'cpu'} model: V={mc.intervals} H={mc.horizon} "
-          f"R={prepared.latents.shape[1]} d_a={mc.action_dim} d_v={mc.video_dim} layers={mc.layers}, "
+          f"R={prepared.latents.shape[1]} d_a={mc.model_dim} d_v={mc.video_dim} layers={mc.layers}, "
           f"batch {args.batch}, {args.threads} threads; matmul peak fp32 {fp32_peak / 1e9:.0f} GFLOP/s, "
           f"bf16 {bf16_peak / 1e9:.0f} GFLOP/s (1024^3)")
     print("| setting | samples/s | ms/step | data wait | GFLOP/s | share of fp32 peak | params (M) |")

@@ -237,7 +237,7 @@ class MixtureOfTransformers(nn.Module):
 
     Args:
         video_dim: ``d_v``.
-        action_dim: ``d_a``.
+        model_dim: ``d_a``, the action expert's width.
         layers: depth of both experts.
         heads, head_dim: joint attention (each expert projects to ``heads * head_dim``).
         context_dim: text/state conditioning width ``d_c``.
@@ -261,7 +261,7 @@ class MixtureOfTransformers(nn.Module):
     def __init__(
         self,
         video_dim: int,
-        action_dim: int,
+        model_dim: int,
         *,
         layers: int,
         heads: int,
@@ -272,16 +272,16 @@ class MixtureOfTransformers(nn.Module):
     ) -> None:
         super().__init__()
         self.video_time = TimeEmbedding(video_dim)
-        self.action_time = TimeEmbedding(action_dim)
+        self.action_time = TimeEmbedding(model_dim)
         # Each expert embeds the conditioning once (Wan2.2's text embedding), so its
         # layers' cross-attention reads expert-width tokens, not d_c-wide ones.
         self.video_context = _context_embedding(context_dim, video_dim)
-        self.action_context = _context_embedding(context_dim, action_dim)
+        self.action_context = _context_embedding(context_dim, model_dim)
         self.video_layers = nn.ModuleList(
             ExpertLayer(video_dim, heads, head_dim, video_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
         )
         self.action_layers = nn.ModuleList(
-            ExpertLayer(action_dim, heads, head_dim, action_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
+            ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
             for _ in range(layers)
         )
 

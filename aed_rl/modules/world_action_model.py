@@ -278,7 +278,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         return cls(
             action_dim=action_dim, state_dim=state_dim, latent_channels=latent_channels, latent_tokens=latent_tokens,
             vocab_size=cfg.dictionary_size if vocab_size is None else vocab_size, text_dim=text_dim,
-            transition_dim=transition_dim, model_dim=cfg.action_dim, video_dim=cfg.video_dim, layers=cfg.layers,
+            transition_dim=transition_dim, model_dim=cfg.model_dim, video_dim=cfg.video_dim, layers=cfg.layers,
             heads=cfg.heads, head_dim=cfg.head_dim, aed_heads=cfg.aed_heads, memory_queries=cfg.memory_queries,
             memory_blocks=cfg.memory_blocks, encoder_blocks=cfg.encoder_blocks,
             transition_blocks=cfg.transition_blocks, intervals=cfg.intervals, horizon=cfg.horizon,

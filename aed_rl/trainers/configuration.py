@@ -29,7 +29,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from aed_rl.config import ModelConfig, get_preset
+from aed_rl.config import RENAMED_FIELDS, ModelConfig, get_preset
 from aed_rl.modules import AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
@@ -283,6 +283,10 @@ class TrainConfig:
         if self.model.get("action_encoding") == "mlp" and aggregation != "agg_tok":
             raise ValueError(f"TrainConfig: model.action_encoding='mlp' encodes the aggregated endpoints, so it "
                              f"takes no tokenizer.aggregation={aggregation!r} (leave it 'agg_tok')")
+        for old, new in RENAMED_FIELDS.items():
+            if old in self.model:
+                raise ValueError(f"TrainConfig: model.{old} is now model.{new} (the expert width d_a; the action "
+                                 f"size d_f comes from the dataset): rename the key")
         sizes = {f.name for f in dataclasses.fields(ModelConfig)}
         unknown = sorted(set(self.model) - sizes - set(MODEL_SWITCHES))
         if unknown:

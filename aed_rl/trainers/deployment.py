@@ -43,7 +43,7 @@ def model_dims(dataset: DemonstrationDataset, latents: torch.Tensor, targets: to
 
 def build_world_model(model_config: dict, switches: dict, dims: dict) -> AEDWorldActionModel:
     """``AEDWorldActionModel`` from the saved sizes (a :class:`ModelConfig` dict), switches and dims."""
-    return AEDWorldActionModel.from_config(ModelConfig(**model_config), **dims, **switches)
+    return AEDWorldActionModel.from_config(ModelConfig.from_dict(model_config), **dims, **switches)
 
 
 def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, dims: dict,

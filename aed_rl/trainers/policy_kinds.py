@@ -24,7 +24,7 @@ ACT and diffusion get them as one flat vector
 baseline sees past actions or frames, nor predicts video: that is what AED adds.
 
 Sizes come from the same :class:`~aed_rl.config.ModelConfig`: width
-``action_dim`` (``d_a``), ``layers``, ``heads``, ``head_dim``, ``mlp_ratio``,
+``model_dim`` (``d_a``), ``layers``, ``heads``, ``head_dim``, ``mlp_ratio``,
 horizon ``H`` and ``execute_steps``; the flow-matching baseline samples with
 the same ``euler_steps`` and ``tau_shift``. The flow-matching and diffusion
 baselines share one network (:class:`~aed_rl.modules.ActionTransformer`: AED's
@@ -45,7 +45,7 @@ kind               parameters
 
 The baselines are smaller by what they lack (the video expert, the
 dictionary, the visual memory). For a parameter-matched comparison widen
-them: ``model.action_dim=256 model.head_dim=64`` gives 4.85 M (flow
+them: ``model.model_dim=256 model.head_dim=64`` gives 4.85 M (flow
 matching, diffusion) and 7.81 M (ACT).
 """
 from __future__ import annotations
@@ -92,7 +92,7 @@ def _sizes(model_config: dict, dims: dict) -> dict:
     """:class:`~aed_rl.modules.ActionTransformer` arguments."""
     mc = model_config
     return dict(action_dim=dims["action_dim"], state_dim=dims["state_dim"], latent_channels=dims["latent_channels"],
-                latent_tokens=dims["latent_tokens"], text_dim=dims["text_dim"], model_dim=mc["action_dim"],
+                latent_tokens=dims["latent_tokens"], text_dim=dims["text_dim"], model_dim=mc["model_dim"],
                 layers=mc["layers"], heads=mc["heads"], head_dim=mc["head_dim"], horizon=mc["horizon"],
                 mlp_ratio=mc["mlp_ratio"])
 

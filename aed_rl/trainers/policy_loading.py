@@ -2,11 +2,13 @@
 :class:`~aed_rl.modules.ChunkPolicy`)."""
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
 import torch
 
+from aed_rl.config import ModelConfig
 from aed_rl.data import MinMaxNormalizer
 from aed_rl.modules import (
     AEDPolicy,
@@ -108,8 +110,8 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     kind = deploy.get("policy", "aed")
     if kind not in POLICY_KINDS:
         raise CheckpointError(f"{path}: policy kind {kind!r} is not one of {POLICY_KINDS}")
-    mc = deploy["model_config"]
     try:
+        mc = dataclasses.asdict(ModelConfig.from_dict(deploy["model_config"]))  # old field names converted
         network = build_network(kind, mc, deploy["dims"], switches=deploy["switches"],
                                 baseline=deploy.get("baseline", {}))
         network.load_state_dict(deployed_weights(state))

@@ -23,8 +23,8 @@ class TestTrainingForward:
         B, V, H = 2, cfg.intervals, cfg.horizon
         assert out[K.ACTION_VELOCITY_KEY].shape == (B, H, DIMS["action_dim"])
         assert out[K.VIDEO_VELOCITY_KEY].shape == (B, V, DIMS["latent_tokens"], DIMS["latent_channels"])
-        assert out[K.ACTION_HIDDEN_KEY].shape == (B, H, cfg.action_dim)
-        assert out[K.CONDITIONED_EMBEDDING_KEY].shape == (B, V, cfg.action_dim)
+        assert out[K.ACTION_HIDDEN_KEY].shape == (B, H, cfg.model_dim)
+        assert out[K.CONDITIONED_EMBEDDING_KEY].shape == (B, V, cfg.model_dim)
         assert set(model.out_keys) <= set(out.keys(include_nested=True))
 
     def test_everything_trainable_gets_gradient(self, make_model, make_batch):
@@ -95,7 +95,7 @@ class TestAblations:
     def test_memory_query_count(self):
         cfg = get_preset("tiny", memory_queries=7)
         model = AEDWorldActionModel.from_config(cfg, **DIMS)
-        assert model.visual_memory.queries.shape == (7, cfg.action_dim)
+        assert model.visual_memory.queries.shape == (7, cfg.model_dim)
 
     @pytest.mark.parametrize(
         "switches",

@@ -28,7 +28,7 @@ def test_a_foreign_checkpoint_is_refused(tmp_path):
 
 def test_weights_that_do_not_fit_the_saved_sizes_are_refused(tmp_path, checkpoint):
     state = load_checkpoint(checkpoint)
-    state["deployment"]["model_config"]["action_dim"] = 16
+    state["deployment"]["model_config"]["model_dim"] = 16
     state["deployment"]["model_config"]["head_dim"] = 8
     save_checkpoint(tmp_path / "mismatch.pt", **state)
     with pytest.raises(CheckpointError, match="does not rebuild"):
