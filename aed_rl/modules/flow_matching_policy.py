@@ -57,6 +57,9 @@ class ActionTransformer(nn.Module):
         torch.Size([2, 8, 4])
     """
 
+    #: The architecture switches it shares with :class:`~aed_rl.modules.AEDWorldActionModel` (keyword -> values).
+    SWITCHES: dict[str, tuple[str, ...]] = {"state_conditioning": STATE_CONDITIONINGS}
+
     def __init__(self, *, action_dim: int, state_dim: int, latent_channels: int, latent_tokens: int, text_dim: int,
                  model_dim: int, layers: int, heads: int, head_dim: int, horizon: int, mlp_ratio: float = 4.0,
                  state_conditioning: str = "token") -> None:

@@ -167,6 +167,12 @@ class AEDWorldActionModel(TensorDictModuleBase):
         torch.Size([2, 8, 4])
     """
 
+    #: The architecture switches (keyword -> allowed values); a config's ``[model]`` switches are these.
+    SWITCHES: dict[str, tuple[str, ...]] = {
+        "prefix": PREFIX_MODES, "injection": INJECTION_MODES, "action_encoding": ACTION_ENCODINGS,
+        "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS,
+    }
+
     def __init__(
         self,
         *,
@@ -197,14 +203,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
         state_conditioning: str = "token",
     ) -> None:
         super().__init__()
-        for name, value, allowed in (
-            ("prefix", prefix, PREFIX_MODES),
-            ("injection", injection, INJECTION_MODES),
-            ("action_encoding", action_encoding, ACTION_ENCODINGS),
-            ("memory_source", memory_source, MEMORY_SOURCES),
-            ("state_conditioning", state_conditioning, STATE_CONDITIONINGS),
-        ):
-            if value not in allowed:
+        chosen = dict(prefix=prefix, injection=injection, action_encoding=action_encoding,
+                      memory_source=memory_source, state_conditioning=state_conditioning)
+        for name, value in chosen.items():
+            if value not in (allowed := self.SWITCHES[name]):
                 raise ValueError(f"AEDWorldActionModel: {name}={value!r}; expected one of {allowed}")
         if model_dim % aed_heads:
             raise ValueError(f"AEDWorldActionModel: model_dim={model_dim} must be divisible by aed_heads={aed_heads}")

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from aed_rl.config import RENAMED_FIELDS, ModelConfig, get_preset
-from aed_rl.modules import AggregationMode
+from aed_rl.modules import ActionTransformer, AEDWorldActionModel, AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 
 __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
@@ -41,9 +41,9 @@ __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "Featur
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
                   "logger")
 #: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
-MODEL_SWITCHES = ("prefix", "injection", "action_encoding", "memory_source", "state_conditioning")
+MODEL_SWITCHES = tuple(AEDWorldActionModel.SWITCHES)
 #: The switches that the baselines on :class:`~aed_rl.modules.ActionTransformer` take as well.
-ACTION_TRANSFORMER_SWITCHES = {"flow_matching": ("state_conditioning",), "diffusion": ("state_conditioning",)}
+ACTION_TRANSFORMER_SWITCHES = {kind: tuple(ActionTransformer.SWITCHES) for kind in ("flow_matching", "diffusion")}
 #: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines
 #: (:mod:`aed_rl.trainers.policy_kinds`).
 POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")
