@@ -127,7 +127,7 @@ TRANSITION_FEATURES_KEY = ("future", "transition_features")
 FUTURE_IS_PAD_KEY = ("future", "is_pad")
 
 # -- AED intermediates (paper Sec. 3.2) ----------------------------------------
-#: Aggregated history endpoints (Eq. 1) ``float [*B, V, d_f]``;
+#: Aggregated history endpoints (Eq. 2) ``float [*B, V, d_f]``;
 #: ``[*B, V, k, d_f]`` intervals in the Tok->Agg ablation.
 AGGREGATED_ACTION_KEY = ("aed", "aggregated_action")
 #: FAST ids per interval ``long [*B, V, M]`` (PAD where masked out).

@@ -1,4 +1,4 @@
-"""Latency and peak memory of one action chunk (paper Tab. latency).
+"""Latency and peak memory of one action chunk (paper Table 4).
 
 At a preset (default ``cpu``), batch 1, for K Euler steps in {1, 4, 10, 15},
 with and without the AED prefix (``prefix="aed"`` vs ``"none"``, i.e. the
@@ -17,7 +17,7 @@ the other jobs' doing, not the model's. Memory: each configuration once more in
 a fresh subprocess, so its peak RSS (``ru_maxrss``) is its own, reported as
 the peak above the process's RSS after building the model. FLOPs come from
 ``torch.utils.flop_counter``, also at the ``paper`` preset on the ``meta``
-device. Also times the AED's CPU-side preprocessing (Eq. 1 aggregation +
+device. Also times the AED's CPU-side preprocessing (Eq. 2 aggregation +
 FAST tokenization of one history). Prints Markdown tables:
 
     PYTHONPATH=. python benchmarks/bench_inference.py --threads 1

@@ -9,7 +9,7 @@ they snap together with TorchRL's own tools:
   ``TensorDictModule``s in a ``TensorDictSequential``;
 - the world model as ``TensorDictSequential(aggregator -> tokenizer -> model)``:
   the losses call it like any TorchRL module, so the history is aggregated
-  (paper Eq. 1) and tokenized (FAST) inside the forward the losses run;
+  (paper Eq. 2) and tokenized (FAST) inside the forward the losses run;
 - the losses (:func:`~aed_rl.objectives.make_aed_loss`): flow matching + MT.
 
 Run on a small synthetic dataset (no simulator needed):

@@ -3,8 +3,8 @@
 - :mod:`~aed_rl.analysis.retrieval`: retrieval frequency of dictionary entries (App. F.2);
 - :mod:`~aed_rl.analysis.similarity` with :mod:`~aed_rl.analysis.skills`: cross-task similarity of
   action embeddings, same vs different skill (App. F.1);
-- :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. D.3);
-- :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. E.1, Theorem 1);
+- :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. H.3);
+- :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. G.1, Theorem 1);
 - :mod:`~aed_rl.analysis.end_states`: where a policy's Meta-World episodes end, against the goal;
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
 - :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``;

@@ -1,4 +1,4 @@
-"""Direct versus composed transition predictions (paper Sec. 4.5, App. E.1, Theorem 1).
+"""Direct versus composed transition predictions (paper Sec. 4.5, App. G.1, Theorem 1).
 
 For interval endpoints ``a < b < c`` among the future frames ``t + k, ..., t + V k``
 (indices ``1..V`` of ``TRANSITION_FEATURES_KEY``, the frames the MT loss
@@ -14,7 +14,7 @@ target features. Per window and triple this module measures, each as
 - ``composed``: ``||Delta h_hat_{a:b} + Delta h_hat_{b:c} - Delta h_{a:c}||^2``;
 - ``truth``: ``||Delta h_{a:c}||^2``, the error of predicting no change (a scale).
 
-Theorem 1, pointwise (Eq. mt_composition_pointwise): with the Start->Span
+Theorem 1, pointwise (Eq. 9): with the Start->Span
 probabilities ``p_{a:b}`` and ``l_bar = sum_{a<b} p_{a:b} l_{a:b}`` (the
 sampling-weighted MT loss of the window),
 ``composition_{a:b:c} <= kappa_{a:b:c} l_bar <= (V - 1)(3V - 4) l_bar``
@@ -207,7 +207,7 @@ def plot_composition(errors: CompositionErrors, path: str | os.PathLike) -> Path
     ax.set_xticks(spans)
     ax.set_xlabel("span c - a (visual intervals)")
     ax.set_ylabel("||.||^2 / (B_z d_z)")
-    ax.set_title("Direct vs composed transition predictions (App. E.1)", fontsize=9)
+    ax.set_title("Direct vs composed transition predictions (App. G.1)", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return save_figure(fig, path)

@@ -1,4 +1,4 @@
-"""How often each dictionary entry is retrieved, per task (paper App. F.2, Eq. app_group_coverage).
+"""How often each dictionary entry is retrieved, per task (paper App. F.2, Eq. 11).
 
 Every window retrieves, for each of its ``V`` history intervals, the rows
 ``D(zeta_j[l])`` of its valid FAST ids (the ids the model's dictionary looks
@@ -42,7 +42,7 @@ def _valid_ids(ids: torch.Tensor, mask: torch.Tensor, num_entries: int) -> torch
 
 
 def group_coverage(ids: torch.Tensor, mask: torch.Tensor, num_entries: int, group_size: int = 2) -> torch.Tensor:
-    """Eq. app_group_coverage for each window: the share of interval groups that retrieve each entry.
+    """Eq. 11 for each window: the share of interval groups that retrieve each entry.
 
     Args:
         ids: ``long [W, V, M]`` FAST ids of each window's history intervals.
@@ -77,7 +77,7 @@ class RetrievalFrequency:
         tasks: the task names.
         windows: ``long [T]`` windows counted per task.
         counts: ``long [T, N]`` retrievals of each entry over all intervals of the task's windows.
-        coverage: ``float [T, N]`` group coverage (Eq. app_group_coverage) averaged over the task's windows.
+        coverage: ``float [T, N]`` group coverage (Eq. 11) averaged over the task's windows.
     """
 
     tasks: list[str]
@@ -108,7 +108,7 @@ class RetrievalFrequency:
                               "top_ids": {str(int(k)): round(100 * float(self.coverage[t, k]), 2) for k in ranked}}
         shared = self.shared_ids(top)
         return {
-            "statistic": "mean over each task's windows of Eq. app_group_coverage (percent of interval groups "
+            "statistic": "mean over each task's windows of Eq. 11 (percent of interval groups "
                          "retrieving the id)",
             "tasks": per_task,
             "ids_used_by_every_task": int((used == len(self.tasks)).sum()),

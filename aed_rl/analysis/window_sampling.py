@@ -1,11 +1,11 @@
-"""The exact window distributions of the MT interval samplers (paper App. D.3, Fig. app_window_sampling).
+"""The exact window distributions of the MT interval samplers (paper App. H.3, Fig. 14).
 
 Each sampler states its exact ``P(r, Delta)``
 (:func:`~aed_rl.objectives.interval_distribution`); nothing here samples.
 For Start->Span the paper gives the closed forms
 
-    P(r, Delta) = 1 / ((V - 1)(V - r)),  1 <= r <= V - 1, 1 <= Delta <= V - r   (Eq. app_window_joint)
-    P(Delta)    = 1 / (V - 1) sum_{r=1}^{V-Delta} 1 / (V - r)                    (Eq. app_window_marginal)
+    P(r, Delta) = 1 / ((V - 1)(V - r)),  1 <= r <= V - 1, 1 <= Delta <= V - r   (Eq. 12)
+    P(Delta)    = 1 / (V - 1) sum_{r=1}^{V-Delta} 1 / (V - r)                    (Eq. 13)
 
 (:func:`start_span_marginal`): for ``V = 8``, ``P(Delta=1) = 37.04 %`` and ``P(Delta=7) = 2.04 %``.
 """
@@ -24,14 +24,14 @@ from aed_rl.objectives import interval_distribution
 
 __all__ = ["DEFAULT_SAMPLERS", "start_span_marginal", "window_sampling_table", "plot_window_sampling"]
 
-#: The App. D.2 temporal-sampling ablation's samplers that draw windows ("none" draws none).
+#: The App. H.2 temporal-sampling ablation's samplers that draw windows ("none" draws none).
 DEFAULT_SAMPLERS: dict[str, IntervalSampler] = {
     "start_span": StartSpanSampler(), "span_start": SpanStartSampler(), "fixed": FixedWindowSampler(),
 }
 
 
 def start_span_marginal(intervals: int) -> dict[int, Fraction]:
-    """Eq. app_window_marginal: Start->Span's ``P(Delta)`` in closed form.
+    """Eq. 13: Start->Span's ``P(Delta)`` in closed form.
 
     Examples:
         >>> {d: round(100 * float(p), 2) for d, p in start_span_marginal(8).items() if d in (1, 7)}

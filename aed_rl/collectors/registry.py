@@ -85,7 +85,7 @@ def make_expert(task: str) -> TensorDictModule:
 
 
 def arm_mask(task: str, action_dim: int) -> list[bool]:
-    """Per action dimension: True for arm dims (summed over an interval, paper Eq. 1), False for a gripper.
+    """Per action dimension: True for arm dims (summed over an interval, paper Eq. 2), False for a gripper.
 
     Meta-World: xyz hand deltas are arm dims, dim 3 is the gripper. dm_control
     tasks have no gripper: every dimension is treated as an arm dimension.

@@ -33,7 +33,7 @@ class DatasetManifest:
         action_dim: ``d_f``.
         state_dim: ``d_s``.
         arm_mask: per action dimension, True where it is an arm dimension
-            (summed over a history interval, paper Eq. 1) and False for a
+            (summed over a history interval, paper Eq. 2) and False for a
             gripper (keeps the interval's last command).
         action_min: per-dimension minimum of the stored actions.
         action_max: per-dimension maximum of the stored actions.

@@ -1,4 +1,4 @@
-"""History action aggregation (paper Sec. 3.2, Eq. 1).
+"""History action aggregation (paper Sec. 3.2, Eq. 2).
 
 The 32 past actions are grouped into ``V`` intervals of ``k = H_h / V`` steps,
 aligned with the ``V`` history frames. Within an interval the arm dimensions
@@ -7,7 +7,7 @@ the gripper dimensions keep the interval's last command, its terminal state:
 
     a_hat[j] = sum_{r=1..k} a[(j-1)k + r] * m  +  a[jk] * (1 - m)
 
-App. D.2 compares three ways of turning the history into dictionary input
+App. H.2 compares three ways of turning the history into dictionary input
 (:class:`AggregationMode`):
 
 - ``AGG_TOK`` (the paper's): aggregate, then tokenize each endpoint;
@@ -37,7 +37,7 @@ __all__ = ["AggregationMode", "HistoryActionAggregator", "aggregate_history", "s
 
 
 class AggregationMode(str, enum.Enum):
-    """How past actions become dictionary input (paper App. D.2)."""
+    """How past actions become dictionary input (paper App. H.2)."""
 
     AGG_TOK = "agg_tok"
     TOK_AGG = "tok_agg"
@@ -70,7 +70,7 @@ def split_intervals(actions: torch.Tensor, intervals: int) -> torch.Tensor:
 
 
 def aggregate_history(actions: torch.Tensor, arm_mask: torch.Tensor | Sequence[bool], intervals: int) -> torch.Tensor:
-    """Paper Eq. 1: past actions ``[..., H_h, d_f]`` to endpoints ``[..., V, d_f]``.
+    """Paper Eq. 2: past actions ``[..., H_h, d_f]`` to endpoints ``[..., V, d_f]``.
 
     Args:
         actions: past actions, oldest first, ``[..., H_h, d_f]``.
@@ -92,7 +92,7 @@ def aggregate_history(actions: torch.Tensor, arm_mask: torch.Tensor | Sequence[b
 
 
 class HistoryActionAggregator(TensorDictModuleBase):
-    """TensorDictModule around :func:`aggregate_history` (paper Eq. 1).
+    """TensorDictModule around :func:`aggregate_history` (paper Eq. 2).
 
     Args:
         arm_mask: ``bool [d_f]``, True on arm dimensions, False on gripper

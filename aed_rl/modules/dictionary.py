@@ -1,4 +1,4 @@
-"""The Action Experience Dictionary: FAST ids -> pooled embeddings ``f*`` (paper Eqs. 2-4)."""
+"""The Action Experience Dictionary: FAST ids -> pooled embeddings ``f*`` (paper Eqs. 3-4)."""
 from __future__ import annotations
 
 import torch
@@ -19,7 +19,7 @@ class ActionExperienceDictionary(nn.Module):
     none pools to zeros (then ``f_j = W(0) + p_j``), never NaN. The PAD row is
     ``nn.Embedding``'s ``padding_idx`` and is masked out, so it gets no gradient.
 
-    The Tok->Agg ablation (App. D.2) needs nothing different: it feeds ids of
+    The Tok->Agg ablation (App. H.2) needs nothing different: it feeds ids of
     jointly tokenized ``k``-action intervals with the same shapes.
 
     Use it in a TensorDict pipeline as

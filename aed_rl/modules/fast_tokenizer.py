@@ -1,4 +1,4 @@
-"""FAST action tokenizer ``Phi`` (Pertsch et al. 2025; paper Sec. 3.2, App. C).
+"""FAST action tokenizer ``Phi`` (Pertsch et al. 2025; paper Sec. 3.2, App. C.1, C.3).
 
 Turns continuous actions into short, variable-length sequences of ids that
 index the Action Experience Dictionary:

@@ -1,4 +1,4 @@
-"""The MLP action-encoding ablation (paper App. D.2): continuous endpoints -> ``f*``."""
+"""The MLP action-encoding ablation (paper App. H.2): continuous endpoints -> ``f*``."""
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,4 @@
-"""``AEDPolicy``: the AED world action model as a receding-horizon TorchRL policy (paper Sec. 3.4, App. C.4)."""
+"""``AEDPolicy``: the AED world action model as a receding-horizon TorchRL policy (paper Sec. 3.3, App. C.4)."""
 from __future__ import annotations
 
 from typing import Callable
@@ -45,8 +45,8 @@ class AEDPolicy(ChunkPolicy):
 
     Keyword Args:
         vae: the frozen video VAE (frames -> latents).
-        aggregator: history aggregation (paper Eq. 1; ``None`` if the model has no action prefix). Its
-            ``mode`` (App. D.2) must match the tokenizer's: ``TOK_AGG`` (interval chunks) for a tokenizer
+        aggregator: history aggregation (paper Eq. 2; ``None`` if the model has no action prefix). Its
+            ``mode`` (App. H.2) must match the tokenizer's: ``TOK_AGG`` (interval chunks) for a tokenizer
             of ``T = k`` steps, ``AGG_TOK`` (endpoints) for ``T = 1``; ``AGG_TOK`` or ``MLP`` for the MLP
             encoding.
         tokenizer: the fitted FAST tokenizer (``None`` for the MLP encoding or no prefix).
@@ -181,7 +181,7 @@ class AEDPolicy(ChunkPolicy):
 
 def _check_aggregation(model: AEDWorldActionModel, aggregator: HistoryActionAggregator,
                        tokenizer: FASTActionTokenizer | None, interval: int) -> None:
-    """The aggregator writes what the model (MLP) or the tokenizer (its ``T``) reads (paper App. D.2)."""
+    """The aggregator writes what the model (MLP) or the tokenizer (its ``T``) reads (paper App. H.2)."""
     mode = aggregator.mode
     if model.action_encoding == "mlp":
         if mode is AggregationMode.TOK_AGG:

@@ -3,7 +3,7 @@
 - :class:`FlowMatchingLoss`: paper Eq. 1, video and action experts;
 - :class:`MotionAwareTransitionLoss` and its interval samplers: Sec. 3.2;
 - :class:`AEDLoss`, :func:`total_loss`, :class:`LossConfig`,
-  :func:`make_aed_loss`: the full objective and its ablations (Sec. 3.3);
+  :func:`make_aed_loss`: the full objective (Eq. 10) and its ablations (Sec. 4.3);
 - :class:`FlatInputLoss`, :func:`make_act_loss`, :func:`make_diffusion_loss`:
   TorchRL's ``ACTLoss`` / ``DiffusionBCLoss`` for the baselines on the same windows.
 

@@ -1,4 +1,4 @@
-"""The full objective ``L = L_FM + lambda_m L_MT`` (paper Sec. 3.3) as one loss."""
+"""The full objective ``L = L_FM + lambda_m L_MT`` (paper Sec. 3.3, Eq. 10) as one loss."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -1,6 +1,6 @@
 """Which losses run, with which weights: a validated configuration and its factory.
 
-The paper's ablations (Sec. 4.3, App. D) are configurations of the model and
+The paper's ablations (Sec. 4.3, App. H) are configurations of the model and
 of the losses. On the loss side all three drop MT; -VC and -AED also change
 the model (no visual conditioning of the prefix / no AED prefix), which the
 model's own configuration selects:
@@ -114,7 +114,7 @@ class LossConfig:
         return dataclasses.replace(self, **changes)
 
 
-#: Names of the paper's ablations (Tab. ablation, LIBERO-10: 97.4 / 96.8 / 95.6 / 94.8).
+#: Names of the paper's ablations (Table 3, LIBERO-10: 97.4 / 96.8 / 95.6 / 94.8).
 ABLATIONS = ("full", "-MT", "-VC", "-AED")
 
 

@@ -1,4 +1,4 @@
-"""Interval samplers of the motion-aware transition loss (paper Sec. 3.2, App. D.2-D.3).
+"""Interval samplers of the motion-aware transition loss (paper Sec. 3.2, App. H.2-H.3).
 
 An interval is a start offset ``r`` and a span ``Delta`` in visual intervals:
 the MT loss predicts the feature change from frame ``t + r k`` to frame
@@ -93,7 +93,7 @@ def _where_valid(start: torch.Tensor, span: torch.Tensor, valid: torch.Tensor):
 class StartSpanSampler(IntervalSampler):
     """Start->Span (the paper's default): ``r ~ U{1..V-1}``, then ``Delta ~ U{1..V-r}``.
 
-    ``P(r, Delta) = 1 / ((V - 1)(V - r))`` (App. D.3, Eq. app_window_joint);
+    ``P(r, Delta) = 1 / ((V - 1)(V - r))`` (App. H.3, Eq. 12);
     short spans dominate: for ``V = 8``, ``P(Delta = 1) = 37.04 %`` and
     ``P(Delta = 7) = 2.04 %``.
 
@@ -122,7 +122,7 @@ class SpanStartSampler(IntervalSampler):
     """Span->Start: ``Delta ~ U{1..V-1}``, then ``r ~ U{1..V-Delta}``.
 
     ``P(r, Delta) = 1 / ((V - 1)(V - Delta))``: every span length is equally
-    likely (the App. D.2 ablation).
+    likely (the App. H.2 ablation).
 
     Examples:
         >>> from aed_rl.objectives import SpanStartSampler, interval_distribution
@@ -146,7 +146,7 @@ class SpanStartSampler(IntervalSampler):
 
 
 class FixedWindowSampler(IntervalSampler):
-    """A fixed window: always ``r = start`` and ``Delta = span`` (App. D.2 ablation).
+    """A fixed window: always ``r = start`` and ``Delta = span`` (App. H.2 ablation).
 
     The paper does not say which window its ablation fixed; the default is
     the whole future window after the first step, ``t + k -> t + V k``.

@@ -1,4 +1,4 @@
-"""Motion-aware transition (MT) loss (paper Sec. 3.2, Eq. transition_loss, Theorem 1)."""
+"""Motion-aware transition (MT) loss (paper Sec. 3.2, Eq. 7, Theorem 1)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -59,7 +59,7 @@ class MotionAwareTransitionLoss(AEDLossModule):
             already multiplied by it.
         interval_sampler (IntervalSampler, optional): default
             :class:`~aed_rl.objectives.StartSpanSampler`.
-        loss_type (str): ``"mse"`` (the paper's Eq.) or ``"normalized_mse"``
+        loss_type (str): ``"mse"`` (the paper's Eq. 7) or ``"normalized_mse"``
             (the reference code: prediction and target L2-normalised per
             feature token over ``d_z`` before the MSE).
         reduction (str): ``"mean"`` over the valid samples (the formula above),

@@ -71,7 +71,7 @@ def test_mlp_encoder_matches_dictionary_interface():
 
 
 def test_dictionary_as_tensordict_module_with_tok_agg_ids():
-    # Tok->Agg (App. D.2): each interval's k raw actions are tokenized jointly; same ids/mask shapes
+    # Tok->Agg (App. H.2): each interval's k raw actions are tokenized jointly; same ids/mask shapes
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModule, TensorDictSequential
 

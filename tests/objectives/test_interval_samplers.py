@@ -1,4 +1,4 @@
-"""Interval samplers of the MT loss: exact distributions (App. D.3) against their code."""
+"""Interval samplers of the MT loss: exact distributions (App. H.3) against their code."""
 from __future__ import annotations
 
 import math
@@ -41,7 +41,7 @@ class TestStartSpanSampler:
         assert round(float(marginal[1]) * 100, 2) == 37.04
         assert round(float(marginal[7]) * 100, 2) == 2.04
 
-    def test_closed_forms_of_app_d3(self):
+    def test_closed_forms_of_app_h3(self):
         V = self.V
         joint, marginal = interval_distribution(StartSpanSampler(), V)
         expected_joint = {
