@@ -14,7 +14,8 @@ class ActionExperienceDictionary(nn.Module):
     """Learnable dictionary ``D in R^{N x d_a}`` plus a PAD row at index ``N``.
 
     Implements ``f_j = p_j + W mean_{l valid} D(zeta_j[l])`` (paper Eq. 3, with
-    a learned projection ``W`` after the pooling) and stacks ``f* = [f_1 .. f_V]`` (Eq. 4).
+    a learned projection ``W`` after the pooling: docs/design.md, "Dictionary") and stacks
+    ``f* = [f_1 .. f_V]`` (Eq. 4).
     The mean runs over the *valid* ids of an interval only; an interval with
     none pools to zeros (then ``f_j = W(0) + p_j``), never NaN. The PAD row is
     ``nn.Embedding``'s ``padding_idx`` and is masked out, so it gets no gradient.

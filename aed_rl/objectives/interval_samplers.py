@@ -95,7 +95,8 @@ class StartSpanSampler(IntervalSampler):
 
     ``P(r, Delta) = 1 / ((V - 1)(V - r))`` (App. H.3, Eq. 12);
     short spans dominate: for ``V = 8``, ``P(Delta = 1) = 37.04 %`` and
-    ``P(Delta = 7) = 2.04 %``.
+    ``P(Delta = 7) = 2.04 %``. The support ``r >= 1`` is the paper's (docs/design.md,
+    "Motion-aware transition loss").
 
     Examples:
         >>> from aed_rl.objectives import StartSpanSampler, interval_distribution
