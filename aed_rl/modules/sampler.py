@@ -7,6 +7,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from aed_rl.flow_schedule import shift_tau, tau_grid
 from aed_rl.keys import ACTION_CHUNK_KEY
 from aed_rl.modules.experts import KVCache
 from aed_rl.modules.world_action_model import AEDWorldActionModel
@@ -24,18 +25,6 @@ def deterministic_sampling() -> bool:
     ``DETERMINISTIC``); unset (the default) or ``RANDOM`` samples.
     """
     return exploration_type() in DETERMINISTIC_TYPES
-
-
-def shift_tau(u: torch.Tensor, shift: float) -> torch.Tensor:
-    """Shifted flow time ``tau = s u / (1 + (s - 1) u)`` (``u`` in ``[0, 1]``)."""
-    return shift * u / (1 + (shift - 1) * u)
-
-
-def tau_grid(steps: int, shift: float) -> torch.Tensor:
-    """``[K+1]`` flow times from 1 down to 0: the shifted image of a uniform grid."""
-    if not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"tau_grid: steps must be a positive int, got {steps!r}")
-    return shift_tau(torch.linspace(1.0, 0.0, steps + 1), shift)
 
 
 def _cached_step(model: AEDWorldActionModel, x: torch.Tensor, time: tuple[torch.Tensor, torch.Tensor],

@@ -10,7 +10,7 @@ import math
 import torch
 from torch import nn
 
-from aed_rl.modules.sampler import shift_tau  # the one definition, shared with inference
+from aed_rl.flow_schedule import shift_tau  # the one definition, shared with inference
 
 __all__ = ["sample_flow_time", "GaussianTimeWeight"]
 
