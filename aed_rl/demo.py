@@ -1,4 +1,4 @@
-"""``aed-rl demo``: the main job, end to end on a CPU.
+"""The main job, end to end on a CPU (what ``aed-rl demo`` runs).
 
 Collect scripted Meta-World demonstrations of a few shared-skill MT10 tasks
 -> fit the FAST tokenizer -> train and freeze the video VAE -> precompute the
@@ -9,11 +9,11 @@ Every stage is cached under the work directory (the dataset by its
 collection settings, the stages by their fingerprints, the trained model by
 its config), so a second ``aed-rl demo`` only re-evaluates. ``--quick`` is a
 smoke run of a few minutes (finite numbers and a table; success not
-expected). The default settings are those of ``configs/demo_cpu.toml``.
+expected). The default settings are those of the shipped ``demo_cpu`` config
+(``aed_rl/configs/demo_cpu.toml``).
 """
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,11 +21,11 @@ from typing import Callable, Sequence
 
 from aed_rl.objectives import LossConfig
 from aed_rl.trainers.configuration import FeatureConfig, OptimConfig, TrainConfig, VAEConfig
-from aed_rl.experiment import DatasetSpec, EvalSpec, collect_dataset, evaluate_checkpoint, train_to_budget
+from aed_rl.experiments import DatasetSpec, EvalSpec, collect_dataset, evaluate_checkpoint, train_to_budget
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
-__all__ = ["DemoSettings", "DEMO", "QUICK", "demo_config", "run_demo", "add_demo_arguments", "run_demo_command"]
+__all__ = ["DemoSettings", "DEMO", "QUICK", "demo_config", "run_demo"]
 
 
 @dataclass(frozen=True)
@@ -114,20 +114,3 @@ def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
     spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed,
                     settings.eval_workers)
     return evaluate_checkpoint(checkpoint, spec, run_dir / "eval")
-
-
-def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
-    parser.add_argument("--workdir", default="runs/demo", help="where data, caches, runs and results go")
-    parser.add_argument("overrides", nargs="*", metavar="key=value", help="training config overrides")
-
-
-def run_demo_command(args: argparse.Namespace) -> int:
-    start = time.perf_counter()
-    summary = run_demo(args.workdir, quick=args.quick, overrides=args.overrides)
-    table = Path(summary["checkpoint"]).parent / "eval" / "results.md"
-    print(table.read_text() if table.exists() else summary)
-    stages = ", ".join(f"{name} {seconds:.0f} s" for name, seconds in summary["timings"].items())
-    print(f"mean success {100 * summary['mean_success_rate']:.1f} % | {stages} | "
-          f"total {time.perf_counter() - start:.0f} s")
-    return 0

@@ -4,12 +4,15 @@ from pathlib import Path
 
 import pytest
 
-from aed_rl import experiment as ex
+from aed_rl import experiments as ex
 from aed_rl.cli import main
+from aed_rl.configs import CONFIGS_DIR
+from aed_rl.experiments import pipeline, running
 from aed_rl.trainers import load_checkpoint
 from aed_rl.trainers import trainer
+from aed_rl.trainers.stage_cache import fingerprint
 
-CONFIGS = Path(__file__).parents[1] / "configs"
+
 class Killed(Exception):
     """The end of a sitting, in the middle of a run."""
 
@@ -21,7 +24,7 @@ def _make_experiment(directory: Path, name: str, variants: str = 'full = []\n"-M
     """A two-task reacher experiment at the tiny preset: 2 demos a task, 2 steps, 1 evaluation episode of 5 steps."""
     path = directory / f"{name}.toml"
     path.write_text(f"""
-config = "{CONFIGS / 'tiny.toml'}"
+config = "{CONFIGS_DIR / 'tiny.toml'}"
 overrides = {json.dumps(TINY_BUDGET)}
 seeds = [0]
 [data]
@@ -48,7 +51,7 @@ def out(tmp_path_factory):
 def calls(monkeypatch):
     """Counts the runner's calls to ``train`` (their ``resume`` flags) and to the evaluation."""
     seen = {"train": [], "evaluate": 0}
-    real_train, real_evaluate = ex.train, ex.evaluate_checkpoint
+    real_train, real_evaluate = pipeline.train, running.evaluate_checkpoint
 
     def train(cfg, **kwargs):
         seen["train"].append(kwargs.get("resume"))
@@ -58,8 +61,8 @@ def calls(monkeypatch):
         seen["evaluate"] += 1
         return real_evaluate(*args, **kwargs)
 
-    monkeypatch.setattr(ex, "train", train)
-    monkeypatch.setattr(ex, "evaluate_checkpoint", evaluate)
+    monkeypatch.setattr(pipeline, "train", train)
+    monkeypatch.setattr(running, "evaluate_checkpoint", evaluate)
     return seen
 
 
@@ -119,8 +122,9 @@ def test_report_aggregates_what_has_finished_without_running_anything(out, monke
     def refuse(*args, **kwargs):
         raise AssertionError("--report must neither train nor evaluate")
 
-    for name in ("train", "evaluate_checkpoint", "collect_dataset"):
-        monkeypatch.setattr(ex, name, refuse)
+    monkeypatch.setattr(pipeline, "train", refuse)
+    for name in ("train_to_budget", "evaluate_checkpoint", "collect_dataset"):
+        monkeypatch.setattr(running, name, refuse)
     capsys.readouterr()
     assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress", "optim.lr=2e-4"]) == 0
     printed = capsys.readouterr().out
@@ -142,7 +146,7 @@ def test_report_directories_name_the_overrides_as_a_file_name_can(tmp_path):
     assert ex.report_dir(spec, tmp_path, ["optim.steps=2000"]) == tmp_path / "ablation--optim.steps=2000"
     assert ex.report_dir(spec, tmp_path, ['data.tasks=["reach-v3"]']).name == "ablation--data.tasks=__reach-v3__"
     long = [f"model.width={i}" for i in range(20)]
-    assert ex.report_dir(spec, tmp_path, long) == tmp_path / f"ablation--{ex.fingerprint(long)}"
+    assert ex.report_dir(spec, tmp_path, long) == tmp_path / f"ablation--{fingerprint(long)}"
 
 
 def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_path, capsys):

@@ -18,7 +18,6 @@ with the reason, and the others still run. Files in ``--out``
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -39,7 +38,7 @@ from aed_rl.keys import IMAGE_KEY
 from aed_rl.modules import ActionExperienceDictionary
 from aed_rl.objectives import interval_distribution
 
-__all__ = ["run_analyses", "add_analyze_arguments", "run_analyze", "parse_families"]
+__all__ = ["run_analyses", "parse_families"]
 
 #: The paper's figure uses V = 8 (its four-action intervals).
 PAPER_INTERVALS = 8
@@ -318,35 +317,3 @@ def parse_families(text: str | None) -> dict[str, str] | None:
             raise ValueError(f"--skill-families: {item.strip()!r} must look like TASK=FAMILY")
         families[task] = family
     return families
-
-
-def add_analyze_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
-    parser.add_argument("--dataset", default=None, help="the demonstration dataset (default: the training one)")
-    parser.add_argument("--out", default=None, help="results directory (default: analysis/ beside the checkpoint)")
-    parser.add_argument("--windows-per-task", type=int, default=32,
-                        help="windows per task through the model (similarity, composition)")
-    parser.add_argument("--top-ids", type=int, default=20, help="most shared dictionary ids in the heat map")
-    parser.add_argument("--skill-families", default=None,
-                        help="TASK=FAMILY,... for tasks that are not Meta-World names (families: reach, pick, "
-                             "push, pull)")
-    parser.add_argument("--seed", type=int, default=0, help="window choice and flow-matching noise")
-    parser.add_argument("--batch-size", type=int, default=64, help="windows per model forward")
-    parser.add_argument("--no-figures", action="store_true", help="JSON and Markdown only (no PNGs)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-
-
-def run_analyze(args: argparse.Namespace) -> int:
-    if args.threads < 0:
-        raise ValueError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    report = run_analyses(args.checkpoint, dataset=args.dataset, out=args.out,
-                          windows_per_task=args.windows_per_task, top_ids=args.top_ids,
-                          families=parse_families(args.skill_families), seed=args.seed, batch_size=args.batch_size,
-                          figures=not args.no_figures)
-    out = Path(report["out"])
-    skipped = [name for name in ("retrieval", "similarity", "composition") if "skipped" in report[name]]
-    print(f"analysis: {out / 'analysis.md'}, {out / 'analysis.json'}"
-          + (f" (skipped: {', '.join(skipped)})" if skipped else ""))
-    return 0

@@ -11,11 +11,9 @@ the pooled counts, which is also reported for paired ones.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -23,7 +21,7 @@ from typing import Mapping, Sequence
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "load_episode_records", "format_p", "add_compare_arguments", "run_compare"]
+           "load_episode_records", "pooled_records", "format_p"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -135,21 +133,7 @@ def load_episode_records(path: str | os.PathLike) -> list[dict]:
     return records
 
 
-def _pooled_records(paths: str) -> list[dict]:
-    return [dict(record, run=i) for i, path in enumerate(paths.split(",")) for record in load_episode_records(path)]
-
-
-def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("a", help="an evaluation directory (with results.json) or its results.json; "
-                                  "comma-separated ones are pooled (e.g. one per training seed)")
-    parser.add_argument("b", help="the evaluation(s) to compare with, in the same order")
-
-
-def run_compare(args: argparse.Namespace) -> int:
-    try:
-        comparison = compare_evaluations(_pooled_records(args.a), _pooled_records(args.b))
-    except (FileNotFoundError, ValueError) as err:
-        print(f"aed-rl compare: {err}", file=sys.stderr)
-        return 2
-    print(comparison.markdown((args.a, args.b)), end="")
-    return 0
+def pooled_records(paths: Sequence[str | os.PathLike]) -> list[dict]:
+    """The episode records of several evaluations (e.g. one per training seed), each tagged ``run=i`` by its
+    place in ``paths``: evaluations pooled in the same order on both sides still pair episode by episode."""
+    return [dict(record, run=i) for i, path in enumerate(paths) for record in load_episode_records(path)]

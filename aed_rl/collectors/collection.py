@@ -1,4 +1,4 @@
-"""Scripted-expert demonstrations -> an on-disk dataset (and the ``aed-rl collect`` command).
+"""Scripted-expert demonstrations -> an on-disk dataset (what ``aed-rl collect`` runs).
 
 Experts run through the TorchRL envs with ``env.rollout``; only successful
 episodes are kept, each recorded a few steps past its first success (so the
@@ -16,7 +16,6 @@ closed loop once it drifts.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import time
@@ -38,7 +37,7 @@ from aed_rl.data import DatasetManifest, DatasetWriter, step_schema
 from aed_rl.files import exclusive_directory, require_free_space
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["collect_demonstrations", "CollectionReport", "add_collect_arguments", "run_collect", "POST_SUCCESS_STEPS"]
+__all__ = ["collect_demonstrations", "CollectionReport", "POST_SUCCESS_STEPS"]
 
 #: Expert steps recorded after an episode's first success, by default.
 POST_SUCCESS_STEPS = 5
@@ -322,30 +321,3 @@ def _collect(tasks: list[str], dims: list[dict], episodes_per_task: int, path: P
     )
     report.seconds = time.perf_counter() - start
     return report
-
-
-def add_collect_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default="mt10", help="task names or groups, comma separated (default: mt10)")
-    parser.add_argument("--episodes", type=int, default=10, help="expert episodes attempted per task")
-    parser.add_argument("--out", required=True, help="a new dataset directory")
-    parser.add_argument("--image-size", type=int, default=64, help="side of each camera view")
-    parser.add_argument("--max-steps", type=int, default=None, help="env step limit (default: the env's)")
-    parser.add_argument("--post-success-steps", type=int, default=POST_SUCCESS_STEPS,
-                        help="steps recorded after the first success")
-    parser.add_argument("--action-noise", type=float, default=0.0,
-                        help="std of Gaussian noise on the executed expert actions; clean ones are recorded (DART)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=None,
-                        help="processes (default: one per core; in-process below 20 episodes)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def run_collect(args: argparse.Namespace) -> int:
-    report = collect_demonstrations(
-        args.tasks, args.episodes, args.out, image_size=args.image_size, max_steps=args.max_steps,
-        post_success_steps=args.post_success_steps, action_noise=args.action_noise, seed=args.seed,
-        workers=args.workers, progress=not args.no_progress,
-    )
-    print(report.table())
-    print(f"dataset: {args.out}")
-    return 0

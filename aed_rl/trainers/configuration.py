@@ -1,8 +1,8 @@
-"""Typed, validated configuration of a training run (one TOML file per experiment under ``configs/``).
+"""Typed, validated configuration of a training run (one TOML file per run; shipped ones in ``aed_rl/configs/``).
 
 A run is: fit the FAST tokenizer -> train and freeze the video VAE ->
 precompute frozen features -> train the world action model. Each stage has
-its own section; ``load_config(TrainConfig, "configs/x.toml", ["optim.lr=3e-4"])``
+its own section; ``load_config(TrainConfig, "path/to/x.toml", ["optim.lr=3e-4"])``
 builds one (see :mod:`aed_rl.trainers.overrides`).
 
 Examples:
@@ -110,7 +110,15 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class VAEConfig:
-    """The small video VAE (stage b); ``R = (S / 2^stages) * (2S / 2^stages)`` tokens per frame."""
+    """The small video VAE (stage b); ``R = (S / 2^stages) * (2S / 2^stages)`` tokens per frame.
+
+    Attributes:
+        latent_channels: ``c_z``, channels of each latent token.
+        width: channels of the first conv stage (doubled per stage, capped at 4x).
+        stages: stride-2 down-sampling stages.
+        kl_weight: weight of the KL term against the reconstruction loss.
+        steps, batch_size, lr: its training (Adam), before it is frozen.
+    """
 
     latent_channels: int = 16
     width: int = 32

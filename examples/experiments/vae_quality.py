@@ -22,7 +22,7 @@ from aed_rl.analysis.reconstruction import episode_middles, plot_reconstructions
 from aed_rl.data import DemonstrationDataset
 from aed_rl.keys import IMAGE_KEY, TASK_ID_KEY
 from aed_rl.trainers import StageCache
-from aed_rl.experiment import load_experiment, plan_runs
+from aed_rl.experiments import load_experiment, plan_runs
 from aed_rl.trainers.overrides import apply_overrides
 from aed_rl.trainers.stages import train_vae_stage
 

@@ -33,10 +33,10 @@ def test_dm_control_reacher_collects_trains_and_evaluates(tmp_path):
 
 def test_vae_quality_scores_each_setting_and_caches_its_vae(tmp_path, capsys):
     from aed_rl.data import write_synthetic_dataset
-    from aed_rl.experiment import load_experiment, plan_runs
+    from aed_rl.experiments import load_experiment, plan_runs
 
     spec = tmp_path / "tiny_vae.toml"
-    spec.write_text(f'config = "{EXAMPLES.parent / "configs" / "tiny.toml"}"\nseeds = [0]\n'
+    spec.write_text('config = "tiny"\nseeds = [0]\n'
                     '[data]\ntasks = ["reacher-easy"]\nepisodes_per_task = 2\nimage_size = 16\n'
                     '[variants]\nfull = []\n')
     run = plan_runs(load_experiment(spec), tmp_path / "out", progress=False)[0]

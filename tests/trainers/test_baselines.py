@@ -19,7 +19,7 @@ from aed_rl.trainers import (
     train,
 )
 
-CONFIGS = Path(__file__).parents[2] / "configs"
+CONFIGS = Path(__file__).parents[2] / "aed_rl" / "configs"
 PLANNERS = {"flow_matching": FlowMatchingSampler, "act": ACTPlanner, "diffusion": DiffusionPlanner}
 
 

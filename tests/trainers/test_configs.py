@@ -5,7 +5,7 @@ import pytest
 from aed_rl.demo import demo_config
 from aed_rl.trainers import TrainConfig, load_config
 
-CONFIGS = Path(__file__).parents[2] / "configs"
+CONFIGS = Path(__file__).parents[2] / "aed_rl" / "configs"
 
 
 @pytest.mark.parametrize("name", ["tiny.toml", "demo_cpu.toml", "mt10_cpu.toml"])

@@ -5,7 +5,7 @@ from aed_rl.cli import main
 from aed_rl.data import write_synthetic_dataset
 from aed_rl.trainers import load_checkpoint, save_checkpoint
 
-CONFIGS = Path(__file__).parents[2] / "configs"
+CONFIGS = Path(__file__).parents[2] / "aed_rl" / "configs"
 
 
 def test_train_command_runs_and_resumes(tmp_path, capsys):

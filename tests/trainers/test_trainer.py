@@ -111,7 +111,7 @@ def test_training_stops_at_the_first_non_finite_loss_and_keeps_the_last_good_che
 
     calls.clear()
     assert main(["train", f"dataset={cfg.dataset}", f"run_dir={tmp_path / 'cli'}", "--config",
-                 str(Path(__file__).parents[2] / "configs" / "tiny.toml"), "progress=false", "vae.steps=2",
+                 str(Path(__file__).parents[2] / "aed_rl" / "configs" / "tiny.toml"), "progress=false", "vae.steps=2",
                  "optim.steps=4"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("aed-rl train: step 3: non-finite loss=nan") and err.count("\n") == 1

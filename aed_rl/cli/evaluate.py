@@ -1,0 +1,63 @@
+"""Evaluate a trained checkpoint on unseen task variations and print its success table."""
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors._arguments import int_at_least
+    from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
+
+    parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
+    parser.add_argument("--tasks", default=None,
+                        help="task names or groups, comma separated (default: the checkpoint's training tasks)")
+    parser.add_argument("--episodes", type=int_at_least(1), default=10, help="evaluation episodes per task")
+    parser.add_argument("--out", default=None, help="results directory (default: eval/ beside the checkpoint)")
+    parser.add_argument("--resume", action="store_true",
+                        help="finish the interrupted evaluation in --out (same checkpoint and settings): its "
+                             "finished episodes are kept, not rerun; without it, an --out holding episodes is refused")
+    parser.add_argument("--videos", type=int_at_least(0), default=0, help="videos of the first N episodes of each task")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="evaluation seed")
+    parser.add_argument("--task-set-seed", type=int_at_least(0), default=EVAL_TASK_SET_SEED,
+                        help=f"Meta-World variation set (default {EVAL_TASK_SET_SEED}; collection uses 0)")
+    parser.add_argument("--max-steps", type=int_at_least(1), default=None, help="step limit (default: the env's)")
+    parser.add_argument("--execute-steps", type=int_at_least(1), default=None,
+                        help="actions executed per predicted chunk before replanning (default: the training config's)")
+    parser.add_argument("--euler-steps", type=int_at_least(1), default=None,
+                        help="flow-matching Euler steps K per chunk (default: the training config's)")
+    parser.add_argument("--workers", type=int_at_least(1), default=1, help="processes with one torch thread each")
+    parser.add_argument("--threads", type=int_at_least(1), default=1,
+                        help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
+                             "and oversubscribed cores slow it down many times)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+def run(args: argparse.Namespace) -> int:
+    import hashlib
+    from pathlib import Path
+
+    import torch
+
+    from aed_rl.collectors.evaluation import evaluate
+    from aed_rl.trainers import load_policy
+
+    torch.set_num_threads(args.threads)
+    policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
+                                                       ("steps", args.euler_steps)) if value is not None}
+    policy = load_policy(args.checkpoint, **policy_settings)  # a foreign checkpoint, settings it does not take
+    tasks = args.tasks
+    if tasks is None:
+        tasks = list(getattr(policy, "tasks", None) or [])
+        if not tasks:
+            raise ValueError(f"{args.checkpoint} records no training tasks; pass --tasks")
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
+    with open(args.checkpoint, "rb") as f:  # which checkpoint: a resumed evaluation must be of the same one
+        policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
+    evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
+             max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
+             progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
+             env_kwargs={"image_size": policy.image_size})  # load_policy records it
+    print((out / "results.md").read_text(), end="")
+    print(f"results: {out / 'results.json'}, {out / 'results.md'}")
+    return 0

@@ -1,0 +1,83 @@
+"""The three steps of one run, each cached: collect its dataset, train it to its budget, evaluate it."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from aed_rl.experiments.spec import DatasetSpec, EvalSpec
+from aed_rl.files import LOCK_NAME, exclusive_directory
+from aed_rl.trainers.checkpoint import load_checkpoint
+from aed_rl.trainers.configuration import TrainConfig
+from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
+
+__all__ = ["collect_dataset", "checkpoint_step", "train_to_budget", "evaluate_checkpoint"]
+
+
+def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = True) -> Path:
+    """``<root>/data-<spec.key()>``, collected unless a complete one is there (an interrupted one is redone)."""
+    from aed_rl.collectors import collect_demonstrations
+    from aed_rl.data.manifest import MANIFEST_NAME
+
+    path = Path(root) / f"data-{spec.key()}"
+    if (path / MANIFEST_NAME).exists():
+        print(f"dataset {path} exists: reused")
+        return path
+    if path.exists():  # an interrupted collection (the writer refuses it), unless one is still running there
+        with exclusive_directory(path, "aed-rl collect"):
+            for entry in path.iterdir():
+                if entry.name != LOCK_NAME:
+                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    report = collect_demonstrations(list(spec.resolved_tasks()), spec.episodes_per_task, path,
+                                    image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
+                                    action_noise=spec.action_noise, post_success_steps=spec.post_success_steps,
+                                    progress=progress)
+    print(report.table())
+    return path
+
+
+def checkpoint_step(checkpoint: Path) -> tuple[int, float | None]:
+    """``(step, train_seconds)`` of a checkpoint; ``(0, None)`` without one."""
+    if not checkpoint.exists():
+        return 0, None
+    state = load_checkpoint(checkpoint)
+    return int(state["step"]), state.get("train_seconds")
+
+
+def train_to_budget(cfg: TrainConfig) -> Path:
+    """Train ``cfg`` to ``cfg.optim.steps``: skip a finished run, resume a checkpointed one; the checkpoint."""
+    checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
+    step, _ = checkpoint_step(checkpoint)
+    if step >= cfg.optim.steps:
+        print(f"{checkpoint} is trained ({step} steps): reused")
+        return checkpoint
+    if step:
+        print(f"resuming {checkpoint} at step {step}/{cfg.optim.steps}")
+    result = train(cfg, resume=checkpoint.exists())
+    print(f"trained {result.steps} steps, final loss {result.losses[-1]:.4f}, "
+          f"{result.samples_per_second:.0f} samples/s")
+    return result.checkpoint
+
+
+def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | Path, *, progress: bool = True) -> dict:
+    """Evaluate a trained checkpoint on ``spec.tasks``; writes ``out_dir/results.{json,md}``.
+
+    Resumes from the episodes ``out_dir/episodes.jsonl`` logged: ``out_dir`` is the run's, keyed by
+    what it learnt and how it is evaluated, so its episodes are this checkpoint's."""
+    import torch
+
+    from aed_rl.collectors import evaluate
+    from aed_rl.trainers.policy_loading import load_policy
+
+    if not spec.tasks:
+        raise ValueError("evaluate_checkpoint: EvalSpec.tasks is empty; name the tasks to evaluate")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
+    try:
+        policy = load_policy(checkpoint)
+        summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
+                           max_steps=spec.max_steps, workers=spec.workers, progress=progress, resume=True,
+                           env_kwargs={"image_size": policy.image_size})
+    finally:
+        torch.set_num_threads(threads)
+    summary["checkpoint"] = str(checkpoint)
+    return summary

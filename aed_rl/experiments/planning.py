@@ -1,0 +1,94 @@
+"""An experiment's runs, planned: one :class:`PlannedRun` per ``(variant, seed)``, keyed by what it learns."""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from aed_rl.experiments.spec import DatasetSpec, EvalSpec, ExperimentSpec, resolve_tasks
+from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
+from aed_rl.trainers.overrides import apply_overrides, config_to_dict, load_config
+from aed_rl.trainers.stage_cache import fingerprint
+from aed_rl.trainers.trainer import CHECKPOINT_NAME
+
+__all__ = ["PlannedRun", "plan_runs", "run_key"]
+
+
+@dataclass
+class PlannedRun:
+    """One ``(variant, seed)``: its config (or why it has none), dataset and evaluation."""
+
+    variant: str
+    seed: int
+    data: DatasetSpec
+    eval: EvalSpec
+    cfg: TrainConfig | None = None
+    error: str | None = None
+
+    @property
+    def checkpoint(self) -> Path:
+        return Path(self.cfg.run_dir) / CHECKPOINT_NAME
+
+    @property
+    def eval_dir(self) -> Path:
+        return Path(self.cfg.run_dir) / f"eval-{self.eval.key()}"
+
+
+def _route(overrides: Sequence[str]) -> tuple[list[str], list[str], list[str]]:
+    """``key=value`` overrides -> (training, ``data.``-prefixed, ``eval.``-prefixed ones, prefix removed)."""
+    routed: tuple[list[str], list[str], list[str]] = ([], [], [])
+    for item in overrides:
+        item = item.strip()
+        for target, prefix in ((1, "data."), (2, "eval.")):
+            if item.startswith(prefix):
+                routed[target].append(item[len(prefix):])
+                break
+        else:
+            routed[0].append(item)
+    return routed
+
+
+def _changes(values: dict, defaults: dict) -> dict:
+    """The entries of ``values`` that differ from ``defaults`` (nested dicts compared entry by entry)."""
+    out = {}
+    for key, value in values.items():
+        default = defaults.get(key)
+        if isinstance(value, dict) and isinstance(default, dict):
+            if sub := _changes(value, default):
+                out[key] = sub
+        elif value != default:
+            out[key] = value
+    return out
+
+
+def run_key(cfg: TrainConfig, data: DatasetSpec) -> str:
+    """What a run learns: its config's changes from the defaults (so a new config field with a default
+    keeps old runs) minus :data:`~aed_rl.trainers.configuration.RUNTIME_FIELDS`, and its dataset."""
+    changes = _changes(config_to_dict(cfg), config_to_dict(TrainConfig()))
+    return fingerprint({k: v for k, v in changes.items() if k not in RUNTIME_FIELDS}, data.key())
+
+
+def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, overrides: Sequence[str] = (),
+              progress: bool = True) -> list[PlannedRun]:
+    """Every ``(variant, seed)`` of ``spec``, seed by seed: file overrides, then the variant's, then ``overrides``.
+
+    A variant whose config does not build keeps the error in ``error`` instead of a ``cfg``.
+    """
+    out = Path(out)
+    runs = []
+    for seed in spec.seeds:
+        for variant, variant_overrides in spec.variants.items():
+            train_ov, data_ov, eval_ov = _route([*spec.overrides, *variant_overrides, *overrides])
+            run = PlannedRun(variant, seed, spec.data, spec.eval)
+            try:
+                run.data = apply_overrides(spec.data, data_ov)
+                run.eval = apply_overrides(spec.eval, eval_ov)
+                run.eval = dataclasses.replace(run.eval, tasks=resolve_tasks(run.eval.tasks or run.data.tasks))
+                cfg = load_config(TrainConfig, spec.config, train_ov).replace(seed=seed, progress=progress)
+                data_dir = out / f"data-{run.data.key()}"
+                run.cfg = cfg.replace(dataset=str(data_dir), run_dir=str(out / "runs" / run_key(cfg, run.data)))
+            except (TypeError, ValueError) as err:
+                run.error = f"{type(err).__name__}: {err}"
+            runs.append(run)
+    return runs

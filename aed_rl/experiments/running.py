@@ -1,0 +1,136 @@
+"""Running an experiment: every planned run through the pipeline, seed by seed, then the comparison."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
+from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
+from aed_rl.experiments.pipeline import checkpoint_step, collect_dataset, evaluate_checkpoint, train_to_budget
+from aed_rl.experiments.planning import PlannedRun, plan_runs
+from aed_rl.experiments.spec import ExperimentError, ExperimentSpec
+from aed_rl.trainers.overrides import config_to_dict
+from aed_rl.trainers.stage_cache import fingerprint
+
+__all__ = ["run_experiment", "report_dir"]
+
+
+def _write_run_info(run: PlannedRun) -> None:
+    """``run.json`` beside the checkpoint: the run's config and dataset, for whoever browses ``runs/``."""
+    info = Path(run.cfg.run_dir) / "run.json"
+    if not info.exists():
+        info.parent.mkdir(parents=True, exist_ok=True)
+        info.write_text(json.dumps({"config": config_to_dict(run.cfg), "data": dataclasses.asdict(run.data),
+                                    "first_variant": run.variant}, indent=1))
+
+
+def _execute(run: PlannedRun, out: Path, progress: bool) -> None:
+    """Collect (cached), train (skipped / resumed), evaluate (cached) one run."""
+    if (run.eval_dir / "results.json").exists():
+        print(f"{run.eval_dir} exists: evaluated, reused")
+        return
+    collect_dataset(run.data, out, progress=progress)
+    _write_run_info(run)
+    checkpoint = train_to_budget(run.cfg)
+    print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
+    summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress)
+    print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
+          f"({summary['seconds']:.0f} s)")
+
+
+def _outcome(run: PlannedRun) -> RunOutcome:
+    if run.cfg is None:
+        return RunOutcome(run.variant, run.seed, "invalid", error=run.error)
+    step, seconds = checkpoint_step(run.checkpoint)
+    target = run.cfg.optim.steps
+    results = run.eval_dir / "results.json"
+    evaluation = json.loads(results.read_text()) if results.exists() else None
+    status = "evaluated" if evaluation else "trained" if step >= target else "partial" if step else "not started"
+    return RunOutcome(run.variant, run.seed, status, run_dir=run.cfg.run_dir, steps=step, target_steps=target,
+                      train_seconds=seconds, evaluation=evaluation)
+
+
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory when it lies below it."""
+    relative = os.path.relpath(path)
+    return path if relative.startswith("..") else relative
+
+
+def _settings(spec: ExperimentSpec, runs: Sequence[PlannedRun], overrides: Sequence[str]) -> dict:
+    """The experiment's settings as short lines for the report."""
+    cfgs = [r.cfg for r in runs if r.cfg is not None]
+    data, ev = spec.data, next((r.eval for r in runs if r.cfg is not None), spec.eval)
+    steps = sorted({c.optim.steps for c in cfgs})
+    batches = sorted({c.optim.batch_size for c in cfgs})
+    return {
+        "data": f"{', '.join(data.tasks)}: {data.episodes_per_task} scripted demonstrations attempted per task "
+                f"(successful ones kept), {data.image_size} px views, collection seed {data.seed}",
+        "training": f"`{_shown(spec.config)}`, then {list(spec.overrides)}, the variant's overrides and "
+                    f"{list(overrides)}",
+        "budget": f"{'/'.join(map(str, steps))} optimiser steps per run at batch {'/'.join(map(str, batches))}"
+                  " (wall time per run below)",
+        "evaluation": f"{ev.episodes_per_task} episodes per task on {', '.join(ev.tasks)} (unseen variations), "
+                      f"at most {ev.max_steps or 'the env default'} steps, evaluation seed {ev.seed}",
+        "seeds": ", ".join(map(str, spec.seeds)),
+        "variants": "; ".join(f"{name}: {' '.join(o) or '(base)'}" for name, o in spec.variants.items()),
+    }
+
+
+def report_dir(spec: ExperimentSpec, out: str | Path, overrides: Sequence[str] = ()) -> Path:
+    """``OUT/NAME``, or ``OUT/NAME--key=value--...`` with command-line overrides, so that a report at
+    another budget (``--steps 4000``) does not overwrite the one at the file's settings."""
+    if not overrides:
+        return Path(out) / spec.name
+    suffix = "--".join(re.sub(r"[^\w.,=+-]", "_", o.strip()) for o in overrides)
+    if len(suffix) > 100:  # a file name has at most 255 bytes
+        suffix = fingerprint(list(overrides))
+    return Path(out) / f"{spec.name}--{suffix}"
+
+
+def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, only: Sequence[str] = (),
+                   overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True) -> dict:
+    """Train, evaluate and compare every run of ``spec`` that is not done yet; returns the results dict.
+
+    Args:
+        spec: the experiment (:func:`load_experiment`).
+        out: the root of datasets (``data-*``), runs (``runs/*``) and reports (:func:`report_dir`).
+
+    Keyword Args:
+        only: train and evaluate only these variants (the report still covers all of them).
+        overrides: ``key=value`` overrides of every run, applied last (``optim.steps=500``,
+            ``data.episodes_per_task=2``, ``eval.episodes_per_task=2``).
+        report_only: run nothing; aggregate what has finished.
+        progress: progress bars.
+
+    Raises:
+        ExperimentError: an unknown variant in ``only``, or a variant to run whose config is invalid.
+    """
+    out = Path(out)
+    unknown = [v for v in only if v not in spec.variants]
+    if unknown:
+        raise ExperimentError(f"experiment {spec.name!r}: unknown variant(s) {unknown}; "
+                              f"variants: {list(spec.variants)}")
+    runs = plan_runs(spec, out, overrides=overrides, progress=progress)
+    todo = [r for r in runs if not only or r.variant in only]
+    if not report_only:
+        invalid = [f"{r.variant} (seed {r.seed}): {r.error}" for r in todo if r.error]
+        if invalid:
+            raise ExperimentError(f"experiment {spec.name!r}: invalid variant config(s): " + "; ".join(invalid))
+        start = time.perf_counter()
+        for i, run in enumerate(todo, 1):
+            print(f"== [{i}/{len(todo)}] {spec.name}: {run.variant}, seed {run.seed} -> {run.cfg.run_dir} "
+                  f"({time.perf_counter() - start:.0f} s so far)", flush=True)
+            _execute(run, out, progress)
+    variants = compare_variants([_outcome(r) for r in runs], list(spec.variants))
+    for name, v in variants.items():
+        v["overrides"] = spec.variants[name]
+    results = {"experiment": spec.name, "description": spec.description,
+               "settings": _settings(spec, runs, overrides), "variants": variants}
+    paths = write_comparison(results, report_dir(spec, out, overrides))
+    print(f"results: {', '.join(map(str, paths))}")
+    return results
