@@ -5,7 +5,9 @@ import sys
 
 import pytest
 
-from aed_rl.cli import main
+import aed_rl
+from aed_rl.cli import COMMANDS, main
+from aed_rl.cli.train import train_config_keys
 
 
 def test_info_prints_versions_and_presets(capsys):
@@ -17,6 +19,46 @@ def test_info_prints_versions_and_presets(capsys):
 def test_console_entry_point_runs_as_a_module():
     out = subprocess.run([sys.executable, "-m", "aed_rl.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "info" in out.stdout
+
+
+def test_help_gives_each_sub_command_its_docstrings_first_line_and_version_prints_the_version(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    for name, command in COMMANDS.items():
+        summary = command.__doc__.strip().splitlines()[0]
+        assert f"{name} {summary}" in out
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out == f"aed-rl {aed_rl.__version__}\n"
+
+
+def test_train_help_lists_every_config_key_with_its_doc(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    lines = capsys.readouterr().out.splitlines()
+    keys = train_config_keys()
+    assert all(key.doc for key in keys), [key.name for key in keys if not key.doc]
+    for key in keys:
+        assert any(line.startswith(f"  {key.name}={key.default}") for line in lines), key.name
+    names = [key.name for key in keys]
+    assert {"dataset", "optim.lr", "loss.tau_shift", "vae.width", "model.model_dim", "model.prefix"} <= set(names)
+    assert "model" not in names  # expanded into the ModelConfig sizes and the switches
+    (lr,) = [line for line in lines if line.startswith("  optim.lr=")]
+    assert lr.split() == ["optim.lr=0.0001", "AdamW."]  # OptimConfig's "lr, betas, weight_decay: AdamW."
+    (prefix,) = [line for line in lines if line.startswith("  model.prefix=")]
+    assert "aed" in prefix and "none" in prefix
+
+
+@pytest.mark.parametrize("config, message", [
+    ("nope", "unknown config 'nope'; available: ['demo_cpu', 'mt10_cpu', 'tiny']"),
+    ("DIR/none.toml", "config file DIR/none.toml not found"),
+])
+def test_train_finds_shipped_configs_by_name_and_others_by_path(tmp_path, capsys, config, message):
+    config = config.replace("DIR", str(tmp_path))
+    assert main(["train", "--config", config]) == 2
+    assert capsys.readouterr().err.startswith(f"aed-rl train: {message.replace('DIR', str(tmp_path))}")
 
 
 @pytest.fixture(scope="module")

@@ -1,10 +1,10 @@
 """Typed configs from TOML files plus ``key=value`` command-line overrides.
 
 Experiment configs are (nested) frozen dataclasses validated on construction;
-an experiment file under ``configs/`` is TOML whose tables mirror the
+a config file (the shipped ones: ``aed_rl/configs/``) is TOML whose tables mirror the
 dataclass nesting, and ``section.field=value`` overrides go on top:
 
-    aed-rl train --config configs/mt10_cpu.toml optim.lr=3e-4 steps=2000
+    aed-rl train --config mt10_cpu optim.lr=3e-4 steps=2000
 
 Values are parsed as TOML literals (``3e-4``, ``true``, ``"pick-place"``,
 ``["reach", "push"]``); a bare word that is not a TOML literal is taken as a
