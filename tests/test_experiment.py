@@ -227,3 +227,19 @@ def test_an_interrupted_dataset_is_redone_but_a_running_collection_is_left_alone
         assert (path / "steps" / "partial.memmap").exists()
     assert ex.collect_dataset(spec, tmp_path, progress=False) == path  # interrupted: redone
     assert not (path / "steps" / "partial.memmap").exists() and (path / "manifest.json").exists()
+
+
+def test_an_experiment_names_its_base_config_by_relative_path_absolute_path_or_shipped_name(tmp_path):
+    shipped = ex.load_experiment("ablation")  # config = "../demo_cpu.toml", beside the shipped file
+    assert shipped.config == str(CONFIGS_DIR / "demo_cpu.toml")
+    (tmp_path / "sub").mkdir()
+    mine = tmp_path / "mine.toml"
+    mine.write_text((CONFIGS_DIR / "tiny.toml").read_text())
+    for config, expected in (("../mine.toml", mine), (str(mine), mine), ("tiny", CONFIGS_DIR / "tiny.toml")):
+        path = tmp_path / "sub" / "e.toml"
+        path.write_text(f'config = "{config}"\nseeds = [0]\n[variants]\nfull = []\n')
+        assert ex.load_experiment(path).config == str(expected)
+    path.write_text('config = "nope"\nseeds = [0]\n[variants]\nfull = []\n')
+    with pytest.raises(ex.ExperimentError, match=r"e\.toml: its base config .*nope is not a file, nor a shipped "
+                                                 r"config's name \(\['demo_cpu', 'mt10_cpu', 'tiny'\]\)"):
+        ex.load_experiment(path)

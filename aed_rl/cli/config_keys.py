@@ -55,8 +55,14 @@ class ConfigKey(NamedTuple):
 
 
 def one_line(text: str) -> str:
-    """The first sentence of ``text`` (up to a full stop outside parentheses), its reST markup stripped (``:class:`~a.B``` -> ``B``, ````x```` -> ``x``)."""
-    text = _ROLE.sub(lambda m: m.group(1).rsplit(".", 1)[-1] if m.group(0).count("~") else m.group(1), text)
+    """The first sentence of ``text`` (up to a full stop outside parentheses), its reST markup stripped:
+    a role ``:class:`~a.B``` becomes ``B`` (``a.B`` without the tilde), a literal ````x```` becomes ``x``.
+
+    Examples:
+        >>> one_line("the :class:`~aed_rl.data.HistoryDropout` rate (paper App. D.2). More.")
+        'the HistoryDropout rate (paper App. D.2).'
+    """
+    text = _ROLE.sub(lambda m: m.group(1).rsplit(".", 1)[-1] if "~" in m.group(0) else m.group(1), text)
     text = " ".join(text.replace("``", "").split())
     depth = 0
     for i, char in enumerate(text):  # the first full stop outside parentheses ("(paper App. D.2)" runs on)
