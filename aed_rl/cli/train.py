@@ -25,7 +25,7 @@ def _model_keys() -> list[ConfigKey]:
     from aed_rl.modules import AEDWorldActionModel
 
     docs = attribute_docs(ModelConfig)
-    keys = [ConfigKey(f"model.{f.name}", "the preset's", docs.get(f.name, "")) for f in dataclasses.fields(ModelConfig)]
+    keys = [ConfigKey(f"model.{f.name}", "<preset>", docs.get(f.name, "")) for f in dataclasses.fields(ModelConfig)]
     defaults = inspect.signature(AEDWorldActionModel).parameters
     for name, choices in AEDWorldActionModel.SWITCHES.items():
         keys.append(ConfigKey(f"model.{name}", repr(defaults[name].default),
@@ -45,7 +45,8 @@ def train_config_keys() -> list[ConfigKey]:
 
 def _keys_text(keys: list[ConfigKey], column: int = 34, width: int = 110) -> str:
     """The keys as ``  name=default   doc`` lines, the docs wrapped in a column from ``column`` to ``width``."""
-    lines = ["config keys (TOML keys of --config files, or key=value overrides; = the default):"]
+    lines = ["config keys, as key=default (TOML keys of --config files, and key=value overrides; <preset>: the "
+             "size the preset gives):"]
     for key in keys:
         head = f"  {key.name}={key.default}"
         body = textwrap.wrap(key.doc, width - column - 3) or [""]
