@@ -4,12 +4,15 @@ from pathlib import Path
 
 import pytest
 
-from aed_rl import experiment as ex
+from aed_rl import experiments as ex
 from aed_rl.cli import main
+from aed_rl.configs import CONFIGS_DIR
+from aed_rl.experiments import pipeline, running
 from aed_rl.trainers import load_checkpoint
 from aed_rl.trainers import trainer
+from aed_rl.trainers.stage_cache import fingerprint
 
-CONFIGS = Path(__file__).parents[1] / "configs"
+
 class Killed(Exception):
     """The end of a sitting, in the middle of a run."""
 
@@ -21,7 +24,7 @@ def _make_experiment(directory: Path, name: str, variants: str = 'full = []\n"-M
     """A two-task reacher experiment at the tiny preset: 2 demos a task, 2 steps, 1 evaluation episode of 5 steps."""
     path = directory / f"{name}.toml"
     path.write_text(f"""
-config = "{CONFIGS / 'tiny.toml'}"
+config = "{CONFIGS_DIR / 'tiny.toml'}"
 overrides = {json.dumps(TINY_BUDGET)}
 seeds = [0]
 [data]
@@ -48,7 +51,7 @@ def out(tmp_path_factory):
 def calls(monkeypatch):
     """Counts the runner's calls to ``train`` (their ``resume`` flags) and to the evaluation."""
     seen = {"train": [], "evaluate": 0}
-    real_train, real_evaluate = ex.train, ex.evaluate_checkpoint
+    real_train, real_evaluate = pipeline.train, running.evaluate_checkpoint
 
     def train(cfg, **kwargs):
         seen["train"].append(kwargs.get("resume"))
@@ -58,8 +61,8 @@ def calls(monkeypatch):
         seen["evaluate"] += 1
         return real_evaluate(*args, **kwargs)
 
-    monkeypatch.setattr(ex, "train", train)
-    monkeypatch.setattr(ex, "evaluate_checkpoint", evaluate)
+    monkeypatch.setattr(pipeline, "train", train)
+    monkeypatch.setattr(running, "evaluate_checkpoint", evaluate)
     return seen
 
 
@@ -119,8 +122,9 @@ def test_report_aggregates_what_has_finished_without_running_anything(out, monke
     def refuse(*args, **kwargs):
         raise AssertionError("--report must neither train nor evaluate")
 
-    for name in ("train", "evaluate_checkpoint", "collect_dataset"):
-        monkeypatch.setattr(ex, name, refuse)
+    monkeypatch.setattr(pipeline, "train", refuse)
+    for name in ("train_to_budget", "evaluate_checkpoint", "collect_dataset"):
+        monkeypatch.setattr(running, name, refuse)
     capsys.readouterr()
     assert main(["experiment", str(path), "--out", str(out), "--report", "--no-progress", "optim.lr=2e-4"]) == 0
     printed = capsys.readouterr().out
@@ -142,7 +146,7 @@ def test_report_directories_name_the_overrides_as_a_file_name_can(tmp_path):
     assert ex.report_dir(spec, tmp_path, ["optim.steps=2000"]) == tmp_path / "ablation--optim.steps=2000"
     assert ex.report_dir(spec, tmp_path, ['data.tasks=["reach-v3"]']).name == "ablation--data.tasks=__reach-v3__"
     long = [f"model.width={i}" for i in range(20)]
-    assert ex.report_dir(spec, tmp_path, long) == tmp_path / f"ablation--{ex.fingerprint(long)}"
+    assert ex.report_dir(spec, tmp_path, long) == tmp_path / f"ablation--{fingerprint(long)}"
 
 
 def test_unknown_experiments_variants_and_invalid_configs_are_clear_errors(tmp_path, capsys):
@@ -223,3 +227,19 @@ def test_an_interrupted_dataset_is_redone_but_a_running_collection_is_left_alone
         assert (path / "steps" / "partial.memmap").exists()
     assert ex.collect_dataset(spec, tmp_path, progress=False) == path  # interrupted: redone
     assert not (path / "steps" / "partial.memmap").exists() and (path / "manifest.json").exists()
+
+
+def test_an_experiment_names_its_base_config_by_relative_path_absolute_path_or_shipped_name(tmp_path):
+    shipped = ex.load_experiment("ablation")  # config = "../demo_cpu.toml", beside the shipped file
+    assert shipped.config == str(CONFIGS_DIR / "demo_cpu.toml")
+    (tmp_path / "sub").mkdir()
+    mine = tmp_path / "mine.toml"
+    mine.write_text((CONFIGS_DIR / "tiny.toml").read_text())
+    for config, expected in (("../mine.toml", mine), (str(mine), mine), ("tiny", CONFIGS_DIR / "tiny.toml")):
+        path = tmp_path / "sub" / "e.toml"
+        path.write_text(f'config = "{config}"\nseeds = [0]\n[variants]\nfull = []\n')
+        assert ex.load_experiment(path).config == str(expected)
+    path.write_text('config = "nope"\nseeds = [0]\n[variants]\nfull = []\n')
+    with pytest.raises(ex.ExperimentError, match=r"e\.toml: its base config .*nope is not a file, nor a shipped "
+                                                 r"config's name \(\['demo_cpu', 'mt10_cpu', 'tiny'\]\)"):
+        ex.load_experiment(path)
