@@ -9,6 +9,9 @@ Examples:
     >>> cfg = TrainConfig(dataset="data/ds", run_dir="runs/x", preset="tiny", model={"layers": 1})
     >>> cfg.model_config().layers, cfg.model_switches(), cfg.aggregation_mode().value
     (1, {'prefix': 'aed'}, 'agg_tok')
+    >>> act = TrainConfig(preset="tiny", policy="act")
+    >>> act.kind().name, dict(act.switches()), act.policy_settings().latent_dim
+    ('act', {}, 32)
     >>> TokenizerConfig(aggregation="mlp")
     Traceback (most recent call last):
         ...
@@ -21,17 +24,22 @@ Examples:
     Traceback (most recent call last):
         ...
     ValueError: TrainConfig: policy='bc'; expected one of ('aed', 'flow_matching', 'act', 'diffusion')
+    >>> TrainConfig(preset="tiny", model={"injection": "film"})
+    Traceback (most recent call last):
+        ...
+    ValueError: TrainConfig.model: injection='film'; expected one of ('prefix', 'cross_attention')
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from aed_rl.config import RENAMED_FIELDS, ModelConfig, get_preset
-from aed_rl.modules import ActionTransformer, AEDWorldActionModel, AggregationMode
+from aed_rl.modules import ActionTransformer, AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
+from aed_rl.trainers.checks import fraction, non_negative, positive
+from aed_rl.trainers.policy_kinds import KINDS, POLICY_KINDS, PolicyKind, Switches, switch_names
 
 __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
            "MODEL_SWITCHES", "ACTION_TRANSFORMER_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS", "TOKENIZER_AGGREGATIONS"]
@@ -40,37 +48,16 @@ __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "Featur
 #: left out of an experiment's run key, and free to change when a run resumes.
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
                   "logger")
-#: Architecture switches of :class:`~aed_rl.modules.AEDWorldActionModel` allowed in ``[model]``.
-MODEL_SWITCHES = tuple(AEDWorldActionModel.SWITCHES)
-#: The switches that the baselines on :class:`~aed_rl.modules.ActionTransformer` take as well.
-ACTION_TRANSFORMER_SWITCHES = {kind: tuple(ActionTransformer.SWITCHES) for kind in ("flow_matching", "diffusion")}
-#: What ``TrainConfig.policy`` trains: the AED world action model, or one of its peer baselines
-#: (:mod:`aed_rl.trainers.policy_kinds`).
-POLICY_KINDS = ("aed", "flow_matching", "act", "diffusion")
+#: The architecture switches allowed in ``[model]``: every built-in kind's (its network class's ``SWITCHES``;
+#: :class:`~aed_rl.modules.AEDWorldActionModel`'s hold all of them).
+MODEL_SWITCHES = switch_names()
+#: The baselines on :class:`~aed_rl.modules.ActionTransformer`: kind -> the switches they take.
+ACTION_TRANSFORMER_SWITCHES = {name: tuple(kind.switches) for name, kind in KINDS.items()
+                               if kind.switches == ActionTransformer.SWITCHES}
 #: The model side of each ablation (the loss side is :func:`~aed_rl.objectives.ablation_loss_config`).
 _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "none"}
 #: ``TokenizerConfig.aggregation``: the order of aggregation and FAST tokenization (paper App. D.2).
 TOKENIZER_AGGREGATIONS = (AggregationMode.AGG_TOK.value, AggregationMode.TOK_AGG.value)
-
-
-def _check(owner: str, values: dict, ok: Callable[[float], bool], expected: str) -> None:
-    """Refuse a value of ``values`` (name -> number) that is not a number for which ``ok`` holds: NaN fails
-    every comparison, so a bad number is refused here, not found later as a NaN loss."""
-    for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not ok(value):
-            raise ValueError(f"{owner}: {name} must be {expected}, got {value!r}")
-
-
-def _positive(owner: str, **values) -> None:
-    _check(owner, values, lambda v: 0 < v < math.inf, "a finite number > 0")
-
-
-def _non_negative(owner: str, **values) -> None:
-    _check(owner, values, lambda v: 0 <= v < math.inf, "a finite number >= 0")
-
-
-def _fraction(owner: str, **values) -> None:
-    _check(owner, values, lambda v: 0 <= v < 1, "a number in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -102,10 +89,10 @@ class OptimConfig:
     ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
-        _positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
-        _fraction("OptimConfig", warmup_fraction=self.warmup_fraction, ema_decay=self.ema_decay,
+        positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
+        fraction("OptimConfig", warmup_fraction=self.warmup_fraction, ema_decay=self.ema_decay,
                   **{f"betas[{i}]": beta for i, beta in enumerate(self.betas)})
-        _non_negative("OptimConfig", weight_decay=self.weight_decay, final_lr=self.final_lr)
+        non_negative("OptimConfig", weight_decay=self.weight_decay, final_lr=self.final_lr)
 
 
 @dataclass(frozen=True)
@@ -121,9 +108,9 @@ class VAEConfig:
     lr: float = 1e-3
 
     def __post_init__(self) -> None:
-        _positive("VAEConfig", latent_channels=self.latent_channels, width=self.width, stages=self.stages,
+        positive("VAEConfig", latent_channels=self.latent_channels, width=self.width, stages=self.stages,
                   steps=self.steps, batch_size=self.batch_size, lr=self.lr)
-        _non_negative("VAEConfig", kl_weight=self.kl_weight)
+        non_negative("VAEConfig", kl_weight=self.kl_weight)
 
 
 @dataclass(frozen=True)
@@ -144,7 +131,7 @@ class TokenizerConfig:
     aggregation: str = "agg_tok"
 
     def __post_init__(self) -> None:
-        _positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)
+        positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)
         if self.aggregation not in TOKENIZER_AGGREGATIONS:
             raise ValueError(f"TokenizerConfig: aggregation={self.aggregation!r}; expected one of "
                              f"{TOKENIZER_AGGREGATIONS} (the MLP encoding is model.action_encoding='mlp')")
@@ -176,13 +163,16 @@ class FeatureConfig:
         if self.instruction_encoder not in ("hashing", "sentence"):
             raise ValueError(f"FeatureConfig: instruction_encoder={self.instruction_encoder!r}; "
                              "expected 'hashing' or 'sentence'")
-        _positive("FeatureConfig", target_dim=self.target_dim, target_stages=self.target_stages,
+        positive("FeatureConfig", target_dim=self.target_dim, target_stages=self.target_stages,
                   text_dim=self.text_dim, batch_size=self.batch_size)
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
-    """Settings of the baselines that the model sizes do not give (``policy="act"`` / ``"diffusion"``).
+    """Settings of the baselines that the model sizes do not give (``policy="act"`` / ``"diffusion"``): the
+    ``[baseline]`` table, one flat ``<kind>_<setting>`` key per setting; each kind reads (and validates) its
+    own as a typed object (:meth:`~aed_rl.trainers.policy_kinds.PolicyKind.settings`,
+    :meth:`TrainConfig.policy_settings`).
 
     Attributes:
         act_kl_weight: ``beta`` of ``ACTLoss`` (the ACT paper's 10).
@@ -197,9 +187,9 @@ class BaselineConfig:
     diffusion_steps: int = 100
 
     def __post_init__(self) -> None:
-        _positive("BaselineConfig", act_latent_dim=self.act_latent_dim, diffusion_steps=self.diffusion_steps)
-        _non_negative("BaselineConfig", act_kl_weight=self.act_kl_weight)
-        _fraction("BaselineConfig", act_dropout=self.act_dropout)
+        table = dataclasses.asdict(self)
+        for kind in KINDS.values():
+            kind.settings(table)
 
 
 @dataclass(frozen=True)
@@ -210,7 +200,8 @@ class TrainConfig:
         dataset: the demonstration dataset directory.
         run_dir: where checkpoints, logs and the loss curve go.
         cache_dir: stage cache (default: ``<dataset>/cache``).
-        policy: one of :data:`POLICY_KINDS`: ``"aed"`` (the AED world action
+        policy: a registered policy kind (:mod:`aed_rl.trainers.policy_kinds`; built in:
+            :data:`POLICY_KINDS`): ``"aed"`` (the AED world action
             model) or a baseline trained on the same windows and budget:
             ``"flow_matching"`` (action-only flow-matching transformer),
             ``"act"`` (TorchRL's ``ACTModel`` + ``ACTLoss``), ``"diffusion"``
@@ -219,7 +210,8 @@ class TrainConfig:
             same :class:`~aed_rl.config.ModelConfig`.
         preset: model size preset (``tiny``, ``cpu``, ``paper``).
         model: overrides of the preset's :class:`~aed_rl.config.ModelConfig`
-            fields and (AED only) the architecture switches :data:`MODEL_SWITCHES`.
+            fields and the architecture switches :data:`MODEL_SWITCHES` that ``policy``'s network
+            takes (AED: all of them; :meth:`switches`).
             With the MT loss, ``horizon`` must equal ``history`` (the windows space
             their frames by ``history / V``, MT's action spans by ``horizon / V``).
         ablation: one of :data:`~aed_rl.objectives.ABLATIONS` (AED only); sets the loss
@@ -264,20 +256,21 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.policy not in POLICY_KINDS:
-            raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {POLICY_KINDS}")
-        allowed = ACTION_TRANSFORMER_SWITCHES.get(self.policy, ())
-        switches = sorted(set(self.model) & set(MODEL_SWITCHES) - set(allowed))
-        if self.policy != "aed" and (self.ablation != "full" or switches):
+        if self.policy not in KINDS:
+            raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {tuple(KINDS)}")
+        kind = self.kind()
+        allowed, names = tuple(kind.switches), switch_names()
+        switches = sorted(set(self.model) & set(names) - set(allowed))
+        if switches or (not kind.reads_history and self.ablation != "full"):
             raise ValueError(f"TrainConfig: ablation={self.ablation!r} and model switches {switches} are AED's; "
                              f"policy={self.policy!r} takes neither"
                              + (f" (its switches: {list(allowed)})" if allowed else ""))
         if not 0.0 <= self.history_dropout <= 1.0:
             raise ValueError(f"TrainConfig: history_dropout={self.history_dropout}; expected a probability in [0, 1]")
-        if self.policy != "aed" and self.history_dropout:
+        if not kind.reads_history and self.history_dropout:
             raise ValueError(f"TrainConfig: history_dropout is AED's; policy={self.policy!r} sees no past actions")
         aggregation = self.tokenizer.aggregation
-        if self.policy != "aed" and aggregation != "agg_tok":
+        if not kind.reads_history and aggregation != "agg_tok":
             raise ValueError(f"TrainConfig: tokenizer.aggregation={aggregation!r} is AED's (its dictionary input); "
                              f"policy={self.policy!r} sees no past actions")
         if self.model.get("action_encoding") == "mlp" and aggregation != "agg_tok":
@@ -288,17 +281,15 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig: model.{old} is now model.{new} (the expert width d_a; the action "
                                  f"size d_f comes from the dataset): rename the key")
         sizes = {f.name for f in dataclasses.fields(ModelConfig)}
-        unknown = sorted(set(self.model) - sizes - set(MODEL_SWITCHES))
+        unknown = sorted(set(self.model) - sizes - set(names))
         if unknown:
             raise ValueError(f"TrainConfig.model: unknown key(s) {unknown}; valid: ModelConfig fields and "
-                             f"{sorted(MODEL_SWITCHES)}")
+                             f"{sorted(names)}")
         mc = self.model_config()  # validates the sizes
         if self.ablation not in ABLATIONS:
             raise ValueError(f"TrainConfig: ablation={self.ablation!r}; expected one of {ABLATIONS}")
-        if self.policy == "aed" and self.loss_config().transition and mc.horizon != mc.history:
-            raise ValueError(f"TrainConfig: model.horizon={mc.horizon} must equal model.history={mc.history} while "
-                             f"the MT loss runs (its frames are history / V = {mc.interval} steps apart, its action "
-                             f"spans horizon / V = {mc.horizon / mc.intervals:g}); set both, or ablation='-MT'")
+        self.switches()  # validates the switches' values
+        kind.check(self)
         if self.loss.tau_shift != mc.tau_shift:
             raise ValueError(f"TrainConfig: loss.tau_shift={self.loss.tau_shift} (the flow times training samples) "
                              f"must equal model.tau_shift={mc.tau_shift} (the deployed sampler's); set both")
@@ -307,17 +298,32 @@ class TrainConfig:
         for name in ("threads", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig: {name} must be >= 0, got {getattr(self, name)}")
-        _positive("TrainConfig", log_every=self.log_every)
+        positive("TrainConfig", log_every=self.log_every)
+
+    def kind(self) -> PolicyKind:
+        """The registry entry of ``policy``."""
+        return KINDS[self.policy]
 
     def model_config(self) -> ModelConfig:
         """The preset with the ``model`` size overrides applied."""
-        return get_preset(self.preset, **{k: v for k, v in self.model.items() if k not in MODEL_SWITCHES})
+        names = switch_names()
+        return get_preset(self.preset, **{k: v for k, v in self.model.items() if k not in names})
 
     def model_switches(self) -> dict:
-        """Keyword switches of ``AEDWorldActionModel.from_config`` (ablation's prefix unless overridden)."""
+        """The switches a checkpoint saves (``deployment["switches"]``): the ablation's ``prefix`` unless
+        ``model.prefix`` is given, then the ``model`` switch keys (every kind saves the prefix; the networks
+        take theirs: :meth:`switches`)."""
         switches = {"prefix": _ABLATION_PREFIX[self.ablation]}
-        switches.update({k: v for k, v in self.model.items() if k in MODEL_SWITCHES})
+        switches.update({k: v for k, v in self.model.items() if k in switch_names()})
         return switches
+
+    def switches(self) -> Switches:
+        """The switches ``policy``'s network is built with, validated (of :meth:`model_switches`)."""
+        return self.kind().take_switches(self.model_switches())
+
+    def policy_settings(self) -> Any:
+        """``policy``'s own typed settings from the ``baseline`` table (``None``: it has none)."""
+        return self.kind().settings(dataclasses.asdict(self.baseline))
 
     def aggregation_mode(self) -> AggregationMode:
         """How the history becomes dictionary input (paper App. D.2): ``MLP`` with

@@ -15,13 +15,16 @@ before the App. D.2 ablations: ``"agg_tok"``).
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import torch
 
 from aed_rl.config import ModelConfig
 from aed_rl.data import DemonstrationDataset, MinMaxNormalizer
 from aed_rl.modules import AEDWorldActionModel
-from aed_rl.trainers.configuration import TrainConfig
+
+if TYPE_CHECKING:  # the policy kinds build from this module, and the configuration validates against them
+    from aed_rl.trainers.configuration import TrainConfig
 
 __all__ = ["deployment_state", "build_world_model", "DEPLOYMENT_KEYS"]
 

@@ -10,18 +10,11 @@ import torch
 
 from aed_rl.config import ModelConfig
 from aed_rl.data import MinMaxNormalizer
-from aed_rl.modules import (
-    AEDPolicy,
-    AggregationMode,
-    ChunkPolicy,
-    FASTActionTokenizer,
-    HistoryActionAggregator,
-    InstructionEncoder,
-)
+from aed_rl.modules import ChunkPolicy, InstructionEncoder
 from aed_rl.trainers.checkpoint import CheckpointError, load_checkpoint
-from aed_rl.trainers.configuration import POLICY_KINDS, FeatureConfig, VAEConfig
+from aed_rl.trainers.configuration import BaselineConfig, FeatureConfig, VAEConfig
 from aed_rl.trainers.deployment import DEPLOYMENT_KEYS
-from aed_rl.trainers.policy_kinds import build_network, make_planner
+from aed_rl.trainers.policy_kinds import KINDS, build_network, rebuilding
 from aed_rl.trainers.stages import make_instruction_encoder, make_vae
 
 __all__ = ["load_policy", "deployed_weights", "StoredInstructionEncoder"]
@@ -71,8 +64,8 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's
     history aggregation and tokenizer).
 
-    The checkpoint's ``deployment["policy"]`` says which kind was trained
-    (:data:`~aed_rl.trainers.configuration.POLICY_KINDS`; ``"aed"`` when absent);
+    The checkpoint's ``deployment["policy"]`` says which kind was trained (a registered
+    :mod:`~aed_rl.trainers.policy_kinds` entry, which deploys it; ``"aed"`` when absent);
     ``policy.kind`` tells it back. An AED policy aggregates its live history as
     training did (``deployment["aggregation"]``, App. D.2: Agg->Tok, Tok->Agg or
     MLP) and gets the FAST tokenizer only when its model looks up dictionary
@@ -107,44 +100,29 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     if missing:
         raise CheckpointError(f"{path} is a checkpoint without deployment entries {missing}: "
                               "not written by aed_rl.trainers.train")
-    kind = deploy.get("policy", "aed")
-    if kind not in POLICY_KINDS:
-        raise CheckpointError(f"{path}: policy kind {kind!r} is not one of {POLICY_KINDS}")
-    try:
+    kind = deploy.get("policy", "aed")  # checkpoints from before the baselines hold AED's
+    if kind not in KINDS:
+        raise CheckpointError(f"{path}: policy kind {kind!r} is not one of {tuple(KINDS)}")
+    with rebuilding(path):
         mc = dataclasses.asdict(ModelConfig.from_dict(deploy["model_config"]))  # old field names converted
-        network = build_network(kind, mc, deploy["dims"], switches=deploy["switches"],
-                                baseline=deploy.get("baseline", {}))
+        baseline = dataclasses.asdict(BaselineConfig(**deploy.get("baseline", {})))  # absent before the baselines
+        network = build_network(kind, mc, deploy["dims"], switches=deploy["switches"], baseline=baseline)
         network.load_state_dict(deployed_weights(state))
         vae = make_vae(deploy["image_size"], VAEConfig(**deploy["vae_config"]))
         vae.load_state_dict(deploy["vae"])
-        aggregation = AggregationMode(deploy.get("aggregation", AggregationMode.AGG_TOK))
-        tokenizer = None
-        if kind == "aed" and network.action_encoder is not None and network.action_encoding == "tokens":
-            tokenizer = FASTActionTokenizer.from_state_dict(deploy["tokenizer"], source=str(path))
-    except (RuntimeError, TypeError, ValueError, KeyError) as err:
-        raise CheckpointError(f"{path}: the saved model does not rebuild ({type(err).__name__}: {err})") from err
     fallback = None
     if deploy["instruction_encoder"] == "hashing":  # deterministic: re-encodes unseen texts exactly as training did
         fallback = make_instruction_encoder(FeatureConfig(text_dim=deploy["text_dim"]))
     low = deploy["action_min"]
     states = MinMaxNormalizer(deploy["state_min"], deploy["state_min"] + deploy["state_scale"], scale_floor=1e-12)
-    kwargs = dict(
+    common = dict(
         vae=vae,
         instruction_encoder=StoredInstructionEncoder(deploy["instructions"], deploy["instruction_embeddings"],
                                                      fallback=fallback),
         action_low=low, action_high=low + deploy["action_scale"], normalize_state=states.normalize,
         execute_steps=mc["execute_steps"],
     )
-    if kind == "aed":
-        kwargs.update(tokenizer=tokenizer,
-                      aggregator=HistoryActionAggregator(deploy["arm_mask"], mc["intervals"], mode=aggregation),
-                      history=mc["history"], steps=mc["euler_steps"], shift=mc["tau_shift"])
-        kwargs.update(policy_kwargs)
-        policy = AEDPolicy(network, **kwargs)
-    else:
-        options = {name: policy_kwargs.pop(name) for name in ("steps", "shift") if name in policy_kwargs}
-        kwargs.update(policy_kwargs)
-        policy = ChunkPolicy(make_planner(kind, network, mc, deploy["dims"], **options), **kwargs)
+    policy = KINDS[kind].deploy(network, mc, deploy, path, common, policy_kwargs)
     policy.kind = kind
     policy.image_size, policy.cameras, policy.tasks = deploy["image_size"], deploy["cameras"], deploy["tasks"]
     policy.state_dim = deploy["dims"]["state_dim"]  # evaluate checks it against the env's

@@ -50,16 +50,7 @@ from aed_rl.data import (
     WindowSampler,
     WindowTransform,
 )
-from aed_rl.keys import (
-    CURRENT_LATENT_KEY,
-    EPISODE_ID_KEY,
-    FUTURE_LATENT_KEY,
-    HISTORY_LATENT_KEY,
-    INSTRUCTION_EMBEDDING_KEY,
-    STATE_KEY,
-    STEP_KEY,
-    TRANSITION_FEATURES_KEY,
-)
+from aed_rl.keys import EPISODE_ID_KEY, INSTRUCTION_EMBEDDING_KEY, STATE_KEY, STEP_KEY
 from aed_rl.trainers.configuration import TrainConfig
 
 __all__ = ["empty_history", "make_window_sampler", "make_training_buffer", "state_normalizer"]
@@ -73,25 +64,16 @@ def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
 
 def make_window_sampler(dataset: DemonstrationDataset, cfg: TrainConfig, prepared,
                         states: MinMaxNormalizer) -> WindowSampler:
-    """Windows with the stages' latents, MT targets, token ids (or aggregated actions), instruction
-    embeddings, normalised state (a baseline's: the current frame's latents, instruction embeddings,
-    normalised state)."""
+    """Windows with the instruction embeddings, the normalised state and what ``cfg.policy`` trains on
+    (:meth:`~aed_rl.trainers.policy_kinds.PolicyKind.window_features`; AED's: the stages' latents, MT targets,
+    token ids or aggregated actions; a baseline's: the current frame's latents)."""
     mc = cfg.model_config()
     raw_states = dataset.steps.get(STATE_KEY).float()
     features = [
         WindowFeature(INSTRUCTION_EMBEDDING_KEY, prepared.instructions, "task"),
         WindowFeature(STATE_KEY, states.normalize(raw_states), "step"),
+        *cfg.kind().window_features(cfg, prepared),
     ]
-    if cfg.policy != "aed":
-        features.append(WindowFeature(CURRENT_LATENT_KEY, prepared.latents, "step"))
-    else:
-        features += [
-            WindowFeature(HISTORY_LATENT_KEY, prepared.latents, "history"),
-            WindowFeature(FUTURE_LATENT_KEY, prepared.latents, "future"),
-        ]
-        features += [WindowFeature(key, value, "step") for key, value in prepared.history_features().items()]
-    if cfg.policy == "aed" and cfg.loss_config().transition:
-        features.append(WindowFeature(TRANSITION_FEATURES_KEY, prepared.targets, "transition"))
     return WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
                          with_images=False, with_instruction=False, features=features)
 
