@@ -91,7 +91,7 @@ class OptimConfig:
     def __post_init__(self) -> None:
         positive("OptimConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr, grad_clip=self.grad_clip)
         fraction("OptimConfig", warmup_fraction=self.warmup_fraction, ema_decay=self.ema_decay,
-                  **{f"betas[{i}]": beta for i, beta in enumerate(self.betas)})
+                 **{f"betas[{i}]": beta for i, beta in enumerate(self.betas)})
         non_negative("OptimConfig", weight_decay=self.weight_decay, final_lr=self.final_lr)
 
 
@@ -109,7 +109,7 @@ class VAEConfig:
 
     def __post_init__(self) -> None:
         positive("VAEConfig", latent_channels=self.latent_channels, width=self.width, stages=self.stages,
-                  steps=self.steps, batch_size=self.batch_size, lr=self.lr)
+                 steps=self.steps, batch_size=self.batch_size, lr=self.lr)
         non_negative("VAEConfig", kl_weight=self.kl_weight)
 
 
@@ -164,7 +164,7 @@ class FeatureConfig:
             raise ValueError(f"FeatureConfig: instruction_encoder={self.instruction_encoder!r}; "
                              "expected 'hashing' or 'sentence'")
         positive("FeatureConfig", target_dim=self.target_dim, target_stages=self.target_stages,
-                  text_dim=self.text_dim, batch_size=self.batch_size)
+                 text_dim=self.text_dim, batch_size=self.batch_size)
 
 
 @dataclass(frozen=True)
