@@ -7,7 +7,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from aed_rl.modules import ActionTransformer, AEDWorldActionModel, ChunkPolicy, FlowMatchingSampler
 from aed_rl.trainers import BaselineConfig, OptimConfig, TrainConfig, load_checkpoint, load_policy, train
 from aed_rl.trainers.configuration import ACTION_TRANSFORMER_SWITCHES, MODEL_SWITCHES
-from aed_rl.trainers.policy_kinds import KINDS, POLICY_KINDS, FlowMatching, register_kind
+from aed_rl.trainers.policy_kinds import KINDS, POLICY_KINDS, FlowMatching, make_planner, register_kind
 
 
 class TimeWeightedFlowMatching(FlowMatching):
@@ -102,3 +102,12 @@ def test_a_kind_registered_from_outside_trains_loads_and_acts(tiny_dataset, tiny
 def test_a_kind_name_is_registered_once(time_weighted):
     with pytest.raises(ValueError, match=f"policy kind '{time_weighted}' is already registered"):
         register_kind(TimeWeightedFlowMatching)
+
+
+def test_make_planner_is_a_baselines_and_takes_only_its_planners_options():
+    with pytest.raises(ValueError, match="policy='aed' deploys no ChunkPlanner"):
+        make_planner("aed", None, {}, {})
+    with pytest.raises(ValueError, match=r"policy='diffusion' takes no \['shift', 'steps'\]"):
+        make_planner("diffusion", None, {}, {}, steps=2, shift=1.0)
+    with pytest.raises(ValueError, match="unknown policy kind 'bc'"):
+        make_planner("bc", None, {}, {})

@@ -23,17 +23,16 @@ Sizes come from the same :class:`~aed_rl.config.ModelConfig`: width
 horizon ``H`` and ``execute_steps``; the flow-matching baseline samples with
 the same ``euler_steps`` and ``tau_shift``. Trainable parameters at the
 ``cpu`` preset (Meta-World: ``d_f=4``, ``d_s=39``; ``R=32`` latent tokens of
-``c_z=16``; hashing instructions ``T_c=16, d_c=64``), printed by ``aed-rl train``
-(each kind's file says what its count is made of):
+``c_z=16``; hashing instructions ``T_c=16, d_c=64``), printed by ``aed-rl train``:
 
-=================  ==========
+=================  ==========  ===================================================
 kind               parameters
-=================  ==========
-``aed``            5.17 M
-``flow_matching``  1.25 M
-``act``            2.07 M
-``diffusion``      1.25 M
-=================  ==========
+=================  ==========  ===================================================
+``aed``            5.17 M      4.36 M without the MT predictor (training only)
+``flow_matching``  1.25 M      the action expert's 4 layers alone are 1.06 M
+``act``            2.07 M      0.79 M encoder, 1.06 M decoder, 0.20 M ``obs_proj``
+``diffusion``      1.25 M      the flow-matching network
+=================  ==========  ===================================================
 
 The baselines are smaller by what they lack (the video expert, the
 dictionary, the visual memory). For a parameter-matched comparison widen

@@ -5,9 +5,6 @@ TorchRL's ``ACTModel`` (:func:`~aed_rl.modules.make_act_actor`: ``model.layers``
 TorchRL's ``ACTLoss`` (:func:`~aed_rl.objectives.make_act_loss`: L1 reconstruction + ``beta`` KL),
 deployed as a ``ChunkPolicy`` over an :class:`~aed_rl.modules.ACTPlanner`. Takes no switches (its state
 is part of its flat input). Its own settings: :class:`ACTSettings`.
-
-Trainable parameters at the ``cpu`` preset (see :mod:`aed_rl.trainers.policy_kinds`): 2.07 M: 0.79 M
-encoder, 1.06 M decoder, 0.20 M ``obs_proj``.
 """
 from __future__ import annotations
 

@@ -9,9 +9,6 @@ dictionary rows by ids.
 
 Its windows gather the history and future latents, the history's dictionary input (token ids, or
 aggregated actions for ``model.action_encoding="mlp"``) and, with the MT loss, the MT targets.
-
-Trainable parameters at the ``cpu`` preset (see :mod:`aed_rl.trainers.policy_kinds`): 5.17 M, 4.36 M
-without the MT predictor (training only).
 """
 from __future__ import annotations
 

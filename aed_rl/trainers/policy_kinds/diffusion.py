@@ -5,9 +5,6 @@ flow-matching baseline's :class:`~aed_rl.modules.ActionTransformer`, trained by 
 ``DiffusionBCLoss`` (:func:`~aed_rl.objectives.make_diffusion_loss`), deployed as a ``ChunkPolicy`` over a
 :class:`~aed_rl.modules.DiffusionPlanner` (the reverse DDPM chain). Takes AED's
 ``model.state_conditioning`` switch. Its own settings: :class:`DiffusionSettings`.
-
-Trainable parameters at the ``cpu`` preset (see :mod:`aed_rl.trainers.policy_kinds`): 1.25 M, the
-flow-matching network.
 """
 from __future__ import annotations
 

@@ -2,12 +2,9 @@
 
 :class:`~aed_rl.modules.FlowMatchingActionModel` (an :class:`~aed_rl.modules.ActionTransformer`: AED's
 action-expert layers, cross-attending to the present), trained by ``FlowMatchingLoss(video=False)`` (the
-action term of paper Eq. 3, with ``loss.action_weight``, ``loss.tau_shift`` and the time weighting),
+action term of AED's flow-matching loss, with ``loss.action_weight``, ``loss.tau_shift`` and the time weighting),
 deployed as a ``ChunkPolicy`` over a :class:`~aed_rl.modules.FlowMatchingSampler` (``model.euler_steps``
 Euler steps, ``model.tau_shift``). Takes AED's ``model.state_conditioning`` switch.
-
-Trainable parameters at the ``cpu`` preset (see :mod:`aed_rl.trainers.policy_kinds`): 1.25 M, of which the
-action expert's 4 layers are 1.06 M.
 """
 from __future__ import annotations
 
