@@ -18,6 +18,7 @@ Examples:
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -80,10 +81,10 @@ def rebuilding(source: object) -> Iterator[None]:
         raise CheckpointError(f"{source}: the saved model does not rebuild ({type(err).__name__}: {err})") from err
 
 
-class PolicyKind:
+class PolicyKind(ABC):
     """One ``TrainConfig.policy`` value: what it reads of the config, what it builds, trains and deploys.
 
-    Subclasses set the class attributes and implement the methods; :func:`register_kind` makes one
+    Subclasses set the class attributes and implement the abstract methods; :func:`register_kind` makes one
     trainable (``TrainConfig(policy=name)``) and loadable (:func:`~aed_rl.trainers.load_policy`).
 
     Attributes:
@@ -111,25 +112,26 @@ class PolicyKind:
         may hold others: every kind's checkpoint saves the ablation's ``prefix``)."""
         return Switches({k: v for k, v in values.items() if k in self.switches}, self.switches)
 
+    @abstractmethod
     def network_dims(self, cfg: TrainConfig, dataset: DemonstrationDataset, prepared: PreparedStages) -> dict:
         """The data-dependent sizes of its network (saved as ``deployment["dims"]``)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def build_network(self, model_config: dict, dims: dict, switches: Switches,
                       baseline: Mapping[str, Any]) -> nn.Module:
         """Its network from the saved sizes (a :class:`~aed_rl.config.ModelConfig` dict),
         :meth:`network_dims`, its switches and the ``[baseline]`` table."""
-        raise NotImplementedError
 
+    @abstractmethod
     def make_loss(self, cfg: TrainConfig, network: nn.Module, dims: dict) -> LossModule:
         """The ``LossModule`` that trains ``network``."""
-        raise NotImplementedError
 
+    @abstractmethod
     def window_features(self, cfg: TrainConfig, prepared: PreparedStages) -> list[WindowFeature]:
         """What its training windows gather besides the instruction embedding and the normalised state
         (:func:`~aed_rl.trainers.make_window_sampler`)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def deploy(self, network: nn.Module, model_config: dict, deployment: dict, source: object, common: dict,
                overrides: dict) -> ChunkPolicy:
         """The deployed policy over the trained ``network``.
@@ -143,7 +145,6 @@ class PolicyKind:
                 instruction encoder, action bounds, state normalisation, ``execute_steps``).
             overrides: the caller's keyword arguments of :func:`~aed_rl.trainers.load_policy`.
         """
-        raise NotImplementedError
 
 
 def register_kind(cls: type[PolicyKind]) -> type[PolicyKind]:

@@ -10,6 +10,7 @@ video: that is what AED adds. Sizes come from the same
 """
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -67,10 +68,10 @@ class BaselineKind(PolicyKind):
     def window_features(self, cfg: TrainConfig, prepared: PreparedStages) -> list[WindowFeature]:
         return [WindowFeature(CURRENT_LATENT_KEY, prepared.latents, "step")]
 
+    @abstractmethod
     def planner(self, network: nn.Module, model_config: dict, dims: dict, **options: Any) -> ChunkPlanner:
         """The trained ``network`` as a planner; ``options``: :attr:`planner_options` (checked by
         :meth:`check_planner_options`)."""
-        raise NotImplementedError
 
     def check_planner_options(self, options: Mapping[str, Any]) -> None:
         """Refuse :data:`PLANNER_OPTIONS` its planner does not take."""
