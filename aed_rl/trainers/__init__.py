@@ -11,6 +11,7 @@ from aed_rl.trainers.configuration import (
     VAEConfig,
 )
 from aed_rl.trainers.overrides import load_config
+from aed_rl.trainers.policy_kinds import PolicyKind, register_kind
 from aed_rl.trainers.policy_loading import load_policy
 from aed_rl.trainers.schedule import make_optimizer, warmup_cosine_schedule
 from aed_rl.trainers.stage_cache import StageCache, fingerprint
@@ -26,6 +27,7 @@ __all__ = [
     "FeatureConfig",
     "NonFiniteLoss",
     "OptimConfig",
+    "PolicyKind",
     "PreparedStages",
     "StageCache",
     "TokenizerConfig",
@@ -41,6 +43,7 @@ __all__ = [
     "make_training_buffer",
     "make_window_sampler",
     "prepare_stages",
+    "register_kind",
     "save_checkpoint",
     "set_rng_state",
     "train",
