@@ -9,8 +9,9 @@ is one file with a :class:`PolicyKind` subclass decorated by
 :func:`register_kind`.
 
 Examples:
-    >>> Switches({"state_conditioning": "token"}, {"state_conditioning": ("token", "token+actions")})["state_conditioning"]
-    'token'
+    >>> switches = Switches({"prefix": "none"}, {"prefix": ("none", "aed"), "injection": ("prefix",)})
+    >>> switches["prefix"], dict(switches) == {"prefix": "none"}
+    ('none', True)
     >>> Switches({"prefix": "both"}, {"prefix": ("none", "aed")})
     Traceback (most recent call last):
         ...
