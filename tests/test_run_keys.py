@@ -5,10 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from aed_rl.experiment import DatasetSpec, load_experiment, plan_runs, run_key
+from aed_rl.configs import CONFIGS_DIR as CONFIGS
+from aed_rl.experiments import DatasetSpec, load_experiment, plan_runs, run_key
 from aed_rl.trainers import TrainConfig, load_config
-
-CONFIGS = Path(__file__).parents[2] / "configs"
 
 #: (experiment, variant) -> run key of seed 0
 VARIANT_KEYS = {
