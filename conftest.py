@@ -16,4 +16,4 @@ collect_ignore = [] if _installed("transformers") else ["aed_rl/modules/hf_visio
 collect_ignore.append("tests/trainers/legacy/make_legacy_checkpoints.py")
 # The test folders' conftest.py files are plugins, not doctest modules: --doctest-modules would import
 # them a second time as top-level ``conftest`` and fail when two test folders are named on the command line.
-collect_ignore_glob = ["tests/*/conftest.py"]
+collect_ignore_glob = ["tests/conftest.py", "tests/*/conftest.py"]

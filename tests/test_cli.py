@@ -23,16 +23,13 @@ def test_console_entry_point_runs_as_a_module():
 def checkpoint(tmp_path_factory):
     """A checkpoint trained for one step on a Meta-World-shaped dataset (4-D actions, 7-D state, 16 px)."""
     from aed_rl.data import write_synthetic_dataset
-    from aed_rl.trainers import FeatureConfig, OptimConfig, TrainConfig, VAEConfig, train
+    from aed_rl.trainers import train
+    from tests.tiny_runs import make_tiny_config
 
     root = tmp_path_factory.mktemp("trained")
     write_synthetic_dataset(root / "ds", lengths=(30, 25))
-    return train(TrainConfig(
-        dataset=str(root / "ds"), run_dir=str(root / "run"), preset="tiny",
-        vae=VAEConfig(latent_channels=8, width=16, stages=2, steps=1, batch_size=4),
-        features=FeatureConfig(target_dim=8, target_stages=2, text_dim=16),
-        optim=OptimConfig(steps=1, batch_size=2), progress=False, threads=1,
-    )).checkpoint
+    return train(make_tiny_config(root, "vae.steps=1", "vae.batch_size=4", "optim.steps=1",
+                                  "optim.batch_size=2")).checkpoint
 
 
 def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, capsys):

@@ -3,16 +3,13 @@ import aed_rl  # noqa: F401  (chooses the headless MuJoCo backend before TorchRL
 import pytest
 
 from aed_rl.data import write_synthetic_dataset
-from aed_rl.trainers import FeatureConfig, OptimConfig, TrainConfig, VAEConfig, train
+from aed_rl.trainers import train
+from tests.tiny_runs import make_tiny_config
 
 
 def _train(root, dataset, **changes):
-    cfg = TrainConfig(
-        dataset=str(dataset), run_dir=str(root), preset="tiny", logger="none", progress=False, threads=1,
-        vae=VAEConfig(latent_channels=8, width=16, stages=2, steps=2, batch_size=8),
-        features=FeatureConfig(target_dim=8, target_stages=2, text_dim=16),
-        optim=OptimConfig(steps=3, batch_size=4), **changes,
-    )
+    cfg = make_tiny_config(root, "logger=none", "vae.steps=2", "optim.steps=3", dataset=str(dataset),
+                           run_dir=str(root), **changes)
     return train(cfg).checkpoint
 
 

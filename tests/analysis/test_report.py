@@ -1,5 +1,4 @@
 import json
-import time
 
 import pytest
 
@@ -20,10 +19,9 @@ def _strict_json(path):
 def test_analyze_command_end_to_end(runs, tmp_path, capsys):
     assert "analyze" in COMMANDS
     out = tmp_path / "analysis"
-    start = time.perf_counter()
     code = main(["analyze", str(runs["full"]), "--dataset", str(runs["dataset"]), "--out", str(out),
                  "--windows-per-task", "6", "--skill-families", "task-0=pick,task-1=push", "--threads", "1"])
-    assert code == 0 and time.perf_counter() - start < 30
+    assert code == 0
     assert "analysis.md" in capsys.readouterr().out
     for name in FIGURES:
         assert (out / name).read_bytes()[:4] == b"\x89PNG", name

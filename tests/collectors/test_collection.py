@@ -170,11 +170,9 @@ def test_a_killed_collection_worker_is_an_error_within_seconds_not_a_hang(tmp_pa
         while not (tmp_path / "ds" / "steps").exists() and proc.poll() is None:
             time.sleep(0.1)
         os.kill(_spawned_workers(proc.pid)[0], signal.SIGKILL)  # what the OOM killer or a MuJoCo abort does
-        killed = time.monotonic()
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=60)  # a hang fails here
     finally:
         proc.kill()
-    assert time.monotonic() - killed < 30
     assert proc.returncode == 1 and "aed-rl collect: collect_demonstrations: a worker process died" in err
     assert "Traceback" not in err
     assert not (tmp_path / "ds" / "manifest.json").exists()

@@ -9,15 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.tiny_runs import TINY_OVERRIDES
+
 __all__ = ["Shared", "Workspace", "TINY", "truncate", "random_bytes", "write_value", "edit_manifest",
            "loss_csv_steps", "tensors_finite"]
 
 #: ``aed-rl train`` overrides of a tiny run (seconds on one core): the catalogue's checkpoints use them, so a
 #: case's run over a copied dataset finds the stage caches already built.
-TINY = ("preset=tiny", "progress=false", "threads=1", "logger=none", "seed=0",
-        "vae.latent_channels=8", "vae.width=16", "vae.stages=2", "vae.steps=2", "vae.batch_size=8",
-        "features.target_dim=8", "features.target_stages=2", "features.text_dim=16",
-        "optim.steps=3", "optim.batch_size=4")
+TINY = (*TINY_OVERRIDES, "logger=none", "seed=0", "vae.steps=2", "optim.steps=3")
 #: Episode lengths of the synthetic dataset (115 steps, two tasks 'task-0' / 'task-1', Meta-World-shaped:
 #: 4-D actions, 7-D state, 16 px frames from two cameras).
 LENGTHS = (30, 25, 40, 20)

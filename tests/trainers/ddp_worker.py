@@ -11,12 +11,12 @@ def main(root: str) -> None:
     import torch
     import torch.distributed as dist
 
-    sys.path.insert(0, os.path.dirname(__file__))  # a fresh process: this folder's conftest is the only one
-    from conftest import make_tiny_config
+    sys.path.insert(0, os.path.dirname(__file__))  # a fresh process: ddp_common is this folder's
     from ddp_common import WORLD, half_loss, loss_module, training_batches
     from aed_rl import keys
     from aed_rl.trainers import NonFiniteLoss, train_step
     from aed_rl.trainers.distributed import init_distributed, make_distributed_optimizer, wrap_ddp
+    from tests.tiny_runs import make_tiny_config
 
     torch.set_num_threads(1)
     info = init_distributed()

@@ -4,6 +4,7 @@ from aed_rl import demo
 from aed_rl.cli import main
 from aed_rl.data import write_synthetic_dataset
 from aed_rl.trainers import load_checkpoint, save_checkpoint
+from tests.tiny_runs import TINY_OVERRIDES
 
 CONFIGS = Path(__file__).parents[2] / "configs"
 
@@ -35,9 +36,7 @@ def test_train_command_names_bad_input_without_a_traceback(tmp_path, capsys):
     assert "exists: pass resume=True (--resume)" in capsys.readouterr().err
 
 
-TINY = ["preset=tiny", "model={}", "threads=1", "progress=false", "vae.latent_channels=8", "vae.width=16",
-        "vae.stages=2", "vae.steps=2", "vae.batch_size=4", "features.target_dim=8", "features.target_stages=2",
-        "features.text_dim=16", "optim.steps=2", "optim.batch_size=2"]
+TINY = [*TINY_OVERRIDES, "model={}", "vae.steps=2", "vae.batch_size=4", "optim.steps=2", "optim.batch_size=2"]
 
 
 def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, capsys):
