@@ -17,10 +17,6 @@ from torchrl.objectives import LossModule
 from aed_rl.data import DemonstrationDataset
 from aed_rl.trainers import TrainConfig, load_config, make_window_sampler, prepare_stages
 
-# what train() builds its network and loss with (the one place these tests reach into trainer internals)
-from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
-from aed_rl.trainers.training_buffer import state_normalizer
-
 __all__ = ["TINY_OVERRIDES", "make_tiny_config", "training_parts"]
 
 #: ``aed-rl train`` overrides of the tiny run (without ``dataset`` and ``run_dir``).
@@ -34,7 +30,8 @@ TINY_OVERRIDES = (
 
 def make_tiny_config(root: str | Path, *overrides: str, **changes) -> TrainConfig:
     """The tiny run over ``<root>/ds`` into ``<root>/run``, then ``overrides`` (``"optim.steps=3"``, as on the
-    command line) and ``changes`` (``TrainConfig`` fields, as ``TrainConfig.replace`` takes them)."""
+    command line; a later one wins) and ``changes`` (``TrainConfig`` fields, as ``TrainConfig.replace`` takes
+    them)."""
     root = Path(root)
     cfg = load_config(TrainConfig, None, [*TINY_OVERRIDES, f"dataset={root / 'ds'}", f"run_dir={root / 'run'}",
                                           *overrides])
@@ -45,6 +42,10 @@ def training_parts(cfg: TrainConfig, windows: list[int]) -> tuple[TensorDictBase
     """What :func:`~aed_rl.trainers.train` trains for ``cfg``: the training windows at the dataset rows
     ``windows`` (``B = len(windows)``; the stages run or come from the cache), the network and its loss,
     built from the same seed as ``train`` builds them."""
+    # what train() builds them with: the one place the tests reach into the trainer's modules
+    from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
+    from aed_rl.trainers.training_buffer import state_normalizer
+
     dataset = DemonstrationDataset(cfg.dataset)
     prepared = prepare_stages(dataset, cfg)
     batch = make_window_sampler(dataset, cfg, prepared, state_normalizer(dataset))(torch.tensor(windows))
