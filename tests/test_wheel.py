@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.tiny_runs import TINY_OVERRIDES
+
 REPO = Path(__file__).parents[1]
-#: A tiny run of the shipped demo_cpu config: the tiny preset's sizes, a few steps of every stage.
-TINY = ["model={}", "preset=tiny", "vae.latent_channels=8", "vae.width=16", "vae.stages=2", "vae.steps=2",
-        "vae.batch_size=4", "features.target_dim=8", "features.target_stages=2", "features.text_dim=16",
-        "optim.steps=2", "optim.batch_size=2", "progress=false"]
+#: The shipped demo_cpu config at the tests' tiny size (its own model sizes dropped), two steps.
+TINY = ["model={}", *TINY_OVERRIDES, "optim.steps=2"]
 
 
 def _run(*command, cwd: Path, env: dict) -> str:
