@@ -2,8 +2,8 @@
 
 1. retrieval frequency of the dictionary entries per task (App. F.2);
 2. cross-task cosine similarity of action embeddings, same vs different skill (App. F.1);
-3. the exact window-sampling distributions of the MT interval samplers (App. D.3);
-4. direct vs composed transition predictions and Theorem 1's bound (App. E.1);
+3. the exact window-sampling distributions of the MT interval samplers (App. H.3);
+4. direct vs composed transition predictions and Theorem 1's bound (App. G.1);
 5. open-loop reliance on the action history, and on the state, the instruction and the frames:
    chunk error with another window's (:mod:`aed_rl.analysis.history_reliance`; not in the paper);
 6. what the frozen video VAE keeps: reconstruction error on moving vs static pixels
@@ -221,7 +221,7 @@ def _window_sampling_md(section: dict) -> list[str]:
     lines = [f"Exact distributions (the checkpoint trained with `{section['trained_sampler']}`).", ""]
     for V, block in section["intervals"].items():
         samplers = block["samplers"]
-        lines += [f"V = {V} (Start->Span matches Eq. app_window_marginal: "
+        lines += [f"V = {V} (Start->Span matches Eq. 13: "
                   f"{block['start_span_matches_eq_app_window_marginal']}):", "",
                   *_image(block, f"window sampling V={V}"),
                   "| Delta | " + " | ".join(samplers) + " |", "|---" * (len(samplers) + 1) + "|"]
@@ -265,8 +265,8 @@ def render_markdown(report: dict) -> str:
              "## 1. Retrieval frequency of dictionary entries (App. F.2)", "", *_retrieval_md(report["retrieval"]),
              "## 2. Cross-task similarity of action embeddings (App. F.1)", "",
              *_similarity_md(report["similarity"]),
-             "## 3. Window-sampling distributions (App. D.3)", "", *_window_sampling_md(report["window_sampling"]),
-             "## 4. Direct vs composed transition predictions (App. E.1)", "",
+             "## 3. Window-sampling distributions (App. H.3)", "", *_window_sampling_md(report["window_sampling"]),
+             "## 4. Direct vs composed transition predictions (App. G.1)", "",
              *_composition_md(report["composition"]),
              "## 5. Reliance on the action history and the other inputs (open loop)", "",
              *_history_reliance_md(report["history_reliance"]), *_input_reliance_md(report["input_reliance"]),

@@ -56,7 +56,7 @@ ACTION_TRANSFORMER_SWITCHES = {name: tuple(kind.switches) for name, kind in KIND
                                if kind.switches == ActionTransformer.SWITCHES}
 #: The model side of each ablation (the loss side is :func:`~aed_rl.objectives.ablation_loss_config`).
 _ABLATION_PREFIX = {"full": "aed", "-MT": "aed", "-VC": "action_only", "-AED": "none"}
-#: ``TokenizerConfig.aggregation``: the order of aggregation and FAST tokenization (paper App. D.2).
+#: ``TokenizerConfig.aggregation``: the order of aggregation and FAST tokenization (paper App. H.2).
 TOKENIZER_AGGREGATIONS = (AggregationMode.AGG_TOK.value, AggregationMode.TOK_AGG.value)
 
 
@@ -127,10 +127,10 @@ class TokenizerConfig:
 
     Attributes:
         scale, min_frequency: FAST's DCT scale and BPE merge threshold.
-        aggregation: one of :data:`TOKENIZER_AGGREGATIONS` (paper App. D.2): ``"agg_tok"``
-            (the paper's: aggregate each interval into its Eq. 1 endpoint, then tokenize the
+        aggregation: one of :data:`TOKENIZER_AGGREGATIONS` (paper App. H.2): ``"agg_tok"``
+            (the paper's: aggregate each interval into its Eq. 2 endpoint, then tokenize the
             endpoint) or ``"tok_agg"`` (tokenize each interval's ``k`` raw actions jointly; the
-            dictionary pools their embeddings). The third App. D.2 variant, an MLP on the
+            dictionary pools their embeddings). The third App. H.2 variant, an MLP on the
             endpoints instead of tokens, is ``model.action_encoding = "mlp"``.
     """
 
@@ -334,7 +334,7 @@ class TrainConfig:
         return self.kind().settings(dataclasses.asdict(self.baseline))
 
     def aggregation_mode(self) -> AggregationMode:
-        """How the history becomes dictionary input (paper App. D.2): ``MLP`` with
+        """How the history becomes dictionary input (paper App. H.2): ``MLP`` with
         ``model.action_encoding="mlp"``, else ``tokenizer.aggregation``."""
         if self.model.get("action_encoding") == "mlp":
             return AggregationMode.MLP

@@ -10,7 +10,7 @@ was trained (``policy``, absent in checkpoints from before the baselines:
 ``"aed"``) with its ``baseline`` settings; and how the policy turns its
 history into dictionary input (``aggregation``, an
 :class:`~aed_rl.modules.AggregationMode` value; absent in checkpoints from
-before the App. D.2 ablations: ``"agg_tok"``).
+before the App. H.2 ablations: ``"agg_tok"``).
 """
 from __future__ import annotations
 

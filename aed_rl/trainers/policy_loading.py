@@ -67,7 +67,7 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     The checkpoint's ``deployment["policy"]`` says which kind was trained (a registered
     :mod:`~aed_rl.trainers.policy_kinds` entry, which deploys it; ``"aed"`` when absent);
     ``policy.kind`` tells it back. An AED policy aggregates its live history as
-    training did (``deployment["aggregation"]``, App. D.2: Agg->Tok, Tok->Agg or
+    training did (``deployment["aggregation"]``, App. H.2: Agg->Tok, Tok->Agg or
     MLP) and gets the FAST tokenizer only when its model looks up dictionary
     rows by ids (not for the MLP encoding, nor without an action prefix).
 

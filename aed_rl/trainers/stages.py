@@ -2,8 +2,8 @@
 
 a. the history's dictionary input, every step's past actions (zeros before the
    episode start, as the policy sees them) turned into what the model reads,
-   by ``TrainConfig.aggregation_mode()`` (paper App. D.2):
-   :func:`fit_tokenizer_stage` (Agg->Tok, Tok->Agg): fit FAST on the Eq. 1
+   by ``TrainConfig.aggregation_mode()`` (paper App. H.2):
+   :func:`fit_tokenizer_stage` (Agg->Tok, Tok->Agg): fit FAST on the Eq. 2
    endpoints (or, Tok->Agg, on the raw interval chunks) and store each step's
    ids ``[N, V, M]``; :func:`aggregation_stage` (MLP): store each step's
    endpoints ``[N, V, d_f]``, no tokenizer;
@@ -63,7 +63,7 @@ class PreparedStages:
         targets: ``float [N, B_z, d_z]`` MT target features (``latents`` for ``target_encoder="vae"``).
         instructions: ``float [n_tasks, T_c, d_c]`` embedding of each task's instruction.
         fingerprints: stage name -> cache fingerprint.
-        aggregated_actions: ``float [N, V, d_f]`` each step's Eq. 1 endpoints (the MLP encoding's input;
+        aggregated_actions: ``float [N, V, d_f]`` each step's Eq. 2 endpoints (the MLP encoding's input;
             ``None`` otherwise).
     """
 
@@ -98,7 +98,7 @@ def _reading_cached(path: Path) -> Iterator[None]:
 
 def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
     """Every step's aggregated history, as :class:`~aed_rl.modules.HistoryActionAggregator` gives it online
-    (``mode=cfg.aggregation_mode()``, ``dataset.normalizer``-normalised actions): the Eq. 1 endpoints
+    (``mode=cfg.aggregation_mode()``, ``dataset.normalizer``-normalised actions): the Eq. 2 endpoints
     ``[N, V, d_f]`` (Agg->Tok, MLP) or the raw interval chunks ``[N, V, k, d_f]`` (Tok->Agg)."""
     mc = cfg.model_config()
     sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,

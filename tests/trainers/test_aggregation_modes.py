@@ -1,4 +1,4 @@
-"""The paper's App. D.2 aggregation ablation through the trainer: Agg->Tok (default), Tok->Agg and MLP each
+"""The paper's App. H.2 aggregation ablation through the trainer: Agg->Tok (default), Tok->Agg and MLP each
 train, deploy and compute online the same dictionary input their training windows cached."""
 import pytest
 import torch
