@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 from numbers import Integral
-from typing import Sequence
+from typing import Mapping, Sequence, TypeVar
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["check_dtype", "check_positive_int", "check_shape", "get_input"]
+__all__ = ["check_dtype", "check_positive_int", "check_shape", "check_switch", "get_input"]
+
+T = TypeVar("T")
 
 
 def check_positive_int(owner: str, name: str, value: object) -> int:
@@ -55,3 +57,10 @@ def get_input(tensordict: TensorDictBase, key: NestedKey, expected: Sequence[int
     if dtype is not None:
         check_dtype(repr(key), value, dtype)
     return value
+
+
+def check_switch(owner: str, name: str, value: object, registry: Mapping[str, T]) -> T:
+    """``registry[value]``, or a ``ValueError`` naming ``owner``'s switch ``name``, the value and the allowed ones."""
+    if not isinstance(value, str) or value not in registry:
+        raise ValueError(f"{owner}: {name}={value!r}; expected one of {tuple(registry)}")
+    return registry[value]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -85,6 +86,15 @@ class Stream:
 
     def groups(self) -> torch.Tensor:
         return torch.cat([torch.full((n,), g, dtype=torch.long) for g, n in self.segments]).to(self.x.device)
+
+    @staticmethod
+    def join(*streams: "Stream | None") -> "Stream":
+        """The given streams (``None``s skipped) one after the other: tokens, segments and mods concatenated."""
+        given = [s for s in streams if s is not None]
+        if len(given) == 1:
+            return given[0]
+        return Stream(torch.cat([s.x for s in given], 1), [g for s in given for g in s.segments],
+                      [m for s in given for m in s.mods])
 
 
 @dataclass
@@ -159,73 +169,64 @@ class ExpertLayer(nn.Module):
         """Re-draw the modulation (the layers reset themselves)."""
         redraw_(self.modulation, modulation_table(6, self.modulation.shape[-1], scale_rows=(1, 4)))
 
-    def _segments(self, x: torch.Tensor, stream: Stream) -> list[torch.Tensor]:
-        return [x] if len(stream.mods) == 1 else list(x.split(stream.lengths, dim=1))
+    @staticmethod
+    def _modulate(x: torch.Tensor, mods: list[tuple[torch.Tensor, ...]], lengths: Sequence[int], shift: int,
+                  scale: int) -> torch.Tensor:
+        if len(mods) == 1:
+            return torch.addcmul(mods[0][shift], x, mods[0][scale])
+        return torch.cat([torch.addcmul(m[shift], p, m[scale]) for p, m in zip(x.split(lengths, dim=1), mods)], dim=1)
 
-    def _modulate(self, x: torch.Tensor, stream: Stream, mods: list[tuple[torch.Tensor, ...]], shift: int, scale: int) -> torch.Tensor:
-        out = [torch.addcmul(m[shift], p, m[scale]) for p, m in zip(self._segments(x, stream), mods)]
-        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
-
-    def _gated(self, x: torch.Tensor, y: torch.Tensor, stream: Stream, mods: list[tuple[torch.Tensor, ...]], gate: int) -> torch.Tensor:
+    @staticmethod
+    def _gated(x: torch.Tensor, y: torch.Tensor, mods: list[tuple[torch.Tensor, ...]], lengths: Sequence[int],
+               gate: int) -> torch.Tensor:
         if len(mods) == 1:
             return torch.addcmul(x, y, mods[0][gate])
-        return x + torch.cat([p * m[gate] for p, m in zip(self._segments(y, stream), mods)], dim=1)
+        return x + torch.cat([p * m[gate] for p, m in zip(y.split(lengths, dim=1), mods)], dim=1)
 
     def layer_mods(self, stream: Stream) -> list[tuple[torch.Tensor, ...]]:
         """Per segment, ``(shift, scale, gate)`` of attention then FFN, each ``[B, 1, d]``:
         the stream's time modulation plus this layer's learned offset."""
         return [(mod + self.modulation).unsqueeze(2).unbind(1) for mod in stream.mods]
 
-    def project(self, stream: Stream, mods: list[tuple[torch.Tensor, ...]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Q, K, V ``[B, heads, T, head_dim]`` of the stream's tokens."""
-        h = self._modulate(self.norm1(stream.x), stream, mods, 0, 1)
-        q, k, v = self.qkv(h).unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4).unbind(0)
-        # F.rms_norm directly: nn.RMSNorm's dispatch costs ~3x on these small CPU tensors
-        q = F.rms_norm(q, (self.head_dim,), self.q_norm.weight, self.q_norm.eps)
-        k = F.rms_norm(k, (self.head_dim,), self.k_norm.weight, self.k_norm.eps)
-        return q, k, v
+    # The layers run as functional calls on the modules' own parameters: the same ops as their forward,
+    # minus the module dispatch, which dominates an Euler step at batch 1 on a CPU.
+    def project(self, x: torch.Tensor, mods: list[tuple[torch.Tensor, ...]],
+                lengths: Sequence[int] = ()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Q, K, V ``[B, heads, T, head_dim]`` of ``x [B, T, d]``.
 
-    def finish(self, stream: Stream, mods: list[tuple[torch.Tensor, ...]], attn: torch.Tensor,
-               context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None) -> torch.Tensor:
-        """Residual update of ``stream.x`` from the joint attention output ``[B, heads, T, head_dim]``."""
-        x = self._gated(stream.x, self.out(attn.transpose(1, 2).flatten(2)), stream, mods, 2)
-        if self.injection_attn is not None:
-            x = x + self.injection_attn(self.injection_norm(x), injected)
-        x = x + self.context_attn(self.context_norm(x), kv=context_kv)
-        h = self._modulate(self.norm2(x), stream, mods, 3, 4)
-        return self._gated(x, self.ffn(h), stream, mods, 5)
-
-
-    def cached_step(self, x: torch.Tensor, mods: tuple[torch.Tensor, ...], past_k: torch.Tensor, past_v: torch.Tensor,
-                    context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None, *,
-                    mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Inference: :meth:`project`, the joint attention and :meth:`finish` in fewer ops (the Euler steps).
-
-        ``x [B, T, d]`` attends to the cached ``past_k``/``past_v`` ``[B, heads, T_c, head_dim]`` and to itself,
-        under ``mask`` (additive float or bool, ``[T, T_c + T]``; ``None``: every key visible). ``mods``: the
-        six ``(shift, scale, gate) x 2`` modulations, each broadcastable to ``x`` (per token when ``x`` holds
-        segments at different taus). Returns the new ``x`` and this layer's K, V of ``x``.
+        ``mods``: per segment the six modulations of :meth:`layer_mods` (broadcastable to the segment);
+        ``lengths``: the segments' token counts (unused for one segment).
         """
-        # functional calls on the modules' own parameters: the same ops as their forward, minus module dispatch
-        shift1, scale1, gate1, shift2, scale2, gate2 = mods
-        d, n1, n2, cn = x.shape[-1:], self.norm1, self.norm2, self.context_norm
-        h = torch.addcmul(shift1, F.layer_norm(x, d, eps=n1.eps), scale1)
+        h = self._modulate(F.layer_norm(x, x.shape[-1:], eps=self.norm1.eps), mods, lengths, 0, 1)
         qkv = F.linear(h, self.qkv.weight, self.qkv.bias)
         q, k, v = qkv.unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4).unbind(0)
         q = F.rms_norm(q, (self.head_dim,), self.q_norm.weight, self.q_norm.eps)
         k = F.rms_norm(k, (self.head_dim,), self.k_norm.weight, self.k_norm.eps)
-        attn = F.scaled_dot_product_attention(q, torch.cat([past_k, k], 2), torch.cat([past_v, v], 2), attn_mask=mask)
-        x = torch.addcmul(x, F.linear(attn.transpose(1, 2).flatten(2), self.out.weight, self.out.bias), gate1)
+        return q, k, v
+
+    def finish(self, x: torch.Tensor, mods: list[tuple[torch.Tensor, ...]], attn: torch.Tensor,
+               context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None,
+               lengths: Sequence[int] = ()) -> torch.Tensor:
+        """Residual update of ``x [B, T, d]`` from its joint attention output ``attn [B, heads, T, head_dim]``:
+        output projection, [injection cross-attention], conditioning cross-attention (K/V ``context_kv``), FFN."""
+        x = self._gated(x, F.linear(attn.transpose(1, 2).flatten(2), self.out.weight, self.out.bias), mods, lengths, 2)
         if self.injection_attn is not None:
             x = x + self.injection_attn(self.injection_norm(x), injected)
-        ca = self.context_attn
-        q = ca.split_heads(F.linear(F.layer_norm(x, d, cn.weight, cn.bias, cn.eps), ca.to_q.weight, ca.to_q.bias))
-        attn = F.scaled_dot_product_attention(q, *context_kv)
-        x = x + F.linear(attn.transpose(1, 2).flatten(2), ca.to_out.weight, ca.to_out.bias)
-        h = torch.addcmul(shift2, F.layer_norm(x, d, eps=n2.eps), scale2)
+        ca, cn = self.context_attn, self.context_norm
+        q = ca.split_heads(F.linear(F.layer_norm(x, x.shape[-1:], cn.weight, cn.bias, cn.eps), ca.to_q.weight, ca.to_q.bias))
+        out = F.scaled_dot_product_attention(q, *context_kv)
+        x = x + F.linear(out.transpose(1, 2).flatten(2), ca.to_out.weight, ca.to_out.bias)
+        h = self._modulate(F.layer_norm(x, x.shape[-1:], eps=self.norm2.eps), mods, lengths, 3, 4)
         up, act, down = self.ffn
-        h = F.linear(act(F.linear(h, up.weight, up.bias)), down.weight, down.bias)
-        return torch.addcmul(x, h, gate2), k, v
+        return self._gated(x, F.linear(act(F.linear(h, up.weight, up.bias)), down.weight, down.bias), mods, lengths, 5)
+
+    def cached_step(self, x: torch.Tensor, mods: tuple[torch.Tensor, ...], past_k: torch.Tensor, past_v: torch.Tensor,
+                    context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None) -> torch.Tensor:
+        """Inference: ``x [B, T, d]`` (one segment, ``mods`` its six modulations) attends to the cached
+        ``past_k``/``past_v`` ``[B, heads, T_c, head_dim]`` and to itself, every key visible."""
+        q, k, v = self.project(x, [mods])
+        attn = F.scaled_dot_product_attention(q, torch.cat([past_k, k], 2), torch.cat([past_v, v], 2))
+        return self.finish(x, [mods], attn, context_kv, injected)
 
 
 def _context_embedding(context_dim: int, dim: int) -> nn.Module:
@@ -299,26 +300,18 @@ class MixtureOfTransformers(nn.Module):
         return [mod + layer.modulation for layer in self.action_layers]
 
     def cached_action_step(self, x: torch.Tensor, layer_mods: list[torch.Tensor], past: KVCache, *,
-                           injected: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-                           return_kv: bool = False) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
-        """Inference: the action expert alone on ``x [B, T, d_a]`` against the cached keys/values ``past``.
+                           injected: torch.Tensor | None = None) -> torch.Tensor:
+        """Inference: the action expert alone on the noisy actions ``x [B, H, d_a]`` against the cached
+        keys/values ``past`` (the first frame and the prefix: every key visible) -> ``[B, H, d_a]``.
 
-        ``layer_mods``: per action layer ``[..., 6, d_a]`` (:meth:`step_modulations`; ``[B, 6, T, d_a]``
-        for per-token modulations). ``mask``: ``[T, T_c + T]`` (see :meth:`ExpertLayer.cached_step`);
-        ``None`` when every key is visible — the noisy actions see the first frame, the prefix and each
-        other. Same result as :meth:`forward` with ``video=None`` to float tolerance, without its per-call
-        group bookkeeping: at batch 1 on a CPU an Euler step is dominated by per-op overhead.
-
-        Returns the final tokens and, with ``return_kv``, each layer's K, V of ``x``.
+        ``layer_mods``: per action layer ``[..., 6, d_a]`` (:meth:`step_modulations`). Same result as
+        :meth:`forward` with ``video=None`` to float tolerance, without its per-call group bookkeeping: at
+        batch 1 on a CPU an Euler step is dominated by per-op overhead.
         """
-        kv = []
         for i, (layer, mod) in enumerate(zip(self.action_layers, layer_mods)):
-            mods = mod.unbind(-3) if mod.dim() == 4 else mod.unsqueeze(-2).unbind(-3)
-            x, k, v = layer.cached_step(x, mods, past.keys[i], past.values[i], past.action_context[i], injected,
-                                        mask=mask)
-            if return_kv:
-                kv.append((k, v))
-        return x, kv
+            x = layer.cached_step(x, mod.unsqueeze(-2).unbind(-3), past.keys[i], past.values[i],
+                                  past.action_context[i], injected)
+        return x
 
     def forward(
         self,
@@ -365,7 +358,7 @@ class MixtureOfTransformers(nn.Module):
             pairs = [(s, layer, name) for s, layer, name in ((video, v_layer, "video"), (action, a_layer, "action"))
                      if s is not None]
             mods = [layer.layer_mods(s) for s, layer, _ in pairs]
-            qkv = [layer.project(s, m) for (s, layer, _), m in zip(pairs, mods)]
+            qkv = [layer.project(s.x, m, s.lengths) for (s, layer, _), m in zip(pairs, mods)]
             q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
             if cache is not None:
                 cache.keys.append(k)
@@ -376,7 +369,7 @@ class MixtureOfTransformers(nn.Module):
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
             out = out.split([s.x.shape[1] for s, _, _ in pairs], dim=2)
             for (s, layer, name), m, o in zip(pairs, mods, out):
-                s.x = layer.finish(s, m, o, context_kv[name][i], injected if name == "action" else None)
+                s.x = layer.finish(s.x, m, o, context_kv[name][i], injected if name == "action" else None, s.lengths)
         return (
             video.x if video is not None else None,
             action.x if action is not None else None,

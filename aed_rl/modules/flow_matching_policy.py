@@ -25,10 +25,11 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from aed_rl import keys as K
-from aed_rl.modules._checks import get_input
+from aed_rl.modules._checks import check_switch, get_input
 from aed_rl.modules._init import position_table, redraw_
 from aed_rl.modules.experts import ACTION, ExpertLayer, Stream, TimeEmbedding, _context_embedding
-from aed_rl.modules.world_action_model import STATE_CONDITIONINGS, OutputHead
+from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
+from aed_rl.modules.world_action_model import OutputHead
 
 __all__ = ["ActionTransformer", "FlowMatchingActionModel"]
 
@@ -47,7 +48,7 @@ class ActionTransformer(nn.Module):
         action_dim: ``d_f``. state_dim: ``d_s``. latent_channels: ``c_z``. latent_tokens: ``R``.
         text_dim: ``d_c``. model_dim: ``d_a``. layers, heads, head_dim: the layers' sizes.
         horizon: ``H``. mlp_ratio: FFN expansion.
-        state_conditioning: one of :data:`~aed_rl.modules.world_action_model.STATE_CONDITIONINGS`.
+        state_conditioning: one of :data:`~aed_rl.modules.state_conditioning.STATE_CONDITIONINGS`.
 
     Examples:
         >>> import torch
@@ -58,22 +59,21 @@ class ActionTransformer(nn.Module):
     """
 
     #: The architecture switches it shares with :class:`~aed_rl.modules.AEDWorldActionModel` (keyword -> values).
-    SWITCHES: dict[str, tuple[str, ...]] = {"state_conditioning": STATE_CONDITIONINGS}
+    SWITCHES: dict[str, tuple[str, ...]] = {"state_conditioning": tuple(STATE_CONDITIONINGS)}
 
     def __init__(self, *, action_dim: int, state_dim: int, latent_channels: int, latent_tokens: int, text_dim: int,
                  model_dim: int, layers: int, heads: int, head_dim: int, horizon: int, mlp_ratio: float = 4.0,
                  state_conditioning: str = "token") -> None:
         super().__init__()
-        if state_conditioning not in STATE_CONDITIONINGS:
-            raise ValueError(f"ActionTransformer: state_conditioning={state_conditioning!r}; "
-                             f"expected one of {STATE_CONDITIONINGS}")
+        state_to_actions = check_switch("ActionTransformer", "state_conditioning", state_conditioning,
+                                        STATE_CONDITIONINGS)
         self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
         self.latent_channels, self.latent_tokens, self.horizon = latent_channels, latent_tokens, horizon
         self.time = TimeEmbedding(model_dim)
         self.action_embed = nn.Linear(action_dim, model_dim)
         self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra text-width token, as in AED
-        self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
+        self.state_to_actions = state_to_actions(state_dim, model_dim)
         self.text_context = _context_embedding(text_dim, model_dim)
         self.latent_embed = nn.Linear(latent_channels, model_dim)
         self.latent_pos = nn.Parameter(position_table(latent_tokens, model_dim))
@@ -102,9 +102,9 @@ class ActionTransformer(nn.Module):
         stream = Stream(tokens, [(ACTION, self.horizon)], [mod])
         for layer in self.layers:
             mods = layer.layer_mods(stream)
-            q, k, v = layer.project(stream, mods)
+            q, k, v = layer.project(stream.x, mods)
             attn = F.scaled_dot_product_attention(q, k, v)  # the action tokens see each other
-            stream.x = layer.finish(stream, mods, attn, layer.context_attn.keys_values(context), None)
+            stream.x = layer.finish(stream.x, mods, attn, layer.context_attn.keys_values(context), None)
         return self.head(stream.x, emb)
 
 

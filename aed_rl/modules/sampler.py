@@ -8,7 +8,6 @@ from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from aed_rl.keys import ACTION_CHUNK_KEY
-from aed_rl.modules.experts import KVCache
 from aed_rl.modules.world_action_model import AEDWorldActionModel
 
 __all__ = ["FlowMatchingSampler", "deterministic_sampling", "shift_tau", "tau_grid"]
@@ -38,17 +37,6 @@ def tau_grid(steps: int, shift: float) -> torch.Tensor:
     return shift_tau(torch.linspace(1.0, 0.0, steps + 1), shift)
 
 
-def _cached_step(model: AEDWorldActionModel, x: torch.Tensor, time: tuple[torch.Tensor, torch.Tensor],
-                 layer_mods: list[torch.Tensor], keys: list[torch.Tensor], values: list[torch.Tensor],
-                 action_context: list[tuple[torch.Tensor, torch.Tensor]], injected: torch.Tensor | None,
-                 action_offset: torch.Tensor | float) -> torch.Tensor:
-    """One Euler-step velocity after the first, on plain tensors (what ``compile=True`` compiles)."""
-    emb, _ = time
-    h = model.embed_actions(x, action_offset)
-    past = KVCache(keys=keys, values=values, action_context=action_context)
-    return model.action_head(model.mot.cached_action_step(h, layer_mods, past, injected=injected)[0], emb)
-
-
 class FlowMatchingSampler(TensorDictModuleBase):
     """Sample an action chunk with K Euler steps of ``dx/dtau = v(x, tau)``.
 
@@ -68,10 +56,10 @@ class FlowMatchingSampler(TensorDictModuleBase):
     Keyword Args:
         steps: ``K``. shift: ``s``. cached: use the K/V cache (needs the model's ``prefill``).
         out_key: where the chunk ``[B, H, d_f]`` (normalised actions) goes.
-        compile: opt-in, with ``cached=True``: run the Euler steps after the first through
-            ``torch.compile`` (compiled on the first chunk, tens of seconds on a CPU, and again for a new
-            batch size; same result to float tolerance). At batch 1 on a CPU eager PyTorch spends most
-            of a step dispatching ~100 small ops, which the compiled step fuses.
+        compile: opt-in, with ``cached=True``: run the Euler steps through ``torch.compile``
+            (compiled on the first chunk, tens of seconds on a CPU, and again for a new batch size; same
+            result to float tolerance). At batch 1 on a CPU eager PyTorch spends most of a step
+            dispatching ~100 small ops, which the compiled step fuses.
 
     Examples:
         >>> import torch
@@ -96,7 +84,8 @@ class FlowMatchingSampler(TensorDictModuleBase):
         super().__init__()
         self.model = model
         self.steps, self.shift, self.cached = steps, shift, cached
-        self._step = torch.compile(_cached_step, dynamic=False) if compile else _cached_step
+        step = model.cached_action_velocity if cached else None
+        self._step = torch.compile(step, dynamic=False) if compile and cached else step
         self.register_buffer("taus", tau_grid(steps, shift), persistent=False)
         self.in_keys = list(model.condition_keys)
         self.out_keys = [out_key]
@@ -131,12 +120,7 @@ class FlowMatchingSampler(TensorDictModuleBase):
             tau = self.taus[i].expand(batch)
             if cache is not None:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
-                layer_mods = [g[i] for g in grid]
-                if cache.pending_prefix is None:
-                    v = self._step(model, x, time, layer_mods, cache.kv.keys, cache.kv.values,
-                                   cache.kv.action_context, cache.injected, cache.action_offset)
-                else:  # the first step also caches the prefix (eager: it runs once per chunk)
-                    v = model.cached_action_velocity(cache, x, tau, time=time, layer_mods=layer_mods)
+                v = self._step(cache, x, tau, time=time, layer_mods=[g[i] for g in grid])
             else:
                 v = model.action_velocity(tensordict, x, tau)
             x = x + dts[i] * v

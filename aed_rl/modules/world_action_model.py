@@ -12,45 +12,36 @@ from torch import nn
 
 from aed_rl import keys as K
 from aed_rl.config import ModelConfig
-from aed_rl.modules._checks import get_input
+from aed_rl.modules._checks import check_switch, get_input
 from aed_rl.modules._init import modulation_table, position_table, redraw_
-from aed_rl.modules.dictionary import ActionExperienceDictionary
-from aed_rl.modules.dictionary_encoder import DictionaryEncoder
-from aed_rl.modules.experts import (
-    ACTION, FIRST_FRAME, FUTURE_VIDEO, PREFIX, KVCache, MixtureOfTransformers, Stream, joint_mask,
-)
-from aed_rl.modules.mlp_action_encoder import MLPActionEncoder
+from aed_rl.modules.experts import ACTION, FIRST_FRAME, FUTURE_VIDEO, KVCache, MixtureOfTransformers, Stream
+from aed_rl.modules.injections import INJECTIONS
+from aed_rl.modules.prefixes import ACTION_ENCODINGS, MEMORY_SOURCES, PREFIXES, PrefixSizes
+from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
 from aed_rl.modules.transition import TransitionPredictor
-from aed_rl.modules.visual_memory import VisualMemoryCompressor
 
-__all__ = [
-    "AEDWorldActionModel",
-    "ModelKeys",
-    "InferenceCache",
-    "PREFIX_MODES",
-    "INJECTION_MODES",
-    "ACTION_ENCODINGS",
-    "MEMORY_SOURCES",
-    "STATE_CONDITIONINGS",
-]
+__all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache"]
 
-#: ``aed``: the paper (dictionary + visual conditioning); ``action_only``: f*
-#: directly, no visual conditioning (-VC); ``vision_only``: learned queries
-#: conditioned on the visual memory, no dictionary; ``none``: no prefix (-AED).
-PREFIX_MODES = ("aed", "action_only", "vision_only", "none")
-#: ``prefix``: prepend the V tokens; ``cross_attention``: residual cross-attention in every action layer.
-INJECTION_MODES = ("prefix", "cross_attention")
-#: ``tokens``: FAST ids -> dictionary (Agg->Tok, Tok->Agg); ``mlp``: aggregated actions -> MLP.
-ACTION_ENCODINGS = ("tokens", "mlp")
-#: What the visual memory compresses: ``latent``: the VAE latents plus learned
-#: frame/patch positions (App. C.1: "historical visual features are extracted
-#: by the VAE"); ``video_tokens``: the video expert's embedded ``d_v`` tokens
-#: (Eq. 5's ``z_v^h in R^{R x d_v}``), ~``d_v / c_z`` times costlier.
-MEMORY_SOURCES = ("latent", "video_tokens")
-#: Where the proprio enters: ``token``: one context token (the paper's conditioning); ``token+actions``:
-#: also a learned projection added to every action token, so the action expert reads the state (the
-#: goal, in Meta-World) directly, as a diffusion policy's global conditioning does.
-STATE_CONDITIONINGS = ("token", "token+actions")
+#: Each architecture switch's registry: :mod:`aed_rl.modules.prefixes` (``prefix``, ``action_encoding``,
+#: ``memory_source``), :mod:`aed_rl.modules.injections`, :mod:`aed_rl.modules.state_conditioning`.
+_REGISTRIES = {"prefix": PREFIXES, "injection": INJECTIONS, "action_encoding": ACTION_ENCODINGS,
+               "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS}
+
+#: state_dict names from before the prefix was a module of its own -> their names now
+_LEGACY_NAMES = (
+    ("action_encoder.", "prefix.action_encoder."),
+    ("vision_queries", "prefix.queries"),
+    ("visual_memory.", "prefix.memory.compressor."),
+    ("memory_pos", "prefix.memory.positions"),
+    ("dictionary_encoder.", "prefix.dictionary_encoder."),
+)
+
+
+def _rename_legacy_keys(module: nn.Module, state_dict: dict, prefix: str, *args) -> None:
+    """``load_state_dict`` pre-hook: a checkpoint's prefix weights under their former names load."""
+    for old, new in _LEGACY_NAMES:
+        for key in [key for key in state_dict if key.startswith(prefix + old)]:
+            state_dict[prefix + new + key[len(prefix + old):]] = state_dict.pop(key)
 
 
 @dataclass
@@ -75,20 +66,31 @@ class ModelKeys:
 
 @dataclass
 class InferenceCache:
-    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and prefix, the conditioning.
-
-    The prefix rides along the first Euler step (it never sees the actions, so
-    its K/V are the same either way) and is cached there: one pass through
-    the action layers fewer per chunk.
-    """
+    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and the prefix, the conditioning."""
 
     kv: KVCache
     context: torch.Tensor
     injected: torch.Tensor | None
-    #: ``(e_v [B, V, d_a], its tau=0 modulation)`` until the first step has cached its K/V
-    pending_prefix: tuple[torch.Tensor, torch.Tensor] | None = None
     #: what every action token gets added besides its position: ``[B, 1, d_a]``, or ``0.0``
     action_offset: torch.Tensor | float = 0.0
+
+
+@dataclass
+class Conditioning:
+    """What the experts are conditioned on for a batch of windows (:meth:`AEDWorldActionModel.condition`)."""
+
+    #: the clean current frame's video tokens ``[B, R, d_v]`` (group ``FIRST_FRAME``, at ``tau = 0``)
+    first: Stream
+    #: text and state tokens ``[B, T_c+1, d_c]``
+    context: torch.Tensor
+    #: the prefix ``e_v`` (``f*`` for ``action_only``) ``[B, V, d_a]``, or ``None``
+    prefix: torch.Tensor | None
+    #: the action stream's leading segment (the prefix injection's ``e_v`` at ``tau = 0``), or ``None``
+    lead: Stream | None
+    #: what every action layer cross-attends to (the cross-attention injection's ``e_v``), or ``None``
+    injected: torch.Tensor | None
+    #: what every action token gets added besides its position: ``[B, 1, d_a]``, or ``0.0``
+    action_offset: torch.Tensor | float
 
 
 class OutputHead(nn.Module):
@@ -112,10 +114,15 @@ class OutputHead(nn.Module):
 class AEDWorldActionModel(TensorDictModuleBase):
     """Video expert + action expert (mixture of transformers) with the AED prefix.
 
-    Alg. 1 steps 1-2: ``f* = AED(ids)`` (Eqs. 2-4), ``e_v = E(f*, memory(z_v^h))``
+    Alg. 1 steps 1-2: ``f* = AED(ids)`` (Eqs. 3-4), ``e_v = E(f*, memory(z_v^h))``
     (Eqs. 5-6), ``a* = [e_v ; a_n]`` into the action expert (Eq. 6), prefix
     tokens modulated at ``tau = 0``; both experts predict the flow velocity
-    ``eps - x`` of Eq. 2.
+    ``eps - x`` of Eq. 1. The switches pick one strategy each: what the prefix
+    holds (:data:`~aed_rl.modules.prefixes.PREFIXES`, built with one of
+    :data:`~aed_rl.modules.prefixes.ACTION_ENCODINGS` and
+    :data:`~aed_rl.modules.prefixes.MEMORY_SOURCES`), how it enters the action
+    expert (:data:`~aed_rl.modules.injections.INJECTIONS`) and where the state
+    does (:data:`~aed_rl.modules.state_conditioning.STATE_CONDITIONINGS`).
 
     Training forward (one call = both flow-matching predictions):
 
@@ -144,9 +151,8 @@ class AEDWorldActionModel(TensorDictModuleBase):
         aed_heads: ``psi``. memory_queries: ``L``. memory_blocks, encoder_blocks,
         transition_blocks: block counts. intervals: ``V``. horizon: ``H``.
         mlp_ratio: FFN expansion.
-        prefix: one of :data:`PREFIX_MODES`. injection: one of :data:`INJECTION_MODES`.
-        action_encoding: one of :data:`ACTION_ENCODINGS`. memory_source: one of :data:`MEMORY_SOURCES`.
-        state_conditioning: one of :data:`STATE_CONDITIONINGS`.
+        prefix, injection, action_encoding, memory_source, state_conditioning: the switches, one value
+        each of :attr:`SWITCHES` (a ``ValueError`` naming the switch and its values otherwise).
 
     Examples:
         >>> import torch
@@ -168,10 +174,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     """
 
     #: The architecture switches (keyword -> allowed values); a config's ``[model]`` switches are these.
-    SWITCHES: dict[str, tuple[str, ...]] = {
-        "prefix": PREFIX_MODES, "injection": INJECTION_MODES, "action_encoding": ACTION_ENCODINGS,
-        "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS,
-    }
+    SWITCHES: dict[str, tuple[str, ...]] = {name: tuple(registry) for name, registry in _REGISTRIES.items()}
 
     def __init__(
         self,
@@ -205,9 +208,8 @@ class AEDWorldActionModel(TensorDictModuleBase):
         super().__init__()
         chosen = dict(prefix=prefix, injection=injection, action_encoding=action_encoding,
                       memory_source=memory_source, state_conditioning=state_conditioning)
-        for name, value in chosen.items():
-            if value not in (allowed := self.SWITCHES[name]):
-                raise ValueError(f"AEDWorldActionModel: {name}={value!r}; expected one of {allowed}")
+        strategy = {name: check_switch("AEDWorldActionModel", name, value, _REGISTRIES[name])
+                    for name, value in chosen.items()}
         if model_dim % aed_heads:
             raise ValueError(f"AEDWorldActionModel: model_dim={model_dim} must be divisible by aed_heads={aed_heads}")
         self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
@@ -222,36 +224,23 @@ class AEDWorldActionModel(TensorDictModuleBase):
         # future ones; the V past frames come first when they too are video tokens.
         self.video_embed = nn.Linear(latent_channels, video_dim)
         self.spatial_pos = nn.Parameter(position_table(latent_tokens, video_dim))
-        self._current = intervals if memory_source == "video_tokens" else 0
+        self._current = intervals if strategy["memory_source"].video_embedded else 0
         self.frame_pos = nn.Parameter(position_table(self._current + intervals + 1, video_dim))
         self.action_embed = nn.Linear(action_dim, model_dim)
         self.action_pos = nn.Parameter(position_table(horizon, model_dim))
         self.state_embed = nn.Linear(state_dim, text_dim)  # proprio: one extra conditioning token
-        self.state_to_actions = nn.Linear(state_dim, model_dim) if state_conditioning == "token+actions" else None
+        self.state_to_actions = strategy["state_conditioning"](state_dim, model_dim)
 
-        uses_actions = prefix in ("aed", "action_only")
-        uses_vision = prefix in ("aed", "vision_only")
-        self.action_encoder: nn.Module | None = None
-        if uses_actions and action_encoding == "tokens":
-            self.action_encoder = ActionExperienceDictionary(vocab_size, model_dim, intervals)
-        elif uses_actions:
-            self.action_encoder = MLPActionEncoder(action_dim, model_dim, intervals)
-        self.vision_queries = nn.Parameter(position_table(intervals, model_dim)) if prefix == "vision_only" else None
-        self.visual_memory = self.memory_pos = None
-        if uses_vision:
-            token_dim = latent_channels if memory_source == "latent" else video_dim
-            self.visual_memory = VisualMemoryCompressor(
-                model_dim, token_dim, memory_queries, aed_heads, memory_blocks, mlp_ratio=mlp_ratio
-            )
-            if memory_source == "latent":  # frame and patch positions in latent space
-                self.memory_pos = nn.Parameter(position_table(intervals + 1, latent_tokens, latent_channels))
-        self.dictionary_encoder = (
-            DictionaryEncoder(model_dim, aed_heads, encoder_blocks, mlp_ratio=mlp_ratio) if uses_vision else None
+        sizes = PrefixSizes(
+            action_dim=action_dim, latent_channels=latent_channels, latent_tokens=latent_tokens, video_dim=video_dim,
+            vocab_size=vocab_size, model_dim=model_dim, aed_heads=aed_heads, memory_queries=memory_queries,
+            memory_blocks=memory_blocks, encoder_blocks=encoder_blocks, intervals=intervals, mlp_ratio=mlp_ratio,
         )
-        cross = prefix != "none" and injection == "cross_attention"
+        self.prefix = strategy["prefix"](sizes, strategy["action_encoding"], strategy["memory_source"])
+        self.injector = strategy["injection"]
         self.mot = MixtureOfTransformers(
             video_dim, model_dim, layers=layers, heads=heads, head_dim=head_dim, context_dim=text_dim,
-            mlp_ratio=mlp_ratio, injection_dim=model_dim if cross else None,
+            mlp_ratio=mlp_ratio, injection_dim=self.injector.injection_dim(self.prefix.dim),
         )
         self.video_head = OutputHead(video_dim, latent_channels)
         self.action_head = OutputHead(model_dim, action_dim)
@@ -259,6 +248,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
             TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim, heads=aed_heads, blocks=transition_blocks)
             if transition_dim is not None else None
         )
+        self.register_load_state_dict_pre_hook(_rename_legacy_keys)
 
     @property
     def param_dtype(self) -> torch.dtype:
@@ -266,11 +256,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
         return self.action_embed.weight.dtype
 
     def reset_parameters(self) -> None:
-        """Re-draw the model's own positional and query tables (its layers reset themselves; all of it:
+        """Re-draw the model's own positional tables (its layers and prefix reset themselves; all of it:
         :func:`~aed_rl.modules.reinitialize`)."""
-        for table in (self.spatial_pos, self.frame_pos, self.action_pos, self.vision_queries, self.memory_pos):
-            if table is not None:
-                redraw_(table, position_table(*table.shape))
+        for table in (self.spatial_pos, self.frame_pos, self.action_pos):
+            redraw_(table, position_table(*table.shape))
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, *, action_dim: int, state_dim: int, latent_channels: int,
@@ -287,6 +276,34 @@ class AEDWorldActionModel(TensorDictModuleBase):
             mlp_ratio=cfg.mlp_ratio, **switches,
         )
 
+    # -- the prefix's parts (``None`` where this model's prefix has none) ------------------------------------
+    @property
+    def action_encoder(self) -> nn.Module | None:
+        """The past actions -> ``f*`` (:class:`~aed_rl.modules.ActionExperienceDictionary` or
+        :class:`~aed_rl.modules.MLPActionEncoder`)."""
+        return getattr(self.prefix, "action_encoder", None)
+
+    @property
+    def vision_queries(self) -> nn.Parameter | None:
+        """The ``vision_only`` prefix's learned queries ``[V, d_a]``."""
+        return getattr(self.prefix, "queries", None)
+
+    @property
+    def visual_memory(self) -> nn.Module | None:
+        """The :class:`~aed_rl.modules.VisualMemoryCompressor` (Eq. 5)."""
+        memory = getattr(self.prefix, "memory", None)
+        return None if memory is None else memory.compressor
+
+    @property
+    def memory_pos(self) -> nn.Parameter | None:
+        """The latent memory's learned frame and patch positions ``[V+1, R, c_z]``."""
+        return getattr(getattr(self.prefix, "memory", None), "positions", None)
+
+    @property
+    def dictionary_encoder(self) -> nn.Module | None:
+        """The :class:`~aed_rl.modules.DictionaryEncoder` ``E`` (Eq. 6)."""
+        return getattr(self.prefix, "dictionary_encoder", None)
+
     # -- keys ------------------------------------------------------------------------------------
     def set_keys(self, **changes: NestedKey) -> "AEDWorldActionModel":
         """Rename input/output keys (fields of :class:`ModelKeys`)."""
@@ -300,10 +317,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     def history_keys(self) -> list[NestedKey]:
         """The dictionary input (the past actions, encoded): none without an action encoder (-AED,
         vision-only), the aggregated endpoints for the MLP encoding, else the FAST ids and mask."""
-        k = self.keys
-        if self.action_encoder is None:
-            return []
-        return [k.aggregated_action] if self.action_encoding == "mlp" else [k.token_ids, k.token_mask]
+        return [getattr(self.keys, name) for name in self.prefix.history_fields]
 
     @property
     def condition_keys(self) -> list[NestedKey]:
@@ -320,49 +334,36 @@ class AEDWorldActionModel(TensorDictModuleBase):
     def out_keys(self) -> list[NestedKey]:
         k = self.keys
         out = [k.action_velocity, k.video_velocity, k.action_hidden]
-        return out + ([k.prefix] if self.prefix_mode != "none" else [])
+        return out + ([k.prefix] if self.prefix.output is not None else [])
 
     # -- building blocks ----------------------------------------------------------------------
-    def _embed_video(self, latents: torch.Tensor, first_frame: int) -> torch.Tensor:
+    def _embed_video(self, latents: torch.Tensor, first_frame: int = 0) -> torch.Tensor:
         """``latents [B, F, R, c_z]`` -> ``[B, F, R, d_v]`` with positions of frames ``first_frame..``."""
         frames = self.frame_pos[first_frame : first_frame + latents.shape[1]]
         return self.video_embed(latents) + self.spatial_pos + frames[:, None]
 
-    def _conditioning(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
-                                                         torch.Tensor | float]:
-        """-> (first-frame video tokens ``[B, R, d_v]``, context ``[B, T_c+1, d_c]``, ``e_v [B, V, d_a]`` or
-        ``None``, the action tokens' state offset ``[B, 1, d_a]`` or ``0.0``)."""
+    def _history(self, td: TensorDictBase) -> torch.Tensor:
+        return get_input(td, self.keys.history_latent, ("B", self.intervals + 1, self.latent_tokens,
+                                                        self.latent_channels), self.param_dtype)
+
+    def _prefix_stages(self, td: TensorDictBase, history: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.prefix(td, self.history_keys, history, self._embed_video)
+
+    def condition(self, td: TensorDictBase) -> Conditioning:
+        """The conditioning inputs (:attr:`condition_keys`) -> what the experts read (:class:`Conditioning`)."""
         k, V, R, dtype = self.keys, self.intervals, self.latent_tokens, self.param_dtype
-        history = get_input(td, k.history_latent, ("B", V + 1, R, self.latent_channels), dtype)
+        history = self._history(td)
         B = history.shape[0]
         state = get_input(td, k.state, (B, self.state_dim), dtype)
         text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim), dtype)
         context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
-        # only the current frame enters the video expert; the rest feed the memory
-        history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
-        first = history_tokens[:, V] if history_tokens is not None else self._embed_video(history[:, V:], 0)[:, 0]
-        stages = self._prefix_stages(td, history, history_tokens)
+        # only the current frame enters the video expert; the history feeds the prefix's memory
+        clean = self.mot.video_time(torch.zeros(B, device=history.device))[1]
+        first = Stream(self._embed_video(history[:, V:], self._current)[:, 0], [(FIRST_FRAME, R)], [clean])
+        prefix = self._prefix_stages(td, history).get(self.prefix.output)
+        lead, injected = self.injector.inputs(prefix, self.mot)
         offset = self.state_to_actions(state)[:, None] if self.state_to_actions is not None else 0.0
-        return first, context, stages.get("e_v", stages.get("f_star")), offset
-
-    def _prefix_stages(self, td: TensorDictBase, history: torch.Tensor,
-                       history_tokens: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        """``{"f_star": [B, V, d_a], "e_v": [B, V, d_a]}``, the entries this model's prefix mode computes."""
-        k, V, B = self.keys, self.intervals, history.shape[0]
-        stages = {}
-        if self.action_encoder is not None:
-            if self.action_encoding == "mlp":
-                stages["f_star"] = self.action_encoder(
-                    get_input(td, k.aggregated_action, (B, V, self.action_dim), self.param_dtype))
-            else:
-                ids = get_input(td, k.token_ids, (B, V, "M"), (torch.int64, torch.int32))
-                stages["f_star"] = self.action_encoder(ids, get_input(td, k.token_mask, tuple(ids.shape)))
-        if self.visual_memory is not None:
-            source = history + self.memory_pos if self.memory_source == "latent" else history_tokens
-            memory = self.visual_memory(source.flatten(1, 2))
-            queries = stages["f_star"] if "f_star" in stages else self.vision_queries.expand(B, -1, -1)
-            stages["e_v"] = self.dictionary_encoder(queries, memory)
-        return stages
+        return Conditioning(first, context, prefix, lead, injected, offset)
 
     def prefix_stages(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
         """The AED prefix stage by stage on windows, without running the experts (for analyses).
@@ -377,11 +378,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         - ``"e_v"``: the visually conditioned ``e_v = E(f*, z_hat_v^h)`` of Eq. 6,
           ``[B, V, d_a]`` — the prefix that :meth:`forward` feeds the action expert.
         """
-        V = self.intervals
-        history = get_input(tensordict, self.keys.history_latent,
-                            ("B", V + 1, self.latent_tokens, self.latent_channels), self.param_dtype)
-        history_tokens = self._embed_video(history, 0) if self.memory_source == "video_tokens" else None
-        stages = self._prefix_stages(tensordict, history, history_tokens)
+        stages = self._prefix_stages(tensordict, self._history(tensordict))
         if "f_star" in stages:
             stages["content"] = stages["f_star"] - self.action_encoder.position
         return stages
@@ -390,102 +387,61 @@ class AEDWorldActionModel(TensorDictModuleBase):
         """``noisy_action [B, H, d_f]`` -> action tokens ``[B, H, d_a]``: embedding, position and the state offset."""
         return self.action_embed(noisy_action) + self.action_pos + offset
 
-    def _action_stream(self, noisy_action: torch.Tensor, tau: torch.Tensor, prefix: torch.Tensor | None,
-                       offset: torch.Tensor | float) -> Stream:
-        x = self.embed_actions(noisy_action, offset)
-        mod = self.mot.action_time(tau)[1]
-        if prefix is not None and self.injection == "prefix":
-            zero = self.mot.action_time(torch.zeros_like(tau))[1]  # prefix tokens are clean: tau = 0
-            return Stream(torch.cat([prefix, x], 1), [(PREFIX, self.intervals), (ACTION, self.horizon)], [zero, mod])
-        return Stream(x, [(ACTION, self.horizon)], [mod])
-
-    def _injected(self, prefix: torch.Tensor | None) -> torch.Tensor | None:
-        return prefix if self.injection == "cross_attention" else None
+    def _experts(self, cond: Conditioning, noisy_action: torch.Tensor, tau: torch.Tensor,
+                 future: Stream | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Both experts on ``[first frame ; future]`` and ``[lead ; noisy actions]`` -> the final video tokens
+        ``[B, R (+ V R), d_v]``, the actions' final hidden states ``[B, H, d_a]`` and their ``t_emb [B, d_a]``."""
+        emb, mod = self.mot.action_time(tau)
+        actions = Stream(self.embed_actions(noisy_action, cond.action_offset), [(ACTION, self.horizon)], [mod])
+        xv, xa, _ = self.mot(Stream.join(cond.first, future), Stream.join(cond.lead, actions), cond.context,
+                             injected=cond.injected)
+        return xv, xa[:, -self.horizon:], emb
 
     # -- training ---------------------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Joint flow-matching predictions; see the class docstring for keys and shapes."""
         k, V, R, H, dtype = self.keys, self.intervals, self.latent_tokens, self.horizon, self.param_dtype
-        first, context, prefix, offset = self._conditioning(tensordict)
-        B = first.shape[0]
+        cond = self.condition(tensordict)
+        B = cond.context.shape[0]
         noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels), dtype)
         video_tau = get_input(tensordict, k.video_tau, (B,), dtype)
         noisy_action = get_input(tensordict, k.noisy_action, (B, H, self.action_dim), dtype)
         action_tau = get_input(tensordict, k.action_tau, (B,), dtype)
 
-        future = self._embed_video(noisy_latent, self._current + 1).flatten(1, 2)
         v_emb, v_mod = self.mot.video_time(video_tau)
-        v_zero = self.mot.video_time(torch.zeros_like(video_tau))[1]  # the clean first frame: tau = 0
-        video = Stream(torch.cat([first, future], 1), [(FIRST_FRAME, R), (FUTURE_VIDEO, V * R)], [v_zero, v_mod])
-        action = self._action_stream(noisy_action, action_tau, prefix, offset)
-        xv, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
-
-        hidden = xa[:, -H:]
-        a_emb = self.mot.action_time(action_tau)[0]
+        future = Stream(self._embed_video(noisy_latent, self._current + 1).flatten(1, 2), [(FUTURE_VIDEO, V * R)],
+                        [v_mod])
+        xv, hidden, a_emb = self._experts(cond, noisy_action, action_tau, future)
         tensordict.set(k.action_velocity, self.action_head(hidden, a_emb))
         tensordict.set(k.video_velocity, self.video_head(xv[:, R:], v_emb).unflatten(1, (V, R)))
         tensordict.set(k.action_hidden, hidden)
-        if prefix is not None:
-            tensordict.set(k.prefix, prefix)
+        if cond.prefix is not None:
+            tensordict.set(k.prefix, cond.prefix)
         return tensordict
 
     # -- inference --------------------------------------------------------------------------------
     def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
-        """Run the video expert once on the clean current frame and cache its per-layer K/V (and the conditioning)."""
-        first, context, prefix, offset = self._conditioning(tensordict)
-        B = first.shape[0]
-        v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
-        video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
-        _, _, kv = self.mot(video, None, context, return_cache=True)
-        pending = None
-        if prefix is not None and self.injection == "prefix":
-            pending = (prefix, self.mot.action_time(torch.zeros(B, device=first.device))[1])
-        return InferenceCache(kv=kv, context=context, injected=self._injected(prefix), pending_prefix=pending,
-                              action_offset=offset)
+        """Run the experts once on what the Euler steps share — the clean current frame and the prefix tokens
+        (with the prefix injection; they never see the actions) — and cache their per-layer K/V."""
+        cond = self.condition(tensordict)
+        _, _, kv = self.mot(cond.first, cond.lead, cond.context, return_cache=True)
+        return InferenceCache(kv=kv, context=cond.context, injected=cond.injected, action_offset=cond.action_offset)
 
     def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
                                time: tuple[torch.Tensor, torch.Tensor] | None = None,
                                layer_mods: list[torch.Tensor] | None = None) -> torch.Tensor:
         """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache.
 
-        The first call also caches the prefix's K/V (``cache`` is updated in place).
         ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once);
         ``layer_mods``: ``self.mot.step_modulations(time[1])`` if already computed (likewise).
         """
         emb, mod = self.mot.action_time(tau) if time is None else time
-        x = self.embed_actions(noisy_action, cache.action_offset)
         if layer_mods is None:
             layer_mods = self.mot.step_modulations(mod)
-        if cache.pending_prefix is None:
-            xa, _ = self.mot.cached_action_step(x, layer_mods, cache.kv, injected=cache.injected)
-            return self.action_head(xa, emb)
-        # First step: the prefix rides along, modulated at tau = 0, and may not see the actions.
-        prefix, zero = cache.pending_prefix
-        B, V, H, d = prefix.shape[0], self.intervals, self.horizon, self.model_dim
-        per_token = [
-            torch.cat([z.unsqueeze(-2).expand(B, 6, V, d), m.unsqueeze(-2).expand(B, 6, H, d)], dim=-2)
-            for z, m in zip(self.mot.step_modulations(zero), layer_mods)
-        ]
-        groups = torch.tensor([PREFIX] * V + [ACTION] * H, device=x.device)
-        allowed = joint_mask(groups, torch.cat([cache.kv.groups, groups]))
-        mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill_(~allowed, float("-inf"))
-        xa, kv = self.mot.cached_action_step(torch.cat([prefix, x], 1), per_token, cache.kv, injected=cache.injected,
-                                             mask=mask, return_kv=True)
-        cache.kv = KVCache(
-            keys=[torch.cat([old, k[:, :, :V]], 2) for old, (k, _) in zip(cache.kv.keys, kv)],
-            values=[torch.cat([old, v[:, :, :V]], 2) for old, (_, v) in zip(cache.kv.values, kv)],
-            groups=torch.cat([cache.kv.groups, groups[:V]]),
-            action_context=cache.kv.action_context,
-        )
-        cache.pending_prefix = None
-        return self.action_head(xa[:, V:], emb)
+        x = self.embed_actions(noisy_action, cache.action_offset)
+        return self.action_head(self.mot.cached_action_step(x, layer_mods, cache.kv, injected=cache.injected), emb)
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""
-        first, context, prefix, offset = self._conditioning(tensordict)
-        B = first.shape[0]
-        v_zero = self.mot.video_time(torch.zeros(B, device=first.device))[1]
-        video = Stream(first, [(FIRST_FRAME, self.latent_tokens)], [v_zero])
-        action = self._action_stream(noisy_action, tau, prefix, offset)
-        _, xa, _ = self.mot(video, action, context, injected=self._injected(prefix))
-        return self.action_head(xa[:, -self.horizon:], self.mot.action_time(tau)[0])
+        _, hidden, emb = self._experts(self.condition(tensordict), noisy_action, tau)
+        return self.action_head(hidden, emb)

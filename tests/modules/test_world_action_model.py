@@ -54,20 +54,22 @@ class TestTrainingForward:
 class TestAblations:
     def test_parameter_sets(self, make_model):
         full = make_model()
-        assert _param_names(full, "action_encoder.table")
-        assert _param_names(full, "visual_memory") and _param_names(full, "dictionary_encoder")
+        assert _param_names(full, "prefix.action_encoder.table")
+        assert _param_names(full, "prefix.memory.compressor") and _param_names(full, "prefix.dictionary_encoder")
         none = make_model(prefix="none")
-        for part in ("action_encoder", "visual_memory", "dictionary_encoder", "vision_queries"):
-            assert not _param_names(none, part)
+        assert not _param_names(none, "prefix.")
+        assert none.action_encoder is none.visual_memory is none.dictionary_encoder is none.vision_queries is None
         no_vc = make_model(prefix="action_only")
-        assert _param_names(no_vc, "action_encoder") and not _param_names(no_vc, "visual_memory")
+        assert _param_names(no_vc, "prefix.action_encoder") and not _param_names(no_vc, "prefix.memory")
         vision = make_model(prefix="vision_only")
-        assert not _param_names(vision, "action_encoder") and _param_names(vision, "vision_queries")
+        assert not _param_names(vision, "prefix.action_encoder") and _param_names(vision, "prefix.queries")
+        assert vision.vision_queries is vision.prefix.queries and vision.action_encoder is None
         mlp = make_model(action_encoding="mlp")
-        assert _param_names(mlp, "action_encoder.mlp") and not _param_names(mlp, "action_encoder.table")
+        assert _param_names(mlp, "prefix.action_encoder.mlp") and not _param_names(mlp, "prefix.action_encoder.table")
         cross = make_model(injection="cross_attention")
         assert _param_names(cross, "mot.action_layers.0.injection_attn")
         assert not _param_names(full, "mot.action_layers.0.injection_attn")
+        assert not _param_names(make_model(prefix="none", injection="cross_attention"), "mot.action_layers.0.injection")
         # the dictionary input is read only where an action encoder exists
         assert full.history_keys == no_vc.history_keys == [K.TOKEN_IDS_KEY, K.TOKEN_MASK_KEY]
         assert mlp.history_keys == [K.AGGREGATED_ACTION_KEY] and none.history_keys == vision.history_keys == []
