@@ -107,6 +107,15 @@ class KVCache:
     #: the action expert's per-layer text/state cross-attention K/V (fixed for a chunk)
     action_context: list[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=list)
 
+    def extended(self, later: "KVCache", tokens: int) -> "KVCache":
+        """This cache followed by the first ``tokens`` tokens of ``later`` (a cache returned by a later call)."""
+        return KVCache(
+            keys=[torch.cat([old, new[:, :, :tokens]], 2) for old, new in zip(self.keys, later.keys)],
+            values=[torch.cat([old, new[:, :, :tokens]], 2) for old, new in zip(self.values, later.values)],
+            groups=torch.cat([self.groups, later.groups[:tokens]]),
+            action_context=self.action_context,
+        )
+
 
 class TimeEmbedding(nn.Module):
     """Sinusoidal ``tau`` embedding -> MLP -> (``t_emb [B, d]``, adaLN modulation ``[B, 6, d]``).
@@ -221,12 +230,18 @@ class ExpertLayer(nn.Module):
         return self._gated(x, F.linear(act(F.linear(h, up.weight, up.bias)), down.weight, down.bias), mods, lengths, 5)
 
     def cached_step(self, x: torch.Tensor, mods: tuple[torch.Tensor, ...], past_k: torch.Tensor, past_v: torch.Tensor,
-                    context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None) -> torch.Tensor:
-        """Inference: ``x [B, T, d]`` (one segment, ``mods`` its six modulations) attends to the cached
-        ``past_k``/``past_v`` ``[B, heads, T_c, head_dim]`` and to itself, every key visible."""
+                    context_kv: tuple[torch.Tensor, torch.Tensor], injected: torch.Tensor | None, *,
+                    mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Inference: :meth:`project`, the joint attention and :meth:`finish` of ``x [B, T, d]`` against cached keys.
+
+        ``x`` attends to the cached ``past_k``/``past_v`` ``[B, heads, T_c, head_dim]`` and to itself, under
+        ``mask`` (additive float or bool, ``[T, T_c + T]``; ``None``: every key visible). ``mods``: the six
+        ``(shift, scale, gate) x 2`` modulations, each broadcastable to ``x`` (``[B, T, d]`` per token when
+        ``x`` holds segments at different taus). Returns the new ``x`` and this layer's K, V of ``x``.
+        """
         q, k, v = self.project(x, [mods])
-        attn = F.scaled_dot_product_attention(q, torch.cat([past_k, k], 2), torch.cat([past_v, v], 2))
-        return self.finish(x, [mods], attn, context_kv, injected)
+        attn = F.scaled_dot_product_attention(q, torch.cat([past_k, k], 2), torch.cat([past_v, v], 2), attn_mask=mask)
+        return self.finish(x, [mods], attn, context_kv, injected), k, v
 
 
 def _context_embedding(context_dim: int, dim: int) -> nn.Module:
@@ -300,18 +315,25 @@ class MixtureOfTransformers(nn.Module):
         return [mod + layer.modulation for layer in self.action_layers]
 
     def cached_action_step(self, x: torch.Tensor, layer_mods: list[torch.Tensor], past: KVCache, *,
-                           injected: torch.Tensor | None = None) -> torch.Tensor:
-        """Inference: the action expert alone on the noisy actions ``x [B, H, d_a]`` against the cached
-        keys/values ``past`` (the first frame and the prefix: every key visible) -> ``[B, H, d_a]``.
+                           injected: torch.Tensor | None = None,
+                           mask: torch.Tensor | None = None) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Inference: the action expert alone on ``x [B, T, d_a]`` against the cached keys/values ``past``.
 
-        ``layer_mods``: per action layer ``[..., 6, d_a]`` (:meth:`step_modulations`). Same result as
-        :meth:`forward` with ``video=None`` to float tolerance, without its per-call group bookkeeping: at
-        batch 1 on a CPU an Euler step is dominated by per-op overhead.
+        ``layer_mods``: per action layer ``[..., 6, d_a]`` (:meth:`step_modulations`; ``[B, 6, T, d_a]``
+        for per-token modulations). ``mask``: ``[T, T_c + T]`` (see :meth:`ExpertLayer.cached_step`);
+        ``None`` when every key is visible — the noisy actions see the first frame, the prefix and each
+        other. Same result as :meth:`forward` with ``video=None`` to float tolerance, without its per-call
+        group bookkeeping: at batch 1 on a CPU an Euler step is dominated by per-op overhead.
+
+        Returns the final tokens and each layer's K, V of ``x``.
         """
+        kv = []
         for i, (layer, mod) in enumerate(zip(self.action_layers, layer_mods)):
-            x = layer.cached_step(x, mod.unsqueeze(-2).unbind(-3), past.keys[i], past.values[i],
-                                  past.action_context[i], injected)
-        return x
+            mods = mod.unbind(-3) if mod.dim() == 4 else mod.unsqueeze(-2).unbind(-3)
+            x, k, v = layer.cached_step(x, mods, past.keys[i], past.values[i], past.action_context[i], injected,
+                                        mask=mask)
+            kv.append((k, v))
+        return x, kv
 
     def forward(
         self,

@@ -56,10 +56,10 @@ class FlowMatchingSampler(TensorDictModuleBase):
     Keyword Args:
         steps: ``K``. shift: ``s``. cached: use the K/V cache (needs the model's ``prefill``).
         out_key: where the chunk ``[B, H, d_f]`` (normalised actions) goes.
-        compile: opt-in, with ``cached=True``: run the Euler steps through ``torch.compile``
-            (compiled on the first chunk, tens of seconds on a CPU, and again for a new batch size; same
-            result to float tolerance). At batch 1 on a CPU eager PyTorch spends most of a step
-            dispatching ~100 small ops, which the compiled step fuses.
+        compile: opt-in, with ``cached=True``: run the Euler steps after the first through
+            ``torch.compile`` (compiled on the first chunk, tens of seconds on a CPU, and again for a new
+            batch size; same result to float tolerance). At batch 1 on a CPU eager PyTorch spends most
+            of a step dispatching ~100 small ops, which the compiled step fuses.
 
     Examples:
         >>> import torch
@@ -120,7 +120,9 @@ class FlowMatchingSampler(TensorDictModuleBase):
             tau = self.taus[i].expand(batch)
             if cache is not None:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
-                v = self._step(cache, x, tau, time=time, layer_mods=[g[i] for g in grid])
+                # the first step also caches the prefix (eager: it runs once per chunk)
+                step = self._step if cache.pending_prefix is None else model.cached_action_velocity
+                v = step(cache, x, tau, time=time, layer_mods=[g[i] for g in grid])
             else:
                 v = model.action_velocity(tensordict, x, tau)
             x = x + dts[i] * v

@@ -14,7 +14,9 @@ from aed_rl import keys as K
 from aed_rl.config import ModelConfig
 from aed_rl.modules._checks import check_switch, get_input
 from aed_rl.modules._init import modulation_table, position_table, redraw_
-from aed_rl.modules.experts import ACTION, FIRST_FRAME, FUTURE_VIDEO, KVCache, MixtureOfTransformers, Stream
+from aed_rl.modules.experts import (
+    ACTION, FIRST_FRAME, FUTURE_VIDEO, KVCache, MixtureOfTransformers, Stream, joint_mask,
+)
 from aed_rl.modules.injections import INJECTIONS
 from aed_rl.modules.prefixes import ACTION_ENCODINGS, MEMORY_SOURCES, PREFIXES, PrefixSizes
 from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
@@ -66,11 +68,19 @@ class ModelKeys:
 
 @dataclass
 class InferenceCache:
-    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and the prefix, the conditioning."""
+    """What stays fixed over the K Euler steps: per-layer K/V of the first frame and the prefix, the conditioning.
+
+    The prefix rides along the first Euler step (it never sees the actions, so
+    its K/V are the same either way) and is cached there: one pass through
+    the action layers fewer per chunk.
+    """
 
     kv: KVCache
     context: torch.Tensor
     injected: torch.Tensor | None
+    #: the prefix tokens that lead the action stream (``e_v [B, V, d_a]`` at ``tau = 0``) until the first
+    #: step has cached their K/V
+    pending_prefix: Stream | None = None
     #: what every action token gets added besides its position: ``[B, 1, d_a]``, or ``0.0``
     action_offset: torch.Tensor | float = 0.0
 
@@ -421,25 +431,41 @@ class AEDWorldActionModel(TensorDictModuleBase):
 
     # -- inference --------------------------------------------------------------------------------
     def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
-        """Run the experts once on what the Euler steps share — the clean current frame and the prefix tokens
-        (with the prefix injection; they never see the actions) — and cache their per-layer K/V."""
+        """Run the video expert once on the clean current frame and cache its per-layer K/V (and the conditioning)."""
         cond = self.condition(tensordict)
-        _, _, kv = self.mot(cond.first, cond.lead, cond.context, return_cache=True)
-        return InferenceCache(kv=kv, context=cond.context, injected=cond.injected, action_offset=cond.action_offset)
+        _, _, kv = self.mot(cond.first, None, cond.context, return_cache=True)
+        return InferenceCache(kv=kv, context=cond.context, injected=cond.injected, pending_prefix=cond.lead,
+                              action_offset=cond.action_offset)
 
     def cached_action_velocity(self, cache: InferenceCache, noisy_action: torch.Tensor, tau: torch.Tensor, *,
                                time: tuple[torch.Tensor, torch.Tensor] | None = None,
                                layer_mods: list[torch.Tensor] | None = None) -> torch.Tensor:
         """One Euler-step velocity ``[B, H, d_f]`` of ``noisy_action [B, H, d_f]`` at ``tau [B]``, from the cache.
 
+        The first call also caches the prefix's K/V (``cache`` is updated in place).
         ``time``: ``self.mot.action_time(tau)`` if already computed (the sampler embeds its whole grid at once);
         ``layer_mods``: ``self.mot.step_modulations(time[1])`` if already computed (likewise).
         """
         emb, mod = self.mot.action_time(tau) if time is None else time
+        x = self.embed_actions(noisy_action, cache.action_offset)
         if layer_mods is None:
             layer_mods = self.mot.step_modulations(mod)
-        x = self.embed_actions(noisy_action, cache.action_offset)
-        return self.action_head(self.mot.cached_action_step(x, layer_mods, cache.kv, injected=cache.injected), emb)
+        if cache.pending_prefix is None:
+            return self.action_head(self.mot.cached_action_step(x, layer_mods, cache.kv, injected=cache.injected)[0], emb)
+        # First step: the prefix rides along, modulated at tau = 0 (per token), and may not see the actions.
+        tokens = Stream.join(cache.pending_prefix, Stream(x, [(ACTION, self.horizon)], [mod]))
+        B, (V, H) = x.shape[0], tokens.lengths
+        per_token = [
+            torch.cat([z.unsqueeze(-2).expand(B, -1, V, -1), m.unsqueeze(-2).expand(B, -1, H, -1)], dim=-2)
+            for z, m in zip(self.mot.step_modulations(cache.pending_prefix.mods[0]), layer_mods)
+        ]
+        groups = tokens.groups()
+        allowed = joint_mask(groups, torch.cat([cache.kv.groups, groups]))
+        mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill_(~allowed, float("-inf"))
+        xa, kv = self.mot.cached_action_step(tokens.x, per_token, cache.kv, injected=cache.injected, mask=mask)
+        new = KVCache(keys=[k for k, _ in kv], values=[v for _, v in kv], groups=groups)
+        cache.kv, cache.pending_prefix = cache.kv.extended(new, V), None
+        return self.action_head(xa[:, V:], emb)
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""

@@ -108,5 +108,5 @@ def test_cached_action_step_equals_general_path():
     past.values = [torch.cat(kv, 2) for kv in zip(past.values, with_prefix.values)]
     past.groups = torch.cat([past.groups, with_prefix.groups])
     _, ref, _ = mot(None, Stream(actions, [(ACTION, H)], [ta]), context, past=past)
-    fast = mot.cached_action_step(actions, mot.step_modulations(ta), past)
+    fast, _ = mot.cached_action_step(actions, mot.step_modulations(ta), past)
     torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)

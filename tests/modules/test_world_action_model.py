@@ -237,3 +237,32 @@ def test_paper_preset_builds_on_meta():
     assert 3.5e9 < video < 6e9  # Wan2.2-TI2V-5B-sized video expert
     assert 0.5e9 < action < 1.5e9  # d_a=1024 attending with 24 x 128 heads
     assert model.action_encoder.table.weight.shape == (2049, 1024)
+
+
+def _legacy_name(name: str) -> str:
+    """A parameter's name before the prefix was a module of its own (the model's own attributes then)."""
+    for now, before in (("prefix.memory.compressor.", "visual_memory."), ("prefix.memory.positions", "memory_pos"),
+                        ("prefix.queries", "vision_queries"), ("prefix.", "")):
+        if name.startswith(now):
+            return before + name[len(now):]
+    return name
+
+
+@pytest.mark.parametrize("switches", [dict(), dict(prefix="vision_only"), dict(prefix="action_only"),
+                                      dict(action_encoding="mlp", memory_source="video_tokens"),
+                                      dict(injection="cross_attention"), dict(prefix="none")])
+def test_a_state_dict_of_the_former_names_loads(make_model, make_batch, switches):
+    trained = make_model(**switches)
+    legacy = {_legacy_name(name): value for name, value in trained.state_dict().items()}
+    if not switches:  # the names the default model's prefix had
+        assert {"action_encoder.table.weight", "action_encoder.position", "visual_memory.queries", "memory_pos",
+                "dictionary_encoder.norm.weight"} <= set(legacy)
+    torch.manual_seed(1)
+    fresh = AEDWorldActionModel.from_config(get_preset("tiny"), transition_dim=16, **DIMS, **switches)
+    wrapped = torch.nn.ModuleDict({"net": fresh})  # nested, as in an EMA's "module." or a loss's state
+    wrapped.load_state_dict({f"net.{name}": value for name, value in legacy.items()})
+    td = make_batch()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(td.clone())[K.ACTION_VELOCITY_KEY], trained(td.clone())[K.ACTION_VELOCITY_KEY],
+                                   rtol=0, atol=0)
+    fresh.load_state_dict(trained.state_dict())  # and the names of now
