@@ -87,7 +87,7 @@ class InferenceCache:
 
 @dataclass
 class Conditioning:
-    """What the experts are conditioned on for a batch of windows (:meth:`AEDWorldActionModel.condition`)."""
+    """What the experts are conditioned on for a batch of windows (``AEDWorldActionModel._condition``)."""
 
     #: the clean current frame's video tokens ``[B, R, d_v]`` (group ``FIRST_FRAME``, at ``tau = 0``)
     first: Stream
@@ -359,7 +359,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     def _prefix_stages(self, td: TensorDictBase, history: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.prefix(td, self.history_keys, history, self._embed_video)
 
-    def condition(self, td: TensorDictBase) -> Conditioning:
+    def _condition(self, td: TensorDictBase) -> Conditioning:
         """The conditioning inputs (:attr:`condition_keys`) -> what the experts read (:class:`Conditioning`)."""
         k, V, R, dtype = self.keys, self.intervals, self.latent_tokens, self.param_dtype
         history = self._history(td)
@@ -411,7 +411,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Joint flow-matching predictions; see the class docstring for keys and shapes."""
         k, V, R, H, dtype = self.keys, self.intervals, self.latent_tokens, self.horizon, self.param_dtype
-        cond = self.condition(tensordict)
+        cond = self._condition(tensordict)
         B = cond.context.shape[0]
         noisy_latent = get_input(tensordict, k.noisy_latent, (B, V, R, self.latent_channels), dtype)
         video_tau = get_input(tensordict, k.video_tau, (B,), dtype)
@@ -432,7 +432,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
     # -- inference --------------------------------------------------------------------------------
     def prefill(self, tensordict: TensorDictBase) -> InferenceCache:
         """Run the video expert once on the clean current frame and cache its per-layer K/V (and the conditioning)."""
-        cond = self.condition(tensordict)
+        cond = self._condition(tensordict)
         _, _, kv = self.mot(cond.first, None, cond.context, return_cache=True)
         return InferenceCache(kv=kv, context=cond.context, injected=cond.injected, pending_prefix=cond.lead,
                               action_offset=cond.action_offset)
@@ -469,5 +469,5 @@ class AEDWorldActionModel(TensorDictModuleBase):
 
     def action_velocity(self, tensordict: TensorDictBase, noisy_action: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The same velocity recomputing everything (video expert, prefix) — the uncached reference."""
-        _, hidden, emb = self._experts(self.condition(tensordict), noisy_action, tau)
+        _, hidden, emb = self._experts(self._condition(tensordict), noisy_action, tau)
         return self.action_head(hidden, emb)
