@@ -5,7 +5,9 @@ import sys
 
 import pytest
 
-from aed_rl.cli import main
+import aed_rl
+from aed_rl.cli import COMMANDS, main
+from aed_rl.cli.train import train_config_keys
 
 
 def test_info_prints_versions_and_presets(capsys):
@@ -19,20 +21,57 @@ def test_console_entry_point_runs_as_a_module():
     assert out.returncode == 0 and "info" in out.stdout
 
 
+def test_help_gives_each_sub_command_its_docstrings_first_line_and_version_prints_the_version(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    for name, command in COMMANDS.items():
+        summary = command.__doc__.strip().splitlines()[0]
+        assert f"{name} {summary}" in out
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out == f"aed-rl {aed_rl.__version__}\n"
+
+
+def test_train_help_lists_every_config_key_with_its_doc(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    lines = capsys.readouterr().out.splitlines()
+    keys = train_config_keys()
+    assert all(key.doc for key in keys), [key.name for key in keys if not key.doc]
+    for key in keys:
+        assert any(line.startswith(f"  {key.name}={key.default}") for line in lines), key.name
+    names = [key.name for key in keys]
+    assert {"dataset", "optim.lr", "loss.tau_shift", "vae.width", "model.model_dim", "model.prefix"} <= set(names)
+    assert "model" not in names  # expanded into the ModelConfig sizes and the switches
+    (lr,) = [line for line in lines if line.startswith("  optim.lr=")]
+    assert lr.split() == ["optim.lr=0.0001", "AdamW."]  # OptimConfig's "lr, betas, weight_decay: AdamW."
+    (prefix,) = [line for line in lines if line.startswith("  model.prefix=")]
+    assert "aed" in prefix and "none" in prefix
+
+
+@pytest.mark.parametrize("config, message", [
+    ("nope", "unknown config 'nope'; available: ['demo_cpu', 'mt10_cpu', 'tiny']"),
+    ("DIR/none.toml", "config file DIR/none.toml not found"),
+])
+def test_train_finds_shipped_configs_by_name_and_others_by_path(tmp_path, capsys, config, message):
+    config = config.replace("DIR", str(tmp_path))
+    assert main(["train", "--config", config]) == 2
+    assert capsys.readouterr().err.startswith(f"aed-rl train: {message.replace('DIR', str(tmp_path))}")
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """A checkpoint trained for one step on a Meta-World-shaped dataset (4-D actions, 7-D state, 16 px)."""
     from aed_rl.data import write_synthetic_dataset
-    from aed_rl.trainers import FeatureConfig, OptimConfig, TrainConfig, VAEConfig, train
+    from aed_rl.trainers import train
+    from tests.tiny_runs import make_tiny_config
 
     root = tmp_path_factory.mktemp("trained")
     write_synthetic_dataset(root / "ds", lengths=(30, 25))
-    return train(TrainConfig(
-        dataset=str(root / "ds"), run_dir=str(root / "run"), preset="tiny",
-        vae=VAEConfig(latent_channels=8, width=16, stages=2, steps=1, batch_size=4),
-        features=FeatureConfig(target_dim=8, target_stages=2, text_dim=16),
-        optim=OptimConfig(steps=1, batch_size=2), progress=False, threads=1,
-    )).checkpoint
+    return train(make_tiny_config(root, "vae.steps=1", "vae.batch_size=4", "optim.steps=1",
+                                  "optim.batch_size=2")).checkpoint
 
 
 def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, capsys):
