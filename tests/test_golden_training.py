@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from aed_rl.data import write_synthetic_dataset
+from aed_rl.modules.world_action_model import LEGACY_PARAMETER_NAMES
 from aed_rl.objectives import total_loss
 from aed_rl.trainers import make_optimizer
 from tests.tiny_runs import make_tiny_config, training_parts
@@ -61,6 +62,14 @@ def _norm(grads: list[torch.Tensor]) -> float:
     return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))) if grads else 0.0
 
 
+def _former_name(name: str) -> str:
+    """A parameter's name before the AED prefix became a module of its own (the parts keep their names)."""
+    for before, now in LEGACY_PARAMETER_NAMES:
+        if name.startswith(now):
+            return before + name[len(now):]
+    return name
+
+
 def _numbers(cfg) -> dict:
     batch, network, loss = training_parts(cfg, WINDOWS)
     params = [p for p in loss.parameters() if p.requires_grad]
@@ -73,7 +82,7 @@ def _numbers(cfg) -> dict:
              for name, p in network.named_parameters() if p.requires_grad}
     parts: dict[str, list] = {}
     for name, grad in named.items():
-        parts.setdefault(name.split(".")[0], []).append(grad)
+        parts.setdefault(_former_name(name).split(".")[0], []).append(grad)
     numbers = {
         "parameters": sum(p.numel() for p in params),
         "loss": _terms(out),

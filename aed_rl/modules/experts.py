@@ -149,7 +149,7 @@ class ExpertLayer(nn.Module):
     Keyword Args:
         mlp_ratio: FFN expansion.
         injection_dim: if set, a residual cross-attention to injected tokens of
-            this width (the cross-attention ablation of App. D.5).
+            this width (the cross-attention ablation of App. H.5).
     """
 
     def __init__(self, dim: int, heads: int, head_dim: int, context_dim: int, *, mlp_ratio: float = 4.0, injection_dim: int | None = None) -> None:

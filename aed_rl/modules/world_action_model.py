@@ -22,15 +22,16 @@ from aed_rl.modules.prefixes import ACTION_ENCODINGS, MEMORY_SOURCES, PREFIXES, 
 from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
 from aed_rl.modules.transition import TransitionPredictor
 
-__all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache"]
+__all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache", "LEGACY_PARAMETER_NAMES"]
 
 #: Each architecture switch's registry: :mod:`aed_rl.modules.prefixes` (``prefix``, ``action_encoding``,
 #: ``memory_source``), :mod:`aed_rl.modules.injections`, :mod:`aed_rl.modules.state_conditioning`.
 _REGISTRIES = {"prefix": PREFIXES, "injection": INJECTIONS, "action_encoding": ACTION_ENCODINGS,
                "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS}
 
-#: state_dict names from before the prefix was a module of its own -> their names now
-_LEGACY_NAMES = (
+#: ``(name before, name now)`` prefixes of the parameters that moved when the prefix became a module of its
+#: own (``model.prefix``); a state_dict of the names before loads (a ``load_state_dict`` pre-hook renames them)
+LEGACY_PARAMETER_NAMES = (
     ("action_encoder.", "prefix.action_encoder."),
     ("vision_queries", "prefix.queries"),
     ("visual_memory.", "prefix.memory.compressor."),
@@ -41,7 +42,7 @@ _LEGACY_NAMES = (
 
 def _rename_legacy_keys(module: nn.Module, state_dict: dict, prefix: str, *args) -> None:
     """``load_state_dict`` pre-hook: a checkpoint's prefix weights under their former names load."""
-    for old, new in _LEGACY_NAMES:
+    for old, new in LEGACY_PARAMETER_NAMES:
         for key in [key for key in state_dict if key.startswith(prefix + old)]:
             state_dict[prefix + new + key[len(prefix + old):]] = state_dict.pop(key)
 
@@ -126,9 +127,10 @@ class AEDWorldActionModel(TensorDictModuleBase):
 
     Alg. 1 steps 1-2: ``f* = AED(ids)`` (Eqs. 3-4), ``e_v = E(f*, memory(z_v^h))``
     (Eqs. 5-6), ``a* = [e_v ; a_n]`` into the action expert (Eq. 6), prefix
-    tokens modulated at ``tau = 0``; both experts predict the flow velocity
-    ``eps - x`` of Eq. 1. The switches pick one strategy each: what the prefix
-    holds (:data:`~aed_rl.modules.prefixes.PREFIXES`, built with one of
+    tokens modulated at ``tau = 0`` (docs/design.md, "Prefix and its injection");
+    both experts predict the flow velocity ``eps - x`` of Eq. 1. The switches
+    pick one strategy each: what the prefix holds
+    (:data:`~aed_rl.modules.prefixes.PREFIXES`, built with one of
     :data:`~aed_rl.modules.prefixes.ACTION_ENCODINGS` and
     :data:`~aed_rl.modules.prefixes.MEMORY_SOURCES`), how it enters the action
     expert (:data:`~aed_rl.modules.injections.INJECTIONS`) and where the state
