@@ -54,20 +54,22 @@ class TestTrainingForward:
 class TestAblations:
     def test_parameter_sets(self, make_model):
         full = make_model()
-        assert _param_names(full, "action_encoder.table")
-        assert _param_names(full, "visual_memory") and _param_names(full, "dictionary_encoder")
+        assert _param_names(full, "prefix.action_encoder.table")
+        assert _param_names(full, "prefix.memory.compressor") and _param_names(full, "prefix.dictionary_encoder")
         none = make_model(prefix="none")
-        for part in ("action_encoder", "visual_memory", "dictionary_encoder", "vision_queries"):
-            assert not _param_names(none, part)
+        assert not _param_names(none, "prefix.")
+        assert none.action_encoder is none.visual_memory is none.dictionary_encoder is none.vision_queries is None
         no_vc = make_model(prefix="action_only")
-        assert _param_names(no_vc, "action_encoder") and not _param_names(no_vc, "visual_memory")
+        assert _param_names(no_vc, "prefix.action_encoder") and not _param_names(no_vc, "prefix.memory")
         vision = make_model(prefix="vision_only")
-        assert not _param_names(vision, "action_encoder") and _param_names(vision, "vision_queries")
+        assert not _param_names(vision, "prefix.action_encoder") and _param_names(vision, "prefix.queries")
+        assert vision.vision_queries is vision.prefix.queries and vision.action_encoder is None
         mlp = make_model(action_encoding="mlp")
-        assert _param_names(mlp, "action_encoder.mlp") and not _param_names(mlp, "action_encoder.table")
+        assert _param_names(mlp, "prefix.action_encoder.mlp") and not _param_names(mlp, "prefix.action_encoder.table")
         cross = make_model(injection="cross_attention")
         assert _param_names(cross, "mot.action_layers.0.injection_attn")
         assert not _param_names(full, "mot.action_layers.0.injection_attn")
+        assert not _param_names(make_model(prefix="none", injection="cross_attention"), "mot.action_layers.0.injection")
         # the dictionary input is read only where an action encoder exists
         assert full.history_keys == no_vc.history_keys == [K.TOKEN_IDS_KEY, K.TOKEN_MASK_KEY]
         assert mlp.history_keys == [K.AGGREGATED_ACTION_KEY] and none.history_keys == vision.history_keys == []
@@ -235,3 +237,32 @@ def test_paper_preset_builds_on_meta():
     assert 3.5e9 < video < 6e9  # Wan2.2-TI2V-5B-sized video expert
     assert 0.5e9 < action < 1.5e9  # d_a=1024 attending with 24 x 128 heads
     assert model.action_encoder.table.weight.shape == (2049, 1024)
+
+
+def _legacy_name(name: str) -> str:
+    """A parameter's name before the prefix was a module of its own (the model's own attributes then)."""
+    for now, before in (("prefix.memory.compressor.", "visual_memory."), ("prefix.memory.positions", "memory_pos"),
+                        ("prefix.queries", "vision_queries"), ("prefix.", "")):
+        if name.startswith(now):
+            return before + name[len(now):]
+    return name
+
+
+@pytest.mark.parametrize("switches", [dict(), dict(prefix="vision_only"), dict(prefix="action_only"),
+                                      dict(action_encoding="mlp", memory_source="video_tokens"),
+                                      dict(injection="cross_attention"), dict(prefix="none")])
+def test_a_state_dict_of_the_former_names_loads(make_model, make_batch, switches):
+    trained = make_model(**switches)
+    legacy = {_legacy_name(name): value for name, value in trained.state_dict().items()}
+    if not switches:  # the names the default model's prefix had
+        assert {"action_encoder.table.weight", "action_encoder.position", "visual_memory.queries", "memory_pos",
+                "dictionary_encoder.norm.weight"} <= set(legacy)
+    torch.manual_seed(1)
+    fresh = AEDWorldActionModel.from_config(get_preset("tiny"), transition_dim=16, **DIMS, **switches)
+    wrapped = torch.nn.ModuleDict({"net": fresh})  # nested, as in an EMA's "module." or a loss's state
+    wrapped.load_state_dict({f"net.{name}": value for name, value in legacy.items()})
+    td = make_batch()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(td.clone())[K.ACTION_VELOCITY_KEY], trained(td.clone())[K.ACTION_VELOCITY_KEY],
+                                   rtol=0, atol=0)
+    fresh.load_state_dict(trained.state_dict())  # and the names of now
