@@ -12,8 +12,8 @@ def _installed(name: str) -> bool:
 # The [hf] extra's doctests need transformers; without it, skip that module's
 # doctests (its tests in tests/modules/test_encoders.py skip themselves).
 collect_ignore = [] if _installed("transformers") else ["aed_rl/modules/hf_vision.py"]
-# The legacy checkpoints' generator runs at an old commit (its docstring), not as a doctest module of today's.
-collect_ignore.append("tests/trainers/legacy/make_legacy_checkpoints.py")
+# The legacy generators run at an old commit (their docstrings), not as doctest modules of today's.
+collect_ignore_glob = ["tests/trainers/legacy/make_legacy_*.py"]
 # The test folders' conftest.py files are plugins, not doctest modules: --doctest-modules would import
 # them a second time as top-level ``conftest`` and fail when two test folders are named on the command line.
-collect_ignore_glob = ["tests/conftest.py", "tests/*/conftest.py"]
+collect_ignore_glob += ["tests/conftest.py", "tests/*/conftest.py"]

@@ -26,6 +26,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
+from aed_rl.config import RENAMED_FIELDS
 from aed_rl.data import DemonstrationDataset, HistoryDropout, WindowSampler
 from aed_rl.files import exclusive_directory
 from aed_rl.objectives import total_loss
@@ -42,6 +43,12 @@ from aed_rl.trainers.distributed import (
     wrap_ddp,
 )
 from aed_rl.trainers.overrides import config_differences, config_to_dict
+from aed_rl.trainers.parameter_order import (
+    check_state_shapes,
+    optimizer_state_in_order,
+    parameter_names,
+    saved_parameter_names,
+)
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
 from aed_rl.trainers.run_logging import discard_rows_after, make_logger, plot_loss_curve
 from aed_rl.trainers.schedule import warmup_cosine_schedule
@@ -215,8 +222,9 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
     ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
-    start, seconds_before = (_resume(saved_state, checkpoint_path, cfg, prepared.fingerprints, model, optimizer,
-                                     scheduler, info, ema) if resume else (0, 0.0))
+    names = parameter_names(model, params)
+    start, seconds_before = (_resume(saved_state, checkpoint_path, cfg, prepared.fingerprints, model, params,
+                                     names, optimizer, scheduler, info, ema) if resume else (0, 0.0))
     forward = wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
     saved_step = start if resume else None  # what checkpoint_path holds
@@ -229,6 +237,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
                             deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
                             train_seconds=seconds_before + wait + compute,
+                            **({"parameter_names": names} if names is not None else {}),
                             **({"ema": ema.state_dict()} if ema is not None else {}))
         saved_step = step
 
@@ -340,8 +349,10 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     missing = [key for key in RESUME_KEYS if key not in state]
     if missing:
         raise CheckpointError(f"resume: {path} lacks {missing}: not the checkpoint of a training run")
+    saved_config = {**state["config"], "model": {RENAMED_FIELDS.get(k, k): v for k, v in state["config"].get(
+        "model", {}).items()}}  # a run from before a ModelConfig field was renamed resumes under the new name
     differences = {key: values for key, values in config_differences(
-        state["config"], config_to_dict(cfg), config_to_dict(TrainConfig())).items()
+        saved_config, config_to_dict(cfg), config_to_dict(TrainConfig())).items()
         if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
     if differences:
         listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
@@ -354,11 +365,13 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
 
 
 def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module,
-            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo,
+            params: list[torch.Tensor], names: list[str] | None, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo,
             ema: torch.nn.Module | None) -> tuple[int, float]:
     """Load model, optimiser, schedule and RNG from the checkpoint ``state`` (of :func:`_resumable_state`)
-    once its stage outputs match ``fingerprints``; returns the step to continue from and the loop seconds
-    spent reaching it."""
+    once its stage outputs match ``fingerprints``; the optimiser's moments go to the parameters they were
+    kept for, by name (``names``: those of ``params``, the optimiser's, in ``model``;
+    :mod:`~aed_rl.trainers.parameter_order`), and must have their shapes.
+    Returns the step to continue from and the loop seconds spent reaching it."""
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
@@ -368,7 +381,11 @@ def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model
         raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
     try:
         model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        saved = saved_parameter_names(state, names) if names is not None else None
+        optimizer_state = state["optimizer"] if saved is None else optimizer_state_in_order(state["optimizer"],
+                                                                                            saved, names)
+        check_state_shapes(optimizer_state, params)
+        optimizer.load_state_dict(optimizer_state)
         scheduler.load_state_dict(state["scheduler"])
         if ema is not None:
             ema.load_state_dict(state["ema"])

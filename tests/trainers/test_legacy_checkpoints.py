@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from aed_rl.modules.world_action_model import LEGACY_PARAMETER_NAMES
 from aed_rl.trainers import load_checkpoint, load_policy
 
 LEGACY = Path(__file__).parent / "legacy"
@@ -60,3 +61,33 @@ def test_a_legacy_checkpoint_loads_and_acts_as_before(expected, name, determinis
     actions = act(policy, observations(), deterministic)
     mode = "deterministic" if deterministic else "random"
     torch.testing.assert_close(actions, expected[name][mode], rtol=1e-4, atol=1e-5)
+
+
+def test_an_interrupted_legacy_run_resumes_as_it_would_have(tmp_path):
+    """``legacy/aed_run.pt`` stopped at step 3 of a run at 10b3efe (``legacy/make_legacy_run.py``): its config
+    names the expert width ``model.action_dim`` and its optimiser state follows the parameter order before the
+    prefix moved into ``model.prefix``. Resumed today to step 6 it ends where that commit's resume ended."""
+    import shutil
+
+    from aed_rl.data import write_synthetic_dataset
+    from aed_rl.trainers import TrainConfig, load_config, train
+
+    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25, 40, 20))
+    (tmp_path / "run").mkdir()
+    shutil.copy(LEGACY / "aed_run.pt", tmp_path / "run" / "checkpoint.pt")
+    saved = load_checkpoint(LEGACY / "aed_run.pt")["config"]
+    saved["model"] = {"model_dim": saved["model"].pop("action_dim"), **saved["model"]}
+    cfg = load_config(TrainConfig, None, [
+        f"dataset={tmp_path / 'ds'}", f"run_dir={tmp_path / 'run'}", "preset=tiny", "progress=false", "threads=1",
+        "log_every=2", *(f"model.{k}={v}" for k, v in saved["model"].items()),
+        *(f"vae.{k}={v}" for k, v in saved["vae"].items()), *(f"features.{k}={v}" for k, v in saved["features"].items()),
+        "optim.steps=6", "optim.batch_size=4", "optim.lr=1e-3"])
+    end = load_checkpoint(train(cfg, resume=True).checkpoint)["model"]
+    expected = torch.load(LEGACY / "aed_run_end.pt", weights_only=True)
+    renamed = {now + name[len(before):]: value for name, value in expected.items()
+               for before, now in [next(((b, n) for b, n in LEGACY_PARAMETER_NAMES if name.startswith(b)), ("", ""))]}
+    assert renamed.keys() == end.keys()
+    for name, summary in renamed.items():
+        weight = end[name].double()
+        torch.testing.assert_close(torch.stack([weight.sum(), weight.square().sum()]), summary, rtol=1e-5, atol=1e-7,
+                                   msg=lambda m: f"{name}: {m}")

@@ -73,3 +73,25 @@ def test_the_log_keeps_the_complete_rows_up_to_the_checkpoint(tmp_path):
     discard_rows_after(tmp_path, 0)  # a fresh run where a killed one left no checkpoint
     assert (scalars / "loss.csv").read_text() == (scalars / "lr.csv").read_text() == ""
     assert sorted(p.name for p in scalars.iterdir()) == ["loss.csv", "lr.csv"]  # no temporary file left
+
+
+def test_optimiser_moments_follow_their_parameters_by_name():
+    """A saved state over ``a, b`` resumed into a network listing ``b, a``: each moment moves with its
+    parameter; a state whose moments do not fit the parameters is refused, never stepped (a fused AdamW
+    step over mismatched moments crashes the process)."""
+    from aed_rl.trainers.parameter_order import check_state_shapes, optimizer_state_in_order, saved_parameter_names
+
+    a, b = torch.zeros(2, 3), torch.zeros(5)
+    saved = {"state": {0: {"exp_avg": torch.ones(2, 3)}, 1: {"exp_avg": torch.ones(5)}},
+             "param_groups": [{"lr": 0.1, "params": [0, 1]}]}
+    moved = optimizer_state_in_order(saved, ["a", "b"], ["b", "a"])
+    assert moved["state"][0]["exp_avg"].shape == (5,) and moved["state"][1]["exp_avg"].shape == (2, 3)
+    assert moved["param_groups"] == [{"lr": 0.1, "params": [0, 1]}]
+    check_state_shapes(moved, [b, a])
+    with pytest.raises(ValueError, match=r"'exp_avg' of parameter 0 is \[2, 3\], the parameter \[5\]"):
+        check_state_shapes(saved, [b, a])
+    # a checkpoint from before the names were kept: its model state_dict's order, former names renamed
+    old = {"model": {"spatial_pos": 0, "vision_queries": 0, "step": 0, "mot.w": 0}}
+    assert saved_parameter_names(old, ["spatial_pos", "mot.w", "prefix.queries"]) == [
+        "spatial_pos", "prefix.queries", "mot.w"]
+    assert saved_parameter_names(old, ["spatial_pos", "other"]) is None  # not the same parameters: left as saved
