@@ -70,3 +70,23 @@ def test_the_scan_resolves_absolute_relative_and_lazy_imports(tmp_path, monkeypa
 @pytest.mark.parametrize("path", sorted(PACKAGE.rglob("*.py")), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_no_import_runs_up_the_floors(path):
     assert upward_imports(path) == []
+
+
+def layout() -> str:
+    """The layout drawn from the imports: each floor's folders (and ``demo``) with the others they import;
+    the top-level modules (floor 0) are one entry."""
+    def folder(part: str) -> str:
+        return part if part in FLOORS or (part and (PACKAGE / part).is_dir()) else "(top level)"
+
+    arrows: dict[str, set[str]] = {}
+    for path in PACKAGE.rglob("*.py"):
+        name = _module_name(path)
+        here = folder(name[1] if len(name) > 1 else "")
+        arrows.setdefault(here, set()).update(folder(part) for _, part in imported_parts(path) if folder(part) != here)
+    floor = {name: floor_of("" if name == "(top level)" else name) for name in arrows}
+    return "\n".join(f"{floor[name]}  {name:12s} -> {', '.join(sorted(arrows[name])) or '-'}"
+                     for name in sorted(arrows, key=lambda n: (-floor[n], n)))
+
+
+if __name__ == "__main__":  # python tests/test_floors.py: print the layout (docs/design.md, "Floors")
+    print(layout())
