@@ -80,6 +80,7 @@ __all__ = [
     "ACTION_HIDDEN_KEY",
     # policy bookkeeping
     "PLAN_STEP_KEY",
+    "FRAME_REQUEST_KEY",
     # flat inputs of TorchRL's ACT / diffusion baselines
     "FLAT_OBSERVATION_KEY",
     "FLAT_ACTION_CHUNK_KEY",
@@ -168,6 +169,9 @@ SIMULATOR_STATE_KEY = ("observation", "simulator_state")
 #: Index of the executed action within the current chunk ``long [*B]``
 #: (0 = the chunk was just (re)planned).
 PLAN_STEP_KEY = ("aed", "plan_step")
+#: The policy's request ``bool [*B]``: render the camera frames of the next step (``False``: the env may
+#: skip them, the policy will not read them). Written into the action tensordict; absent: every frame.
+FRAME_REQUEST_KEY = ("aed", "frame_request")
 
 # -- flat inputs of TorchRL's ACT / diffusion baselines (aed_rl.modules.FlatObservation) ---------
 #: Current latents, state and instruction embedding, flattened and concatenated
