@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.collectors.success import TaskResult, summarize, write_results
 from aed_rl.collectors._arguments import check_int
+from aed_rl.collectors.batched_env import BatchedEnv, EpisodeStart, error_message
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
@@ -57,6 +58,8 @@ __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "Epis
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
+#: Envs per process of :func:`evaluate` and ``aed-rl eval --envs`` (measured: ``docs/benchmarks.md``).
+DEFAULT_ENVS = 8
 #: Entropy word that separates evaluation seeds from the collection's ``(seed, task_id, episode)`` ones.
 _EVAL_STREAM = 0x65A1
 
@@ -148,11 +151,7 @@ def evaluation_env(task: str, *, task_set_seed: int = EVAL_TASK_SET_SEED, max_st
                    env_factory: Callable[..., EnvBase] = make_env, **env_kwargs) -> tuple[EnvBase, int]:
     """``(env, step limit)`` of ``task`` as :func:`evaluate` builds it: with an ``InitTracker`` and a
     :class:`FiniteActionCheck`."""
-    env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
-    limit = max_steps or getattr(env, "max_steps", None)
-    if limit is None:
-        env.close()
-        raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
+    env, limit = _task_env(task, task_set_seed, max_steps, env_factory, env_kwargs)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(InitTracker())
@@ -172,53 +171,113 @@ def run_episode(env: EnvBase, policy: Policy, limit: int, seed: int) -> TensorDi
         return env.rollout(limit, policy, break_when_any_done=True)
 
 
-def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
-    """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
-    rollout = run_episode(env, policy, limit, seed)
-    success = rollout.get(("next", SUCCESS_KEY), None)
-    if success is None:
-        raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
-    frames = None
-    if keep_frames:
-        frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
-    return bool(success.any()), rollout.shape[0], frames
+def _step_seed(seeds: Sequence[int]) -> int:
+    """Torch seed of a batch's policy noise from its slots' episode seeds (one slot: its seed itself)."""
+    if len(seeds) == 1:
+        return seeds[0]
+    return int(np.random.SeedSequence(list(seeds)).generate_state(1)[0])
 
 
-def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
-             env_factory: Callable[..., EnvBase]) -> Iterator[EpisodeRecord]:
-    """The job's episodes in order, one record each; a raising episode rebuilds the env."""
+def _failed(task: str, episode: EpisodeStart, error: str) -> EpisodeRecord:
+    warnings.warn(f"evaluate: {task} episode {episode.key} failed: {error}", RuntimeWarning, stacklevel=3)
+    return EpisodeRecord(task, episode.key, episode.seed, error=error)
+
+
+def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory: Callable[..., EnvBase],
+             envs: int) -> Iterator[EpisodeRecord]:
+    """The job's episodes on a :class:`BatchedEnv` of ``envs`` slots, one record each as it ends.
+
+    One policy call per step for all slots. The policy's torch RNG is reseeded whenever a slot starts an
+    episode, from the seeds of the episodes the slots then run (:func:`_step_seed`): results depend on
+    ``envs`` but not on the worker or the job's neighbours, and ``envs=1`` seeds every episode with its own
+    seed, as :func:`run_episode` does.
+    """
     task_policy = _policy_for(policy, job.task)
-    env = None
+    queue = [EpisodeStart(evaluation_seed(job.seed, job.task, e), job.video_dir is not None and e < job.video_episodes,
+                          key=e) for e in job.episodes]
     try:
-        for episode in job.episodes:
-            record = EpisodeRecord(job.task, episode, evaluation_seed(job.seed, job.task, episode))
-            keep = job.video_dir is not None and episode < job.video_episodes
-            frames = None
-            try:
-                if env is None:
-                    env, limit = evaluation_env(job.task, task_set_seed=job.task_set_seed,
-                                                max_steps=job.max_steps, env_factory=env_factory,
-                                                **job.env_kwargs)
-                    _check_fits(task_policy, env, job.task)
-                record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
-            except PolicyMismatch:  # not the episode's result: no episode of this task can run
-                raise
-            except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
-                message = str(err).strip().splitlines()
-                record.error = f"{type(err).__name__}: {message[0] if message else ''}".strip()
-                warnings.warn(f"evaluate: {job.task} episode {episode} failed: {record.error}", RuntimeWarning,
-                              stacklevel=2)
-                if env is not None:
-                    _close_quietly(env)
-                    env = None
-            if frames is not None:
-                name = Path(job.video_dir) / f"{job.task}_episode{episode:03d}"
-                # small renders are upscaled (nearest neighbour) to at least 128 px high
-                record.video = str(write_video(frames, name, scale=max(1, 128 // frames.shape[-2])))
-            yield record
+        built = [_task_env(job.task, job.task_set_seed, job.max_steps, env_factory, job.env_kwargs)]
+        limit = built[0][1]
+
+        def make() -> EnvBase:  # the env built to read the limit first, then new ones
+            return (built.pop() if built else _task_env(job.task, job.task_set_seed, job.max_steps, env_factory,
+                                                        job.env_kwargs))[0]
+
+        env = TransformedEnv(BatchedEnv(make, min(envs, len(queue)), queue, max_steps=limit), InitTracker())
+    except Exception as err:  # noqa: BLE001 — no env, no episode: each fails with the reason
+        for episode in queue:
+            yield _failed(job.task, episode, error_message(err))
+        return
+    base: BatchedEnv = env.base_env
+    slots = base.batch_size[0]
+    try:
+        _check_fits(task_policy, base.envs[0], job.task)
+        if SUCCESS_KEY not in base.observation_spec.keys(True):
+            raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            td = env.reset()
+            success = torch.zeros(slots, dtype=torch.bool)
+            lengths = torch.zeros(slots, dtype=torch.long)
+            frames: dict[int, list[torch.Tensor]] = {}
+            while True:
+                yield from (_failed(job.task, e, error) for e, error in base.reset_failures)
+                base.reset_failures.clear()
+                started = td.get("is_init").reshape(slots)
+                running = [e for e in base.slot_episodes if e is not None]
+                if not running:
+                    return
+                if started.any():
+                    torch.manual_seed(_step_seed([e.seed for e in running]))
+                for slot in started.nonzero().squeeze(-1).tolist():
+                    success[slot], lengths[slot] = False, 0
+                    episode = base.slot_episodes[slot]
+                    frames.pop(slot, None)
+                    if episode is not None and episode.every_frame:
+                        frames[slot] = [td.get(IMAGE_KEY)[slot]]
+                episodes = list(base.slot_episodes)
+                try:
+                    td = task_policy(td)
+                except Exception as err:  # noqa: BLE001 — the policy failed every running episode
+                    for episode in running:
+                        yield _failed(job.task, episode, error_message(err))
+                    td = env.reset()
+                    continue
+                td, td_next = env.step_and_maybe_reset(td)
+                result = td.get("next")
+                success |= result.get(SUCCESS_KEY).reshape(slots)
+                done = result.get("done").reshape(slots)
+                for slot, episode in enumerate(episodes):
+                    if episode is None:
+                        continue
+                    if base.errors[slot] is not None:
+                        yield _failed(job.task, episode, base.errors[slot])
+                        continue
+                    lengths[slot] += 1
+                    if slot in frames:
+                        frames[slot].append(result.get(IMAGE_KEY)[slot])
+                    if done[slot]:
+                        record = EpisodeRecord(job.task, episode.key, episode.seed, bool(success[slot]),
+                                               int(lengths[slot]))
+                        if slot in frames:
+                            name = Path(job.video_dir) / f"{job.task}_episode{episode.key:03d}"
+                            video = torch.stack(frames.pop(slot))
+                            # small renders are upscaled (nearest neighbour) to at least 128 px high
+                            record.video = str(write_video(video, name, scale=max(1, 128 // video.shape[-2])))
+                        yield record
+                td = td_next
     finally:
-        if env is not None:
-            _close_quietly(env)
+        _close_quietly(env)
+
+
+def _task_env(task: str, task_set_seed: int, max_steps: int | None, env_factory: Callable[..., EnvBase],
+              env_kwargs: Mapping) -> tuple[EnvBase, int]:
+    """``(env, step limit)`` of ``task`` as ``env_factory`` builds it."""
+    env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
+    limit = max_steps or getattr(env, "max_steps", None)
+    if limit is None:
+        env.close()
+        raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
+    return env, limit
 
 
 def _close_quietly(env: EnvBase) -> None:
@@ -232,13 +291,13 @@ def _close_quietly(env: EnvBase) -> None:
 _worker: dict = {}
 
 
-def _init_worker(policy, env_factory) -> None:
+def _init_worker(policy, env_factory, envs) -> None:
     torch.set_num_threads(1)
-    _worker.update(policy=policy, env_factory=env_factory)
+    _worker.update(policy=policy, env_factory=env_factory, envs=envs)
 
 
 def _run_job_in_worker(job: _Job) -> list[EpisodeRecord]:
-    return list(_run_job(job, _worker["policy"], _worker["env_factory"]))
+    return list(_run_job(job, _worker["policy"], _worker["env_factory"], _worker["envs"]))
 
 
 def evaluate(
@@ -252,6 +311,7 @@ def evaluate(
     max_steps: int | None = None,
     video_episodes: int = 0,
     workers: int = 1,
+    envs: int = DEFAULT_ENVS,
     progress: bool = True,
     resume: bool = False,
     env_kwargs: Mapping | None = None,
@@ -279,6 +339,10 @@ def evaluate(
             camera views side by side.
         workers: processes, each with one torch thread and its own copy of the policy
             (``policy`` and ``env_factory`` must pickle); 1 runs in this process.
+        envs: envs stepped in lockstep in each process (a :class:`~aed_rl.collectors.batched_env.BatchedEnv`
+            of one task), with one policy call per step for all of them. Results are reproducible for a
+            fixed ``envs`` (the policy's noise is seeded from the episodes the slots run); ``envs=1`` gives
+            each episode exactly what :func:`run_episode` gives it.
         progress: show a tqdm progress bar.
         resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
             settings, else ``ValueError``), and count the wall time they took in ``seconds``.
@@ -309,7 +373,7 @@ def evaluate(
         (2, 2)
     """
     tasks = resolve_tasks(tasks)
-    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("workers", workers, 1),
+    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("workers", workers, 1), ("envs", envs, 1),
                                ("video_episodes", video_episodes, 0), ("seed", seed, 0),
                                ("task_set_seed", task_set_seed, 0)):
         check_int("evaluate", name, value, least)
@@ -324,6 +388,8 @@ def evaluate(
     start = time.perf_counter()
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
                     max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
+    if envs != 1:  # a batch's records depend on its size; sequential logs (envs=1) from before it keep resuming
+        settings["envs"] = envs
     if policy_settings:  # only when given: the logs of default evaluations keep resuming
         settings["policy_settings"] = dict(policy_settings)
     with ExitStack() as stack:
@@ -344,7 +410,7 @@ def evaluate(
         # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
         # workers, about four jobs per worker so that they finish together.
         left = sum(map(len, remaining.values()))
-        chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
+        chunk = episodes_per_task if workers == 1 else max(envs, math.ceil(left / (4 * workers)))
         chunk = max(1, min(episodes_per_task, chunk))
         jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
                      settings["env_kwargs"], video_episodes, video_dir)
@@ -353,10 +419,10 @@ def evaluate(
                    disable=not progress)
         stack.callback(bar.close)
         if workers == 1 or not jobs:  # nothing left to run after a resume: no pool
-            batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
+            batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory, envs))
         else:
             pool = stack.enter_context(worker_pool(min(workers, len(jobs)), "evaluate", _init_worker,
-                                                   (policy, env_factory)))
+                                                   (policy, env_factory, envs)))
             batches = (future.result() for future in as_completed([pool.submit(_run_job_in_worker, job)
                                                                    for job in jobs]))
         for batch in batches:
@@ -366,11 +432,11 @@ def evaluate(
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
         seconds = earlier_seconds + time.perf_counter() - start
-        return _summary(records, tasks, episodes_per_task, settings, workers, seconds, out_dir)
+        return _summary(records, tasks, episodes_per_task, settings, workers, envs, seconds, out_dir)
 
 
 def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,
-             workers: int, seconds: float, out_dir: str | Path | None) -> dict:
+             workers: int, envs: int, seconds: float, out_dir: str | Path | None) -> dict:
     """The results of the finished ``records`` (written to ``out_dir`` when given)."""
     order = {task: i for i, task in enumerate(tasks)}
     records.sort(key=lambda r: (order[r.task], r.episode))
@@ -382,7 +448,7 @@ def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: 
     summary = summarize(results)
     summary.update(
         records=[asdict(r) for r in records],
-        settings=dict(settings, workers=workers),
+        settings=dict(settings, workers=workers, envs=envs),
         env_steps=env_steps, seconds=seconds, env_steps_per_second=env_steps / max(seconds, 1e-9),
     )
     if out_dir is not None:

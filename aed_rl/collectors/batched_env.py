@@ -1,0 +1,218 @@
+"""``BatchedEnv``: N copies of one env stepped in lockstep, each slot starting the next episode of a queue.
+
+A TorchRL :class:`~torchrl.envs.EnvBase` of batch size ``[N]`` over N
+unbatched envs of one task: one ``step`` steps every slot, and a partial
+reset (``"_reset"`` ``[N, 1]``, as :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset`
+and TorchRL's collectors send it) resets only the slots that finished. Each
+reset slot takes the next :class:`EpisodeStart` of the queue and seeds its
+env with that episode's own seed, so N slots run exactly the episodes (and
+seeds) that one env would run one after the other. Put an ``InitTracker``
+on it (``TransformedEnv(BatchedEnv(...), InitTracker())``) so a policy sees
+each slot's episode start in its row of ``is_init``.
+
+Why not ``SerialEnv``: its sub-envs are seeded ``seed, seed + 1, ...`` at
+once (``set_seed``), with no per-slot seed at a partial reset, and a sub-env
+that raises fails the whole batch. Here:
+
+- a slot whose env raises (or whose action is NaN/infinite) ends its own
+  episode with the reason in :attr:`BatchedEnv.errors`, its env is rebuilt,
+  and the other slots go on; a reset that raises is logged in
+  :attr:`BatchedEnv.reset_failures` and the slot takes the next episode;
+- a slot whose queue is empty goes idle: it is not stepped again, reports
+  ``done=False`` and its last observation (so it is never reset and costs a
+  policy row, not a simulator step);
+- an episode flagged ``every_frame`` gets its action without
+  :data:`~aed_rl.keys.FRAME_REQUEST_KEY`, so an env that honours frame
+  requests renders every frame of it (videos).
+
+Without a queue (``episodes=None``) slots reset forever with their env's own
+RNG, e.g. under a ``Collector``.
+
+Examples:
+    >>> from torchrl.envs import InitTracker, TransformedEnv
+    >>> from aed_rl.collectors import make_env
+    >>> queue = [EpisodeStart(seed) for seed in (3, 4, 5)]
+    >>> env = TransformedEnv(BatchedEnv(lambda: make_env("point_mass-easy", image_size=16), 2, queue,
+    ...                                 max_steps=3), InitTracker())
+    >>> td = env.reset()
+    >>> td.batch_size, env.base_env.slot_episodes == queue[:2]
+    (torch.Size([2]), True)
+    >>> env.close()
+"""
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase, LazyStackedTensorDict
+from torchrl.envs import EnvBase
+
+from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
+
+__all__ = ["BatchedEnv", "EpisodeStart", "error_message"]
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """One episode of a :class:`BatchedEnv`'s queue.
+
+    Attributes:
+        seed: the env seed it starts with (``env.set_seed(seed)`` before its reset).
+        every_frame: render every frame of it (its actions go without ``FRAME_REQUEST_KEY``).
+        key: the caller's name for it (e.g. ``(task, episode)``).
+    """
+
+    seed: int
+    every_frame: bool = False
+    key: object = None
+
+
+def error_message(err: BaseException) -> str:
+    """``"ExceptionType: first line of the message"``."""
+    message = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {message[0] if message else ''}".strip()
+
+
+class BatchedEnv(EnvBase):
+    """``num_envs`` envs built by ``make`` (unbatched, identical specs) as one env of batch size ``[num_envs]``.
+
+    Args:
+        make: builds one env (called again to rebuild a slot's env after it raised).
+        num_envs: slots N.
+        episodes: the queue of episodes; ``None`` resets slots without reseeding, forever.
+        max_steps: truncate a slot's episode after this many steps (``None``: the env's own limit only).
+
+    Attributes:
+        slot_episodes: the :class:`EpisodeStart` each slot runs (``None``: idle, or no queue).
+        slot_steps: ``long [N]``, steps of each slot's current episode.
+        errors: per slot, the error that ended its episode at the last step (``None``: none).
+        reset_failures: ``(EpisodeStart, error)`` of episodes whose reset raised (the caller drains it).
+    """
+
+    def __init__(self, make: Callable[[], EnvBase], num_envs: int, episodes: Iterable[EpisodeStart] | None = None,
+                 *, max_steps: int | None = None) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"BatchedEnv: num_envs must be an int >= 1, got {num_envs!r}")
+        self._make = make
+        self.envs = [make() for _ in range(num_envs)]
+        first = self.envs[0]
+        if first.batch_size != torch.Size([]):
+            raise ValueError(f"BatchedEnv: make must build unbatched envs, got batch_size {list(first.batch_size)}")
+        super().__init__(batch_size=torch.Size([num_envs]), device=first.device)
+        self.observation_spec = first.observation_spec.expand(num_envs).clone()
+        self.action_spec = first.action_spec.expand(num_envs, *first.action_spec.shape).clone()
+        self.reward_spec = first.reward_spec.expand(num_envs, *first.reward_spec.shape).clone()
+        self.done_spec = first.full_done_spec.expand(num_envs).clone()
+        self._queue = None if episodes is None else deque(episodes)
+        self.max_steps = max_steps
+        self.slot_episodes: list[EpisodeStart | None] = [None] * num_envs
+        self.slot_steps = torch.zeros(num_envs, dtype=torch.long)
+        self.errors: list[str | None] = [None] * num_envs
+        self.reset_failures: list[tuple[EpisodeStart, str]] = []
+        self._idle = [False] * num_envs
+        self._last: list[TensorDictBase | None] = [None] * num_envs
+
+    @property
+    def idle(self) -> torch.Tensor:
+        """``bool [N]``: slots whose queue ran out (never stepped again)."""
+        return torch.tensor(self._idle)
+
+    def _rebuild(self, slot: int) -> None:
+        try:
+            self.envs[slot].close()
+        except Exception:  # noqa: BLE001 — an env that just raised may not close cleanly either
+            pass
+        self.envs[slot] = self._make()
+
+    def _done_flags(self, done: bool) -> dict[str, torch.Tensor]:
+        flag = torch.tensor([done])
+        return {"done": flag, "terminated": flag.clone(), "truncated": torch.zeros(1, dtype=torch.bool)}
+
+    def _start(self, slot: int) -> TensorDictBase:
+        """Reset ``slot`` into the next episode that resets cleanly (or make it idle)."""
+        while True:
+            episode = None
+            if self._queue is not None:
+                if not self._queue:
+                    self._idle[slot], self.slot_episodes[slot] = True, None
+                    return self._frozen(slot, done=False)
+                episode = self._queue.popleft()
+            try:
+                env = self.envs[slot]
+                if episode is not None:
+                    env.set_seed(episode.seed)
+                out = env.reset()
+            except Exception as err:  # noqa: BLE001 — the episode fails, the slot goes on
+                self._rebuild(slot)
+                if episode is None:
+                    raise
+                self.reset_failures.append((episode, error_message(err)))
+                continue
+            self.slot_episodes[slot], self.slot_steps[slot] = episode, 0
+            self._last[slot] = out.exclude(*self.done_keys)
+            return out
+
+    def _frozen(self, slot: int, done: bool) -> TensorDictBase:
+        """The slot's last observation with done flags ``done`` and zero reward."""
+        out = self._last[slot].clone()
+        out.update(self._done_flags(done))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        mask = [True] * self.batch_size[0] if reset is None else reset.reshape(self.batch_size[0], -1).any(-1).tolist()
+        outs = []
+        for slot, again in enumerate(mask):
+            if again and not self._idle[slot]:
+                outs.append(self._start(slot))
+            else:
+                outs.append(self._frozen(slot, done=False))
+        return LazyStackedTensorDict.lazy_stack(outs).to_tensordict()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        outs = []
+        for slot, env in enumerate(self.envs):
+            self.errors[slot] = None
+            if self._idle[slot]:
+                out = self._frozen(slot, done=False)
+                out.set("reward", torch.zeros(self.reward_spec.shape[1:]))
+                outs.append(out)
+                continue
+            action = tensordict[slot]
+            episode = self.slot_episodes[slot]
+            if episode is not None and episode.every_frame:
+                action = action.exclude(FRAME_REQUEST_KEY)
+            try:
+                value = action.get(ACTION_KEY)
+                if not torch.isfinite(value).all():
+                    raise ValueError(f"the policy returned a non-finite action {value.tolist()}")
+                out = env.step(action.select(ACTION_KEY, FRAME_REQUEST_KEY, strict=False)).get("next")
+            except Exception as err:  # noqa: BLE001 — any failure of a slot's step ends its episode
+                self.errors[slot] = error_message(err)
+                self._rebuild(slot)
+                out = self._frozen(slot, done=True)
+                out.set("reward", torch.zeros(self.reward_spec.shape[1:]))
+                outs.append(out)
+                continue
+            self.slot_steps[slot] += 1
+            if self.max_steps is not None and self.slot_steps[slot] >= self.max_steps:
+                out.set("truncated", torch.ones_like(out.get("truncated")))
+                out.set("done", torch.ones_like(out.get("done")))
+            self._last[slot] = out.exclude("reward", *self.done_keys)
+            outs.append(out)
+        return LazyStackedTensorDict.lazy_stack(outs).to_tensordict()
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Seed slot ``i``'s env with ``seed + i`` (queued episodes bring their own seeds)."""
+        for slot, env in enumerate(self.envs):
+            env.set_seed(None if seed is None else seed + slot)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in self.envs:
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001 — close every slot
+                pass
+        super().close(raise_if_closed=raise_if_closed)
