@@ -85,7 +85,8 @@ class _NonFiniteAtCall(torch.nn.Module):
 
     def forward(self, td):
         self.calls += 1
-        return td.set(K.ACTION_KEY, torch.tensor([float("nan") if self.calls == self.call else 0.0, 0.0]))
+        action = torch.tensor([float("nan") if self.calls == self.call else 0.0, 0.0])
+        return td.set(K.ACTION_KEY, action.expand(*td.batch_size, 2))
 
 
 class _RecordActions(Transform):
@@ -121,7 +122,7 @@ class TestEvaluate:
         name = error.__name__
         with pytest.warns(RuntimeWarning, match=f"reach-v3 episode 1 failed: {name}"):
             out = evaluate(make_expert, "reach-v3", 3, env_kwargs=SMALL, env_factory=_make_raising_env_factory(error),
-                           progress=False)
+                           envs=1, progress=False)
         row = out["tasks"]["reach-v3"]
         assert row["episodes"] == 3 and row["successes"] == 2
         assert row["failures"] == [f"episode 1: {name}: mjWARN_BADQACC: simulation unstable at step 5"]
@@ -150,7 +151,7 @@ class TestEvaluate:
 
         policy.register_forward_hook(record)
         out = evaluate(policy, "reach-v3", 2, max_steps=12, out_dir=tmp_path, video_episodes=1, env_kwargs=SMALL,
-                       progress=False)
+                       envs=1, progress=False)
         assert [r["length"] for r in out["records"]] == [12, 12]
         assert all(torch.isfinite(a).all() for a in actions) and len(actions) == 24
         # plan, execute 4, replan, ...; every episode starts with a fresh plan
@@ -174,7 +175,7 @@ class TestEvaluate:
 
     def test_an_interrupted_evaluation_resumes_with_the_episodes_an_uninterrupted_one_gives(self, tmp_path):
         args = dict(policy=make_expert, tasks="point_mass-easy", episodes_per_task=4, env_kwargs=SMALL, max_steps=60,
-                    progress=False)
+                    envs=1, progress=False)
         whole = evaluate(**args, out_dir=tmp_path / "whole")
         log = tmp_path / "resumed" / EPISODE_LOG_NAME
         with pytest.raises(KeyboardInterrupt):  # a kill during episode 1
@@ -190,7 +191,7 @@ class TestEvaluate:
             return envs[-1]
 
         resumed = evaluate(**args, out_dir=log.parent, env_factory=counting, resume=True)
-        assert sum(env.transform[0].resets for env in envs) == 3  # episode 0 did not run again
+        assert sum(env.transform.resets for env in envs) == 3  # episode 0 did not run again
         fields = ("task", "episode", "seed", "success", "length")
         assert [{k: r[k] for k in fields} for r in resumed["records"]] == [{k: r[k] for k in fields}
                                                                           for r in whole["records"]]
@@ -225,7 +226,7 @@ class TestEvaluate:
 
         with pytest.warns(RuntimeWarning, match=r"episode 0 failed: ValueError: the policy returned a non-finite"):
             out = evaluate(_NonFiniteAtCall(3), "point_mass-easy", 2, max_steps=5, env_kwargs=SMALL,
-                           env_factory=recording, progress=False)
+                           env_factory=recording, envs=1, progress=False)
         first, second = out["records"]
         assert first["error"] == "ValueError: the policy returned a non-finite action [nan, 0.0]"
         assert first["length"] is None and not first["success"]
@@ -249,7 +250,7 @@ class TestEvaluate:
         policy.state_dim, policy.image_size, policy.cameras = 7, 16, ["corner"]
         with pytest.raises(ValueError, match=r"image shape \(3, 16, 16\), but the env of 'reach-v3' has \(3, 16, 32\)"):
             evaluate(policy, "reach-v3", 2, max_steps=5, env_kwargs=SMALL, env_factory=counting, progress=False)
-        assert sum(env.transform[0].resets for env in envs) == 0
+        assert sum(env.transform.resets for env in envs) == 0
 
     def test_evaluation_seeds_differ_from_collection(self):
         seeds = {evaluation_seed(0, task, e) for task in ("reach-v3", "push-v3") for e in range(50)}
