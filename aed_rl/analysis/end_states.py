@@ -64,7 +64,7 @@ def end_state(rollout: TensorDictBase, task: str, episode: int) -> EndState:
 
 
 def end_states(policy: Callable[[TensorDictBase], TensorDictBase], tasks: Sequence[str], episodes_per_task: int,
-               *, seed: int = 0, max_steps: int | None = None, progress: bool = True,
+               *, seed: int = 0, max_steps: int | None = None, envs: int | None = None, progress: bool = True,
                **env_kwargs) -> list[EndState]:
     """Rolls ``policy`` out on each Meta-World task's evaluation episodes and returns their end states.
 
@@ -76,12 +76,18 @@ def end_states(policy: Callable[[TensorDictBase], TensorDictBase], tasks: Sequen
     Keyword Args:
         seed: evaluation seed (the same episodes as ``evaluate(..., seed=seed)``).
         max_steps: step limit per episode (``None``: the env's).
+        envs: envs stepped in lockstep, one policy call per step: the episodes of
+            ``evaluate(..., envs=envs)`` (``None``: evaluate's default; 1: the sequential ones).
         progress: a tqdm bar over the episodes.
         env_kwargs: more arguments of :func:`~aed_rl.collectors.make_env` (``image_size``, ``task_set_seed``).
     """
     from tqdm.auto import tqdm
 
-    from aed_rl.collectors.evaluation import evaluation_env, evaluation_seed, run_episode
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from aed_rl.collectors import make_env
+    from aed_rl.collectors.batched_env import BatchedEnv, EpisodeStart, batched_rollouts
+    from aed_rl.collectors.evaluation import DEFAULT_ENVS, EVAL_TASK_SET_SEED, evaluation_seed
     from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
 
     unknown = [t for t in tasks if t not in METAWORLD_INSTRUCTIONS]
@@ -90,16 +96,24 @@ def end_states(policy: Callable[[TensorDictBase], TensorDictBase], tasks: Sequen
                          "are read from the Meta-World observation)")
     states = []
     bar = tqdm(total=len(tasks) * episodes_per_task, desc="end states", disable=not progress)
+    envs = DEFAULT_ENVS if envs is None else envs
+    env_kwargs = {"task_set_seed": EVAL_TASK_SET_SEED} | env_kwargs
+    keys = [("next", SIMULATOR_STATE_KEY), ("next", SUCCESS_KEY)]
     for task in tasks:
-        env, limit = evaluation_env(task, max_steps=max_steps, **env_kwargs)
+        queue = [EpisodeStart(evaluation_seed(seed, task, e), key=e) for e in range(episodes_per_task)]
+        env = TransformedEnv(BatchedEnv(lambda: make_env(task, max_steps=max_steps, **env_kwargs),
+                                        min(envs, episodes_per_task), queue, max_steps=max_steps), InitTracker())
         try:
-            for episode in range(episodes_per_task):
-                rollout = run_episode(env, policy, limit, evaluation_seed(seed, task, episode))
-                states.append(end_state(rollout, task, episode))
-                bar.update()
+            with torch.random.fork_rng(devices=[]), torch.no_grad():
+                for end in batched_rollouts(env, policy, lambda episode: keys):
+                    if end.error is not None:
+                        raise RuntimeError(f"end_states: {task} episode {end.episode.key} failed: {end.error}")
+                    states.append(end_state(end.rollout, task, end.episode.key))
+                    bar.update()
         finally:
             env.close()
     bar.close()
+    states.sort(key=lambda s: (tasks.index(s.task), s.episode))
     return states
 
 

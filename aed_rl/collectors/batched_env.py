@@ -42,16 +42,18 @@ Examples:
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
-from tensordict import TensorDictBase, LazyStackedTensorDict
-from torchrl.envs import EnvBase
+from tensordict import LazyStackedTensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase, TransformedEnv
 
 from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
 
-__all__ = ["BatchedEnv", "EpisodeStart", "error_message"]
+__all__ = ["BatchedEnv", "EpisodeStart", "EpisodeEnd", "batched_rollouts", "error_message"]
 
 
 @dataclass(frozen=True)
@@ -216,3 +218,80 @@ class BatchedEnv(EnvBase):
             except Exception:  # noqa: BLE001 — close every slot
                 pass
         super().close(raise_if_closed=raise_if_closed)
+
+
+@dataclass
+class EpisodeEnd:
+    """One finished episode of :func:`batched_rollouts`.
+
+    Attributes:
+        episode: its :class:`EpisodeStart`.
+        rollout: ``[T]``, the keys asked for of each of its steps (``None`` when it failed).
+        error: ``"ExceptionType: message"`` when its env or the policy raised.
+    """
+
+    episode: EpisodeStart
+    rollout: TensorDictBase | None = None
+    error: str | None = None
+
+
+def step_seed(seeds: Sequence[int]) -> int:
+    """Torch seed of a batch's policy noise from the episode seeds its slots run (one slot: that seed itself).
+
+    Examples:
+        >>> step_seed([7]), step_seed([7, 8]) == step_seed([7, 8]) != step_seed([8, 7])
+        (7, True)
+    """
+    if len(seeds) == 1:
+        return int(seeds[0])
+    return int(np.random.SeedSequence([int(s) for s in seeds]).generate_state(1)[0])
+
+
+def batched_rollouts(env: TransformedEnv, policy: Callable[[TensorDictBase], TensorDictBase],
+                     keys: Callable[[EpisodeStart], Sequence[NestedKey]]) -> Iterator[EpisodeEnd]:
+    """Every episode of ``env``'s queue (a ``TransformedEnv`` of a :class:`BatchedEnv` with an
+    ``InitTracker``), one policy call per step for all slots, as each episode ends.
+
+    The torch RNG is reseeded with :func:`step_seed` of the running episodes' seeds whenever a slot starts
+    one, so the policy's noise depends on the episodes and the batch size only (one slot: each episode
+    seeded with its own seed, as a sequential rollout seeds it). Run it inside
+    ``torch.random.fork_rng`` to keep the caller's RNG. A policy that raises fails every running episode
+    (all slots restart); an env that raises fails its slot's episode only.
+
+    Args:
+        keys: the keys (e.g. ``("next", SUCCESS_KEY)``) to keep of each step of an episode.
+    """
+    base: BatchedEnv = env.base_env
+    slots = base.batch_size[0]
+    steps: list[list[TensorDictBase]] = [[] for _ in range(slots)]
+    td = env.reset()
+    while True:
+        yield from (EpisodeEnd(e, error=error) for e, error in base.reset_failures)
+        base.reset_failures.clear()
+        running = [e for e in base.slot_episodes if e is not None]
+        if not running:
+            return
+        if td.get("is_init").any():
+            torch.manual_seed(step_seed([e.seed for e in running]))
+        episodes = list(base.slot_episodes)
+        try:
+            td = policy(td)
+        except Exception as err:  # noqa: BLE001 — the policy failed every running episode
+            yield from (EpisodeEnd(e, error=error_message(err)) for e in running)
+            steps = [[] for _ in range(slots)]
+            td = env.reset()
+            continue
+        td, td_next = env.step_and_maybe_reset(td)
+        done = td.get(("next", "done")).reshape(slots)
+        for slot, episode in enumerate(episodes):
+            if episode is None:
+                continue
+            if base.errors[slot] is not None:
+                steps[slot] = []
+                yield EpisodeEnd(episode, error=base.errors[slot])
+                continue
+            steps[slot].append(td[slot].select(*keys(episode)))
+            if done[slot]:
+                rollout, steps[slot] = torch.stack(steps[slot]), []
+                yield EpisodeEnd(episode, rollout)
+        td = td_next

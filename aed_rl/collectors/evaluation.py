@@ -1,12 +1,17 @@
 """Success rates of a policy on unseen task variations: ``evaluate`` (and the rollouts' videos).
 
-Each episode is one ``env.rollout`` of the policy in the task's TorchRL env
-(with an ``InitTracker``, so :class:`~aed_rl.modules.AEDPolicy` starts a
-fresh history — and replans — at every reset), stopped at the first success
-or the env's step limit. An episode whose env or policy raises (MuJoCo
-instability, a ``mujoco.FatalError``, a policy bug), or whose policy returns a
-NaN or infinite action (refused before it reaches the simulator), counts as a
-failure with its reason recorded; the env is rebuilt and the evaluation goes on.
+Each process steps ``envs`` copies of a task's TorchRL env in lockstep (a
+:class:`~aed_rl.collectors.batched_env.BatchedEnv` with an ``InitTracker``, so
+:class:`~aed_rl.modules.AEDPolicy` starts a fresh history — and replans — in
+the row of every slot that starts an episode), one policy call per step for
+all of them; a slot whose episode ends (at the first success or the env's
+step limit) starts the next episode of the task's queue with its own seed.
+``envs=1`` is the sequential path (:func:`run_episode`, one ``env.rollout``
+per episode) step for step. An episode whose env raises (MuJoCo
+instability, a ``mujoco.FatalError``), or whose policy returns a NaN or
+infinite action (refused before it reaches the simulator), counts as a
+failure with its reason recorded; its env is rebuilt and the batch goes on (a
+policy that raises fails every episode of the batch then running).
 A policy whose action, state or image sizes differ from a task's env is
 refused (``ValueError``) before its first episode of that task.
 
@@ -17,8 +22,9 @@ episode seeds its env from ``(seed, task, episode)`` on a stream of its own
 so dm_control episodes, which have no variation sets, start from unseen
 initial states too. (For ``reach-v3`` the nearest pair of set-0 and set-1
 variations differs by 2.3 cm in object/goal position.) The policy's own
-randomness is seeded per episode on a forked torch RNG, so results do not
-depend on episode order or worker count, and the caller's RNG is untouched.
+randomness is seeded on a forked torch RNG from the seeds of the episodes
+the batch runs (each episode's own seed when ``envs=1``), so results do not
+depend on the worker count, and the caller's RNG is untouched.
 That also lets an interrupted evaluation resume where it stopped
 (:mod:`~aed_rl.collectors.episode_log`); without ``resume``, an ``out_dir``
 holding an earlier evaluation's episodes is refused, never wiped, and a second
@@ -45,7 +51,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.collectors.success import TaskResult, summarize, write_results
 from aed_rl.collectors._arguments import check_int
-from aed_rl.collectors.batched_env import BatchedEnv, EpisodeStart, error_message
+from aed_rl.collectors.batched_env import BatchedEnv, EpisodeStart, batched_rollouts, error_message
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
@@ -171,13 +177,6 @@ def run_episode(env: EnvBase, policy: Policy, limit: int, seed: int) -> TensorDi
         return env.rollout(limit, policy, break_when_any_done=True)
 
 
-def _step_seed(seeds: Sequence[int]) -> int:
-    """Torch seed of a batch's policy noise from its slots' episode seeds (one slot: its seed itself)."""
-    if len(seeds) == 1:
-        return seeds[0]
-    return int(np.random.SeedSequence(list(seeds)).generate_state(1)[0])
-
-
 def _failed(task: str, episode: EpisodeStart, error: str) -> EpisodeRecord:
     warnings.warn(f"evaluate: {task} episode {episode.key} failed: {error}", RuntimeWarning, stacklevel=3)
     return EpisodeRecord(task, episode.key, episode.seed, error=error)
@@ -187,10 +186,9 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory
              envs: int) -> Iterator[EpisodeRecord]:
     """The job's episodes on a :class:`BatchedEnv` of ``envs`` slots, one record each as it ends.
 
-    One policy call per step for all slots. The policy's torch RNG is reseeded whenever a slot starts an
-    episode, from the seeds of the episodes the slots then run (:func:`_step_seed`): results depend on
-    ``envs`` but not on the worker or the job's neighbours, and ``envs=1`` seeds every episode with its own
-    seed, as :func:`run_episode` does.
+    One policy call per step for all slots (:func:`~aed_rl.collectors.batched_env.batched_rollouts`):
+    results depend on ``envs`` but not on the worker, and ``envs=1`` gives each episode what
+    :func:`run_episode` gives it.
     """
     task_policy = _policy_for(policy, job.task)
     queue = [EpisodeStart(evaluation_seed(job.seed, job.task, e), job.video_dir is not None and e < job.video_episodes,
@@ -208,63 +206,29 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory
         for episode in queue:
             yield _failed(job.task, episode, error_message(err))
         return
-    base: BatchedEnv = env.base_env
-    slots = base.batch_size[0]
+
+    def keys(episode: EpisodeStart) -> list:
+        return [("next", SUCCESS_KEY)] + ([IMAGE_KEY, ("next", IMAGE_KEY)] if episode.every_frame else [])
+
     try:
-        _check_fits(task_policy, base.envs[0], job.task)
-        if SUCCESS_KEY not in base.observation_spec.keys(True):
+        _check_fits(task_policy, env.base_env.envs[0], job.task)
+        if SUCCESS_KEY not in env.base_env.observation_spec.keys(True):
             raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
         with torch.random.fork_rng(devices=[]), torch.no_grad():
-            td = env.reset()
-            success = torch.zeros(slots, dtype=torch.bool)
-            lengths = torch.zeros(slots, dtype=torch.long)
-            frames: dict[int, list[torch.Tensor]] = {}
-            while True:
-                yield from (_failed(job.task, e, error) for e, error in base.reset_failures)
-                base.reset_failures.clear()
-                started = td.get("is_init").reshape(slots)
-                running = [e for e in base.slot_episodes if e is not None]
-                if not running:
-                    return
-                if started.any():
-                    torch.manual_seed(_step_seed([e.seed for e in running]))
-                for slot in started.nonzero().squeeze(-1).tolist():
-                    success[slot], lengths[slot] = False, 0
-                    episode = base.slot_episodes[slot]
-                    frames.pop(slot, None)
-                    if episode is not None and episode.every_frame:
-                        frames[slot] = [td.get(IMAGE_KEY)[slot]]
-                episodes = list(base.slot_episodes)
-                try:
-                    td = task_policy(td)
-                except Exception as err:  # noqa: BLE001 — the policy failed every running episode
-                    for episode in running:
-                        yield _failed(job.task, episode, error_message(err))
-                    td = env.reset()
+            for end in batched_rollouts(env, task_policy, keys):
+                episode = end.episode
+                if end.error is not None:
+                    yield _failed(job.task, episode, end.error)
                     continue
-                td, td_next = env.step_and_maybe_reset(td)
-                result = td.get("next")
-                success |= result.get(SUCCESS_KEY).reshape(slots)
-                done = result.get("done").reshape(slots)
-                for slot, episode in enumerate(episodes):
-                    if episode is None:
-                        continue
-                    if base.errors[slot] is not None:
-                        yield _failed(job.task, episode, base.errors[slot])
-                        continue
-                    lengths[slot] += 1
-                    if slot in frames:
-                        frames[slot].append(result.get(IMAGE_KEY)[slot])
-                    if done[slot]:
-                        record = EpisodeRecord(job.task, episode.key, episode.seed, bool(success[slot]),
-                                               int(lengths[slot]))
-                        if slot in frames:
-                            name = Path(job.video_dir) / f"{job.task}_episode{episode.key:03d}"
-                            video = torch.stack(frames.pop(slot))
-                            # small renders are upscaled (nearest neighbour) to at least 128 px high
-                            record.video = str(write_video(video, name, scale=max(1, 128 // video.shape[-2])))
-                        yield record
-                td = td_next
+                rollout = end.rollout
+                record = EpisodeRecord(job.task, episode.key, episode.seed, bool(rollout.get(("next", SUCCESS_KEY)).any()),
+                                       rollout.shape[0])
+                if episode.every_frame:
+                    frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
+                    name = Path(job.video_dir) / f"{job.task}_episode{episode.key:03d}"
+                    # small renders are upscaled (nearest neighbour) to at least 128 px high
+                    record.video = str(write_video(frames, name, scale=max(1, 128 // frames.shape[-2])))
+                yield record
     finally:
         _close_quietly(env)
 

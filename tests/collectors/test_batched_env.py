@@ -39,6 +39,7 @@ class _RecordKeys(Transform):
         return tensordict
 
 
+@pytest.mark.slow
 def test_the_queue_runs_the_sequential_episodes_with_their_seeds():
     args = dict(policy=make_expert, tasks=["point_mass-easy", "reach-v3"], episodes_per_task=5, max_steps=40,
                 env_kwargs=SMALL, progress=False)
@@ -49,6 +50,7 @@ def test_the_queue_runs_the_sequential_episodes_with_their_seeds():
     assert batched["settings"]["envs"] == 3
 
 
+@pytest.mark.slow
 def test_one_env_is_bit_identical_to_run_episode():
     policy = _make_tiny_policy()
     env, limit = evaluation_env("reach-v3", max_steps=10, **SMALL)
@@ -62,6 +64,7 @@ def test_one_env_is_bit_identical_to_run_episode():
     assert torch.equal(torch.cat(actions).reshape(3, 10, 4), torch.stack(sequential))
 
 
+@pytest.mark.slow
 def test_a_fixed_number_of_envs_is_reproducible_and_each_slot_starts_its_episode_afresh():
     policy = _make_tiny_policy(execute_steps=4)
     runs = []
