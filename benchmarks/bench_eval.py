@@ -2,13 +2,17 @@
 
 Two policies — the scripted experts and an untrained :class:`AEDPolicy` at a
 preset (default ``cpu``, built with ``AEDWorldActionModel.from_config``, K=10
-Euler steps, replanning every 10 steps) — each evaluated in this process
-(1 and 2 torch threads) and in 2 worker processes (1 thread each). Wall time
+Euler steps, replanning every 10 steps). ``--mode batched`` (default): all in
+this process with one torch thread, the expert sequentially (``envs=1``: the
+rate of collecting its demonstrations) and the AED policy sequentially and
+with ``envs`` = 2, 4, 8, 16 envs in lockstep (one policy call per step), each
+run's rate as a ratio to the expert's. ``--mode workers``: the earlier table,
+in-process with 1 and 2 torch threads and in 2 worker processes. Wall time
 includes building the envs (and, for workers, spawning them). Prints a
 Markdown table:
 
-    PYTHONPATH=. python benchmarks/bench_eval.py [--tasks reach-v3,drawer-close-v3] [--episodes 4] [--max-steps 100]
-        [--policies expert,aed]
+    PYTHONPATH=. python benchmarks/bench_eval.py [--tasks reach-v3] [--episodes 16] [--max-steps 40]
+        [--policies expert,aed] [--envs 1,2,4,8,16] [--mode batched|workers]
 """
 from __future__ import annotations
 
@@ -52,32 +56,46 @@ def untrained_policy(preset: str, task: str) -> AEDPolicy:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", default="reach-v3,drawer-close-v3")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per task")
-    parser.add_argument("--max-steps", type=int, default=100, help="step limit (the untrained policy never succeeds)")
+    parser.add_argument("--tasks", default="reach-v3")
+    parser.add_argument("--episodes", type=int, default=16, help="episodes per task")
+    parser.add_argument("--max-steps", type=int, default=40, help="step limit (the untrained policy never succeeds)")
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--policies", default="expert,aed", help="which policies: expert, aed or both")
+    parser.add_argument("--envs", default="1,2,4,8,16", help="batch sizes of the AED policy (--mode batched)")
+    parser.add_argument("--mode", choices=("batched", "workers"), default="batched")
     args = parser.parse_args()
     tasks = resolve_tasks(args.tasks)
     cfg = get_preset(args.preset)
     chosen = args.policies.split(",")
+    aed = f"untrained AEDPolicy ({args.preset})"
     policies = {}
     if "expert" in chosen:
         policies["scripted expert"] = make_expert
     if "aed" in chosen:
-        policies[f"untrained AEDPolicy ({args.preset})"] = untrained_policy(args.preset, tasks[0])
-    runs = [("in-process, 1 thread", 1, 1), ("in-process, 2 threads", 1, 2), ("2 workers x 1 thread", 2, 1)]
+        policies[aed] = untrained_policy(args.preset, tasks[0])
+    if args.mode == "batched":  # (label, workers, threads, envs)
+        runs = {name: [(f"in-process, envs={n}", 1, 1, n) for n in map(int, args.envs.split(","))]
+                for name in policies}
+        runs.get("scripted expert", [])[:] = [("in-process, envs=1", 1, 1, 1)]
+    else:
+        runs = {name: [("in-process, 1 thread", 1, 1, 1), ("in-process, 2 threads", 1, 2, 1),
+                       ("2 workers x 1 thread", 2, 1, 1)] for name in policies}
     print(f"tasks={','.join(tasks)} episodes/task={args.episodes} max_steps={args.max_steps} "
           f"image=2x{cfg.image_size}^2")
-    print("| policy | run | env steps | seconds | env steps/s | success |")
-    print("|---|---|---|---|---|---|")
+    print("| policy | run | env steps | seconds | env steps/s | / expert | success |")
+    print("|---|---|---|---|---|---|---|")
+    expert_rate = None
     for name, policy in policies.items():
-        for label, workers, threads in runs:
+        for label, workers, threads, envs in runs[name]:
             torch.set_num_threads(threads)
-            out = evaluate(policy, tasks, args.episodes, max_steps=args.max_steps, workers=workers, progress=False,
-                           env_kwargs={"image_size": cfg.image_size})
-            print(f"| {name} | {label} | {out['env_steps']} | {out['seconds']:.1f} | "
-                  f"{out['env_steps_per_second']:.1f} | {100 * out['mean_success_rate']:.0f} % |", flush=True)
+            out = evaluate(policy, tasks, args.episodes, max_steps=args.max_steps, workers=workers, envs=envs,
+                           progress=False, env_kwargs={"image_size": cfg.image_size})
+            rate = out["env_steps_per_second"]
+            if name == "scripted expert" and expert_rate is None:
+                expert_rate = rate
+            ratio = f"{rate / expert_rate:.2f}" if expert_rate else "–"
+            print(f"| {name} | {label} | {out['env_steps']} | {out['seconds']:.1f} | {rate:.1f} | {ratio} | "
+                  f"{100 * out['mean_success_rate']:.0f} % |", flush=True)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from aed_rl.collectors._arguments import int_at_least
-    from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
+    from aed_rl.collectors.evaluation import DEFAULT_ENVS, EVAL_TASK_SET_SEED
 
     parser.add_argument("checkpoint", help="a checkpoint written by aed-rl training")
     parser.add_argument("--tasks", default=None,
@@ -27,9 +27,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="actions executed per predicted chunk before replanning (default: the training config's)")
     parser.add_argument("--euler-steps", type=int_at_least(1), default=None,
                         help="flow-matching Euler steps K per chunk (default: the training config's)")
-    parser.add_argument("--workers", type=int_at_least(1), default=1, help="processes with one torch thread each")
+    parser.add_argument("--workers", type=int_at_least(1), default=1,
+                        help="processes with one torch thread each, each stepping --envs envs")
+    parser.add_argument("--envs", type=int_at_least(1), default=DEFAULT_ENVS,
+                        help=f"envs of one task stepped in lockstep per process, one policy call per step for all "
+                             f"(default {DEFAULT_ENVS}: ENVS_MEASURED; results are reproducible for a fixed --envs, "
+                             "--envs 1 is the sequential path)")
     parser.add_argument("--threads", type=int_at_least(1), default=1,
-                        help="torch threads in this process (default 1: batch-1 inference gains nothing from more, "
+                        help="torch threads in this process (default 1: small inference batches gain little from more, "
                              "and oversubscribed cores slow it down many times)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -55,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     with open(args.checkpoint, "rb") as f:  # which checkpoint: a resumed evaluation must be of the same one
         policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
     evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
-             max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers,
+             max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers, envs=args.envs,
              progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
              env_kwargs={"image_size": policy.image_size})  # load_policy records it
     print((out / "results.md").read_text(), end="")

@@ -66,16 +66,18 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     import torch
 
     from aed_rl.collectors import evaluate
+    from aed_rl.collectors.evaluation import DEFAULT_ENVS
     from aed_rl.trainers.policy_loading import load_policy
 
     if not spec.tasks:
         raise ValueError("evaluate_checkpoint: EvalSpec.tasks is empty; name the tasks to evaluate")
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # batch-1 inference gains nothing from a second thread
+    torch.set_num_threads(1)  # small batches of inference gain little from a second thread; workers take the cores
     try:
         policy = load_policy(checkpoint)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
-                           max_steps=spec.max_steps, workers=spec.workers, progress=progress, resume=True,
+                           max_steps=spec.max_steps, workers=spec.workers, envs=DEFAULT_ENVS, progress=progress,
+                           resume=True,
                            env_kwargs={"image_size": policy.image_size})
     finally:
         torch.set_num_threads(threads)
