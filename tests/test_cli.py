@@ -136,7 +136,7 @@ def test_eval_resume_finishes_an_interrupted_evaluation_of_the_same_checkpoint_o
 @pytest.mark.parametrize("flag, value, least", [
     ("--threads", "0", 1), ("--episodes", "0", 1), ("--max-steps", "0", 1), ("--videos", "-1", 0),
     ("--workers", "0", 1), ("--seed", "-1", 0), ("--task-set-seed", "-1", 0), ("--euler-steps", "0", 1),
-    ("--execute-steps", "0", 1), ("--episodes", "ten", 1),
+    ("--execute-steps", "0", 1), ("--episodes", "ten", 1), ("--envs", "0", 1),
 ])
 def test_eval_refuses_out_of_range_flags_naming_them(tmp_path, capsys, flag, value, least):
     with pytest.raises(SystemExit) as exit_:

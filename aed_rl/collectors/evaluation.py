@@ -65,7 +65,7 @@ __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "Epis
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
 #: Envs per process of :func:`evaluate` and ``aed-rl eval --envs`` (measured: ``docs/benchmarks.md``).
-DEFAULT_ENVS = 8
+DEFAULT_ENVS = 4
 #: Entropy word that separates evaluation seeds from the collection's ``(seed, task_id, episode)`` ones.
 _EVAL_STREAM = 0x65A1
 
@@ -221,8 +221,8 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory
                     yield _failed(job.task, episode, end.error)
                     continue
                 rollout = end.rollout
-                record = EpisodeRecord(job.task, episode.key, episode.seed, bool(rollout.get(("next", SUCCESS_KEY)).any()),
-                                       rollout.shape[0])
+                success = bool(rollout.get(("next", SUCCESS_KEY)).any())
+                record = EpisodeRecord(job.task, episode.key, episode.seed, success, rollout.shape[0])
                 if episode.every_frame:
                     frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
                     name = Path(job.video_dir) / f"{job.task}_episode{episode.key:03d}"
