@@ -12,11 +12,18 @@ includes building the envs (and, for workers, spawning them). Prints a
 Markdown table:
 
     PYTHONPATH=. python benchmarks/bench_eval.py [--tasks reach-v3] [--episodes 16] [--max-steps 40]
-        [--policies expert,aed] [--envs 1,2,4,8,16] [--mode batched|workers]
+        [--policies expert,aed] [--envs 1,2,4,8,16] [--mode batched|workers] [--split]
+
+``--split`` profiles each run (cProfile) and prints its cost per env step:
+rendering, Meta-World physics (and resets), the policy, the rest (TorchRL
+and the batching), env construction left out (profiling slows every part a
+little).
 """
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 
 import aed_rl  # noqa: F401  (chooses the MuJoCo GL backend before mujoco is imported)
 import torch
@@ -54,6 +61,22 @@ def untrained_policy(preset: str, task: str) -> AEDPolicy:
                      action_high=torch.ones(4))
 
 
+def cost_split(stats: pstats.Stats, seconds: float, steps: int) -> str:
+    """``rendering / physics / policy / rest`` ms per env step of a profiled run, env construction left out."""
+    def cumulative(name: str, file: str) -> float:
+        return sum(v[3] for k, v in stats.stats.items() if k[2] == name and file in k[0])
+
+    build = cumulative("__init__", "metaworld_env.py")
+    rendering = cumulative("render", "cameras.py")
+    parts = {"rendering": rendering,
+             "physics + resets": cumulative("_step", "metaworld_env.py") + cumulative("_reset", "metaworld_env.py")
+             - rendering,
+             "policy": cumulative("forward", "chunk_policy.py")}
+    parts["rest"] = seconds - build - sum(parts.values())
+    split = ", ".join(f"{name} {1e3 * value / steps:.1f}" for name, value in parts.items())
+    return f"{split} ms/step; {steps / (seconds - build):.1f} env steps/s without the {build:.1f} s of env builds"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="reach-v3")
@@ -63,6 +86,7 @@ def main() -> None:
     parser.add_argument("--policies", default="expert,aed", help="which policies: expert, aed or both")
     parser.add_argument("--envs", default="1,2,4,8,16", help="batch sizes of the AED policy (--mode batched)")
     parser.add_argument("--mode", choices=("batched", "workers"), default="batched")
+    parser.add_argument("--split", action="store_true", help="print each run's cost per env step (profiled)")
     args = parser.parse_args()
     tasks = resolve_tasks(args.tasks)
     cfg = get_preset(args.preset)
@@ -88,8 +112,14 @@ def main() -> None:
     for name, policy in policies.items():
         for label, workers, threads, envs in runs[name]:
             torch.set_num_threads(threads)
+            profile = cProfile.Profile() if args.split else None
+            if profile:
+                profile.enable()
             out = evaluate(policy, tasks, args.episodes, max_steps=args.max_steps, workers=workers, envs=envs,
                            progress=False, env_kwargs={"image_size": cfg.image_size})
+            if profile:
+                profile.disable()
+                print(f"{name}, {label}: {cost_split(pstats.Stats(profile), out['seconds'], out['env_steps'])}")
             rate = out["env_steps_per_second"]
             if name == "scripted expert" and expert_rate is None:
                 expert_rate = rate
