@@ -116,11 +116,6 @@ class BatchedEnv(EnvBase):
         self._idle = [False] * num_envs
         self._last: list[TensorDictBase | None] = [None] * num_envs
 
-    @property
-    def idle(self) -> torch.Tensor:
-        """``bool [N]``: slots whose queue ran out (never stepped again)."""
-        return torch.tensor(self._idle)
-
     def _rebuild(self, slot: int) -> None:
         try:
             self.envs[slot].close()

@@ -146,3 +146,32 @@ def test_a_collector_runs_over_the_batched_env():
     is_init = torch.cat([b.get("is_init") for b in batches], 1).squeeze(-1)
     # episodes of 4 steps, auto-reset by the collector in each slot
     assert is_init.tolist() == [[True, False, False, False] * 3] * 2
+
+
+class _RaiseAtCall(torch.nn.Module):
+    """Zero point-mass actions; raises at the ``call``-th call (a policy bug)."""
+
+    def __init__(self, call):
+        super().__init__()
+        self.call, self.calls = call, 0
+
+    def forward(self, td):
+        self.calls += 1
+        if self.calls == self.call:
+            raise RuntimeError("policy bug")
+        return td.set(K.ACTION_KEY, torch.zeros(*td.batch_size, 2))
+
+
+def test_a_raising_policy_fails_the_running_episodes_and_the_queue_goes_on():
+    with pytest.warns(RuntimeWarning, match="episode 1 failed: RuntimeError: policy bug"):
+        out = evaluate(_RaiseAtCall(3), "point_mass-easy", 3, max_steps=5, env_kwargs=SMALL, envs=2, progress=False)
+    assert [(r["episode"], r["error"], r["length"]) for r in out["records"]] == [
+        (0, "RuntimeError: policy bug", None), (1, "RuntimeError: policy bug", None), (2, None, 5)]
+
+
+def test_batched_video_episodes_keep_every_frame(tmp_path):
+    out = evaluate(make_expert, "point_mass-easy", 3, max_steps=6, out_dir=tmp_path, video_episodes=2, envs=2,
+                   env_kwargs=SMALL, progress=False)
+    videos = [r["video"] for r in out["records"]]
+    assert videos[0] and videos[1] and videos[2] is None
+    assert all((tmp_path / "videos" / v.split("/")[-1]).stat().st_size > 0 for v in videos[:2])
