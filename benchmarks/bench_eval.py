@@ -12,7 +12,11 @@ includes building the envs (and, for workers, spawning them). Prints a
 Markdown table:
 
     PYTHONPATH=. python benchmarks/bench_eval.py [--tasks reach-v3] [--episodes 16] [--max-steps 40]
-        [--policies expert,aed] [--envs 1,2,4,8,16] [--mode batched|workers] [--split]
+        [--policies expert,aed] [--envs 1,2,4,8,16] [--mode batched|workers|serial] [--split]
+
+``--mode serial`` times the env alone: N envs of the first task stepped with zero
+actions, the project's ``BatchedEnv`` against TorchRL's ``SerialEnv``, twice in
+alternation (``--envs``' largest N, 50 batched steps each).
 
 ``--split`` profiles each run (cProfile) and prints its cost per env step:
 rendering, Meta-World physics (and resets), the policy, the rest (TorchRL
@@ -25,10 +29,14 @@ import argparse
 import cProfile
 import pstats
 
+import time
+
 import aed_rl  # noqa: F401  (chooses the MuJoCo GL backend before mujoco is imported)
 import torch
+from torchrl.envs import InitTracker, SerialEnv, TransformedEnv
 
 from aed_rl.collectors import make_env, make_expert, resolve_tasks
+from aed_rl.collectors.batched_env import BatchedEnv
 from aed_rl.collectors.evaluation import evaluate
 from aed_rl.config import get_preset
 from aed_rl.keys import STATE_KEY
@@ -77,6 +85,23 @@ def cost_split(stats: pstats.Stats, seconds: float, steps: int) -> str:
     return f"{split} ms/step; {steps / (seconds - build):.1f} env steps/s without the {build:.1f} s of env builds"
 
 
+def serial_vs_batched(task: str, n: int, image_size: int, steps: int = 50) -> None:
+    """Env steps/s of ``n`` envs of ``task`` under ``BatchedEnv`` and ``SerialEnv`` (construction left out)."""
+    def make():
+        return make_env(task, image_size=image_size)
+
+    torch.set_num_threads(1)
+    for name, build in [("BatchedEnv", lambda: BatchedEnv(make, n)), ("SerialEnv", lambda: SerialEnv(n, make))] * 2:
+        env = TransformedEnv(build(), InitTracker())
+        td = env.reset()
+        start = time.perf_counter()
+        for _ in range(steps):
+            td.set("action", torch.zeros(*env.action_spec.shape))
+            _, td = env.step_and_maybe_reset(td)
+        print(f"| {name} | {n} | {n * steps / (time.perf_counter() - start):.1f} |", flush=True)
+        env.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="reach-v3")
@@ -85,11 +110,15 @@ def main() -> None:
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--policies", default="expert,aed", help="which policies: expert, aed or both")
     parser.add_argument("--envs", default="1,2,4,8,16", help="batch sizes of the AED policy (--mode batched)")
-    parser.add_argument("--mode", choices=("batched", "workers"), default="batched")
+    parser.add_argument("--mode", choices=("batched", "workers", "serial"), default="batched")
     parser.add_argument("--split", action="store_true", help="print each run's cost per env step (profiled)")
     args = parser.parse_args()
     tasks = resolve_tasks(args.tasks)
     cfg = get_preset(args.preset)
+    if args.mode == "serial":
+        print("| env | N | env steps/s |\n|---|---|---|")
+        serial_vs_batched(tasks[0], max(map(int, args.envs.split(","))), cfg.image_size)
+        return
     chosen = args.policies.split(",")
     aed = f"untrained AEDPolicy ({args.preset})"
     policies = {}
