@@ -1,12 +1,17 @@
 """Success rates of a policy on unseen task variations: ``evaluate`` (and the rollouts' videos).
 
-Each episode is one ``env.rollout`` of the policy in the task's TorchRL env
-(with an ``InitTracker``, so :class:`~aed_rl.modules.AEDPolicy` starts a
-fresh history — and replans — at every reset), stopped at the first success
-or the env's step limit. An episode whose env or policy raises (MuJoCo
-instability, a ``mujoco.FatalError``, a policy bug), or whose policy returns a
-NaN or infinite action (refused before it reaches the simulator), counts as a
-failure with its reason recorded; the env is rebuilt and the evaluation goes on.
+Each process steps ``envs`` copies of a task's TorchRL env in lockstep (a
+:class:`~aed_rl.collectors.batched_env.BatchedEnv` with an ``InitTracker``, so
+:class:`~aed_rl.modules.AEDPolicy` starts a fresh history — and replans — in
+the row of every slot that starts an episode), one policy call per step for
+all of them; a slot whose episode ends (at the first success or the env's
+step limit) starts the next episode of the task's queue with its own seed.
+``envs=1`` is the sequential path (:func:`run_episode`, one ``env.rollout``
+per episode) step for step. An episode whose env raises (MuJoCo
+instability, a ``mujoco.FatalError``), or whose policy returns a NaN or
+infinite action (refused before it reaches the simulator), counts as a
+failure with its reason recorded; its env is rebuilt and the batch goes on (a
+policy that raises fails every episode of the batch then running).
 A policy whose action, state or image sizes differ from a task's env is
 refused (``ValueError``) before its first episode of that task.
 
@@ -17,8 +22,9 @@ episode seeds its env from ``(seed, task, episode)`` on a stream of its own
 so dm_control episodes, which have no variation sets, start from unseen
 initial states too. (For ``reach-v3`` the nearest pair of set-0 and set-1
 variations differs by 2.3 cm in object/goal position.) The policy's own
-randomness is seeded per episode on a forked torch RNG, so results do not
-depend on episode order or worker count, and the caller's RNG is untouched.
+randomness is seeded on a forked torch RNG from the seeds of the episodes
+the batch runs (each episode's own seed when ``envs=1``), so results do not
+depend on the worker count, and the caller's RNG is untouched.
 That also lets an interrupted evaluation resume where it stopped
 (:mod:`~aed_rl.collectors.episode_log`); without ``resume``, an ``out_dir``
 holding an earlier evaluation's episodes is refused, never wiped, and a second
@@ -45,6 +51,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.collectors.success import TaskResult, summarize, write_results
 from aed_rl.collectors._arguments import check_int
+from aed_rl.collectors.batched_env import BatchedEnv, EpisodeStart, batched_rollouts, error_message
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
@@ -57,6 +64,8 @@ __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "Epis
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
+#: Envs per process of :func:`evaluate` and ``aed-rl eval --envs`` (measured: ``docs/benchmarks.md``).
+DEFAULT_ENVS = 4
 #: Entropy word that separates evaluation seeds from the collection's ``(seed, task_id, episode)`` ones.
 _EVAL_STREAM = 0x65A1
 
@@ -148,11 +157,7 @@ def evaluation_env(task: str, *, task_set_seed: int = EVAL_TASK_SET_SEED, max_st
                    env_factory: Callable[..., EnvBase] = make_env, **env_kwargs) -> tuple[EnvBase, int]:
     """``(env, step limit)`` of ``task`` as :func:`evaluate` builds it: with an ``InitTracker`` and a
     :class:`FiniteActionCheck`."""
-    env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
-    limit = max_steps or getattr(env, "max_steps", None)
-    if limit is None:
-        env.close()
-        raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
+    env, limit = _task_env(task, task_set_seed, max_steps, env_factory, env_kwargs)
     if not isinstance(env, TransformedEnv):
         env = TransformedEnv(env)
     env.append_transform(InitTracker())
@@ -172,53 +177,71 @@ def run_episode(env: EnvBase, policy: Policy, limit: int, seed: int) -> TensorDi
         return env.rollout(limit, policy, break_when_any_done=True)
 
 
-def _rollout(env: EnvBase, policy: Policy, limit: int, seed: int, keep_frames: bool):
-    """``(success, length, frames [T + 1, 3, S, W] or None)`` of one episode."""
-    rollout = run_episode(env, policy, limit, seed)
-    success = rollout.get(("next", SUCCESS_KEY), None)
-    if success is None:
-        raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
-    frames = None
-    if keep_frames:
-        frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
-    return bool(success.any()), rollout.shape[0], frames
+def _failed(task: str, episode: EpisodeStart, error: str) -> EpisodeRecord:
+    warnings.warn(f"evaluate: {task} episode {episode.key} failed: {error}", RuntimeWarning, stacklevel=3)
+    return EpisodeRecord(task, episode.key, episode.seed, error=error)
 
 
-def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy],
-             env_factory: Callable[..., EnvBase]) -> Iterator[EpisodeRecord]:
-    """The job's episodes in order, one record each; a raising episode rebuilds the env."""
+def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory: Callable[..., EnvBase],
+             envs: int) -> Iterator[EpisodeRecord]:
+    """The job's episodes on a :class:`BatchedEnv` of ``envs`` slots, one record each as it ends.
+
+    One policy call per step for all slots (:func:`~aed_rl.collectors.batched_env.batched_rollouts`):
+    results depend on ``envs`` but not on the worker, and ``envs=1`` gives each episode what
+    :func:`run_episode` gives it.
+    """
     task_policy = _policy_for(policy, job.task)
-    env = None
+    queue = [EpisodeStart(evaluation_seed(job.seed, job.task, e), job.video_dir is not None and e < job.video_episodes,
+                          key=e) for e in job.episodes]
     try:
-        for episode in job.episodes:
-            record = EpisodeRecord(job.task, episode, evaluation_seed(job.seed, job.task, episode))
-            keep = job.video_dir is not None and episode < job.video_episodes
-            frames = None
-            try:
-                if env is None:
-                    env, limit = evaluation_env(job.task, task_set_seed=job.task_set_seed,
-                                                max_steps=job.max_steps, env_factory=env_factory,
-                                                **job.env_kwargs)
-                    _check_fits(task_policy, env, job.task)
-                record.success, record.length, frames = _rollout(env, task_policy, limit, record.seed, keep)
-            except PolicyMismatch:  # not the episode's result: no episode of this task can run
-                raise
-            except Exception as err:  # noqa: BLE001 — any failure of an episode is its result
-                message = str(err).strip().splitlines()
-                record.error = f"{type(err).__name__}: {message[0] if message else ''}".strip()
-                warnings.warn(f"evaluate: {job.task} episode {episode} failed: {record.error}", RuntimeWarning,
-                              stacklevel=2)
-                if env is not None:
-                    _close_quietly(env)
-                    env = None
-            if frames is not None:
-                name = Path(job.video_dir) / f"{job.task}_episode{episode:03d}"
-                # small renders are upscaled (nearest neighbour) to at least 128 px high
-                record.video = str(write_video(frames, name, scale=max(1, 128 // frames.shape[-2])))
-            yield record
+        built = [_task_env(job.task, job.task_set_seed, job.max_steps, env_factory, job.env_kwargs)]
+        limit = built[0][1]
+
+        def make() -> EnvBase:  # the env built to read the limit first, then new ones
+            return (built.pop() if built else _task_env(job.task, job.task_set_seed, job.max_steps, env_factory,
+                                                        job.env_kwargs))[0]
+
+        env = TransformedEnv(BatchedEnv(make, min(envs, len(queue)), queue, max_steps=limit), InitTracker())
+    except Exception as err:  # noqa: BLE001 — no env, no episode: each fails with the reason
+        for episode in queue:
+            yield _failed(job.task, episode, error_message(err))
+        return
+
+    def keys(episode: EpisodeStart) -> list:
+        return [("next", SUCCESS_KEY)] + ([IMAGE_KEY, ("next", IMAGE_KEY)] if episode.every_frame else [])
+
+    try:
+        _check_fits(task_policy, env.base_env.envs[0], job.task)
+        if SUCCESS_KEY not in env.base_env.observation_spec.keys(True):
+            raise ValueError(f"evaluate: the env writes no {SUCCESS_KEY!r} flag (bool) into its observations")
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            for end in batched_rollouts(env, task_policy, keys):
+                episode = end.episode
+                if end.error is not None:
+                    yield _failed(job.task, episode, end.error)
+                    continue
+                rollout = end.rollout
+                success = bool(rollout.get(("next", SUCCESS_KEY)).any())
+                record = EpisodeRecord(job.task, episode.key, episode.seed, success, rollout.shape[0])
+                if episode.every_frame:
+                    frames = torch.cat([rollout.get(IMAGE_KEY), rollout.get(("next", IMAGE_KEY))[-1:]])
+                    name = Path(job.video_dir) / f"{job.task}_episode{episode.key:03d}"
+                    # small renders are upscaled (nearest neighbour) to at least 128 px high
+                    record.video = str(write_video(frames, name, scale=max(1, 128 // frames.shape[-2])))
+                yield record
     finally:
-        if env is not None:
-            _close_quietly(env)
+        _close_quietly(env)
+
+
+def _task_env(task: str, task_set_seed: int, max_steps: int | None, env_factory: Callable[..., EnvBase],
+              env_kwargs: Mapping) -> tuple[EnvBase, int]:
+    """``(env, step limit)`` of ``task`` as ``env_factory`` builds it."""
+    env = env_factory(task, task_set_seed=task_set_seed, max_steps=max_steps, **env_kwargs)
+    limit = max_steps or getattr(env, "max_steps", None)
+    if limit is None:
+        env.close()
+        raise ValueError(f"evaluate: the env of {task!r} has no max_steps attribute; pass max_steps")
+    return env, limit
 
 
 def _close_quietly(env: EnvBase) -> None:
@@ -232,13 +255,13 @@ def _close_quietly(env: EnvBase) -> None:
 _worker: dict = {}
 
 
-def _init_worker(policy, env_factory) -> None:
+def _init_worker(policy, env_factory, envs) -> None:
     torch.set_num_threads(1)
-    _worker.update(policy=policy, env_factory=env_factory)
+    _worker.update(policy=policy, env_factory=env_factory, envs=envs)
 
 
 def _run_job_in_worker(job: _Job) -> list[EpisodeRecord]:
-    return list(_run_job(job, _worker["policy"], _worker["env_factory"]))
+    return list(_run_job(job, _worker["policy"], _worker["env_factory"], _worker["envs"]))
 
 
 def evaluate(
@@ -252,6 +275,7 @@ def evaluate(
     max_steps: int | None = None,
     video_episodes: int = 0,
     workers: int = 1,
+    envs: int = DEFAULT_ENVS,
     progress: bool = True,
     resume: bool = False,
     env_kwargs: Mapping | None = None,
@@ -279,6 +303,10 @@ def evaluate(
             camera views side by side.
         workers: processes, each with one torch thread and its own copy of the policy
             (``policy`` and ``env_factory`` must pickle); 1 runs in this process.
+        envs: envs stepped in lockstep in each process (a :class:`~aed_rl.collectors.batched_env.BatchedEnv`
+            of one task), with one policy call per step for all of them. Results are reproducible for a
+            fixed ``envs`` (the policy's noise is seeded from the episodes the slots run); ``envs=1`` gives
+            each episode exactly what :func:`run_episode` gives it.
         progress: show a tqdm progress bar.
         resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
             settings, else ``ValueError``), and count the wall time they took in ``seconds``.
@@ -309,7 +337,7 @@ def evaluate(
         (2, 2)
     """
     tasks = resolve_tasks(tasks)
-    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("workers", workers, 1),
+    for name, value, least in (("episodes_per_task", episodes_per_task, 1), ("workers", workers, 1), ("envs", envs, 1),
                                ("video_episodes", video_episodes, 0), ("seed", seed, 0),
                                ("task_set_seed", task_set_seed, 0)):
         check_int("evaluate", name, value, least)
@@ -324,6 +352,8 @@ def evaluate(
     start = time.perf_counter()
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
                     max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
+    if envs != 1:  # a batch's records depend on its size; sequential logs (envs=1) from before it keep resuming
+        settings["envs"] = envs
     if policy_settings:  # only when given: the logs of default evaluations keep resuming
         settings["policy_settings"] = dict(policy_settings)
     with ExitStack() as stack:
@@ -344,7 +374,7 @@ def evaluate(
         # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
         # workers, about four jobs per worker so that they finish together.
         left = sum(map(len, remaining.values()))
-        chunk = episodes_per_task if workers == 1 else math.ceil(left / (4 * workers))
+        chunk = episodes_per_task if workers == 1 else max(envs, math.ceil(left / (4 * workers)))
         chunk = max(1, min(episodes_per_task, chunk))
         jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
                      settings["env_kwargs"], video_episodes, video_dir)
@@ -353,10 +383,10 @@ def evaluate(
                    disable=not progress)
         stack.callback(bar.close)
         if workers == 1 or not jobs:  # nothing left to run after a resume: no pool
-            batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory))
+            batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory, envs))
         else:
             pool = stack.enter_context(worker_pool(min(workers, len(jobs)), "evaluate", _init_worker,
-                                                   (policy, env_factory)))
+                                                   (policy, env_factory, envs)))
             batches = (future.result() for future in as_completed([pool.submit(_run_job_in_worker, job)
                                                                    for job in jobs]))
         for batch in batches:
@@ -366,11 +396,11 @@ def evaluate(
             bar.update(len(batch))
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
         seconds = earlier_seconds + time.perf_counter() - start
-        return _summary(records, tasks, episodes_per_task, settings, workers, seconds, out_dir)
+        return _summary(records, tasks, episodes_per_task, settings, workers, envs, seconds, out_dir)
 
 
 def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,
-             workers: int, seconds: float, out_dir: str | Path | None) -> dict:
+             workers: int, envs: int, seconds: float, out_dir: str | Path | None) -> dict:
     """The results of the finished ``records`` (written to ``out_dir`` when given)."""
     order = {task: i for i, task in enumerate(tasks)}
     records.sort(key=lambda r: (order[r.task], r.episode))
@@ -382,7 +412,7 @@ def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: 
     summary = summarize(results)
     summary.update(
         records=[asdict(r) for r in records],
-        settings=dict(settings, workers=workers),
+        settings=dict(settings, workers=workers, envs=envs),
         env_steps=env_steps, seconds=seconds, env_steps_per_second=env_steps / max(seconds, 1e-9),
     )
     if out_dir is not None:
