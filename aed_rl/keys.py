@@ -81,6 +81,7 @@ __all__ = [
     # policy bookkeeping
     "PLAN_STEP_KEY",
     "FRAME_REQUEST_KEY",
+    "FRAME_RENDERED_KEY",
     # flat inputs of TorchRL's ACT / diffusion baselines
     "FLAT_OBSERVATION_KEY",
     "FLAT_ACTION_CHUNK_KEY",
@@ -172,6 +173,9 @@ PLAN_STEP_KEY = ("aed", "plan_step")
 #: The policy's request ``bool [*B]``: render the camera frames of the next step (``False``: the env may
 #: skip them, the policy will not read them). Written into the action tensordict; absent: every frame.
 FRAME_REQUEST_KEY = ("aed", "frame_request")
+#: Whether the env rendered this step's ``IMAGE_KEY`` ``bool [*B]`` (False: the image is all zeros, not a
+#: frame). Written by the project's envs, read by the policies; absent: every image is a real frame.
+FRAME_RENDERED_KEY = ("observation", "frame_rendered")
 
 # -- flat inputs of TorchRL's ACT / diffusion baselines (aed_rl.modules.FlatObservation) ---------
 #: Current latents, state and instruction embedding, flattened and concatenated

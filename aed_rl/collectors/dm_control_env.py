@@ -13,14 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict import NonTensorData
+from tensordict import NonTensorData, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import DMControlWrapper
 
 from aed_rl.collectors.cameras import CameraRig
+from aed_rl.collectors.frame_requests import frame_observation_spec, frame_outputs, frame_requested, frame_state_spec
 from aed_rl.collectors.instructions import DM_CONTROL_INSTRUCTIONS
 from aed_rl.collectors.rendering import select_mujoco_gl
-from aed_rl.keys import INSTRUCTION_KEY, SUCCESS_KEY
+from aed_rl.keys import FRAME_RENDERED_KEY, FRAME_REQUEST_KEY, INSTRUCTION_KEY, SUCCESS_KEY
 
 __all__ = ["DMControlTaskEnv", "DM_CONTROL_TASKS"]
 
@@ -76,14 +77,21 @@ class DMControlTaskEnv(DMControlWrapper):
     Observation keys: ``IMAGE_KEY`` ``uint8 (3, S, 2S)``; ``STATE_KEY``
     ``float32 (d_s,)`` (the suite's observation entries, concatenated in the
     suite's order); ``SIMULATOR_STATE_KEY`` (what the scripted experts read);
-    ``INSTRUCTION_KEY``; ``SUCCESS_KEY`` ``bool ()``. The suite's own entries
-    (``position``, ``velocity``, ...) stay at the root.
+    ``INSTRUCTION_KEY``; ``SUCCESS_KEY`` ``bool ()``; ``FRAME_RENDERED_KEY`` ``bool ()``. The suite's own
+    entries (``position``, ``velocity``, ...) stay at the root.
+
+    Frames on request, as :class:`~aed_rl.collectors.MetaWorldEnv` (:mod:`aed_rl.collectors.frame_requests`):
+    a step renders only where the input's ``FRAME_REQUEST_KEY`` is True or absent (else ``IMAGE_KEY`` is
+    zeros and ``FRAME_RENDERED_KEY`` False); a reset always renders.
 
     Examples:
         >>> env = DMControlTaskEnv("point_mass-easy", image_size=16, max_steps=4, seed=0)
         >>> td = env.rollout(4)
         >>> td["next", "observation", "image"].shape, td["next", "observation", "state"].shape
         (torch.Size([4, 3, 16, 32]), torch.Size([4, 4]))
+        >>> td = env.reset().set("action", torch.zeros(2)).set(("aed", "frame_request"), torch.tensor(False))
+        >>> env.step(td)["next", "observation", "frame_rendered"].item()
+        False
         >>> env.close()
     """
 
@@ -119,6 +127,7 @@ class DMControlTaskEnv(DMControlWrapper):
         env = suite.load(domain, task_name, task_kwargs={"random": seed})
         self._rig = CameraRig(env.physics.model.ptr, self._info.cameras, image_size)
         self._image_shape = (3, image_size, len(self._info.cameras) * image_size)
+        self._render = True  # whether the observation being read renders its frames
         super().__init__(env)
 
     def _make_specs(self, env) -> None:
@@ -137,6 +146,8 @@ class DMControlTaskEnv(DMControlWrapper):
                 **{SUCCESS_KEY: Categorical(2, shape=(), dtype=torch.bool)},
             )
         )
+        self.observation_spec.update(frame_observation_spec())
+        self.state_spec = frame_state_spec()
         # The suite's action bounds are float64; the policies emit float32.
         low, high = self.action_spec.space.low, self.action_spec.space.high
         self.action_spec = Bounded(low.float(), high.float(), shape=self.action_spec.shape, dtype=torch.float32)
@@ -145,11 +156,14 @@ class DMControlTaskEnv(DMControlWrapper):
         physics = self._env.physics
         out = super().read_obs(dict(observations))
         state = np.concatenate([np.ravel(v) for v in observations.values()]).astype(np.float32)
+        frames = frame_outputs(self._render)
         out["observation"] = {
-            "image": self._rig.render(physics.data.ptr),
+            "image": self._rig.render(physics.data.ptr) if self._render else torch.zeros(self._image_shape, dtype=torch.uint8),
             "state": torch.from_numpy(state),
             "simulator_state": torch.as_tensor(self._info.simulator_state(physics), dtype=torch.float32),
+            FRAME_RENDERED_KEY[-1]: frames[FRAME_RENDERED_KEY],
         }
+        out[FRAME_REQUEST_KEY[0]] = {FRAME_REQUEST_KEY[-1]: frames[FRAME_REQUEST_KEY]}
         out[INSTRUCTION_KEY] = NonTensorData(self.instruction)
         out[SUCCESS_KEY] = torch.tensor(self._success)
         return out
@@ -157,6 +171,14 @@ class DMControlTaskEnv(DMControlWrapper):
     def read_action(self, action):
         # dm_control checks actions against its float64 spec.
         return super().read_action(action).astype(np.float64)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._render = True  # a reset always renders
+        return super()._reset(tensordict, **kwargs)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._render = frame_requested(tensordict)
+        return super()._step(tensordict)
 
     def _reset_output_transform(self, reset_data):
         out = super()._reset_output_transform(reset_data)  # runs _output_transform: reset the counters after

@@ -6,6 +6,7 @@ from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
+from aed_rl.collectors.frame_requests import frame_observation_spec, frame_outputs, frame_requested, frame_state_spec
 from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
 from aed_rl.collectors.rendering import select_mujoco_gl
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, INSTRUCTION_KEY, SIMULATOR_STATE_KEY, STATE_KEY, SUCCESS_KEY
@@ -54,8 +55,14 @@ class MetaWorldEnv(EnvBase):
     Observation keys: ``IMAGE_KEY`` ``uint8 (3, S, n_cam*S)``; ``STATE_KEY``
     ``float32 (7,)`` (hand xyz, gripper opening, goal xyz);
     ``SIMULATOR_STATE_KEY`` ``float32 (39,)`` (for the scripted experts);
-    ``INSTRUCTION_KEY`` (str); ``SUCCESS_KEY`` ``bool ()``.
+    ``INSTRUCTION_KEY`` (str); ``SUCCESS_KEY`` ``bool ()``; ``FRAME_RENDERED_KEY`` ``bool ()``.
     Action: ``float32 (4,)`` in [-1, 1] (xyz hand target delta, gripper effort).
+
+    Frames on request (:mod:`aed_rl.collectors.frame_requests`): a step renders the camera views only
+    where the input's ``FRAME_REQUEST_KEY`` (``bool ()``, written by the policy next to the action) is
+    True or absent; otherwise ``IMAGE_KEY`` is all zeros and ``FRAME_RENDERED_KEY`` False. A reset
+    always renders. Every reset and step outputs ``FRAME_REQUEST_KEY`` True (the default for the next
+    step; the state spec declares it as an input, so ``SerialEnv``/``ParallelEnv`` forward it).
 
     Examples:
         >>> env = MetaWorldEnv("reach-v3", image_size=16, max_steps=5, seed=0)
@@ -64,6 +71,21 @@ class MetaWorldEnv(EnvBase):
         torch.Size([3, 3, 16, 32])
         >>> td[0]["language_instruction"]
         'Reach the goal position with the gripper.'
+
+        A policy that asks for every other frame, inside TorchRL's rollout:
+
+        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> from aed_rl.keys import FRAME_REQUEST_KEY
+        >>> def every_other(td):
+        ...     td["action"] = torch.zeros(4)
+        ...     td[FRAME_REQUEST_KEY] = torch.tensor(td.get("step_count", torch.zeros(1)).item() % 2 == 1)
+        ...     return td
+        >>> from torchrl.envs import StepCounter
+        >>> td = TransformedEnv(env, StepCounter()).rollout(4, every_other)
+        >>> td["next", "observation", "frame_rendered"].tolist()
+        [False, True, False, True]
+        >>> td["next", "observation", "image"].flatten(1).amax(-1).gt(0).tolist()
+        [False, True, False, True]
         >>> env.close()
     """
 
@@ -116,16 +138,20 @@ class MetaWorldEnv(EnvBase):
             **{INSTRUCTION_KEY: NonTensor(shape=(), example_data=self.instruction)},
             **{SUCCESS_KEY: Categorical(2, shape=(), dtype=torch.bool)},
         )
+        self.observation_spec.update(frame_observation_spec())
+        self.state_spec = frame_state_spec()
+        self._blank = torch.zeros(self.observation_spec[IMAGE_KEY].shape, dtype=torch.uint8)
         self.action_spec = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
         flag = Categorical(2, shape=(1,), dtype=torch.bool)
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
 
-    def _observation(self, obs, success: bool) -> TensorDictBase:
+    def _observation(self, obs, success: bool, render: bool) -> TensorDictBase:
         obs = torch.as_tensor(obs, dtype=torch.float32)
         return TensorDict(
             {
-                IMAGE_KEY: self._rig.render(self._sim.data),
+                IMAGE_KEY: self._rig.render(self._sim.data) if render else self._blank.clone(),
+                **frame_outputs(render),
                 STATE_KEY: torch.cat([obs[s] for s in _STATE_SLICES]),
                 SIMULATOR_STATE_KEY: obs,
                 INSTRUCTION_KEY: NonTensorData(self.instruction),
@@ -140,7 +166,7 @@ class MetaWorldEnv(EnvBase):
         obs, _ = self._sim.reset()
         self._steps = 0
         self._since_success = None
-        out = self._observation(obs, False)
+        out = self._observation(obs, False, render=True)
         false = torch.zeros(1, dtype=torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
@@ -156,7 +182,7 @@ class MetaWorldEnv(EnvBase):
             self._since_success += 1
         terminated = self._since_success is not None and self._since_success >= self.post_success_steps
         truncated = self._steps >= self.max_steps
-        out = self._observation(obs, success)
+        out = self._observation(obs, success, render=frame_requested(tensordict))
         out.update(
             {
                 "reward": torch.tensor([reward], dtype=torch.float32),
