@@ -45,6 +45,15 @@ class ChunkPolicy(TensorDictModuleBase):
     (``[*B, d_f]`` in env units: the min-max normalisation ``[-1, 1]`` is
     undone with ``action_low``/``action_high``) and ``PLAN_STEP_KEY``.
 
+    Frames on request: the policy knows which steps' frames it will read (here the replanning steps,
+    ``t = 0, n, 2n, ...`` from the episode start; :class:`~aed_rl.modules.AEDPolicy` also the frames of
+    its history) and encodes only those. After each step it writes ``FRAME_REQUEST_KEY``
+    (``bool [*B]``) next to the action: whether it will read the next step's frame. The project's envs
+    (:mod:`aed_rl.collectors.frame_requests`) render only the requested frames (a reset always renders)
+    and mark the others ``FRAME_RENDERED_KEY`` False; a frame the policy reads with that flag False
+    raises ``ValueError``. An env that ignores the request and writes no flag gets the same actions.
+    ``request_frames=False`` writes no request (every frame rendered, e.g. for videos).
+
     Without ``is_init`` the policy cannot see an auto-reset (TorchRL's
     collectors, ``env.rollout(..., break_when_any_done=False)``) and would
     carry the old episode's chunk into the new one, so only a call that
@@ -66,6 +75,7 @@ class ChunkPolicy(TensorDictModuleBase):
             ``[T_c, d_c]`` used for every env.
         normalize_state: maps raw env state to the planner's normalised state.
         execute_steps: ``n``.
+        request_frames: write ``FRAME_REQUEST_KEY`` (default True).
         image_key, state_key, instruction_key, action_key: env keys.
 
     Examples:
@@ -82,8 +92,23 @@ class ChunkPolicy(TensorDictModuleBase):
         >>> td = TensorDict({("observation", "image"): torch.randint(0, 256, (2, 3, 16, 32), dtype=torch.uint8),
         ...     ("observation", "state"): torch.randn(2, 5), "language_instruction": ["reach", "push"]}, [2])
         >>> out = policy(td)
-        >>> out["action"].shape, out["aed", "plan_step"].tolist()
-        (torch.Size([2, 4]), [0, 0])
+        >>> out["action"].shape, out["aed", "plan_step"].tolist(), out["aed", "frame_request"].tolist()
+        (torch.Size([2, 4]), [0, 0], [False, False])
+
+        In a TorchRL rollout of a project env, only the replanning steps render:
+
+        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> from aed_rl.collectors import MetaWorldEnv
+        >>> env = TransformedEnv(MetaWorldEnv("reach-v3", image_size=16, max_steps=10, seed=0), InitTracker())
+        >>> model = FlowMatchingActionModel(action_dim=4, state_dim=7, latent_channels=8,
+        ...     latent_tokens=vae.latent_tokens(), text_dim=16, model_dim=32, layers=1, heads=2, head_dim=16, horizon=8)
+        >>> policy = ChunkPolicy(FlowMatchingSampler(model, steps=2, cached=False), vae=vae,
+        ...     instruction_encoder=HashingInstructionEncoder(embed_dim=16), execute_steps=4,
+        ...     action_low=-torch.ones(4), action_high=torch.ones(4))
+        >>> rollout = env.rollout(10, policy)
+        >>> rollout["observation", "frame_rendered"].nonzero().flatten().tolist()
+        [0, 4, 8]
+        >>> env.close()
     """
 
     def __init__(
@@ -97,6 +122,7 @@ class ChunkPolicy(TensorDictModuleBase):
         instruction_embedding: torch.Tensor | None = None,
         normalize_state: Callable[[torch.Tensor], torch.Tensor] | None = None,
         execute_steps: int = 10,
+        request_frames: bool = True,
         image_key: NestedKey = K.IMAGE_KEY,
         state_key: NestedKey = K.STATE_KEY,
         instruction_key: NestedKey = K.INSTRUCTION_KEY,
@@ -119,25 +145,31 @@ class ChunkPolicy(TensorDictModuleBase):
         self.instruction_embedding = instruction_embedding
         self.normalize_state = normalize_state
         self.horizon, self.action_dim, self.execute_steps = horizon, action_dim, execute_steps
+        self.request_frames = request_frames
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
         self.image_key, self.state_key, self.instruction_key, self.action_key = image_key, state_key, instruction_key, action_key
-        self.in_keys = [image_key, state_key, instruction_key, "is_init", "done"]
-        self.out_keys = [action_key, K.PLAN_STEP_KEY]
+        self.in_keys = [image_key, state_key, instruction_key, "is_init", "done", K.FRAME_RENDERED_KEY]
+        self.out_keys = [action_key, K.PLAN_STEP_KEY, K.FRAME_REQUEST_KEY]
         self.reset()
 
     def reset(self) -> None:
         """Forget every env's plan (the next call starts all episodes afresh)."""
-        self._latent = self._plan = self._cursor = None
+        self._latent = self._plan = self._cursor = self._t = None
 
     # -- what a subclass with more memory (AEDPolicy) overrides ---------------------------------------
-    def _observe(self, latent: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
-        """Take in the current frames' latents ``[B, R, c_z]`` (``start``: envs starting an episode;
-        ``fresh``: all envs are new)."""
-        self._latent = latent
+    def _frame_lags(self) -> range:
+        """How many steps before a replan the frames it reads lie: the current one only."""
+        return range(1)
+
+    def _observe(self, latent: torch.Tensor, read: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
+        """Take in the current frames' latents ``[B, R, c_z]`` (``read``: the envs whose frame was
+        encoded, the others' rows are zeros; ``start``: envs starting an episode; ``fresh``: all envs are new)."""
+        self._latent, self._latent_read = latent, read
 
     def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
         """The planner's inputs for the envs ``rows``."""
+        _check_encoded(self._latent_read[rows], type(self).__name__)
         device = self._latent.device
         return TensorDict(
             {
@@ -152,6 +184,41 @@ class ChunkPolicy(TensorDictModuleBase):
         """Called with this step's normalised actions ``[B, d_f]`` before they are written."""
 
     # -- helpers ------------------------------------------------------------------------------
+    def reads_frame(self, t: torch.Tensor) -> torch.Tensor:
+        """``bool``: whether the policy will read the frame of episode step ``t`` (``long``, any shape).
+
+        Replans happen at ``t = 0, n, 2n, ...``; a replan at ``r`` reads the frames ``r - lag`` for each
+        of :meth:`_frame_lags` (frames before the episode start are its first frame, always read).
+        """
+        return torch.stack([(t + lag) % self.execute_steps == 0 for lag in self._frame_lags()]).any(0)
+
+    def _encode(self, td: TensorDictBase, read: torch.Tensor, batch: int) -> torch.Tensor:
+        """Latents ``[B, R, c_z]`` of the frames ``read`` (``bool [B]``); the other rows are zeros.
+
+        Raises ``ValueError`` where a frame to read is marked unrendered (``FRAME_RENDERED_KEY`` False).
+        """
+        name = type(self).__name__
+        image = td.get(self.image_key, None)
+        if image is None:
+            raise ValueError(f"{name}: missing image key {self.image_key!r} (uint8 [*B, 3, S, W])")
+        image = image.reshape(batch, *image.shape[-3:])
+        rendered = td.get(K.FRAME_RENDERED_KEY, None)
+        if rendered is not None:
+            missing = read & ~rendered.reshape(batch).cpu()
+            if missing.any():
+                raise ValueError(
+                    f"{name}: env(s) {missing.nonzero().flatten().tolist()} did not render the frame the policy "
+                    f"reads at this step ({K.FRAME_RENDERED_KEY!r} False): the previous step's "
+                    f"{K.FRAME_REQUEST_KEY!r} was lost or overwritten, or another policy drove the episode"
+                )
+        device = self.action_low.device
+        if read.all():
+            return self.vae.encode(image.to(device))
+        latent = torch.zeros(batch, self.vae.latent_tokens(image.shape[-1]), self.vae.latent_channels, device=device)
+        if read.any():
+            latent[read.to(device)] = self.vae.encode(image[read].to(device))
+        return latent
+
     def _state(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
         state = td.get(self.state_key).reshape(batch, -1)[rows].float()
         return self.normalize_state(state) if self.normalize_state is not None else state
@@ -189,17 +256,17 @@ class ChunkPolicy(TensorDictModuleBase):
     # -- the step -------------------------------------------------------------------------------
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        image = tensordict.get(self.image_key, None)
-        if image is None:
-            raise ValueError(f"{type(self).__name__}: missing image key {self.image_key!r} (uint8 [*B, 3, S, W])")
         batch = max(tensordict.batch_size.numel(), 1)
-        latent = self.vae.encode(image.reshape(batch, *image.shape[-3:]).to(self.action_low.device))
         fresh = self._plan is None or self._plan.shape[0] != batch
         start = self._episode_start(tensordict, batch, fresh)
         if fresh:
-            self._plan = latent.new_zeros(batch, self.horizon, self.action_dim)
+            self._plan = self.action_low.new_zeros(batch, self.horizon, self.action_dim)
             self._cursor = torch.zeros(batch, dtype=torch.long)
-        self._observe(latent, start, fresh)
+            self._t = torch.zeros(batch, dtype=torch.long)
+        self._t[start] = 0
+        read = self.reads_frame(self._t)
+        latent = self._encode(tensordict, read, batch)
+        self._observe(latent, read, start, fresh)
         self._cursor[start] = self.execute_steps
         replan = self._cursor >= self.execute_steps
         if replan.any():
@@ -208,12 +275,22 @@ class ChunkPolicy(TensorDictModuleBase):
             self._cursor[rows] = 0
         normalised = self._plan[torch.arange(batch), self._cursor]
         self._cursor += 1
+        self._t += 1
         self._executed(normalised, tensordict)
         action = self.action_low + (normalised + 1) / 2 * (self.action_high - self.action_low)
         shape = tensordict.batch_size
         tensordict.set(self.action_key, action.reshape(*shape, -1))
         tensordict.set(K.PLAN_STEP_KEY, (self._cursor - 1).reshape(shape))
+        if self.request_frames:
+            tensordict.set(K.FRAME_REQUEST_KEY, self.reads_frame(self._t).reshape(shape))
         return tensordict
+
+
+def _check_encoded(encoded: torch.Tensor, name: str) -> None:
+    """Guard: a latent the policy did not encode (its frame was not to be read) never reaches the model."""
+    if not encoded.all():
+        raise RuntimeError(f"{name}: a replan reads a frame the policy did not encode (reads_frame is out of step "
+                           "with the replanning schedule)")
 
 
 def _flatten(items: Sequence) -> list:

@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 
 from aed_rl import keys as K
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator
-from aed_rl.modules.chunk_policy import ChunkPolicy
+from aed_rl.modules.chunk_policy import ChunkPolicy, _check_encoded
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.instruction import InstructionEncoder
 from aed_rl.modules.sampler import FlowMatchingSampler
@@ -30,6 +30,12 @@ class AEDPolicy(ChunkPolicy):
     zero actions, and a new chunk is planned. Replanning runs only for the
     envs that need it. Under TorchRL's ``DETERMINISTIC`` (or ``MODE``/``MEAN``)
     exploration type the sampler starts from zero noise: same inputs, same actions.
+
+    Frames on request (see :class:`~aed_rl.modules.ChunkPolicy`): a replan at episode step ``r`` reads
+    the frames ``r, r - k, ..., r - H_h`` (``r = 0, n, 2n, ...``), so the frame of step ``t`` is read,
+    encoded and requested iff ``t + j k`` is a multiple of ``n`` for some ``j`` in ``0..V``
+    (:meth:`reads_frame`): with ``n = 10, k = 4`` every other frame, with ``n = 8, k = 4`` every 4th.
+    The history slots of the other frames hold zeros and are never passed to the model.
 
     Reads ``image_key`` (``uint8 [*B, 3, S, W]``), ``state_key`` (``[*B, d_s]``)
     and the instruction (``instruction_key``, text) unless
@@ -56,6 +62,7 @@ class AEDPolicy(ChunkPolicy):
         normalize_state: maps raw env state to the model's normalised state.
         history: ``H_h``. execute_steps: ``n``. steps: Euler steps ``K``.
         shift: ``tau`` shift. cached: use the K/V cache.
+        request_frames: write ``FRAME_REQUEST_KEY`` (default True).
         image_key, state_key, instruction_key, action_key: env keys.
 
     Examples:
@@ -97,6 +104,7 @@ class AEDPolicy(ChunkPolicy):
         steps: int = 10,
         shift: float = 5.0,
         cached: bool = True,
+        request_frames: bool = True,
         image_key: NestedKey = K.IMAGE_KEY,
         state_key: NestedKey = K.STATE_KEY,
         instruction_key: NestedKey = K.INSTRUCTION_KEY,
@@ -115,13 +123,13 @@ class AEDPolicy(ChunkPolicy):
             FlowMatchingSampler(model, steps=steps, shift=shift, cached=cached), vae=vae, action_low=action_low,
             action_high=action_high, instruction_encoder=instruction_encoder,
             instruction_embedding=instruction_embedding, normalize_state=normalize_state,
-            execute_steps=execute_steps, image_key=image_key, state_key=state_key,
+            execute_steps=execute_steps, request_frames=request_frames, image_key=image_key, state_key=state_key,
             instruction_key=instruction_key, action_key=action_key,
         )
         self.aggregator, self.tokenizer = aggregator, tokenizer
         self.history = history
         self.interval = history // model.intervals
-        self.out_keys = [action_key, K.HISTORY_ACTION_KEY, K.PLAN_STEP_KEY]
+        self.out_keys = [action_key, K.HISTORY_ACTION_KEY, K.PLAN_STEP_KEY, K.FRAME_REQUEST_KEY]
 
     @property
     def model(self) -> AEDWorldActionModel:
@@ -134,17 +142,24 @@ class AEDPolicy(ChunkPolicy):
     def reset(self) -> None:
         """Forget every env's history (the next call starts all episodes afresh)."""
         super().reset()
-        self._actions = self._latents = None
+        self._actions = self._latents = self._encoded = None
 
-    def _observe(self, latent: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
+    def _frame_lags(self) -> range:
+        """A replan reads the frames ``0, k, ..., H_h`` steps back."""
+        return range(0, self.history + 1, self.interval)
+
+    def _observe(self, latent: torch.Tensor, read: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
         frames = self.history + 1
         if fresh:
             self._actions = latent.new_zeros(latent.shape[0], self.history, self.action_dim)
             self._latents = latent[:, None].repeat(1, frames, 1, 1)
+            self._encoded = read[:, None].repeat(1, frames)
         else:
             self._latents = torch.cat([self._latents[:, 1:], latent[:, None]], dim=1)
+            self._encoded = torch.cat([self._encoded[:, 1:], read[:, None]], dim=1)
         if start.any():
             self._latents[start] = latent[start, None].expand(-1, frames, -1, -1)
+            self._encoded[start] = True  # an episode's first frame is always read
             self._actions[start] = 0.0
 
     def history_inputs(self, actions: torch.Tensor) -> TensorDictBase:
@@ -165,6 +180,7 @@ class AEDPolicy(ChunkPolicy):
 
     def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
         model = self.model
+        _check_encoded(self._encoded[rows][:, :: self.interval], type(self).__name__)
         inputs = self.history_inputs(self._actions[rows])
         inputs.update({
             model.keys.history_latent: self._latents[rows][:, :: self.interval],
