@@ -162,14 +162,14 @@ class ChunkPolicy(TensorDictModuleBase):
         """How many steps before a replan the frames it reads lie: the current one only."""
         return range(1)
 
-    def _observe(self, latent: torch.Tensor, read: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
-        """Take in the current frames' latents ``[B, R, c_z]`` (``read``: the envs whose frame was
+    def _observe(self, latent: torch.Tensor, encoded: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
+        """Take in the current frames' latents ``[B, R, c_z]`` (``encoded``: the envs whose frame was
         encoded, the others' rows are zeros; ``start``: envs starting an episode; ``fresh``: all envs are new)."""
-        self._latent, self._latent_read = latent, read
+        self._latent, self._latent_encoded = latent, encoded
 
     def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
         """The planner's inputs for the envs ``rows``."""
-        _check_encoded(self._latent_read[rows], type(self).__name__)
+        _check_encoded(self._latent_encoded[rows], type(self).__name__)
         device = self._latent.device
         return TensorDict(
             {
@@ -192,10 +192,14 @@ class ChunkPolicy(TensorDictModuleBase):
         """
         return torch.stack([(t + lag) % self.execute_steps == 0 for lag in self._frame_lags()]).any(0)
 
-    def _encode(self, td: TensorDictBase, read: torch.Tensor, batch: int) -> torch.Tensor:
-        """Latents ``[B, R, c_z]`` of the frames ``read`` (``bool [B]``); the other rows are zeros.
+    def _encode(self, td: TensorDictBase, read: torch.Tensor, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latents ``[B, R, c_z]`` of the step's frames and which rows hold one (``bool [B]``).
 
-        Raises ``ValueError`` where a frame to read is marked unrendered (``FRAME_RENDERED_KEY`` False).
+        A step where no env reads its frame (``read``, ``bool [B]``) encodes nothing; otherwise every
+        rendered frame is encoded in one call (an env that renders every frame gets its batch encoded as
+        before, bit for bit: convolutions may round differently for another batch size) and the other
+        rows are zeros. Raises ``ValueError`` where a frame to read is marked unrendered
+        (``FRAME_RENDERED_KEY`` False).
         """
         name = type(self).__name__
         image = td.get(self.image_key, None)
@@ -203,21 +207,22 @@ class ChunkPolicy(TensorDictModuleBase):
             raise ValueError(f"{name}: missing image key {self.image_key!r} (uint8 [*B, 3, S, W])")
         image = image.reshape(batch, *image.shape[-3:])
         rendered = td.get(K.FRAME_RENDERED_KEY, None)
-        if rendered is not None:
-            missing = read & ~rendered.reshape(batch).cpu()
-            if missing.any():
-                raise ValueError(
-                    f"{name}: env(s) {missing.nonzero().flatten().tolist()} did not render the frame the policy "
-                    f"reads at this step ({K.FRAME_RENDERED_KEY!r} False): the previous step's "
-                    f"{K.FRAME_REQUEST_KEY!r} was lost or overwritten, or another policy drove the episode"
-                )
+        rendered = torch.ones(batch, dtype=torch.bool) if rendered is None else rendered.reshape(batch).cpu()
+        missing = read & ~rendered
+        if missing.any():
+            raise ValueError(
+                f"{name}: env(s) {missing.nonzero().flatten().tolist()} did not render the frame the policy "
+                f"reads at this step ({K.FRAME_RENDERED_KEY!r} False): the previous step's "
+                f"{K.FRAME_REQUEST_KEY!r} was lost or overwritten, or another policy drove the episode"
+            )
         device = self.action_low.device
-        if read.all():
-            return self.vae.encode(image.to(device))
+        encoded = rendered & read.any()
+        if encoded.all():
+            return self.vae.encode(image.to(device)), encoded
         latent = torch.zeros(batch, self.vae.latent_tokens(image.shape[-1]), self.vae.latent_channels, device=device)
-        if read.any():
-            latent[read.to(device)] = self.vae.encode(image[read].to(device))
-        return latent
+        if encoded.any():
+            latent[encoded.to(device)] = self.vae.encode(image[encoded].to(device))
+        return latent, encoded
 
     def _state(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
         state = td.get(self.state_key).reshape(batch, -1)[rows].float()
@@ -264,9 +269,8 @@ class ChunkPolicy(TensorDictModuleBase):
             self._cursor = torch.zeros(batch, dtype=torch.long)
             self._t = torch.zeros(batch, dtype=torch.long)
         self._t[start] = 0
-        read = self.reads_frame(self._t)
-        latent = self._encode(tensordict, read, batch)
-        self._observe(latent, read, start, fresh)
+        latent, encoded = self._encode(tensordict, self.reads_frame(self._t), batch)
+        self._observe(latent, encoded, start, fresh)
         self._cursor[start] = self.execute_steps
         replan = self._cursor >= self.execute_steps
         if replan.any():

@@ -148,15 +148,15 @@ class AEDPolicy(ChunkPolicy):
         """A replan reads the frames ``0, k, ..., H_h`` steps back."""
         return range(0, self.history + 1, self.interval)
 
-    def _observe(self, latent: torch.Tensor, read: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
+    def _observe(self, latent: torch.Tensor, encoded: torch.Tensor, start: torch.Tensor, fresh: bool) -> None:
         frames = self.history + 1
         if fresh:
             self._actions = latent.new_zeros(latent.shape[0], self.history, self.action_dim)
             self._latents = latent[:, None].repeat(1, frames, 1, 1)
-            self._encoded = read[:, None].repeat(1, frames)
+            self._encoded = encoded[:, None].repeat(1, frames)
         else:
             self._latents = torch.cat([self._latents[:, 1:], latent[:, None]], dim=1)
-            self._encoded = torch.cat([self._encoded[:, 1:], read[:, None]], dim=1)
+            self._encoded = torch.cat([self._encoded[:, 1:], encoded[:, None]], dim=1)
         if start.any():
             self._latents[start] = latent[start, None].expand(-1, frames, -1, -1)
             self._encoded[start] = True  # an episode's first frame is always read

@@ -1,4 +1,6 @@
 """AEDPolicy and the baselines' ChunkPolicy inside real TorchRL rollouts, on a small batched pixel env written here."""
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -84,9 +86,9 @@ class PointPixelEnv(EnvBase):
         torch.manual_seed(seed)
 
 
-def _make_policy(execute_steps=3, **switches):
+def _make_policy(execute_steps=3, cfg=None, **switches):
     torch.manual_seed(0)
-    cfg = get_preset("tiny")
+    cfg = get_preset("tiny") if cfg is None else cfg
     vae = ConvVideoVAE(S, latent_channels=8, width=16, stages=2)
     tokenizer = FASTActionTokenizer.fit(torch.rand(400, D_F) * 2 - 1, vocab_size=64, max_tokens=cfg.max_tokens)
     model = AEDWorldActionModel.from_config(cfg, action_dim=D_F, state_dim=D_S, latent_channels=8,
@@ -302,3 +304,66 @@ def test_deterministic_sampler_starts_from_zero_noise():
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         chunk = policy.sampler.sample(inputs)
     torch.testing.assert_close(chunk, policy.sampler.sample(inputs, torch.zeros_like(chunk)))
+
+
+# -- frames on request ----------------------------------------------------------------------------------
+def _frames_replans_read(n, history, k, steps):
+    """Brute force: the episode steps ``< steps`` whose frame some replan ``r = 0, n, 2n, ...`` reads
+    (``r, r - k, ..., r - history``, clipped at the episode start)."""
+    read = {max(r - lag, 0) for r in range(0, steps + history, n) for lag in range(0, history + 1, k)}
+    return sorted(t for t in read if t < steps)
+
+
+def _read_steps(policy, steps):
+    return policy.reads_frame(torch.arange(steps)).nonzero().flatten().tolist()
+
+
+@pytest.mark.parametrize("n, expected_every", [(10, 2), (8, 4), (7, 1), (12, 4)])
+def test_aed_reads_the_frames_its_replans_sample_at_the_papers_sizes(n, expected_every):
+    cfg = dataclasses.replace(get_preset("tiny"), intervals=8, history=32, horizon=32)  # k = 4
+    policy = _make_policy(execute_steps=n, cfg=cfg)
+    assert policy.interval == 4
+    assert _read_steps(policy, 60) == _frames_replans_read(n, 32, 4, 60) == list(range(0, 60, expected_every))
+
+
+def test_a_chunk_baseline_reads_only_its_replanning_frames():
+    policy = _make_chunk_policy("flow_matching", execute_steps=3)
+    assert _read_steps(policy, 10) == [0, 3, 6, 9]
+    aed = _make_policy(execute_steps=4)  # H_h = 8, k = 2
+    assert _read_steps(aed, 12) == _frames_replans_read(4, 8, 2, 12) == [0, 2, 4, 6, 8, 10]
+
+
+@pytest.mark.parametrize("kind", ["aed", "flow_matching"])
+def test_only_steps_that_read_a_frame_encode_and_the_actions_stay_those_of_every_frame(kind):
+    env = TransformedEnv(PointPixelEnv(lengths=(5, 8)), InitTracker())  # renders every frame, writes no flag
+    policy = _make_any_policy(kind, execute_steps=4)
+    encoded = []
+    encode = policy.vae.encode
+    policy.vae.encode = lambda frames: (encoded.append(frames.shape[0]), encode(frames))[1]
+    torch.manual_seed(0)
+    rollout = env.rollout(14, policy, break_when_any_done=False)
+    is_init = rollout["is_init"].squeeze(-1)
+    steps = torch.zeros(2, 14, dtype=torch.long)  # episode step of each observation
+    for t in range(1, 14):
+        steps[:, t] = torch.where(is_init[:, t], 0, steps[:, t - 1] + 1)
+    reads = policy.reads_frame(steps)
+    # this env renders every frame: a step where some env reads encodes the batch, as before; others nothing
+    assert encoded == [2] * int(reads.any(0).sum()) and len(encoded) < 14
+    assert torch.equal(rollout[K.FRAME_REQUEST_KEY], policy.reads_frame(steps + 1))  # the next step's frame
+    # today's policy: every frame encoded
+    policy.vae.encode = encode
+    policy.reads_frame = lambda t: torch.ones(t.shape, dtype=torch.bool)
+    policy.reset()
+    torch.manual_seed(0)
+    assert torch.equal(env.rollout(14, policy, break_when_any_done=False)["action"], rollout["action"])
+
+
+def test_a_frame_the_policy_reads_but_the_env_did_not_render_is_refused():
+    policy = _make_policy(execute_steps=4)
+    td = TransformedEnv(PointPixelEnv(lengths=(5, 5)), InitTracker()).reset()
+    policy(td.clone())  # the first frames; the request for step 1 is False (k = 2)
+    td.set("is_init", torch.zeros(2, 1, dtype=torch.bool))
+    td.set(K.FRAME_RENDERED_KEY, torch.tensor([True, False]))
+    policy(td.clone())  # step 1: not read, so an unrendered frame is fine
+    with pytest.raises(ValueError, match=r"env\(s\) \[1\] did not render the frame the policy reads"):
+        policy(td.clone())  # step 2 is read
