@@ -28,8 +28,8 @@ class ChunkPlanner(Protocol):
 class ChunkPolicy(TensorDictModuleBase):
     """Predict an ``H``-step chunk, execute the first ``n``, replan; one plan per env.
 
-    Every step encodes the current frame with the frozen VAE. At an episode
-    start (``is_init`` or ``done`` True, the first call, or a new batch size)
+    The frozen VAE encodes the current frames that the policy will read. At an
+    episode start (``is_init`` or ``done`` True, the first call, or a new batch size)
     and after ``n`` executed actions, the envs that need it get a new chunk from
     ``planner.sample`` on a tensordict of ``CURRENT_LATENT_KEY`` ``[n, R, c_z]``,
     ``STATE_KEY`` ``[n, d_s]`` (after ``normalize_state``) and
@@ -47,7 +47,8 @@ class ChunkPolicy(TensorDictModuleBase):
 
     Frames on request: the policy knows which steps' frames it will read (here the replanning steps,
     ``t = 0, n, 2n, ...`` from the episode start; :class:`~aed_rl.modules.AEDPolicy` also the frames of
-    its history) and encodes only those. After each step it writes ``FRAME_REQUEST_KEY``
+    its history; :meth:`reads_frame`) and encodes only at the steps where some env reads one (then
+    every rendered frame of the step, in one call). After each step it writes ``FRAME_REQUEST_KEY``
     (``bool [*B]``) next to the action: whether it will read the next step's frame. The project's envs
     (:mod:`aed_rl.collectors.frame_requests`) render only the requested frames (a reset always renders)
     and mark the others ``FRAME_RENDERED_KEY`` False; a frame the policy reads with that flag False
