@@ -10,17 +10,18 @@ The request is declared in the env's state spec (an input of ``_step``: TorchRL'
 ``ParallelEnv`` pass such keys to their workers) and in its observation spec, where every reset and
 step outputs True: the default for the next step, which a policy overwrites (as TorchRL's
 ``TensorDictPrimer`` does for recurrent states). ``check_env_specs``, rollouts and collectors see an
-ordinary stateful env.
+ordinary stateful env. :class:`RenderEveryFrame` overrides every request (videos).
 """
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
+from torchrl.envs import Transform
 
 from aed_rl.keys import FRAME_RENDERED_KEY, FRAME_REQUEST_KEY
 
-__all__ = ["frame_observation_spec", "frame_state_spec", "frame_requested", "frame_outputs"]
+__all__ = ["RenderEveryFrame", "frame_observation_spec", "frame_state_spec", "frame_requested", "frame_outputs"]
 
 
 def _flag() -> Categorical:
@@ -46,3 +47,23 @@ def frame_requested(tensordict: TensorDictBase) -> bool:
 def frame_outputs(rendered: bool) -> dict:
     """The observation entries of a reset or step: whether it rendered, and the default request (True)."""
     return {FRAME_RENDERED_KEY: torch.tensor(rendered), FRAME_REQUEST_KEY: torch.tensor(True)}
+
+
+class RenderEveryFrame(Transform):
+    """Sets ``FRAME_REQUEST_KEY`` True on every step's input: the env renders every frame whatever the
+    policy asks (e.g. an episode recorded as a video).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from aed_rl.collectors import MetaWorldEnv
+        >>> env = TransformedEnv(MetaWorldEnv("reach-v3", image_size=16, seed=0), RenderEveryFrame())
+        >>> def lazy(td):
+        ...     return td.set("action", torch.zeros(4)).set(FRAME_REQUEST_KEY, torch.tensor(False))
+        >>> env.rollout(3, lazy)["next", "observation", "frame_rendered"].tolist()
+        [True, True, True]
+        >>> env.close()
+    """
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(FRAME_REQUEST_KEY, torch.ones(tensordict.batch_size, dtype=torch.bool))
