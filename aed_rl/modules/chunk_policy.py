@@ -54,6 +54,7 @@ class ChunkPolicy(TensorDictModuleBase):
     and mark the others ``FRAME_RENDERED_KEY`` False; a frame the policy reads with that flag False
     raises ``ValueError``. An env that ignores the request and writes no flag gets the same actions.
     ``request_frames=False`` writes no request (every frame rendered, e.g. for videos).
+    ``examples/frames_on_request.py`` runs it in ``TransformedEnv(env, InitTracker())`` and ``SerialEnv``.
 
     Without ``is_init`` the policy cannot see an auto-reset (TorchRL's
     collectors, ``env.rollout(..., break_when_any_done=False)``) and would
@@ -95,21 +96,6 @@ class ChunkPolicy(TensorDictModuleBase):
         >>> out = policy(td)
         >>> out["action"].shape, out["aed", "plan_step"].tolist(), out["aed", "frame_request"].tolist()
         (torch.Size([2, 4]), [0, 0], [False, False])
-
-        In a TorchRL rollout of a project env, only the replanning steps render:
-
-        >>> from torchrl.envs import InitTracker, TransformedEnv
-        >>> from aed_rl.collectors import MetaWorldEnv
-        >>> env = TransformedEnv(MetaWorldEnv("reach-v3", image_size=16, max_steps=10, seed=0), InitTracker())
-        >>> model = FlowMatchingActionModel(action_dim=4, state_dim=7, latent_channels=8,
-        ...     latent_tokens=vae.latent_tokens(), text_dim=16, model_dim=32, layers=1, heads=2, head_dim=16, horizon=8)
-        >>> policy = ChunkPolicy(FlowMatchingSampler(model, steps=2, cached=False), vae=vae,
-        ...     instruction_encoder=HashingInstructionEncoder(embed_dim=16), execute_steps=4,
-        ...     action_low=-torch.ones(4), action_high=torch.ones(4))
-        >>> rollout = env.rollout(10, policy)
-        >>> rollout["observation", "frame_rendered"].nonzero().flatten().tolist()
-        [0, 4, 8]
-        >>> env.close()
     """
 
     def __init__(

@@ -48,3 +48,12 @@ def test_vae_quality_scores_each_setting_and_caches_its_vae(tmp_path, capsys):
     assert [row.split(" | ")[0] for row in rows] == ["| vae.steps=1", "| vae.steps=2,vae.width=8"]
     assert (tmp_path / "out" / "vae_quality.png").is_file()
     assert len(list((tmp_path / "out").glob("data-*/cache/vae-*"))) == 2  # the runs' stage cache
+
+
+@pytest.mark.render
+@pytest.mark.slow
+def test_frames_on_request_renders_half_the_frames_with_the_same_actions():
+    out = _load("frames_on_request").main(steps=12, image_size=16)
+    assert out["same actions"] and out["rendered every frame"] == 13
+    assert out["rendered on request"] == 7  # t = 0, 2, ..., 12 (n = 4, k = 2)
+    assert all(count < 13 for count in out["rendered per env (SerialEnv)"])
