@@ -165,3 +165,21 @@ def test_frames_on_request_give_the_actions_and_results_of_every_frame(kind, exe
     share = seen[~on["is_init"].squeeze(-1)].float().mean().item()
     assert abs(share - rendered_share) < 0.1, share
     assert torch.equal(on[K.IMAGE_KEY][seen], every[K.IMAGE_KEY][seen]) and not on[K.IMAGE_KEY][~seen].any()
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # TorchRL's own weight-updater deprecations
+def test_a_torchrl_collector_renders_only_the_requested_frames_across_auto_resets():
+    from torchrl.collectors import Collector
+
+    policy = _chunk_policy(True, execute_steps=4)
+    collector = Collector(lambda: TransformedEnv(MetaWorldEnv("reach-v3", image_size=S, max_steps=6, seed=0),
+                                                 InitTracker()), policy, frames_per_batch=10, total_frames=20)
+    try:
+        batch = torch.cat(list(collector))  # 20 steps: episodes of 6 steps, 3 auto-resets, across 2 batches
+        is_init = batch["is_init"].squeeze(-1)
+        assert is_init.nonzero().flatten().tolist() == [0, 6, 12, 18]
+        steps = torch.arange(20) % 6  # episode step of each observation
+        assert torch.equal(batch[K.FRAME_RENDERED_KEY], steps % 4 == 0)
+    finally:
+        collector.shutdown()
