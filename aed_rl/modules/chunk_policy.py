@@ -156,7 +156,7 @@ class ChunkPolicy(TensorDictModuleBase):
 
     def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
         """The planner's inputs for the envs ``rows``."""
-        _check_encoded(self._latent_encoded[rows], type(self).__name__)
+        self._require_encoded(self._latent_encoded[rows])
         device = self._latent.device
         return TensorDict(
             {
@@ -210,6 +210,12 @@ class ChunkPolicy(TensorDictModuleBase):
         if encoded.any():
             latent[encoded.to(device)] = self.vae.encode(image[encoded].to(device))
         return latent, encoded
+
+    def _require_encoded(self, encoded: torch.Tensor) -> None:
+        """Guard: a latent the policy did not encode (its frame was not to be read) never reaches the model."""
+        if not encoded.all():
+            raise RuntimeError(f"{type(self).__name__}: a replan reads a frame the policy did not encode "
+                               "(reads_frame is out of step with the replanning schedule)")
 
     def _state(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
         state = td.get(self.state_key).reshape(batch, -1)[rows].float()
@@ -275,13 +281,6 @@ class ChunkPolicy(TensorDictModuleBase):
         if self.request_frames:
             tensordict.set(K.FRAME_REQUEST_KEY, self.reads_frame(self._t).reshape(shape))
         return tensordict
-
-
-def _check_encoded(encoded: torch.Tensor, name: str) -> None:
-    """Guard: a latent the policy did not encode (its frame was not to be read) never reaches the model."""
-    if not encoded.all():
-        raise RuntimeError(f"{name}: a replan reads a frame the policy did not encode (reads_frame is out of step "
-                           "with the replanning schedule)")
 
 
 def _flatten(items: Sequence) -> list:

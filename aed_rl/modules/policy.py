@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 
 from aed_rl import keys as K
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator
-from aed_rl.modules.chunk_policy import ChunkPolicy, _check_encoded
+from aed_rl.modules.chunk_policy import ChunkPolicy
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.instruction import InstructionEncoder
 from aed_rl.modules.sampler import FlowMatchingSampler
@@ -159,7 +159,7 @@ class AEDPolicy(ChunkPolicy):
             self._encoded = torch.cat([self._encoded[:, 1:], encoded[:, None]], dim=1)
         if start.any():
             self._latents[start] = latent[start, None].expand(-1, frames, -1, -1)
-            self._encoded[start] = True  # an episode's first frame is always read
+            self._encoded[start] = encoded[start, None].expand(-1, frames)
             self._actions[start] = 0.0
 
     def history_inputs(self, actions: torch.Tensor) -> TensorDictBase:
@@ -180,7 +180,7 @@ class AEDPolicy(ChunkPolicy):
 
     def _inputs(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> TensorDictBase:
         model = self.model
-        _check_encoded(self._encoded[rows][:, :: self.interval], type(self).__name__)
+        self._require_encoded(self._encoded[rows][:, :: self.interval])
         inputs = self.history_inputs(self._actions[rows])
         inputs.update({
             model.keys.history_latent: self._latents[rows][:, :: self.interval],

@@ -367,3 +367,12 @@ def test_a_frame_the_policy_reads_but_the_env_did_not_render_is_refused():
     policy(td.clone())  # step 1: not read, so an unrendered frame is fine
     with pytest.raises(ValueError, match=r"env\(s\) \[1\] did not render the frame the policy reads"):
         policy(td.clone())  # step 2 is read
+
+
+@pytest.mark.parametrize("kind", ["aed", "flow_matching"])
+def test_a_latent_the_policy_did_not_encode_never_reaches_the_model(kind):
+    policy = _make_any_policy(kind, execute_steps=4)
+    policy.reads_frame = lambda t: t == 0  # a schedule that forgets the frames of the replans after the first
+    env = TransformedEnv(PointPixelEnv(lengths=(9, 9)), InitTracker())
+    with pytest.raises(RuntimeError, match="a replan reads a frame the policy did not encode"):
+        env.rollout(6, policy)
