@@ -74,18 +74,17 @@ class MetaWorldEnv(EnvBase):
 
         A policy that asks for every other frame, inside TorchRL's rollout:
 
-        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> from torchrl.envs import StepCounter, TransformedEnv
         >>> from aed_rl.keys import FRAME_REQUEST_KEY
-        >>> def every_other(td):
+        >>> def every_other(td):  # asks for the frames of the odd steps
         ...     td["action"] = torch.zeros(4)
-        ...     td[FRAME_REQUEST_KEY] = torch.tensor(td.get("step_count", torch.zeros(1)).item() % 2 == 1)
+        ...     td[FRAME_REQUEST_KEY] = td["step_count"].squeeze(-1) % 2 == 0
         ...     return td
-        >>> from torchrl.envs import StepCounter
         >>> td = TransformedEnv(env, StepCounter()).rollout(4, every_other)
-        >>> td["next", "observation", "frame_rendered"].tolist()
-        [False, True, False, True]
+        >>> td["next", "observation", "frame_rendered"].tolist()  # steps 1, 2, 3, 4
+        [True, False, True, False]
         >>> td["next", "observation", "image"].flatten(1).amax(-1).gt(0).tolist()
-        [False, True, False, True]
+        [True, False, True, False]
         >>> env.close()
     """
 
