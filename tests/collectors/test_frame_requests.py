@@ -183,3 +183,24 @@ def test_a_torchrl_collector_renders_only_the_requested_frames_across_auto_reset
         assert torch.equal(batch[K.FRAME_RENDERED_KEY], steps % 4 == 0)
     finally:
         collector.shutdown()
+
+
+@pytest.mark.slow
+def test_a_batched_evaluation_with_frame_requests_is_that_of_every_frame_and_its_videos_have_every_frame(tmp_path):
+    """Requests and batching together: ``evaluate(envs=2)`` of a requesting AED policy gives the records of
+    the same policy rendering every frame, and the recorded episode's video has no unrendered (black) frame."""
+    import imageio.v3 as iio
+
+    from aed_rl.collectors import evaluate
+
+    def run(request_frames, out):
+        policy = _aed_policy(request_frames, execute_steps=4)
+        return evaluate(policy, "reach-v3", 3, out_dir=out, max_steps=12, envs=2, video_episodes=1, progress=False,
+                        env_kwargs={"image_size": S})["records"]
+
+    on, every = run(True, tmp_path / "on"), run(False, tmp_path / "every")
+    strip = lambda records: [{k: v for k, v in r.items() if k != "video"} for r in records]  # noqa: E731
+    assert strip(on) == strip(every) and all(r["error"] is None for r in on)
+    (video,) = [tmp_path / "on" / "videos" / r["video"].split("/")[-1] for r in on if r["video"]]
+    frames = iio.imread(video, index=None)  # [F, H, W, 3]: MP4 with the [video] extra, else a GIF
+    assert len(frames) >= 12 and all(frame.mean() > 10 for frame in frames)
