@@ -49,7 +49,9 @@ case "$cmd" in
     install_system_packages
     setup_python
     # pytest's exit 5 (no tests collected) is a failure too.
-    "$VENV/bin/python" -m pytest "$@"
+    # Two test processes of one torch thread each: the suite's pace on a 2-core machine
+    # (AED_TEST_PROCESSES=0 runs it in this process).
+    OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" "$VENV/bin/python" -m pytest -n "${AED_TEST_PROCESSES:-2}" "$@"
     ;;
   demo)
     install_system_packages

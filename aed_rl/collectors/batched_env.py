@@ -81,7 +81,8 @@ class BatchedEnv(EnvBase):
     """``num_envs`` envs built by ``make`` (unbatched, identical specs) as one env of batch size ``[num_envs]``.
 
     Args:
-        make: builds one env (called again to rebuild a slot's env after it raised).
+        make: builds one env: slot 0's at construction, the others' at their first reset, and again after a
+            slot's env raised (a build that raises at a reset fails that episode).
         num_envs: slots N.
         episodes: the queue of episodes; ``None`` resets slots without reseeding, forever.
         max_steps: truncate a slot's episode after this many steps (``None``: the env's own limit only).
@@ -98,7 +99,8 @@ class BatchedEnv(EnvBase):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"BatchedEnv: num_envs must be an int >= 1, got {num_envs!r}")
         self._make = make
-        self.envs = [make() for _ in range(num_envs)]
+        # the other slots' envs are built at their first reset, where a failure ends the episode it was for
+        self.envs: list[EnvBase | None] = [make()] + [None] * (num_envs - 1)
         first = self.envs[0]
         if first.batch_size != torch.Size([]):
             raise ValueError(f"BatchedEnv: make must build unbatched envs, got batch_size {list(first.batch_size)}")
@@ -114,14 +116,16 @@ class BatchedEnv(EnvBase):
         self.errors: list[str | None] = [None] * num_envs
         self.reset_failures: list[tuple[EpisodeStart, str]] = []
         self._idle = [False] * num_envs
-        self._last: list[TensorDictBase | None] = [None] * num_envs
+        #: each slot's last observation (before its first reset: the spec's zeros)
+        self._last: list[TensorDictBase] = [first.observation_spec.zero() for _ in range(num_envs)]
 
     def _rebuild(self, slot: int) -> None:
+        """Drop ``slot``'s env (it raised); its next reset builds a new one."""
         try:
             self.envs[slot].close()
         except Exception:  # noqa: BLE001 — an env that just raised may not close cleanly either
             pass
-        self.envs[slot] = self._make()
+        self.envs[slot] = None
 
     def _done_flags(self, done: bool) -> dict[str, torch.Tensor]:
         flag = torch.tensor([done])
@@ -137,12 +141,15 @@ class BatchedEnv(EnvBase):
                     return self._frozen(slot, done=False)
                 episode = self._queue.popleft()
             try:
+                if self.envs[slot] is None:
+                    self.envs[slot] = self._make()
                 env = self.envs[slot]
                 if episode is not None:
                     env.set_seed(episode.seed)
                 out = env.reset()
             except Exception as err:  # noqa: BLE001 — the episode fails, the slot goes on
-                self._rebuild(slot)
+                if self.envs[slot] is not None:
+                    self._rebuild(slot)
                 if episode is None:
                     raise
                 self.reset_failures.append((episode, error_message(err)))
@@ -204,12 +211,14 @@ class BatchedEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         """Seed slot ``i``'s env with ``seed + i`` (queued episodes bring their own seeds)."""
         for slot, env in enumerate(self.envs):
-            env.set_seed(None if seed is None else seed + slot)
+            if env is not None:
+                env.set_seed(None if seed is None else seed + slot)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self.envs:
             try:
-                env.close()
+                if env is not None:
+                    env.close()
             except Exception:  # noqa: BLE001 — close every slot
                 pass
         super().close(raise_if_closed=raise_if_closed)

@@ -193,8 +193,15 @@ def _run_job(job: _Job, policy: nn.Module | Callable[[str], Policy], env_factory
     task_policy = _policy_for(policy, job.task)
     queue = [EpisodeStart(evaluation_seed(job.seed, job.task, e), job.video_dir is not None and e < job.video_episodes,
                           key=e) for e in job.episodes]
+    built = []
+    while queue and not built:  # an env that does not build fails the episode it was built for, as sequentially
+        try:
+            built = [_task_env(job.task, job.task_set_seed, job.max_steps, env_factory, job.env_kwargs)]
+        except Exception as err:  # noqa: BLE001
+            yield _failed(job.task, queue.pop(0), error_message(err))
+    if not queue:
+        return
     try:
-        built = [_task_env(job.task, job.task_set_seed, job.max_steps, env_factory, job.env_kwargs)]
         limit = built[0][1]
 
         def make() -> EnvBase:  # the env built to read the limit first, then new ones

@@ -175,3 +175,24 @@ def test_batched_video_episodes_keep_every_frame(tmp_path):
     videos = [r["video"] for r in out["records"]]
     assert videos[0] and videos[1] and videos[2] is None
     assert all((tmp_path / "videos" / v.split("/")[-1]).stat().st_size > 0 for v in videos[:2])
+
+
+def test_an_env_that_does_not_build_fails_only_the_episode_it_was_built_for():
+    """As sequentially: the first env raising at construction fails episode 0; the others run on rebuilt envs,
+    whichever slot a failing build belongs to."""
+    from aed_rl.collectors import make_env
+
+    for fail_at in (1, 2):  # the env evaluate builds first, then a slot's own
+        calls = []
+
+        def factory(task, **kw):
+            calls.append(1)
+            if len(calls) == fail_at:
+                raise RuntimeError("mujoco.FatalError: simulated instability")
+            return make_env(task, **kw)
+
+        out = evaluate(make_expert, "point_mass-easy", 3, max_steps=3, progress=False, envs=2,
+                       env_kwargs={"image_size": 8}, env_factory=factory)
+        errors = [r["error"] for r in out["records"]]
+        assert sum(e is not None for e in errors) == 1 and "instability" in next(e for e in errors if e), errors
+        assert [r["episode"] for r in out["records"]] == [0, 1, 2]
