@@ -59,13 +59,13 @@ def one_line(text: str) -> str:
     a role ``:class:`~a.B``` becomes ``B`` (``a.B`` without the tilde), a literal ````x```` becomes ``x``.
 
     Examples:
-        >>> one_line("the :class:`~aed_rl.data.HistoryDropout` rate (paper App. D.2). More.")
-        'the HistoryDropout rate (paper App. D.2).'
+        >>> one_line("the :class:`~aed_rl.data.HistoryDropout` rate (paper App. H.2). More.")
+        'the HistoryDropout rate (paper App. H.2).'
     """
     text = _ROLE.sub(lambda m: m.group(1).rsplit(".", 1)[-1] if "~" in m.group(0) else m.group(1), text)
     text = " ".join(text.replace("``", "").split())
     depth = 0
-    for i, char in enumerate(text):  # the first full stop outside parentheses ("(paper App. D.2)" runs on)
+    for i, char in enumerate(text):  # the first full stop outside parentheses ("(paper App. H.2)" runs on)
         depth += (char == "(") - (char == ")")
         if char == "." and depth == 0 and text[i + 1: i + 2] in ("", " "):
             return text[: i + 1]

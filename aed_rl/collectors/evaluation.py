@@ -36,6 +36,7 @@ import math
 import time
 import warnings
 import zlib
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import as_completed
 from contextlib import ExitStack
@@ -318,7 +319,9 @@ def evaluate(
             each episode exactly what :func:`run_episode` gives it.
         progress: show a tqdm progress bar.
         resume: skip the episodes that ``out_dir``'s ``episodes.jsonl`` already holds (same
-            settings, else ``ValueError``), and count the wall time they took in ``seconds``.
+            settings, else ``ValueError``), and count the wall time they took in ``seconds``. With
+            ``envs > 1`` a task not finished runs again from its first episode (its batches'
+            noise depends on which episodes share them), so the results equal an uninterrupted run's.
             Without it, an ``out_dir`` whose log holds episodes is refused.
         env_kwargs: more keyword arguments of ``env_factory`` (e.g. ``image_size``).
         policy_settings: which policy this is and how it was set up when that is not its default (e.g.
@@ -374,6 +377,8 @@ def evaluate(
                 raise ValueError(f"{log.path} holds {earlier} episodes of an earlier evaluation: resume it "
                                  "(--resume, resume=True) or evaluate into another out dir (--out)")
         logged, earlier_seconds = log.load() if resume else ([], 0.0)
+        if envs > 1:  # a task's episodes share batches, so its episodes depend on one another
+            logged = _whole_tasks(logged, episodes_per_task)
         if log is not None:
             log.start(logged, earlier_seconds)
         records = [EpisodeRecord(**record) for record in logged]
@@ -381,9 +386,10 @@ def evaluate(
         remaining = {task: [e for e in range(episodes_per_task) if (task, e) not in done] for task in tasks}
         video_dir = str(Path(out_dir) / "videos") if video_episodes else None
         # One env per job (a Meta-World env takes ~1 s to build): in-process, one job per task; with
-        # workers, about four jobs per worker so that they finish together.
+        # workers, about four jobs per worker so that they finish together. A batch (envs > 1) runs a
+        # whole task, so its episodes do not depend on the number of workers.
         left = sum(map(len, remaining.values()))
-        chunk = episodes_per_task if workers == 1 else max(envs, math.ceil(left / (4 * workers)))
+        chunk = episodes_per_task if workers == 1 or envs > 1 else math.ceil(left / (4 * workers))
         chunk = max(1, min(episodes_per_task, chunk))
         jobs = [_Job(task, tuple(episodes[i:i + chunk]), seed, task_set_seed, max_steps,
                      settings["env_kwargs"], video_episodes, video_dir)
@@ -406,6 +412,13 @@ def evaluate(
             bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
         seconds = earlier_seconds + time.perf_counter() - start
         return _summary(records, tasks, episodes_per_task, settings, workers, envs, seconds, out_dir)
+
+
+def _whole_tasks(records: list[dict], episodes_per_task: int) -> list[dict]:
+    """The logged ``records`` of the tasks whose every episode is logged (a batched evaluation resumes
+    the others from their first episode, as an uninterrupted one ran them)."""
+    logged = Counter(record["task"] for record in records)
+    return [record for record in records if logged[record["task"]] == episodes_per_task]
 
 
 def _summary(records: list[EpisodeRecord], tasks: list[str], episodes_per_task: int, settings: dict,

@@ -1,6 +1,8 @@
 """Meta-World v3 tasks as TorchRL envs with two rendered camera views."""
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
@@ -107,17 +109,14 @@ class MetaWorldEnv(EnvBase):
             raise ValueError(f"MetaWorldEnv: post_success_steps must be an int >= 0, got {post_success_steps!r}")
         super().__init__(batch_size=torch.Size([]))
         select_mujoco_gl()  # before the first `import mujoco`
-        import metaworld
-
         from aed_rl.collectors.cameras import CameraRig
 
         self.task = task
         self.instruction = METAWORLD_INSTRUCTIONS[task]
         self.max_steps = max_steps
         self.post_success_steps = post_success_steps
-        benchmark = metaworld.MT1(task, seed=task_set_seed)
-        self._variations = benchmark.train_tasks
-        self._sim = benchmark.train_classes[task]()
+        simulator, self._variations = task_variations(task, task_set_seed)
+        self._sim = simulator()
         self._sim.set_task(self._variations[0])
         self._sim.max_path_length = max_steps + 1  # truncation is ours; never let Meta-World raise
         self._rig = CameraRig(self._sim.model, cameras, image_size, flip=_UPSIDE_DOWN)
@@ -207,3 +206,17 @@ class MetaWorldEnv(EnvBase):
         self._rig.close()
         self._sim.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+@functools.lru_cache(maxsize=None)
+def task_variations(task: str, task_set_seed: int) -> tuple[type, tuple]:
+    """The simulator class of ``task`` and the 50 goal variations of ``metaworld.MT1(task, seed=task_set_seed)``.
+
+    Drawn once per process and task: Meta-World builds a simulator and resets it 50 times to draw them
+    (~1.5 s, more than half of building an env), and a batched evaluation builds several envs of a task.
+    """
+    select_mujoco_gl()  # before the first `import mujoco`
+    import metaworld
+
+    benchmark = metaworld.MT1(task, seed=task_set_seed)
+    return benchmark.train_classes[task], tuple(benchmark.train_tasks)

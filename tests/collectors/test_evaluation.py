@@ -1,4 +1,5 @@
 """evaluate(): real Meta-World / dm_control rollouts of scripted experts and an untrained AEDPolicy."""
+import functools
 import json
 import os
 
@@ -49,6 +50,28 @@ def _make_raising_env_factory(error):
         return TransformedEnv(make_env(task, **kwargs), _RaiseAtStep(error))
 
     return factory
+
+
+class _EndOnHighAction(Transform):
+    """Ends an episode in success when the action's first component exceeds 0.8: a random policy's
+    episodes then last a random number of steps, set by the policy's noise."""
+
+    def _step(self, tensordict, next_tensordict):
+        high = tensordict.get(K.ACTION_KEY)[..., :1] > 0.8
+        next_tensordict.set(K.SUCCESS_KEY, high.squeeze(-1))
+        for key in ("terminated", "done"):
+            next_tensordict.set(key, next_tensordict.get(key) | high)
+        return next_tensordict
+
+
+class _RandomPolicy(torch.nn.Module):
+    def forward(self, td):
+        return td.set(K.ACTION_KEY, torch.rand(*td.batch_size, 2) * 2 - 1)
+
+
+def _coin_env(task, error=None, **kwargs):
+    env = TransformedEnv(make_env(task, **kwargs), _EndOnHighAction())
+    return env.append_transform(_RaiseAtStep(error, episode=2, step=1)) if error else env
 
 
 def _make_tiny_policy(task="reach-v3", execute_steps=4):
@@ -209,6 +232,22 @@ class TestEvaluate:
         with pytest.raises(ValueError, match=f"{log} holds 4 episodes of an earlier evaluation: resume it"):
             evaluate(**(args | dict(episodes_per_task=1)), out_dir=log.parent)
         assert len(log.read_text().splitlines()) == 1 + 4
+
+    def test_an_interrupted_batched_evaluation_resumes_with_the_episodes_an_uninterrupted_one_gives(self, tmp_path):
+        # a batch's noise depends on which episodes share it: an unfinished task runs again from its first episode
+        args = dict(policy=_RandomPolicy(), tasks="point_mass-easy", episodes_per_task=6, env_kwargs=SMALL,
+                    max_steps=30, envs=2, progress=False)
+        whole = evaluate(**args, out_dir=tmp_path / "whole", env_factory=_coin_env)
+        assert len({r["length"] for r in whole["records"]}) > 1  # the noise sets the episodes' lengths
+        log = tmp_path / "resumed" / EPISODE_LOG_NAME
+        with pytest.raises(KeyboardInterrupt):  # a kill during a slot's second episode
+            evaluate(**args, out_dir=log.parent, env_factory=functools.partial(_coin_env, error=KeyboardInterrupt))
+        assert 1 + 1 <= len(log.read_text().splitlines()) < 1 + 6
+        resumed = evaluate(**args, out_dir=log.parent, env_factory=_coin_env, resume=True, workers=2)
+        fields = ("task", "episode", "seed", "success", "length")
+        assert [{k: r[k] for k in fields} for r in resumed["records"]] == [{k: r[k] for k in fields}
+                                                                          for r in whole["records"]]
+        assert len(log.read_text().splitlines()) == 1 + 6
 
     def test_a_second_evaluation_into_a_busy_out_dir_is_refused(self, tmp_path):
         from aed_rl.files import DirectoryBusy, exclusive_directory

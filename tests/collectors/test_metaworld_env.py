@@ -74,6 +74,19 @@ def test_seeded_variations():
     assert not torch.equal(first[0], first[1])  # a new variation per reset
 
 
+def test_the_variations_are_drawn_once_per_task_and_are_metaworlds_own():
+    import metaworld
+
+    from aed_rl.collectors.metaworld_env import task_variations
+
+    MetaWorldEnv("reach-v3", image_size=8).close()
+    hits = task_variations.cache_info().hits
+    MetaWorldEnv("reach-v3", image_size=8).close()
+    assert task_variations.cache_info().hits == hits + 1
+    _, cached = task_variations("reach-v3", 0)
+    assert [t.data for t in cached] == [t.data for t in metaworld.MT1("reach-v3", seed=0).train_tasks]
+
+
 def test_expert_succeeds_and_done_comes_after_post_success_steps():
     env = MetaWorldEnv("reach-v3", image_size=8, post_success_steps=3, seed=0)
     td = env.rollout(500, MetaWorldExpert("reach-v3"), break_when_any_done=True)

@@ -4,7 +4,7 @@
 :func:`~aed_rl.trainers.deployment.build_world_model` with every switch of its ``SWITCHES``), trained by
 :func:`~aed_rl.objectives.make_aed_loss` (flow matching of video and actions + MT, after the
 ``ablation``), deployed as an :class:`~aed_rl.modules.AEDPolicy` that aggregates its live history as
-training did (``deployment["aggregation"]``, App. D.2) and gets the FAST tokenizer when its model looks up
+training did (``deployment["aggregation"]``, App. H.2) and gets the FAST tokenizer when its model looks up
 dictionary rows by ids.
 
 Its windows gather the history and future latents, the history's dictionary input (token ids, or
