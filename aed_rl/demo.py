@@ -9,8 +9,10 @@ Every stage is cached under the work directory (the dataset by its
 collection settings, the stages by their fingerprints, the trained model by
 its config), so a second ``aed-rl demo`` only re-evaluates. ``--quick`` is a
 smoke run of a few minutes (finite numbers and a table; success not
-expected). The default settings are those of the shipped ``demo_cpu`` config
-(``aed_rl/configs/demo_cpu.toml``).
+expected). The model and its budget are those of the shipped ``demo_cpu`` config
+(``aed_rl/configs/demo_cpu.toml``, the experiments' base) with :data:`DEMO_OVERRIDES`, the
+best setting measured in ``docs/results.md``: the proprio also on every action token and
+history dropout 0.5.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from aed_rl.experiments import DatasetSpec, EvalSpec, collect_dataset, evaluate_
 from aed_rl.trainers.overrides import apply_overrides, config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
-__all__ = ["DemoSettings", "DEMO", "QUICK", "demo_config", "run_demo"]
+__all__ = ["DemoSettings", "DEMO", "DEMO_OVERRIDES", "QUICK", "demo_config", "run_demo"]
 
 
 @dataclass(frozen=True)
@@ -42,9 +44,10 @@ class DemoSettings:
     collect_max_steps: int = 200  # the experts need ~70 steps: a failed attempt then costs 200, not 500
 
 
-#: Four MT10 tasks that share reaching/pushing skills; the goal is in the proprio. drawer-close-v3 is
-#: left out: with 2x2 latent tokens per view it reached 20-40 % at this budget (the handle is not in the proprio).
-DEMO = DemoSettings(tasks=("reach-v3", "button-press-topdown-v3", "window-close-v3", "door-open-v3"),
+#: Five MT10 tasks, one of them a grasp task (push-v3: the puck's goal is in the proprio, the puck only in
+#: the frames); the others share reaching and pulling skills with it.
+DEMO = DemoSettings(tasks=("push-v3", "button-press-topdown-v3", "window-close-v3", "door-open-v3",
+                           "drawer-open-v3"),
                     episodes_per_task=15, eval_episodes=10, eval_max_steps=200)
 QUICK = DemoSettings(tasks=("reach-v3", "window-close-v3"), episodes_per_task=3, eval_episodes=2,
                      eval_max_steps=60)
@@ -55,8 +58,13 @@ DEMO_MODEL = dict(model_dim=128, video_dim=128, layers=2, heads=4, head_dim=32, 
                   max_tokens=16, execute_steps=8, euler_steps=10)
 
 
+#: What the demo changes in ``demo_cpu``: the state on the action tokens and history dropout
+#: (``docs/results.md`` sections 2 and 10: the model otherwise copies its action history and ignores the goal).
+DEMO_OVERRIDES = ("model.state_conditioning=token+actions", "history_dropout=0.5")
+
+
 def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False) -> TrainConfig:
-    """The demo's training config (``run_dir`` is filled in by :func:`run_demo`)."""
+    """The demo's training config, ``demo_cpu`` with :data:`DEMO_OVERRIDES` (``run_dir`` is filled in by :func:`run_demo`)."""
     cfg = TrainConfig(
         dataset=str(dataset), run_dir=str(Path(workdir) / "run"), preset="cpu", model=dict(DEMO_MODEL),
         loss=LossConfig(), optim=OptimConfig(steps=1000, batch_size=32, lr=3e-4, ema_decay=0.995),
@@ -66,7 +74,7 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
     if quick:
         cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
                           vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=20, batch_size=16))
-    return cfg
+    return apply_overrides(cfg, DEMO_OVERRIDES)
 
 
 def _stage(name: str, timings: dict, fn: Callable):

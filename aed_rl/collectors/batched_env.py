@@ -19,8 +19,9 @@ that raises fails the whole batch. Here:
   and the other slots go on; a reset that raises is logged in
   :attr:`BatchedEnv.reset_failures` and the slot takes the next episode;
 - a slot whose queue is empty goes idle: it is not stepped again, reports
-  ``done=False`` and its last observation (so it is never reset and costs a
-  policy row, not a simulator step);
+  ``done=False`` and its last observation, its frame marked rendered (so it
+  is never reset and costs a policy row, not a simulator step, and a policy
+  that reads frames on request does not refuse it);
 - an episode flagged ``every_frame`` gets its action without
   :data:`~aed_rl.keys.FRAME_REQUEST_KEY`, so an env that honours frame
   requests renders every frame of it (videos).
@@ -51,7 +52,7 @@ from tensordict import LazyStackedTensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, TransformedEnv
 
-from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
+from aed_rl.keys import ACTION_KEY, FRAME_RENDERED_KEY, FRAME_REQUEST_KEY
 
 __all__ = ["BatchedEnv", "EpisodeStart", "EpisodeEnd", "batched_rollouts", "error_message"]
 
@@ -159,9 +160,13 @@ class BatchedEnv(EnvBase):
             return out
 
     def _frozen(self, slot: int, done: bool) -> TensorDictBase:
-        """The slot's last observation with done flags ``done`` and zero reward."""
+        """The slot's last observation with done flags ``done`` (an idle slot's frame marked rendered)."""
         out = self._last[slot].clone()
         out.update(self._done_flags(done))
+        if self._idle[slot] and FRAME_RENDERED_KEY in out.keys(True):
+            # an idle slot runs no episode and nothing of it is kept: a policy that reads its frame
+            # (e.g. at the is_init of its last reset) must not find it unrendered
+            out.set(FRAME_RENDERED_KEY, torch.ones_like(out.get(FRAME_RENDERED_KEY)))
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

@@ -195,7 +195,9 @@ def test_a_batched_evaluation_with_frame_requests_is_that_of_every_frame_and_its
 
     def run(request_frames, out):
         policy = _aed_policy(request_frames, execute_steps=4)
-        return evaluate(policy, "reach-v3", 3, out_dir=out, max_steps=12, envs=2, video_episodes=1, progress=False,
+        # 11 steps: an episode's last frame is not read (odd t), and the slot that idles after it starts
+        # no episode, so the policy must not ask it for a frame
+        return evaluate(policy, "reach-v3", 3, out_dir=out, max_steps=11, envs=2, video_episodes=1, progress=False,
                         env_kwargs={"image_size": S})["records"]
 
     on, every = run(True, tmp_path / "on"), run(False, tmp_path / "every")
@@ -203,4 +205,4 @@ def test_a_batched_evaluation_with_frame_requests_is_that_of_every_frame_and_its
     assert strip(on) == strip(every) and all(r["error"] is None for r in on)
     (video,) = [tmp_path / "on" / "videos" / r["video"].split("/")[-1] for r in on if r["video"]]
     frames = iio.imread(video, index=None)  # [F, H, W, 3]: MP4 with the [video] extra, else a GIF
-    assert len(frames) >= 12 and all(frame.mean() > 10 for frame in frames)
+    assert len(frames) >= 11 and all(frame.mean() > 10 for frame in frames)

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from aed_rl.demo import demo_config
+from aed_rl.demo import DEMO_OVERRIDES, demo_config
 from aed_rl.trainers import TrainConfig, load_config
 
 CONFIGS = Path(__file__).parents[2] / "aed_rl" / "configs"
@@ -14,9 +14,10 @@ def test_every_config_file_loads_and_validates(name):
     assert cfg.dataset == "data/x" and cfg.model_config().history % cfg.model_config().intervals == 0
 
 
-def test_demo_config_file_matches_the_demo():
-    from_file = load_config(TrainConfig, CONFIGS / "demo_cpu.toml", ["dataset=d", "run_dir=r"])
+def test_demo_config_is_the_config_file_with_the_demo_overrides():
+    from_file = load_config(TrainConfig, CONFIGS / "demo_cpu.toml", ["dataset=d", "run_dir=r", *DEMO_OVERRIDES])
     assert from_file == demo_config("w", "d").replace(run_dir="r")
+    assert from_file.history_dropout == 0.5 and from_file.model_switches()["state_conditioning"] == "token+actions"
 
 
 def test_overrides_reach_nested_sections_and_ablations():
