@@ -9,10 +9,10 @@ Every stage is cached under the work directory (the dataset by its
 collection settings, the stages by their fingerprints, the trained model by
 its config), so a second ``aed-rl demo`` only re-evaluates. ``--quick`` is a
 smoke run of a few minutes (finite numbers and a table; success not
-expected). The model and its budget are those of the shipped ``demo_cpu`` config
-(``aed_rl/configs/demo_cpu.toml``, the experiments' base) with :data:`DEMO_OVERRIDES`, the
-best setting measured in ``docs/results.md``: the proprio also on every action token and
-history dropout 0.5.
+expected). The model is that of the shipped ``demo_cpu`` config
+(``aed_rl/configs/demo_cpu.toml``, the experiments' base) with :data:`DEMO_OVERRIDES`: the
+best setting measured in ``docs/results.md`` (the proprio also on every action token, history
+dropout 0.5), two torch threads and the training steps they buy in the same time.
 """
 from __future__ import annotations
 
@@ -41,13 +41,13 @@ class DemoSettings:
     image_size: int = 64
     seed: int = 0
     eval_workers: int = 2
+    eval_envs: int = 4  # envs per worker in lockstep, one policy call for all (docs/benchmarks.md)
     collect_max_steps: int = 200  # the experts need ~70 steps: a failed attempt then costs 200, not 500
 
 
-#: Five MT10 tasks, one of them a grasp task (push-v3: the puck's goal is in the proprio, the puck only in
-#: the frames); the others share reaching and pulling skills with it.
-DEMO = DemoSettings(tasks=("push-v3", "button-press-topdown-v3", "window-close-v3", "door-open-v3",
-                           "drawer-open-v3"),
+#: Five MT10 tasks, one of them a grasp task (push-v3: its goal is in the proprio, the puck only in the
+#: frames, 2x2 latent tokens per view); the other four share reaching, pushing and pulling skills.
+DEMO = DemoSettings(tasks=("push-v3", "door-open-v3", "drawer-close-v3", "window-open-v3", "window-close-v3"),
                     episodes_per_task=15, eval_episodes=10, eval_max_steps=200)
 QUICK = DemoSettings(tasks=("reach-v3", "window-close-v3"), episodes_per_task=3, eval_episodes=2,
                      eval_max_steps=60)
@@ -59,8 +59,10 @@ DEMO_MODEL = dict(model_dim=128, video_dim=128, layers=2, heads=4, head_dim=32, 
 
 
 #: What the demo changes in ``demo_cpu``: the state on the action tokens and history dropout
-#: (``docs/results.md`` sections 2 and 10: the model otherwise copies its action history and ignores the goal).
-DEMO_OVERRIDES = ("model.state_conditioning=token+actions", "history_dropout=0.5")
+#: (``docs/results.md`` sections 2 and 10: the model otherwise copies its action history and ignores the goal),
+#: two torch threads (the demo trains alone on the machine: 1.22x the samples/s of one thread on 2 cores)
+#: and the steps that buys in the same time.
+DEMO_OVERRIDES = ("model.state_conditioning=token+actions", "history_dropout=0.5", "threads=2", "optim.steps=1300")
 
 
 def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False) -> TrainConfig:
@@ -71,10 +73,11 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
         vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=200, batch_size=32),
         features=FeatureConfig(target_encoder="conv", target_dim=32, target_stages=5), threads=1, log_every=25,
     )
-    if quick:
-        cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4),
+    cfg = apply_overrides(cfg, DEMO_OVERRIDES)
+    if quick:  # a smoke run, which may share the cores (the test suite)
+        cfg = cfg.replace(optim=OptimConfig(steps=40, batch_size=16, lr=3e-4), threads=1,
                           vae=VAEConfig(latent_channels=16, width=8, stages=5, steps=20, batch_size=16))
-    return apply_overrides(cfg, DEMO_OVERRIDES)
+    return cfg
 
 
 def _stage(name: str, timings: dict, fn: Callable):
@@ -120,5 +123,6 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
 
 def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
     spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed,
-                    settings.eval_workers)
-    return evaluate_checkpoint(checkpoint, spec, run_dir / "eval")
+                    settings.eval_workers, settings.eval_envs)
+    out_dir = run_dir / f"eval-{spec.key()}"  # keyed as an experiment's: other settings evaluate anew
+    return dict(evaluate_checkpoint(checkpoint, spec, out_dir), eval_dir=str(out_dir))

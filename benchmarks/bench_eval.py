@@ -4,9 +4,11 @@ Two policies — the scripted experts and an untrained :class:`AEDPolicy` at a
 preset (default ``cpu``, built with ``AEDWorldActionModel.from_config``, K=10
 Euler steps, replanning every 10 steps). ``--mode batched`` (default): all in
 this process with one torch thread, the expert sequentially (``envs=1``: the
-rate of collecting its demonstrations) and the AED policy sequentially and
-with ``envs`` = 2, 4, 8, 16 envs in lockstep (one policy call per step), each
-run's rate as a ratio to the expert's. ``--mode workers``: the earlier table,
+rate of collecting its demonstrations), the AED policy rendering and encoding
+every frame sequentially (the evaluation loop before frames on request and
+batching), and the AED policy with frames on request, sequentially and with
+``envs`` = 2, 4, 8, 16 envs in lockstep (one policy call per step), each run's
+rate as a ratio to the expert's. ``--mode workers``: the earlier table,
 in-process with 1 and 2 torch threads and in 2 worker processes. Wall time
 includes building the envs (and, for workers, spawning them). Prints a
 Markdown table:
@@ -50,8 +52,9 @@ from aed_rl.modules import (
 )
 
 
-def untrained_policy(preset: str, task: str) -> AEDPolicy:
-    """An ``AEDPolicy`` with random weights at ``preset`` for ``task``'s env (4-D actions)."""
+def untrained_policy(preset: str, task: str, request_frames: bool = True) -> AEDPolicy:
+    """An ``AEDPolicy`` with random weights at ``preset`` for ``task``'s env (4-D actions);
+    ``request_frames=False``: every frame rendered and encoded, as before frames on request."""
     torch.manual_seed(0)
     cfg = get_preset(preset)
     vae = ConvVideoVAE(cfg.image_size, latent_channels=16).freeze()
@@ -66,7 +69,7 @@ def untrained_policy(preset: str, task: str) -> AEDPolicy:
     return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=aggregator,
                      instruction_encoder=HashingInstructionEncoder(embed_dim=64), history=cfg.history,
                      execute_steps=cfg.execute_steps, steps=cfg.euler_steps, action_low=-torch.ones(4),
-                     action_high=torch.ones(4))
+                     action_high=torch.ones(4), request_frames=request_frames)
 
 
 def cost_split(stats: pstats.Stats, seconds: float, steps: int) -> str:
@@ -124,12 +127,16 @@ def main() -> None:
     policies = {}
     if "expert" in chosen:
         policies["scripted expert"] = make_expert
+    before = f"{aed}, every frame"
     if "aed" in chosen:
+        if args.mode == "batched":
+            policies[before] = untrained_policy(args.preset, tasks[0], request_frames=False)
         policies[aed] = untrained_policy(args.preset, tasks[0])
     if args.mode == "batched":  # (label, workers, threads, envs)
         runs = {name: [(f"in-process, envs={n}", 1, 1, n) for n in map(int, args.envs.split(","))]
                 for name in policies}
-        runs.get("scripted expert", [])[:] = [("in-process, envs=1", 1, 1, 1)]
+        for name in ("scripted expert", before):  # the expert's collection rate; the loop before issue 20
+            runs.get(name, [])[:] = [("in-process, envs=1", 1, 1, 1)]
     else:
         runs = {name: [("in-process, 1 thread", 1, 1, 1), ("in-process, 2 threads", 1, 2, 1),
                        ("2 workers x 1 thread", 2, 1, 1)] for name in policies}

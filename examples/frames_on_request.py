@@ -17,8 +17,7 @@ import torch
 from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 
 from aed_rl import keys as K
-from aed_rl.collectors import MetaWorldEnv
-from aed_rl.collectors.frame_requests import RenderEveryFrame
+from aed_rl.collectors import MetaWorldEnv, RenderEveryFrame
 from aed_rl.collectors.metaworld_env import STATE_DIM
 from aed_rl.config import get_preset
 from aed_rl.modules import (

@@ -175,6 +175,14 @@ def test_dataset_keys_change_only_with_a_non_default_collection_setting():
             ex.DatasetSpec(post_success_steps=bad)
 
 
+def test_evaluation_keys_change_only_with_batched_envs():
+    sequential = ex.EvalSpec(tasks=("reach-v3",), max_steps=250)
+    assert sequential.key() == "f0a482fd0ad9e5f5"  # its key before EvalSpec had envs: its episodes resume
+    assert ex.EvalSpec(tasks=("reach-v3",), max_steps=250, envs=4).key() != sequential.key()
+    with pytest.raises(ValueError, match="envs must be a positive int, got 0"):
+        ex.EvalSpec(envs=0)
+
+
 def test_shipped_experiments_resolve_and_share_runs(tmp_path):
     plans = {}
     for path in sorted(ex.EXPERIMENTS_DIR.glob("*.toml")):

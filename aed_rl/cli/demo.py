@@ -19,8 +19,8 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     summary = run_demo(args.workdir, quick=args.quick, overrides=args.overrides)
-    table = Path(summary["checkpoint"]).parent / "eval" / "results.md"
-    print(table.read_text() if table.exists() else summary)
+    table = Path(summary["eval_dir"]) / "results.md" if "eval_dir" in summary else None
+    print(table.read_text() if table is not None and table.exists() else summary)
     stages = ", ".join(f"{name} {seconds:.0f} s" for name, seconds in summary["timings"].items())
     print(f"mean success {100 * summary['mean_success_rate']:.1f} % | {stages} | "
           f"total {time.perf_counter() - start:.0f} s")

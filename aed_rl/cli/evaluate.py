@@ -31,8 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="processes with one torch thread each, each stepping --envs envs")
     parser.add_argument("--envs", type=int_at_least(1), default=DEFAULT_ENVS,
                         help=f"envs of one task stepped in lockstep per process, one policy call per step for all "
-                             f"(default {DEFAULT_ENVS}: the sequential path; 4 measured fastest per step in "
-                             "docs/benchmarks.md, 'Batched evaluation'); results are reproducible for a fixed --envs")
+                             f"(default {DEFAULT_ENVS}, measured fastest per step in docs/benchmarks.md, 'Batched "
+                             "evaluation'; 1: the sequential path); results are reproducible for a fixed --envs")
     parser.add_argument("--threads", type=int_at_least(1), default=1,
                         help="torch threads in this process (default 1: small inference batches gain little from more, "
                              "and oversubscribed cores slow it down many times)")

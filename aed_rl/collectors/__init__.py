@@ -7,6 +7,10 @@ choose the OpenGL backend.
 from importlib import import_module
 
 _EXPORTS = {
+    "BatchedEnv": "batched_env",
+    "batched_rollouts": "batched_env",
+    "EpisodeStart": "batched_env",
+    "RenderEveryFrame": "frame_requests",
     "CameraRig": "cameras",
     "CollectionReport": "collection",
     "collect_demonstrations": "collection",

@@ -65,10 +65,11 @@ __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "Epis
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
-#: Envs per process of :func:`evaluate` and ``aed-rl eval --envs``: 1, the sequential path, until a paired
-#: comparison of batched and sequential evaluations of a trained checkpoint shows they agree (N > 1 draws the
-#: policy's noise per batch, so its episodes are other samples; ``docs/benchmarks.md``, "Batched evaluation").
-DEFAULT_ENVS = 1
+#: Envs per process of :func:`evaluate` and ``aed-rl eval --envs``: 4, the fastest per step measured
+#: (``docs/benchmarks.md``, "Batched evaluation"). N > 1 draws the policy's noise per batch, so its episodes
+#: are other samples of the same policy; on 200 MT10 episodes of a trained checkpoint the batched and the
+#: sequential evaluation agreed (exact McNemar p = 0.42). ``envs=1`` is the sequential path.
+DEFAULT_ENVS = 4
 #: Entropy word that separates evaluation seeds from the collection's ``(seed, task_id, episode)`` ones.
 _EVAL_STREAM = 0x65A1
 

@@ -1,8 +1,11 @@
 """Meta-World v3 tasks as TorchRL envs with two rendered camera views."""
 from __future__ import annotations
 
+import copy
 import functools
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
@@ -13,7 +16,7 @@ from aed_rl.collectors.instructions import METAWORLD_INSTRUCTIONS
 from aed_rl.collectors.rendering import select_mujoco_gl
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, INSTRUCTION_KEY, SIMULATOR_STATE_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["MetaWorldEnv", "MT10_TASKS", "METAWORLD_TASKS", "METAWORLD_CAMERAS"]
+__all__ = ["MetaWorldEnv", "SimulatorState", "MT10_TASKS", "METAWORLD_TASKS", "METAWORLD_CAMERAS"]
 
 #: The MT10 benchmark's tasks, in the benchmark's order.
 MT10_TASKS: tuple[str, ...] = (
@@ -29,6 +32,40 @@ _UPSIDE_DOWN = ("corner",)
 #: Proprio picked from the 39-D observation: hand xyz, gripper opening, goal xyz.
 _STATE_SLICES = (slice(0, 4), slice(36, 39))
 STATE_DIM = 7
+#: The simulator attributes a :class:`SimulatorState` copies: plain data (the episode's counters, goal,
+#: initial positions, previous observation, task vector); MuJoCo's objects, spaces and renderer are left,
+#: and so is the step limit, which is the loading env's own (``max_steps``).
+_PLAIN = (np.ndarray, np.generic, int, float, bool, str, type(None), tuple, list, dict)
+_OWN_ATTRIBUTES = ("max_path_length",)
+#: The model fields Meta-World's resets move (where a drawer, door or goal marker stands this episode).
+_MOVED_MODEL_FIELDS = ("body_pos", "site_pos", "eq_data")
+
+
+@dataclass(frozen=True)
+class SimulatorState:
+    """Everything a :class:`MetaWorldEnv` episode continues from (:meth:`MetaWorldEnv.save_state`).
+
+    Meta-World's own ``get_env_state`` keeps only ``qpos``/``qvel``; the hand is driven by a mocap body,
+    a reset moves bodies and sites of the model itself, and the env keeps its previous observation, path
+    length and task in Python attributes.
+
+    Attributes:
+        physics: ``float64 [n]``, MuJoCo's integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
+            time, positions, velocities, activations, warm start, controls, applied forces, mocap poses).
+        model: copies of the model fields a reset moves (``body_pos``, ``site_pos``, ``eq_data``).
+        attributes: copies of the Meta-World simulator's plain-data attributes.
+        task: the env's task.
+        steps, since_success: the env's episode counters.
+        rng: the env's generator state (the variation the next reset draws).
+    """
+
+    physics: np.ndarray
+    model: dict
+    attributes: dict
+    task: str
+    steps: int
+    since_success: int | None
+    rng: torch.Tensor
 
 
 class MetaWorldEnv(EnvBase):
@@ -196,6 +233,41 @@ class MetaWorldEnv(EnvBase):
             self._rng.seed()  # non-deterministic, and leaves torch's global RNG alone
         else:
             self._rng.manual_seed(seed)
+
+    def save_state(self) -> SimulatorState:
+        """The simulator's whole state now; :meth:`load_state` continues from it bit for bit."""
+        import mujoco
+
+        model, data = self._sim.model, self._sim.data
+        physics = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(model, data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        moved = {name: getattr(model, name).copy() for name in _MOVED_MODEL_FIELDS}
+        attributes = {k: copy.deepcopy(v) for k, v in vars(self._sim).items()
+                      if isinstance(v, _PLAIN) and k not in _OWN_ATTRIBUTES}
+        return SimulatorState(physics, moved, attributes, self.task, self._steps, self._since_success,
+                              self._rng.get_state())
+
+    def load_state(self, state: SimulatorState) -> None:
+        """Put the simulator in ``state`` (from :meth:`save_state` of this env or another of its task): the
+        same actions then give bit-identical observations, rewards and success.
+
+        Raises:
+            ValueError: ``state`` is of another task.
+        """
+        import mujoco
+
+        model, data = self._sim.model, self._sim.data
+        if state.task != self.task:
+            raise ValueError(f"MetaWorldEnv({self.task!r}).load_state: a state of {state.task!r}; "
+                             "expected one saved by an env of this task")
+        for name, value in state.model.items():
+            getattr(model, name)[:] = value
+        mujoco.mj_setState(model, data, state.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(model, data)  # positions derived from the state, for a frame rendered now
+        for name, value in state.attributes.items():
+            setattr(self._sim, name, copy.deepcopy(value))
+        self._steps, self._since_success = state.steps, state.since_success
+        self._rng.set_state(state.rng)
 
     @property
     def cameras(self) -> tuple[str, ...]:

@@ -17,7 +17,9 @@ seed 0 first, so a budget cut short still compares all variants):
    (its changes from the defaults) and dataset: a finished run is skipped, a
    killed one resumes from its last checkpoint, and experiments that share a
    run (the full model of ``ablation`` and ``design_ablations``) train it once;
-3. evaluate each finished run once, cached as ``<run>/eval-<key>/results.json``;
+3. evaluate each finished run once, cached as ``<run>/eval-<key>/results.json`` (sequentially by
+   default, the episodes ``docs/results.md`` reports; ``eval.envs=4 eval.workers=2`` batches them,
+   ~5 minutes for 200 MT10 episodes on 2 cores);
 4. write ``<out>/NAME/results.{json,md,png}`` (:mod:`aed_rl.analysis.comparison`); with
    command-line overrides ``<out>/NAME--key=value/`` instead (:func:`report_dir`).
 

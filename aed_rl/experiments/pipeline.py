@@ -66,7 +66,6 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     import torch
 
     from aed_rl.collectors import evaluate
-    from aed_rl.collectors.evaluation import DEFAULT_ENVS
     from aed_rl.trainers.policy_loading import load_policy
 
     if not spec.tasks:
@@ -76,7 +75,7 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     try:
         policy = load_policy(checkpoint)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
-                           max_steps=spec.max_steps, workers=spec.workers, envs=DEFAULT_ENVS, progress=progress,
+                           max_steps=spec.max_steps, workers=spec.workers, envs=spec.envs, progress=progress,
                            resume=True,
                            env_kwargs={"image_size": policy.image_size})
     finally:

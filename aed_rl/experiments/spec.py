@@ -82,7 +82,8 @@ class EvalSpec:
 
     Attributes:
         tasks: tasks to evaluate (empty: the dataset's).
-        episodes_per_task, max_steps, seed, workers: as in ``evaluate``.
+        episodes_per_task, max_steps, seed, workers, envs: as in ``evaluate`` (``envs`` 1 by default:
+            the sequential episodes that ``docs/results.md`` reports; ``eval.envs=4`` batches them).
     """
 
     tasks: tuple[str, ...] = ()
@@ -90,14 +91,17 @@ class EvalSpec:
     max_steps: int | None = None
     seed: int = 0
     workers: int = 1
+    envs: int = 1
 
     def __post_init__(self) -> None:
         _check_positive("EvalSpec", episodes_per_task=self.episodes_per_task, workers=self.workers,
-                        max_steps=1 if self.max_steps is None else self.max_steps)
+                        envs=self.envs, max_steps=1 if self.max_steps is None else self.max_steps)
 
     def key(self) -> str:
-        """Hash of what changes the episodes (not ``workers``: results do not depend on it)."""
-        return fingerprint(self.tasks, self.episodes_per_task, self.max_steps, self.seed)
+        """Hash of what changes the episodes (not ``workers``: results do not depend on it; ``envs`` where
+        it is not 1, so the keys of sequential evaluations stay what they were)."""
+        batched = () if self.envs == 1 else (self.envs,)
+        return fingerprint(self.tasks, self.episodes_per_task, self.max_steps, self.seed, *batched)
 
 
 @dataclass(frozen=True)

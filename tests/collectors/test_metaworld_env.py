@@ -1,8 +1,10 @@
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from aed_rl.collectors import make_env, MetaWorldEnv, MetaWorldExpert, METAWORLD_INSTRUCTIONS, METAWORLD_TASKS, MT10_TASKS
+from aed_rl import keys as K
 from aed_rl.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY, SUCCESS_KEY
 
 pytestmark = pytest.mark.render
@@ -85,6 +87,35 @@ def test_the_variations_are_drawn_once_per_task_and_are_metaworlds_own():
     assert task_variations.cache_info().hits == hits + 1
     _, cached = task_variations("reach-v3", 0)
     assert [t.data for t in cached] == [t.data for t in metaworld.MT1("reach-v3", seed=0).train_tasks]
+
+
+def test_a_saved_state_continues_bit_for_bit_here_and_in_another_env_of_the_task():
+    def replay(env, actions):  # each step rendered (no frame request)
+        steps = [env.step(TensorDict({"action": a}))["next"] for a in actions]
+        return [(s[STATE_KEY], s[K.SIMULATOR_STATE_KEY], s["reward"], s[SUCCESS_KEY], s[IMAGE_KEY]) for s in steps]
+
+    torch.manual_seed(0)
+    env = MetaWorldEnv("push-v3", image_size=16, seed=3)
+    env.reset()
+    for a in torch.rand(20, 4) * 2 - 1:  # into the episode, hand and puck moving
+        env.step(TensorDict({"action": a}))
+    state = env.save_state()
+    actions = torch.rand(15, 4) * 2 - 1
+    first = replay(env, actions)
+    env.load_state(state)
+    again = replay(env, actions)
+    other = MetaWorldEnv("push-v3", image_size=16, seed=99)
+    other.reset()  # another variation, another goal: the state overwrites all of it
+    other.load_state(state)
+    elsewhere = replay(other, actions)
+    for a, b, c in zip(first, again, elsewhere):
+        for x, y, z in zip(a, b, c):
+            assert torch.equal(x, y) and torch.equal(x, z)
+    assert not torch.equal(first[0][1], first[-1][1])  # the replay moved the simulator
+    with pytest.raises(ValueError, match=r"MetaWorldEnv\('reach-v3'\).load_state: a state of 'push-v3'"):
+        MetaWorldEnv("reach-v3", image_size=8).load_state(state)
+    env.close()
+    other.close()
 
 
 def test_expert_succeeds_and_done_comes_after_post_success_steps():

@@ -1165,11 +1165,14 @@ for _value in (0, -2):
 
 # == 12: aed-rl eval --resume ================================================================================
 def _interrupted_eval(ws: Workspace, episodes: int = 2) -> tuple[Path, list]:
-    """``(checkpoint, eval argv)`` with ``<run>/eval`` holding an evaluation interrupted after its first episode."""
+    """``(checkpoint, eval argv)`` with ``<run>/eval`` holding an evaluation interrupted after its first episode.
+
+    Sequential (``--envs 1``): a batched evaluation reruns an unfinished task from its first episode, so
+    that its records equal an uninterrupted run's (``tests/collectors/test_evaluation.py``)."""
     ckpt = ws.checkpoint("aed")
     out = ws.path("run") / "eval"
     argv = ["eval", ckpt, "--tasks", "reach-v3", "--episodes", str(episodes), "--max-steps", "2", "--out", out,
-            "--no-progress"]
+            "--no-progress", "--envs", "1"]
     run_cli(argv)
     log = out / "episodes.jsonl"
     settings, first = log.read_text().splitlines()[:2]
@@ -1245,7 +1248,8 @@ def _(ws):
     from aed_rl.collectors.evaluation import evaluate
 
     out = ws.path("eval")
-    kw = dict(max_steps=3, progress=False, env_kwargs={"image_size": 8}, out_dir=out)
+    # sequential: a batched evaluation reruns an unfinished task whole (see _interrupted_eval)
+    kw = dict(max_steps=3, progress=False, env_kwargs={"image_size": 8}, out_dir=out, envs=1)
 
     def resumed() -> str | None:
         evaluate(make_expert, "point_mass-easy", 2, **kw)

@@ -18,6 +18,7 @@ def test_demo_config_is_the_config_file_with_the_demo_overrides():
     from_file = load_config(TrainConfig, CONFIGS / "demo_cpu.toml", ["dataset=d", "run_dir=r", *DEMO_OVERRIDES])
     assert from_file == demo_config("w", "d").replace(run_dir="r")
     assert from_file.history_dropout == 0.5 and from_file.model_switches()["state_conditioning"] == "token+actions"
+    assert from_file.threads == 2 and from_file.optim.steps == 1300
 
 
 def test_overrides_reach_nested_sections_and_ablations():
