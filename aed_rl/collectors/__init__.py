@@ -21,6 +21,7 @@ _EXPORTS = {
     "EVAL_TASK_SET_SEED": "evaluation",
     "evaluate": "evaluation",
     "evaluation_seed": "evaluation",
+    "expert_chunk": "expert_labels",
     "video_format": "video",
     "write_video": "video",
     "DM_CONTROL_TASKS": "dm_control_env",
