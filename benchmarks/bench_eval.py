@@ -40,8 +40,8 @@ from torchrl.envs import InitTracker, SerialEnv, TransformedEnv
 from aed_rl.collectors import make_env, make_expert, resolve_tasks
 from aed_rl.collectors.batched_env import BatchedEnv
 from aed_rl.collectors.evaluation import evaluate
+from aed_rl.collectors.metaworld_env import STATE_DIM
 from aed_rl.config import get_preset
-from aed_rl.keys import STATE_KEY
 from aed_rl.modules import (
     AEDPolicy,
     AEDWorldActionModel,
@@ -52,18 +52,15 @@ from aed_rl.modules import (
 )
 
 
-def untrained_policy(preset: str, task: str, request_frames: bool = True) -> AEDPolicy:
-    """An ``AEDPolicy`` with random weights at ``preset`` for ``task``'s env (4-D actions);
+def untrained_policy(preset: str, request_frames: bool = True) -> AEDPolicy:
+    """An ``AEDPolicy`` with random weights at ``preset`` for a Meta-World env (4-D actions, 7-D state);
     ``request_frames=False``: every frame rendered and encoded, as before frames on request."""
     torch.manual_seed(0)
     cfg = get_preset(preset)
     vae = ConvVideoVAE(cfg.image_size, latent_channels=16).freeze()
     tok = FASTActionTokenizer.fit(torch.rand(4000, 4) * 2 - 1, vocab_size=cfg.dictionary_size,
                                   max_tokens=cfg.max_tokens)
-    env = make_env(task, image_size=cfg.image_size, max_steps=1)
-    state_dim = env.observation_spec[STATE_KEY].shape[-1]
-    env.close()
-    model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=state_dim, latent_channels=16,
+    model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=STATE_DIM, latent_channels=16,
                                             latent_tokens=vae.latent_tokens(), vocab_size=tok.vocab_size, text_dim=64)
     aggregator = HistoryActionAggregator([True] * 3 + [False], cfg.intervals)
     return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=aggregator,
@@ -130,8 +127,8 @@ def main() -> None:
     before = f"{aed}, every frame"
     if "aed" in chosen:
         if args.mode == "batched":
-            policies[before] = untrained_policy(args.preset, tasks[0], request_frames=False)
-        policies[aed] = untrained_policy(args.preset, tasks[0])
+            policies[before] = untrained_policy(args.preset, request_frames=False)
+        policies[aed] = untrained_policy(args.preset)
     if args.mode == "batched":  # (label, workers, threads, envs)
         runs = {name: [(f"in-process, envs={n}", 1, 1, n) for n in map(int, args.envs.split(","))]
                 for name in policies}

@@ -27,30 +27,9 @@ import torch
 from torchrl.envs import ExplorationType, InitTracker, TransformedEnv, set_exploration_type
 
 from aed_rl.collectors import MetaWorldEnv
-from aed_rl.collectors.metaworld_env import STATE_DIM
 from aed_rl.config import get_preset
-from aed_rl.modules import (
-    AEDPolicy,
-    AEDWorldActionModel,
-    ConvVideoVAE,
-    FASTActionTokenizer,
-    HashingInstructionEncoder,
-    HistoryActionAggregator,
-)
-
-
-def untrained_policy(preset: str) -> AEDPolicy:
-    """An ``AEDPolicy`` with random weights at ``preset`` for a Meta-World env (4-D actions, 7-D state)."""
-    torch.manual_seed(0)
-    cfg = get_preset(preset)
-    vae = ConvVideoVAE(cfg.image_size, latent_channels=16).freeze()
-    tok = FASTActionTokenizer.fit(torch.rand(4000, 4) * 2 - 1, vocab_size=cfg.dictionary_size, max_tokens=cfg.max_tokens)
-    model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=STATE_DIM, latent_channels=16,
-                                            latent_tokens=vae.latent_tokens(), vocab_size=tok.vocab_size, text_dim=64)
-    return AEDPolicy(model, vae=vae, tokenizer=tok, aggregator=HistoryActionAggregator([True] * 3 + [False], cfg.intervals),
-                     instruction_encoder=HashingInstructionEncoder(embed_dim=64), history=cfg.history,
-                     execute_steps=cfg.execute_steps, steps=cfg.euler_steps, action_low=-torch.ones(4),
-                     action_high=torch.ones(4))
+from aed_rl.modules import AEDPolicy
+from bench_eval import untrained_policy  # this directory (python benchmarks/bench_frames.py)
 
 
 def _timed(fn, totals: dict, name: str):
