@@ -8,6 +8,7 @@ else AED-specific lives under a few sub-tensordicts:
 - ``"future"``: training targets after ``t`` (video, transition features);
 - ``"aed"``: intermediate products of the Action Experience Dictionary;
 - ``"flow"``: flow-matching inputs and predictions;
+- ``"expert"``: the scripted expert's labels and who acted (interactive imitation);
 - ``"baseline"``: the flat inputs of TorchRL's ACT and diffusion baselines.
 
 Shape symbols used across the package (documented once here):
@@ -82,6 +83,14 @@ __all__ = [
     "PLAN_STEP_KEY",
     "FRAME_REQUEST_KEY",
     "FRAME_RENDERED_KEY",
+    # interactive imitation (expert labels, the gate)
+    "EXPERT_CHUNK_KEY",
+    "EXPERT_CHUNK_VALID_KEY",
+    "EXPERT_LABEL_STEPS_KEY",
+    "EXPERT_LABEL_SECONDS_KEY",
+    "DISAGREEMENT_KEY",
+    "EXPERT_ACTED_KEY",
+    "LEARNER_ACTION_KEY",
     # flat inputs of TorchRL's ACT / diffusion baselines
     "FLAT_OBSERVATION_KEY",
     "FLAT_ACTION_CHUNK_KEY",
@@ -176,6 +185,26 @@ FRAME_REQUEST_KEY = ("aed", "frame_request")
 #: Whether the env rendered this step's ``IMAGE_KEY`` ``bool [*B]`` (False: the image is all zeros, not a
 #: frame). Written by the project's envs, read by the policies; absent: every image is a real frame.
 FRAME_RENDERED_KEY = ("observation", "frame_rendered")
+
+# -- interactive imitation (written by the expert labeller and the gate; labelled datasets store the first
+#    three) ----------------------------------------------------------------------------------------------
+#: The scripted expert's next ``H`` actions from this observation's state, env units ``float [*B, H, d_f]``
+#: (zeros where not valid). Written by :class:`~aed_rl.collectors.ExpertLabeller` every ``n`` steps.
+EXPERT_CHUNK_KEY = ("expert", "chunk")
+#: Which steps of ``EXPERT_CHUNK_KEY`` exist ``bool [*B, H]``: all False on an unlabelled step; the
+#: leading ones only where the expert's episode ended (success or the step limit) within ``H`` steps.
+EXPERT_CHUNK_VALID_KEY = ("expert", "chunk_valid")
+#: Physics steps the labeller spent on this observation's label ``long [*B]`` (0 when unlabelled).
+EXPERT_LABEL_STEPS_KEY = ("expert", "label_steps")
+#: Wall time of that label ``float [*B]`` (seconds).
+EXPERT_LABEL_SECONDS_KEY = ("expert", "label_seconds")
+#: Whether the executed action came from the expert's chunk ``bool [*B]`` (:class:`~aed_rl.collectors.ExpertGate`).
+EXPERT_ACTED_KEY = ("expert", "acted")
+#: The learner's own action at this step, env units ``float [*B, d_f]``, executed or not.
+LEARNER_ACTION_KEY = ("expert", "learner_action")
+#: ``||a_learner - a_expert||_2`` at this step ``float [*B]``, against the expert chunk of the step's plan
+#: (NaN where that chunk ended before this step).
+DISAGREEMENT_KEY = ("expert", "disagreement")
 
 # -- flat inputs of TorchRL's ACT / diffusion baselines (aed_rl.modules.FlatObservation) ---------
 #: Current latents, state and instruction embedding, flattened and concatenated

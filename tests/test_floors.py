@@ -13,7 +13,7 @@ import pytest
 PACKAGE = Path(__file__).parents[1] / "aed_rl"
 #: Sub-package (or top-level module) -> floor; a top-level module not named here is on floor 0.
 FLOORS = {"configs": 0, "modules": 1, "data": 1, "objectives": 2, "collectors": 2, "trainers": 3,
-          "finetune": 4, "analysis": 4, "experiments": 5, "cli": 6, "demo": 6}
+          "finetuning": 4, "analysis": 4, "experiments": 5, "cli": 6, "demo": 6}
 
 
 def floor_of(part: str) -> int:

@@ -13,7 +13,7 @@ from types import ModuleType
 from typing import Callable
 
 import aed_rl
-from aed_rl.cli import analyze, collect, compare, demo, evaluate, experiment, info, train
+from aed_rl.cli import analyze, collect, compare, demo, evaluate, experiment, finetune, info, train
 
 #: The line under ``aed-rl --help``'s usage.
 DESCRIPTION = "The Action Experience Dictionary for World Action Models: collect, train, evaluate, analyse."
@@ -25,7 +25,7 @@ __all__ = ["main", "COMMANDS", "TRACEBACK_ENV"]
 #: Sub-command -> its module (``add_arguments``, ``run``; the docstring's first line is its help).
 COMMANDS: dict[str, ModuleType] = {
     "info": info, "collect": collect, "train": train, "eval": evaluate, "demo": demo, "analyze": analyze,
-    "experiment": experiment, "compare": compare,
+    "experiment": experiment, "compare": compare, "finetune": finetune,
 }
 
 

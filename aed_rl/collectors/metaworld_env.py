@@ -264,6 +264,9 @@ class MetaWorldEnv(EnvBase):
             getattr(model, name)[:] = value
         mujoco.mj_setState(model, data, state.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(model, data)  # positions derived from the state, for a frame rendered now
+        # mj_forward also rewrites the solver's warm start, part of the state: put it back, or the next
+        # steps' contacts come out a last bit apart from an uninterrupted episode's
+        mujoco.mj_setState(model, data, state.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
         for name, value in state.attributes.items():
             setattr(self._sim, name, copy.deepcopy(value))
         self._steps, self._since_success = state.steps, state.since_success

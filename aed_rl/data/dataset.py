@@ -23,6 +23,12 @@ key                  dtype / shape                   meaning
 ``SUCCESS_KEY``      ``bool ()``                     task solved in the observation at ``t``
 ===================  ==============================  =========================================
 
+A dataset of a learner's rollouts labelled by the scripted expert (``manifest.label_horizon = H > 0``)
+also holds, per step: ``EXPERT_CHUNK_KEY`` ``float32 (H, d_f)`` (the expert's next ``H`` actions from that
+state, zeros where not valid), ``EXPERT_CHUNK_VALID_KEY`` ``bool (H,)`` (all False on an unlabelled step)
+and ``EXPERT_ACTED_KEY`` ``bool ()`` (the executed ``ACTION_KEY`` came from the expert). ``ACTION_KEY`` is
+always what was executed: the history the policy saw.
+
 No pickle anywhere: tensordict's memmap format is JSON metadata + raw arrays.
 """
 from __future__ import annotations
@@ -39,18 +45,30 @@ from aed_rl.data.manifest import MANIFEST_NAME, DatasetManifest
 from aed_rl.data.memmap import content_hashes, first_nonfinite_row, open_memmap
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
 from aed_rl.files import disk_full_as_error
-from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
+from aed_rl.keys import (
+    ACTION_KEY,
+    EPISODE_ID_KEY,
+    EXPERT_ACTED_KEY,
+    EXPERT_CHUNK_KEY,
+    EXPERT_CHUNK_VALID_KEY,
+    IMAGE_KEY,
+    STATE_KEY,
+    STEP_KEY,
+    SUCCESS_KEY,
+    TASK_ID_KEY,
+)
 
 __all__ = ["DatasetWriter", "DemonstrationDataset", "step_schema"]
 
-#: What an episode handed to :meth:`DatasetWriter.add_episode` must hold.
+#: What an episode handed to :meth:`DatasetWriter.add_episode` must hold (and, with labels, ``LABEL_KEYS``).
 EPISODE_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
+LABEL_KEYS = (EXPERT_CHUNK_KEY, EXPERT_CHUNK_VALID_KEY, EXPERT_ACTED_KEY)
 
 
 def step_schema(manifest: DatasetManifest) -> dict:
     """Per-step key -> ``(dtype, shape)`` of a dataset with this manifest."""
     scalar = ()
-    return {
+    schema = {
         IMAGE_KEY: (torch.uint8, manifest.image_shape),
         STATE_KEY: (torch.float32, (manifest.state_dim,)),
         ACTION_KEY: (torch.float32, (manifest.action_dim,)),
@@ -59,6 +77,13 @@ def step_schema(manifest: DatasetManifest) -> dict:
         STEP_KEY: (torch.int64, scalar),
         SUCCESS_KEY: (torch.bool, scalar),
     }
+    if manifest.label_horizon:
+        schema.update({
+            EXPERT_CHUNK_KEY: (torch.float32, (manifest.label_horizon, manifest.action_dim)),
+            EXPERT_CHUNK_VALID_KEY: (torch.bool, (manifest.label_horizon,)),
+            EXPERT_ACTED_KEY: (torch.bool, scalar),
+        })
+    return schema
 
 
 class DatasetWriter:
@@ -78,6 +103,7 @@ class DatasetWriter:
         arm_mask: see :class:`~aed_rl.data.manifest.DatasetManifest`.
         capacity: the most rows the dataset may get.
         scale_floor: floor on ``max - min`` of the action scaling.
+        label_horizon: ``H`` of the expert chunk labels every episode brings (``LABEL_KEYS``); 0: none.
 
     Examples:
         >>> import tempfile, torch
@@ -110,6 +136,7 @@ class DatasetWriter:
         arm_mask: Sequence[bool],
         capacity: int,
         scale_floor: float = DEFAULT_SCALE_FLOOR,
+        label_horizon: int = 0,
     ) -> None:
         self.path = Path(path)
         if (self.path / MANIFEST_NAME).exists():
@@ -123,7 +150,7 @@ class DatasetWriter:
             tasks=list(tasks), instructions=list(instructions), cameras=list(cameras), image_size=image_size,
             action_dim=action_dim, state_dim=state_dim, arm_mask=[bool(m) for m in arm_mask],
             action_min=[0.0] * action_dim, action_max=[0.0] * action_dim, action_scale_floor=scale_floor,
-            episodes=[], num_steps=0,
+            episodes=[], num_steps=0, label_horizon=label_horizon,
         )
         self.manifest.validate("DatasetWriter")
         self.path.mkdir(parents=True, exist_ok=True)
@@ -138,8 +165,8 @@ class DatasetWriter:
 
         Args:
             episode: a ``[T]`` TensorDict with ``IMAGE_KEY``, ``STATE_KEY``,
-                ``ACTION_KEY`` and ``SUCCESS_KEY`` (shapes and dtypes as in the
-                module table; the ids are filled in here).
+                ``ACTION_KEY`` and ``SUCCESS_KEY`` (and the ``LABEL_KEYS`` when ``label_horizon``;
+                shapes and dtypes as in the module docstring; the ids are filled in here).
             task_id: index into ``tasks``.
 
         Raises:
@@ -154,7 +181,7 @@ class DatasetWriter:
         if n + T > self.capacity:
             raise ValueError(f"DatasetWriter.add_episode: {n} + {T} rows exceed capacity={self.capacity}")
         rows = TensorDict(batch_size=[T])
-        for key in EPISODE_KEYS:
+        for key in EPISODE_KEYS + (LABEL_KEYS if self.manifest.label_horizon else ()):
             dtype, shape = self._schema[key]
             value = episode.get(key, None)
             if value is None or tuple(value.shape[1:]) != tuple(shape):

@@ -45,6 +45,9 @@ class DatasetManifest:
         storage: sub-directory holding the memmapped step TensorDict (relative, inside the dataset).
         step_hashes: SHA-256 of each step file's first ``num_steps`` rows, by path under ``storage``
             (recorded at collection; empty in datasets written before aed_rl recorded them).
+        label_horizon: ``H`` of the expert chunk labels each step stores (``EXPERT_CHUNK_KEY``
+            ``(H, d_f)``, ``EXPERT_CHUNK_VALID_KEY`` ``(H,)``, ``EXPERT_ACTED_KEY`` ``()``): a learner's
+            rollouts labelled by the scripted expert (interactive imitation); 0: demonstrations, no labels.
         format: always :data:`FORMAT_NAME`.
         format_version: :data:`FORMAT_VERSION`.
     """
@@ -64,6 +67,7 @@ class DatasetManifest:
     expert_success: dict[str, dict[str, int]] = field(default_factory=dict)
     storage: str = "steps"
     step_hashes: dict[str, str] = field(default_factory=dict)
+    label_horizon: int = 0
     format: str = FORMAT_NAME
     format_version: int = FORMAT_VERSION
 
@@ -92,6 +96,8 @@ class DatasetManifest:
         for name in ("image_size", "action_dim", "state_dim"):
             if getattr(self, name) < 1:
                 fail(f"{name} is {getattr(self, name)}, expected >= 1")
+        if self.label_horizon < 0:
+            fail(f"label_horizon is {self.label_horizon}, expected >= 0 (0: no expert labels)")
         if len(self.instructions) != len(self.tasks):
             fail(f"{len(self.instructions)} instructions for {len(self.tasks)} tasks")
         for name in ("arm_mask", "action_min", "action_max"):

@@ -16,6 +16,7 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from torchrl.envs import Transform
 
 from aed_rl.data.dataset import DemonstrationDataset
+from aed_rl.data.normalization import MinMaxNormalizer
 from aed_rl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_IS_PAD_KEY,
@@ -99,7 +100,8 @@ class WindowSampler:
 
     Frames are views into one gathered ``(B, 2V+1, ...)`` tensor (current
     frame included), so they cost one copy. Actions are min–max normalised
-    with the manifest's statistics (``dataset.normalizer.unnormalize`` undoes it).
+    with the manifest's statistics (``dataset.normalizer.unnormalize`` undoes it) unless
+    ``normalizer`` is given.
 
     Args:
         dataset: the dataset.
@@ -113,6 +115,8 @@ class WindowSampler:
         features: extra tensors to gather (:class:`WindowFeature`); one
             whose key is a built-in key (e.g. ``STATE_KEY`` normalised)
             replaces it.
+        normalizer: the actions' min–max statistics (default ``dataset.normalizer``; another dataset's
+            when windows of two datasets train one model).
 
     Examples:
         >>> import tempfile
@@ -135,6 +139,7 @@ class WindowSampler:
         with_images: bool = True,
         with_instruction: bool = True,
         features: Sequence[WindowFeature] = (),
+        normalizer: MinMaxNormalizer | None = None,
     ) -> None:
         for name, value in (("history", history), ("intervals", intervals), ("horizon", horizon)):
             if not isinstance(value, int) or value < 1:
@@ -154,7 +159,8 @@ class WindowSampler:
         self._episode_start = starts
         self._row_start = torch.repeat_interleave(starts, lengths)
         self._row_last = torch.repeat_interleave(starts + lengths - 1, lengths)
-        self._actions = dataset.normalizer.normalize(steps[ACTION_KEY].clone())
+        self.normalizer = dataset.normalizer if normalizer is None else normalizer
+        self._actions = self.normalizer.normalize(steps[ACTION_KEY].clone())
         self._states = steps[STATE_KEY].clone()
         self._task_ids = steps[TASK_ID_KEY].clone()
         self._episode_ids = steps[EPISODE_ID_KEY].clone()

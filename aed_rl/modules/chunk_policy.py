@@ -136,6 +136,9 @@ class ChunkPolicy(TensorDictModuleBase):
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
         self.image_key, self.state_key, self.instruction_key, self.action_key = image_key, state_key, instruction_key, action_key
+        #: ``(tensordict, rows [n], chunk [n, H, d_f]) -> chunk [n, H, d_f]``: what to execute instead of a
+        #: new chunk (normalised; ``None``: the planner's own). Set by :class:`~aed_rl.collectors.ExpertGate`.
+        self.chunk_gate: Callable[[TensorDictBase, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
         self.in_keys = [image_key, state_key, instruction_key, "is_init", "done", K.FRAME_RENDERED_KEY]
         self.out_keys = [action_key, K.PLAN_STEP_KEY, K.FRAME_REQUEST_KEY]
         self.reset()
@@ -268,7 +271,8 @@ class ChunkPolicy(TensorDictModuleBase):
         replan = self._cursor >= self.execute_steps
         if replan.any():
             rows = replan.nonzero().squeeze(-1)
-            self._plan[rows] = self.planner.sample(self._inputs(tensordict, rows, batch)).clamp(-1.0, 1.0)
+            plan = self.planner.sample(self._inputs(tensordict, rows, batch)).clamp(-1.0, 1.0)
+            self._plan[rows] = plan if self.chunk_gate is None else self.chunk_gate(tensordict, rows, plan)
             self._cursor[rows] = 0
         normalised = self._plan[torch.arange(batch), self._cursor]
         self._cursor += 1

@@ -48,7 +48,10 @@ def dataset_fingerprint(dataset: DemonstrationDataset, memo: str | os.PathLike |
     Raises:
         ValueError: naming the step file whose content changed after collection.
     """
-    return fingerprint(dataclasses.asdict(dataset.manifest), dataset.content_hashes(memo))
+    manifest = dataclasses.asdict(dataset.manifest)
+    if not manifest["label_horizon"]:  # a field added later: datasets without labels keep their fingerprint
+        del manifest["label_horizon"]
+    return fingerprint(manifest, dataset.content_hashes(memo))
 
 
 class StageCache:

@@ -30,7 +30,7 @@ from tensordict import TensorDict
 from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
-from aed_rl.data import DemonstrationDataset, WindowSampler
+from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowSampler
 from aed_rl.data.memmap import open_memmap
 from aed_rl.keys import AGGREGATED_ACTION_KEY, IMAGE_KEY, TOKEN_IDS_KEY, TOKEN_MASK_KEY
 from aed_rl.modules import (
@@ -96,13 +96,14 @@ def _reading_cached(path: Path) -> Iterator[None]:
         raise ValueError(f"{message}; delete {path} to rebuild this stage") from err
 
 
-def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096) -> torch.Tensor:
+def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int = 4096,
+                   normalizer: MinMaxNormalizer | None = None) -> torch.Tensor:
     """Every step's aggregated history, as :class:`~aed_rl.modules.HistoryActionAggregator` gives it online
-    (``mode=cfg.aggregation_mode()``, ``dataset.normalizer``-normalised actions): the Eq. 2 endpoints
-    ``[N, V, d_f]`` (Agg->Tok, MLP) or the raw interval chunks ``[N, V, k, d_f]`` (Tok->Agg)."""
+    (``mode=cfg.aggregation_mode()``, actions normalised by ``normalizer``, default ``dataset.normalizer``):
+    the Eq. 2 endpoints ``[N, V, d_f]`` (Agg->Tok, MLP) or the raw interval chunks ``[N, V, k, d_f]`` (Tok->Agg)."""
     mc = cfg.model_config()
     sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
-                            with_images=False, with_instruction=False)
+                            with_images=False, with_instruction=False, normalizer=normalizer)
     aggregator = HistoryActionAggregator(dataset.manifest.arm_mask, mc.intervals, mode=cfg.aggregation_mode())
     rows = torch.arange(len(dataset))
     out = [aggregator(sampler(rows[i:i + chunk])).get(aggregator.out_keys[0]) for i in range(0, len(dataset), chunk)]

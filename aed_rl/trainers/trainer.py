@@ -27,7 +27,7 @@ from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
 from aed_rl.config import RENAMED_FIELDS
-from aed_rl.data import DemonstrationDataset, HistoryDropout, WindowSampler
+from aed_rl.data import DemonstrationDataset, WindowSampler
 from aed_rl.files import exclusive_directory
 from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
@@ -54,7 +54,7 @@ from aed_rl.trainers.run_logging import discard_rows_after, make_logger, plot_lo
 from aed_rl.trainers.schedule import warmup_cosine_schedule
 from aed_rl.trainers.stages import PreparedStages, prepare_stages
 from aed_rl.trainers.training_buffer import (
-    empty_history,
+    make_history_dropout,
     make_training_buffer,
     make_window_sampler,
     state_normalizer,
@@ -130,19 +130,8 @@ def _log(logger, metrics: dict[str, float], step: int, extra: dict[str, float]) 
         logger.log_scalar(name, value, step=step)
 
 
-def _history_dropout(cfg: TrainConfig, model: torch.nn.Module, dataset: DemonstrationDataset,
-                     prepared: PreparedStages) -> HistoryDropout | None:
-    """``cfg.history_dropout`` over the history the model reads; ``None`` when off or when it reads none
-    (vision-only, -AED: nothing to drop)."""
-    keys = model.history_keys if cfg.history_dropout else []
-    if not keys:
-        return None
-    features = prepared.history_features()
-    return HistoryDropout(empty_history(dataset, {key: features[key] for key in keys}), cfg.history_dropout)
-
-
 def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | None = None,
-          buffer: ReplayBuffer | None = None) -> TrainResult:
+          buffer: ReplayBuffer | None = None, initial_weights: dict | None = None) -> TrainResult:
     """Run the stages (cached) and train the world model; write ``<run_dir>/checkpoint.pt``.
 
     The run holds ``run_dir``'s lock (:func:`~aed_rl.files.exclusive_directory`, rank 0 under DDP)
@@ -161,6 +150,9 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
             it must own the network built here, so pass a factory's result only with ``buffer`` too.
         buffer: any TorchRL buffer whose ``sample()`` gives training windows (default
             :func:`~aed_rl.trainers.training_buffer.make_training_buffer`).
+        initial_weights: the network's state dict to start from instead of its seeded initialisation
+            (fine-tuning a trained run: :func:`~aed_rl.trainers.deployed_weights` of its checkpoint); a
+            resumed run starts from its own checkpoint instead.
 
     Raises:
         RunRefused: see the class; raised before any stage runs, except for a batch too large for the
@@ -176,11 +168,11 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
         raise RunRefused("TrainConfig.dataset is empty: give the demonstration dataset's directory")
     info = init_distributed()
     with exclusive_directory(cfg.run_dir, "aed-rl train") if info.is_main else nullcontext():
-        return _train(cfg, info, resume, loss_module, buffer)
+        return _train(cfg, info, resume, loss_module, buffer, initial_weights)
 
 
 def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModule | None,
-           buffer: ReplayBuffer | None) -> TrainResult:
+           buffer: ReplayBuffer | None, initial_weights: dict | None) -> TrainResult:
     """:func:`train`'s run, in the locked ``run_dir``."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -208,11 +200,17 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
     dims = network_dims(cfg, dataset, prepared)
     model = build_network(cfg.policy, dataclasses.asdict(cfg.model_config()), dims, switches=cfg.model_switches(),
                           baseline=dataclasses.asdict(cfg.baseline))
+    if initial_weights is not None and not resume:
+        try:
+            model.load_state_dict(initial_weights)
+        except RuntimeError as err:
+            raise RunRefused(f"initial_weights do not fit the network of this config: "
+                             f"{' '.join(str(err).split())[:300]}") from err
     if buffer is None:
         sampler = make_window_sampler(dataset, cfg, prepared, states)
         _check_batch_memory(cfg, sampler)
         buffer = make_training_buffer(dataset, sampler, cfg.optim.batch_size,
-                                      history_dropout=_history_dropout(cfg, model, dataset, prepared))
+                                      history_dropout=make_history_dropout(cfg, model, dataset, prepared))
     if loss_module is None:
         loss_module = make_policy_loss(cfg, model, dims)
     params = [p for p in loss_module.parameters() if p.requires_grad]

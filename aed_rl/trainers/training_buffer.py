@@ -53,7 +53,7 @@ from aed_rl.data import (
 from aed_rl.keys import EPISODE_ID_KEY, INSTRUCTION_EMBEDDING_KEY, STATE_KEY, STEP_KEY
 from aed_rl.trainers.configuration import TrainConfig
 
-__all__ = ["empty_history", "make_window_sampler", "make_training_buffer", "state_normalizer"]
+__all__ = ["empty_history", "make_history_dropout", "make_window_sampler", "make_training_buffer", "state_normalizer"]
 
 
 def state_normalizer(dataset: DemonstrationDataset) -> MinMaxNormalizer:
@@ -93,6 +93,18 @@ def empty_history(dataset: DemonstrationDataset, features: dict[NestedKey, torch
                              "empty history exists (was the dictionary input computed from the actions alone?)")
         empty[key] = first[0]
     return empty
+
+
+def make_history_dropout(cfg: TrainConfig, model: torch.nn.Module, dataset: DemonstrationDataset,
+                         prepared) -> HistoryDropout | None:
+    """``cfg.history_dropout`` over the history ``model`` reads (its ``history_keys``), to the empty history of
+    ``dataset``'s episode starts (``prepared``: its stages); ``None`` when off or when the model reads none
+    (vision-only, -AED: nothing to drop)."""
+    keys = model.history_keys if cfg.history_dropout else []
+    if not keys:
+        return None
+    features = prepared.history_features()
+    return HistoryDropout(empty_history(dataset, {key: features[key] for key in keys}), cfg.history_dropout)
 
 
 def make_training_buffer(dataset: DemonstrationDataset, sampler: WindowSampler, batch_size: int, *,

@@ -1,0 +1,167 @@
+"""Typed settings of online fine-tuning rounds (``aed-rl finetune --config F [key=value ...]``).
+
+The shipped files are ``aed_rl/configs/finetune/``; tables mirror the dataclass nesting.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
+from aed_rl.collectors.expert_gate import GATE_MODES
+from aed_rl.trainers.checks import fraction, non_negative, positive
+
+__all__ = ["FinetuneConfig", "GateConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig", "METHODS"]
+
+#: ``"dagger"``: roll the learner out, label with the expert, aggregate, retrain. ``"demos"``: the control,
+#: the same expert env steps spent on fresh demonstrations instead (plain BC on more demos).
+METHODS = ("dagger", "demos")
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Who executes the rollouts' chunks (:class:`~aed_rl.collectors.ExpertGate`).
+
+    Attributes:
+        mode: one of :data:`~aed_rl.collectors.GATE_MODES`.
+        beta: the expert's share of chunks per round (``"dagger"``; round ``r`` takes ``beta[r-1]``, the
+            last repeated; empty: 0).
+        threshold, stall_chunks, stall_distance: ``"hg"``'s takeover rule.
+    """
+
+    mode: str = "learner"
+    beta: tuple[float, ...] = ()
+    threshold: float = 0.5
+    stall_chunks: int = 0
+    stall_distance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.mode not in GATE_MODES:
+            raise ValueError(f"GateConfig: mode={self.mode!r}; expected one of {GATE_MODES}")
+        for i, beta in enumerate(self.beta):
+            if not 0 <= beta <= 1:
+                raise ValueError(f"GateConfig: beta[{i}]={beta} must lie in [0, 1]")
+        non_negative("GateConfig", threshold=self.threshold, stall_chunks=self.stall_chunks,
+                     stall_distance=self.stall_distance)
+
+    def settings(self, round_index: int) -> dict:
+        """:class:`~aed_rl.collectors.ExpertGate` keyword arguments of round ``round_index`` (1-based)."""
+        beta = self.beta[min(round_index, len(self.beta)) - 1] if self.beta else 0.0
+        return dict(mode=self.mode, beta=float(beta), threshold=self.threshold, stall_chunks=self.stall_chunks,
+                    stall_distance=self.stall_distance)
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Each round's learner episodes (the expert's demonstrations, for ``method="demos"``).
+
+    Attributes:
+        episodes_per_task: learner episodes per task and round.
+        max_steps: their step limit.
+        task_set_seed: Meta-World's variation set (0: the demonstrations').
+        seed: rollout seed (:func:`~aed_rl.collectors.labelled_rollouts.rollout_seed` with the round).
+        workers, envs: processes, and envs per process stepped in lockstep.
+    """
+
+    episodes_per_task: int = 10
+    max_steps: int = 250
+    task_set_seed: int = 0
+    seed: int = 0
+    workers: int = 2
+    envs: int = 4
+
+    def __post_init__(self) -> None:
+        positive("RolloutConfig", episodes_per_task=self.episodes_per_task, max_steps=self.max_steps,
+                 workers=self.workers, envs=self.envs)
+        non_negative("RolloutConfig", task_set_seed=self.task_set_seed, seed=self.seed)
+
+
+@dataclass(frozen=True)
+class RoundTrainConfig:
+    """Each round's training: from the previous round's weights, on the demonstrations and all extra data so far.
+
+    Attributes:
+        steps: optimiser steps per round (a fresh AdamW, warm-up then cosine to ``final_lr``).
+        lr, warmup_fraction, final_lr: its schedule.
+        demo_fraction: share of each batch drawn from the demonstrations (the rest from the extra data).
+        slices: a batch is drawn as this many slices, each from one buffer (``batch`` must divide by it).
+        checkpoint_every: steps between the round's checkpoints (resume within a round).
+    """
+
+    steps: int = 1000
+    lr: float = 5e-5
+    warmup_fraction: float = 0.05
+    final_lr: float = 1e-6
+    demo_fraction: float = 0.5
+    slices: int = 8
+    checkpoint_every: int = 250
+
+    def __post_init__(self) -> None:
+        positive("RoundTrainConfig", steps=self.steps, lr=self.lr, slices=self.slices)
+        fraction("RoundTrainConfig", warmup_fraction=self.warmup_fraction, demo_fraction=self.demo_fraction)
+        non_negative("RoundTrainConfig", final_lr=self.final_lr, checkpoint_every=self.checkpoint_every)
+
+
+@dataclass(frozen=True)
+class RoundEvalConfig:
+    """The fixed evaluation episodes after every round (round 0: the starting checkpoint).
+
+    Attributes:
+        episodes_per_task, max_steps, seed, task_set_seed: as ``aed-rl eval``'s (default: unseen variations).
+        workers, envs: as ``aed-rl eval``'s.
+    """
+
+    episodes_per_task: int = 20
+    max_steps: int = 250
+    seed: int = 0
+    task_set_seed: int = EVAL_TASK_SET_SEED
+    workers: int = 2
+    envs: int = 4
+
+    def __post_init__(self) -> None:
+        positive("RoundEvalConfig", episodes_per_task=self.episodes_per_task, max_steps=self.max_steps,
+                 workers=self.workers, envs=self.envs)
+        non_negative("RoundEvalConfig", seed=self.seed, task_set_seed=self.task_set_seed)
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Online fine-tuning of a trained checkpoint, in rounds.
+
+    Attributes:
+        checkpoint: the trained run's ``checkpoint.pt`` (its demonstrations, stages and config are reused).
+        out_dir: where the rounds go (default ``<checkpoint's run>/finetune-<method>``).
+        method: one of :data:`METHODS`.
+        budget_from: ``method="demos"``: a finished ``"dagger"`` out dir whose expert env steps, per round and
+            task, the fresh demonstrations spend.
+        rounds: rounds of roll out (or collect), train, evaluate.
+        tasks: the tasks (default: the checkpoint's training tasks).
+        label_horizon: ``H`` of the expert labels (0: the model's horizon).
+        final_rollouts: after the last round, roll the final policy out once more (labelled, not trained
+            on) to measure its disagreement with the expert.
+        threads: torch threads of this process (training).
+        progress: tqdm bars.
+    """
+
+    checkpoint: str = ""
+    out_dir: str = ""
+    method: str = "dagger"
+    budget_from: str = ""
+    rounds: int = 3
+    tasks: tuple[str, ...] = ()
+    label_horizon: int = 0
+    final_rollouts: bool = True
+    gate: GateConfig = field(default_factory=GateConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    train: RoundTrainConfig = field(default_factory=RoundTrainConfig)
+    eval: RoundEvalConfig = field(default_factory=RoundEvalConfig)
+    threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"FinetuneConfig: method={self.method!r}; expected one of {METHODS}")
+        if self.method == "demos" and not self.budget_from:
+            raise ValueError("FinetuneConfig: method='demos' spends a DAgger run's expert budget: set budget_from "
+                             "to its out dir")
+        positive("FinetuneConfig", rounds=self.rounds, threads=self.threads)
+        non_negative("FinetuneConfig", label_horizon=self.label_horizon)

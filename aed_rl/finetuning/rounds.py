@@ -1,0 +1,403 @@
+"""Online fine-tuning in rounds: gather data with the current policy, train on it, evaluate; resumable.
+
+:func:`finetune` reads top to bottom. Round 0 evaluates the starting checkpoint. Round ``r``:
+
+1. **gather** (``round-r/data``): ``method="dagger"`` rolls round ``r-1``'s policy out through the
+   :class:`~aed_rl.collectors.ExpertGate` (``gate``), the scripted expert labelling every replanning step
+   (:func:`~aed_rl.collectors.labelled_rollouts.labelled_rollouts`), and writes every episode, solved or
+   not, as a labelled dataset; ``method="demos"`` (the control) collects fresh expert demonstrations
+   instead, as many expert env steps as the DAgger run ``budget_from`` spent in its round ``r``;
+2. **train** (``round-r/train``): from round ``r-1``'s weights, a fresh optimiser, ``train.steps`` steps on
+   the demonstrations mixed with all the extra data of rounds ``1..r``
+   (:func:`~aed_rl.finetuning.extra_data.mixed_buffer`);
+3. **evaluate** (``round-r/eval``): the fixed evaluation episodes, paired with every other round's.
+
+Every product is written complete or not at all: a dataset becomes visible by renaming its finished
+directory, a round's ``round.json`` is written last, training and evaluation resume from their own files.
+A killed run rerun with the same command continues where it stopped; other settings are refused.
+The run's table (``rounds.md``, ``rounds.json``) and plot (``rounds.png``) are rewritten after every round.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import shutil
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from aed_rl.collectors import EXPERT_TASKS, METAWORLD_TASKS, collect_demonstrations, evaluate
+from aed_rl.collectors.labelled_rollouts import LabelledEpisode, labelled_rollouts
+from aed_rl.config import RENAMED_FIELDS
+from aed_rl.data import DatasetWriter, DemonstrationDataset
+from aed_rl.files import exclusive_directory, write_text_atomic
+from aed_rl.finetuning.config import FinetuneConfig
+from aed_rl.finetuning.extra_data import extra_buffer, extra_window_sampler, frozen_stages, mixed_buffer
+from aed_rl.keys import (
+    DISAGREEMENT_KEY,
+    EXPERT_ACTED_KEY,
+    EXPERT_LABEL_SECONDS_KEY,
+    EXPERT_LABEL_STEPS_KEY,
+    EXPERT_CHUNK_VALID_KEY,
+)
+from aed_rl.trainers import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    TrainConfig,
+    deployed_weights,
+    load_checkpoint,
+    load_policy,
+    make_history_dropout,
+    make_training_buffer,
+    make_window_sampler,
+    prepare_stages,
+    state_normalizer,
+    train,
+)
+from aed_rl.trainers.overrides import config_from_dict, config_to_dict
+from aed_rl.trainers.policy_kinds import build_network, network_dims
+
+__all__ = ["finetune", "FinetuneRefused", "ROUND_NAME"]
+
+#: A finished round's summary, written last.
+ROUND_NAME = "round.json"
+SETTINGS_NAME = "finetune.json"
+#: Episode segments the disagreement is reported over (thirds of each episode's steps).
+PHASES = ("early", "middle", "late")
+
+
+class FinetuneRefused(ValueError):
+    """:func:`finetune` will not start: the checkpoint, its data, a task or the out dir does not fit."""
+
+
+def _checked_start(cfg: FinetuneConfig) -> tuple[TrainConfig, DemonstrationDataset, list[str]]:
+    """The checkpoint's training config and demonstrations, and the tasks, refused before any
+    rollout when something the method needs is missing."""
+    if not cfg.checkpoint:
+        raise FinetuneRefused("FinetuneConfig.checkpoint is empty: give the trained run's checkpoint.pt")
+    path = Path(cfg.checkpoint)
+    if not path.is_file():
+        raise FinetuneRefused(f"{path}: no such checkpoint")
+    try:
+        state = load_checkpoint(path)
+    except CheckpointError as err:
+        raise FinetuneRefused(str(err)) from err
+    missing = [key for key in ("config", "deployment", "model") if key not in state]
+    if missing:
+        raise FinetuneRefused(f"{path} lacks {missing}: not the checkpoint of an aed-rl training run")
+    saved = state["config"]
+    saved = {**saved, "model": {RENAMED_FIELDS.get(k, k): v for k, v in saved.get("model", {}).items()}}
+    train_cfg = config_from_dict(TrainConfig, saved, str(path))
+    try:
+        demos = DemonstrationDataset(train_cfg.dataset)
+    except ValueError as err:
+        raise FinetuneRefused(f"{path} was trained on {train_cfg.dataset}, which does not load: {err}") from err
+    tasks = list(cfg.tasks or state["deployment"]["tasks"])
+    for task in tasks:
+        if task not in demos.manifest.tasks:
+            raise FinetuneRefused(f"task {task!r} is not among the checkpoint's training tasks {demos.manifest.tasks}")
+        if task not in EXPERT_TASKS:
+            raise FinetuneRefused(f"task {task!r} has no scripted expert to label or demonstrate it")
+        if cfg.method == "dagger" and task not in METAWORLD_TASKS:
+            raise FinetuneRefused(f"task {task!r}: its env cannot save and restore its simulator state "
+                                  "(only Meta-World's can), so the expert cannot label the learner's states")
+    if cfg.method == "demos" and tasks != list(demos.manifest.tasks):
+        raise FinetuneRefused("method='demos' collects demonstrations of all the checkpoint's training tasks; "
+                              "leave tasks empty")
+    horizon = train_cfg.model_config().horizon
+    if cfg.label_horizon not in (0, horizon):
+        raise FinetuneRefused(f"label_horizon={cfg.label_horizon}: the labels are the model's chunk targets, "
+                              f"of model.horizon={horizon} steps (or 0)")
+    return train_cfg, demos, tasks
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _check_settings(out: Path, cfg: FinetuneConfig) -> None:
+    """Record the run's settings in ``out``, or refuse a rerun under other ones (progress bars and the
+    out dir itself may change)."""
+    settings = {**config_to_dict(cfg), "checkpoint_sha256": _sha256(Path(cfg.checkpoint))}
+    for name in ("progress", "out_dir"):
+        settings.pop(name)
+    settings = json.loads(json.dumps(settings))  # tuples as the file holds them: lists
+    path = out / SETTINGS_NAME
+    if path.exists():
+        earlier = json.loads(path.read_text())
+        if earlier != settings:
+            changed = sorted(k for k in set(earlier) | set(settings) if earlier.get(k) != settings.get(k))
+            raise FinetuneRefused(f"{out} holds a fine-tuning run with other settings ({', '.join(changed)}): "
+                                  "rerun it with its own, or choose another out_dir")
+    else:
+        write_text_atomic(path, json.dumps(settings, indent=1))
+
+
+def _replace_partial(final: Path) -> Path:
+    """``final``'s work directory (``final`` + ``.partial``), emptied: what a killed gather left is discarded."""
+    partial = final.with_name(final.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    return partial
+
+
+def _phase_means(values: torch.Tensor) -> dict[str, float]:
+    """Mean of ``values [T]`` (NaN = undefined) over each third of the episode."""
+    bounds = [0, *(round(len(values) * (i + 1) / len(PHASES)) for i in range(len(PHASES)))]
+    return {phase: float(values[a:b].nanmean()) if b > a else math.nan
+            for phase, a, b in zip(PHASES, bounds, bounds[1:])}
+
+
+def _gather_dagger(cfg: FinetuneConfig, round_index: int, policy_path: Path, demos: DemonstrationDataset,
+                   tasks: list[str], horizon: int, final: Path | None) -> dict:
+    """Round ``round_index``'s labelled rollouts of the policy at ``policy_path``, written to ``final`` (a
+    labelled dataset; ``None``: measured only) -> their statistics."""
+    start = time.perf_counter()
+    policy = load_policy(policy_path)
+    rc, manifest = cfg.rollout, demos.manifest
+    writer = None
+    if final is not None:
+        writer = DatasetWriter(_replace_partial(final), tasks=manifest.tasks, instructions=manifest.instructions,
+                               cameras=manifest.cameras, image_size=manifest.image_size,
+                               action_dim=manifest.action_dim, state_dim=manifest.state_dim,
+                               arm_mask=manifest.arm_mask, label_horizon=horizon,
+                               capacity=len(tasks) * rc.episodes_per_task * rc.max_steps)
+    per_task: dict[str, dict] = defaultdict(lambda: defaultdict(int))
+    phases: dict[str, list] = defaultdict(list)
+    failed = []
+    episodes = labelled_rollouts(policy, tasks, rc.episodes_per_task, seed=rc.seed * 1000 + round_index,
+                                 horizon=horizon, max_steps=rc.max_steps, image_size=manifest.image_size,
+                                 task_set_seed=rc.task_set_seed, gate=cfg.gate.settings(round_index),
+                                 workers=rc.workers, envs=rc.envs)
+    for episode in tqdm(episodes, total=len(tasks) * rc.episodes_per_task, desc=f"round {round_index} rollouts",
+                        unit="ep", disable=not cfg.progress):
+        if episode.rollout is None:
+            failed.append({"task": episode.task, "episode": episode.episode, "error": episode.error})
+            continue
+        _count(per_task[episode.task], phases[episode.task], episode)
+        if writer is not None:
+            writer.add_episode(episode.rollout, manifest.tasks.index(episode.task))
+    if writer is not None:
+        if not writer.manifest.episodes:
+            raise RuntimeError(f"round {round_index}: every rollout failed ({failed[:3]}...)")
+        writer.close()
+        writer.path.rename(final)
+    return _stats(per_task, phases, failed, time.perf_counter() - start)
+
+
+def _count(task: dict, phases: list, episode: LabelledEpisode) -> None:
+    rollout = episode.rollout
+    acted = rollout.get(EXPERT_ACTED_KEY)
+    task["episodes"] += 1
+    task["successes"] += episode.success
+    task["learner_steps"] += int((~acted).sum())
+    task["expert_steps"] += int(acted.sum())
+    task["label_steps"] += int(rollout.get(EXPERT_LABEL_STEPS_KEY).sum())
+    task["label_seconds"] += float(rollout.get(EXPERT_LABEL_SECONDS_KEY).sum())
+    task["labels"] += int(rollout.get(EXPERT_CHUNK_VALID_KEY)[:, 0].sum())
+    disagreement = rollout.get(DISAGREEMENT_KEY)
+    task["disagreement_sum"] += float(disagreement.nansum())
+    task["disagreement_steps"] += int((~disagreement.isnan()).sum())
+    phases.append(_phase_means(disagreement))
+
+
+def _stats(per_task: dict, phases: dict, failed: list, seconds: float) -> dict:
+    """Per task and in all: episodes, successes, steps (learner, expert-executed, label physics), labels,
+    disagreement (mean over executed steps, and per :data:`PHASES`), seconds."""
+    tasks = {}
+    for name, t in per_task.items():
+        t = dict(t)
+        t["disagreement"] = t.pop("disagreement_sum") / max(t.pop("disagreement_steps"), 1)
+        t["disagreement_by_phase"] = {p: float(torch.tensor([e[p] for e in phases[name]]).nanmean())
+                                      for p in PHASES}
+        tasks[name] = t
+    totals = {key: sum(t[key] for t in tasks.values())
+              for key in ("episodes", "successes", "learner_steps", "expert_steps", "label_steps", "label_seconds",
+                          "labels")}
+    steps = totals["learner_steps"] + totals["expert_steps"]
+    return {**totals, "env_steps": steps, "expert_env_steps": totals["expert_steps"] + totals["label_steps"],
+            "disagreement": sum(t["disagreement"] for t in tasks.values()) / max(len(tasks), 1),
+            "failed": failed, "seconds": seconds,
+            "label_fraction": totals["label_seconds"] / seconds if seconds else 0.0, "tasks": tasks}
+
+
+def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDataset, final: Path) -> dict:
+    """Round ``round_index``'s fresh expert demonstrations, the DAgger run ``budget_from``'s expert env
+    steps of its round spread evenly over the tasks -> their statistics."""
+    budget_file = Path(cfg.budget_from) / f"round-{round_index}" / ROUND_NAME
+    if not budget_file.is_file():
+        raise FinetuneRefused(f"{budget_file} not found: run the DAgger fine-tuning {cfg.budget_from} first "
+                              f"(its round {round_index} sets this round's expert budget)")
+    budget = json.loads(budget_file.read_text())["data"]["expert_env_steps"]
+    manifest = demos.manifest
+    mean_length = demos.manifest.num_steps / max(len(manifest.episodes), 1)
+    episodes = max(1, math.ceil(budget / (len(manifest.tasks) * mean_length)))
+    start = time.perf_counter()
+    partial = _replace_partial(final)
+    report = collect_demonstrations(list(manifest.tasks), episodes, partial, image_size=manifest.image_size,
+                                    seed=10_000 + cfg.rollout.seed * 1000 + round_index,
+                                    workers=cfg.rollout.workers, progress=cfg.progress)
+    partial.rename(final)
+    return {"episodes": sum(report.attempted.values()), "successes": sum(report.succeeded.values()),
+            "expert_env_steps": report.env_steps, "budget": budget, "env_steps": report.env_steps,
+            "seconds": time.perf_counter() - start, "failed": []}
+
+
+def _train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset,
+                 datasets: list[Path], start_from: Path, run_dir: Path) -> dict:
+    """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``."""
+    tc = cfg.train
+    round_cfg = dataclasses.replace(
+        train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress,
+        checkpoint_every=tc.checkpoint_every,
+        optim=dataclasses.replace(train_cfg.optim, steps=tc.steps, lr=tc.lr, warmup_fraction=tc.warmup_fraction,
+                                  final_lr=tc.final_lr))
+    checkpoint = run_dir / CHECKPOINT_NAME
+    if checkpoint.exists() and load_checkpoint(checkpoint).get("step") == tc.steps:
+        return {"seconds": 0.0, "steps": tc.steps}
+    prepared = prepare_stages(demos, round_cfg)
+    states = state_normalizer(demos)
+    dims = network_dims(round_cfg, demos, prepared)
+    model = build_network(round_cfg.policy, dataclasses.asdict(round_cfg.model_config()), dims,
+                          switches=round_cfg.model_switches(), baseline=dataclasses.asdict(round_cfg.baseline))
+    batch = round_cfg.optim.batch_size
+    demo_buffer = make_training_buffer(demos, make_window_sampler(demos, round_cfg, prepared, states), batch,
+                                       history_dropout=make_history_dropout(round_cfg, model, demos, prepared))
+    extra = []
+    for path in datasets:
+        dataset = DemonstrationDataset(path)
+        stages = frozen_stages(dataset, demos, round_cfg, prepared)
+        extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, round_cfg, stages, states), batch,
+                                  history_dropout=make_history_dropout(round_cfg, model, demos, prepared)))
+    buffer = mixed_buffer(demo_buffer, extra, demo_fraction=tc.demo_fraction, batch_size=batch, slices=tc.slices)
+    weights = deployed_weights(load_checkpoint(start_from))
+    result = train(round_cfg, resume=checkpoint.exists(), buffer=buffer, initial_weights=weights)
+    return {"seconds": result.seconds, "steps": result.steps, "windows": sum(len(b) for b in extra)}
+
+
+def _evaluate(cfg: FinetuneConfig, checkpoint: Path, tasks: list[str], out: Path) -> dict:
+    ec = cfg.eval
+    policy = load_policy(checkpoint)
+    summary = evaluate(policy, tasks, ec.episodes_per_task, out_dir=out, seed=ec.seed, task_set_seed=ec.task_set_seed,
+                       max_steps=ec.max_steps, workers=ec.workers, envs=ec.envs, progress=cfg.progress, resume=True,
+                       policy_settings={"checkpoint_sha256": _sha256(checkpoint)},
+                       env_kwargs={"image_size": policy.image_size})
+    return {"success": summary["mean_success_rate"], "seconds": summary["seconds"],
+            "tasks": {task: value["success_rate"] for task, value in summary["tasks"].items()}}
+
+
+def finetune(cfg: FinetuneConfig) -> dict:
+    """Run (or resume) ``cfg``'s rounds; returns ``{"rounds": [row, ...], "out_dir": ...}``.
+
+    Raises:
+        FinetuneRefused: before any rollout, when the checkpoint lacks what the method needs (its config,
+            deployment entries, a dataset that loads), a task has no scripted expert or (DAgger) an env that
+            cannot save its state, or ``out_dir`` holds a run with other settings.
+        DirectoryBusy: another fine-tuning run holds ``out_dir``.
+    """
+    train_cfg, demos, tasks = _checked_start(cfg)
+    torch.set_num_threads(cfg.threads)
+    start = Path(cfg.checkpoint)
+    out = Path(cfg.out_dir) if cfg.out_dir else start.parent / f"finetune-{cfg.method}"
+    horizon = cfg.label_horizon or train_cfg.model_config().horizon
+    with exclusive_directory(out, "aed-rl finetune"):
+        _check_settings(out, cfg)
+        rows = [_finished(out / "round-0") or _write_round(out / "round-0", {
+            "round": 0, "eval": _evaluate(cfg, start, tasks, out / "round-0" / "eval")})]
+        for r in range(1, cfg.rounds + 1):
+            directory = out / f"round-{r}"
+            if (row := _finished(directory)) is None:
+                before = start if r == 1 else out / f"round-{r - 1}" / "train" / CHECKPOINT_NAME
+                data = directory / "data"
+                stats = (json.loads((directory / "data.json").read_text()) if data.exists()
+                         else _gather(cfg, r, before, demos, tasks, horizon, data))
+                write_text_atomic(directory / "data.json", json.dumps(stats, indent=1))
+                trained = _train_round(cfg, train_cfg, demos, [out / f"round-{i}" / "data" for i in range(1, r + 1)],
+                                       before, directory / "train")
+                row = _write_round(directory, {"round": r, "data": stats, "train": trained,
+                                               "eval": _evaluate(cfg, directory / "train" / CHECKPOINT_NAME, tasks,
+                                                                 directory / "eval")})
+            rows.append(row)
+            _write_table(out, rows)
+        final = None
+        if cfg.final_rollouts and cfg.method == "dagger":
+            path = out / "final-rollouts.json"
+            if not path.exists():
+                last = start if cfg.rounds == 0 else out / f"round-{cfg.rounds}" / "train" / CHECKPOINT_NAME
+                write_text_atomic(path, json.dumps(_gather_dagger(
+                    dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, mode="learner")), cfg.rounds + 1,
+                    last, demos, tasks, horizon, None), indent=1))
+            final = json.loads(path.read_text())
+        _write_table(out, rows, final)
+    return {"rounds": rows, "final_rollouts": final, "out_dir": str(out)}
+
+
+def _gather(cfg: FinetuneConfig, r: int, before: Path, demos: DemonstrationDataset, tasks: list[str], horizon: int,
+            data: Path) -> dict:
+    if cfg.method == "dagger":
+        return _gather_dagger(cfg, r, before, demos, tasks, horizon, data)
+    return _gather_demos(cfg, r, demos, data)
+
+
+def _finished(directory: Path) -> dict | None:
+    path = directory / ROUND_NAME
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _write_round(directory: Path, row: dict) -> dict:
+    directory.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(directory / ROUND_NAME, json.dumps(row, indent=1))
+    return row
+
+
+def _write_table(out: Path, rows: list[dict], final: dict | None = None) -> None:
+    """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success and disagreement)."""
+    lines = ["| round | success | disagreement of the rolled-out policy | labels | env steps (learner / expert) "
+             "| expert label physics steps | rollout s (labelling) | train s | eval s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        data, trained = row.get("data", {}), row.get("train", {})
+        cells = [str(row["round"]), f"{100 * row['eval']['success']:.1f} %"]
+        if data:
+            cells += [f"{data.get('disagreement', math.nan):.3f}", str(data.get("labels", "")),
+                      f"{data.get('learner_steps', data.get('env_steps', 0))} / {data.get('expert_steps', 0)}",
+                      str(data.get("label_steps", "")),
+                      f"{data['seconds']:.0f} ({data.get('label_seconds', 0.0):.0f})",
+                      f"{trained.get('seconds', 0.0):.0f}", f"{row['eval']['seconds']:.0f}"]
+        else:
+            cells += ["", "", "", "", "", "", f"{row['eval']['seconds']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    if final is not None:
+        lines.append(f"\nFinal policy, rolled out once more (labelled, not trained on): disagreement "
+                     f"{final['disagreement']:.3f}, success {final['successes']}/{final['episodes']}.")
+    write_text_atomic(out / "rounds.md", "\n".join(lines) + "\n")
+    write_text_atomic(out / "rounds.json", json.dumps({"rounds": rows, "final_rollouts": final}, indent=1))
+    _plot(out / "rounds.png", rows, final)
+
+
+def _plot(path: Path, rows: list[dict], final: dict | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
+    left.plot([r["round"] for r in rows], [100 * r["eval"]["success"] for r in rows], marker="o")
+    left.set(xlabel="round", ylabel="evaluation success (%)", title="success")
+    measured = [(r["round"] - 1, r["data"]["disagreement"]) for r in rows if "disagreement" in r.get("data", {})]
+    if final is not None:
+        measured.append((len(rows) - 1, final["disagreement"]))
+    if measured:
+        right.plot(*zip(*measured), marker="o", color="tab:red")
+    right.set(xlabel="policy after round", ylabel="mean ||a_learner - a_expert||", title="disagreement")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
