@@ -88,7 +88,7 @@ class RoundTrainConfig:
     """
 
     steps: int = 1000
-    lr: float = 5e-5
+    lr: float = 1e-4
     warmup_fraction: float = 0.05
     final_lr: float = 1e-6
     demo_fraction: float = 0.5
@@ -160,8 +160,5 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"FinetuneConfig: method={self.method!r}; expected one of {METHODS}")
-        if self.method == "demos" and not self.budget_from:
-            raise ValueError("FinetuneConfig: method='demos' spends a DAgger run's expert budget: set budget_from "
-                             "to its out dir")
         positive("FinetuneConfig", rounds=self.rounds, threads=self.threads)
         non_negative("FinetuneConfig", label_horizon=self.label_horizon)

@@ -78,6 +78,8 @@ class FinetuneRefused(ValueError):
 def _checked_start(cfg: FinetuneConfig) -> tuple[TrainConfig, DemonstrationDataset, list[str]]:
     """The checkpoint's training config and demonstrations, and the tasks, refused before any
     rollout when something the method needs is missing."""
+    if cfg.method == "demos" and not cfg.budget_from:
+        raise FinetuneRefused("method='demos' spends a DAgger run's expert budget: set budget_from to its out dir")
     if not cfg.checkpoint:
         raise FinetuneRefused("FinetuneConfig.checkpoint is empty: give the trained run's checkpoint.pt")
     path = Path(cfg.checkpoint)
