@@ -9,6 +9,7 @@ from the evaluation's.
 """
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import as_completed
 from dataclasses import dataclass, field
@@ -65,6 +66,7 @@ class LabelledEpisode:
         task: its task. episode: its index. seed: :func:`rollout_seed`.
         rollout: ``[T]`` with :data:`ROLLOUT_KEYS` (``None`` when it failed).
         error: ``"ExceptionType: message"`` when its env or the policy raised.
+        seconds: its share of its job's wall time (the job's episodes share its batches).
     """
 
     task: str
@@ -72,6 +74,7 @@ class LabelledEpisode:
     seed: int
     rollout: TensorDictBase | None = None
     error: str | None = None
+    seconds: float = 0.0
 
     @property
     def success(self) -> bool:
@@ -107,6 +110,7 @@ def _run_job(job: _Job, policy: nn.Module, envs: int) -> list[LabelledEpisode]:
                                         max_steps=job.max_steps), InitTracker())
     except Exception as err:  # noqa: BLE001 — no env, no episode: each fails with the reason
         return [LabelledEpisode(job.task, e.key, e.seed, error=error_message(err)) for e in queue]
+    start = time.perf_counter()
     try:
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             for end in batched_rollouts(env, gate, lambda episode: ROLLOUT_KEYS):
@@ -114,6 +118,8 @@ def _run_job(job: _Job, policy: nn.Module, envs: int) -> list[LabelledEpisode]:
     finally:
         policy.chunk_gate = None
         env.close()
+    for episode in out:
+        episode.seconds = (time.perf_counter() - start) / len(out)
     return out
 
 

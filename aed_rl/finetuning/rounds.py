@@ -202,6 +202,7 @@ def _count(task: dict, phases: list, episode: LabelledEpisode) -> None:
     task["expert_steps"] += int(acted.sum())
     task["label_steps"] += int(rollout.get(EXPERT_LABEL_STEPS_KEY).sum())
     task["label_seconds"] += float(rollout.get(EXPERT_LABEL_SECONDS_KEY).sum())
+    task["rollout_seconds"] += episode.seconds
     task["labels"] += int(rollout.get(EXPERT_CHUNK_VALID_KEY)[:, 0].sum())
     disagreement = rollout.get(DISAGREEMENT_KEY)
     task["disagreement_sum"] += float(disagreement.nansum())
@@ -211,7 +212,8 @@ def _count(task: dict, phases: list, episode: LabelledEpisode) -> None:
 
 def _stats(per_task: dict, phases: dict, failed: list, seconds: float) -> dict:
     """Per task and in all: episodes, successes, steps (learner, expert-executed, label physics), labels,
-    disagreement (mean over executed steps, and per :data:`PHASES`), seconds."""
+    disagreement (mean over executed steps, and per :data:`PHASES`), seconds (wall; ``rollout_seconds``: the
+    workers' summed, of which ``label_seconds`` labelling: ``label_fraction``)."""
     tasks = {}
     for name, t in per_task.items():
         t = dict(t)
@@ -221,12 +223,12 @@ def _stats(per_task: dict, phases: dict, failed: list, seconds: float) -> dict:
         tasks[name] = t
     totals = {key: sum(t[key] for t in tasks.values())
               for key in ("episodes", "successes", "learner_steps", "expert_steps", "label_steps", "label_seconds",
-                          "labels")}
+                          "rollout_seconds", "labels")}
     steps = totals["learner_steps"] + totals["expert_steps"]
     return {**totals, "env_steps": steps, "expert_env_steps": totals["expert_steps"] + totals["label_steps"],
             "disagreement": sum(t["disagreement"] for t in tasks.values()) / max(len(tasks), 1),
             "failed": failed, "seconds": seconds,
-            "label_fraction": totals["label_seconds"] / seconds if seconds else 0.0, "tasks": tasks}
+            "label_fraction": totals["label_seconds"] / max(totals["rollout_seconds"], 1e-9), "tasks": tasks}
 
 
 def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDataset, final: Path) -> dict:
@@ -361,7 +363,7 @@ def _write_round(directory: Path, row: dict) -> dict:
 def _write_table(out: Path, rows: list[dict], final: dict | None = None) -> None:
     """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success and disagreement)."""
     lines = ["| round | success | disagreement of the rolled-out policy | labels | env steps (learner / expert) "
-             "| expert label physics steps | rollout s (labelling) | train s | eval s |",
+             "| expert label physics steps | gather s (labelling share) | train s | eval s |",
              "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         data, trained = row.get("data", {}), row.get("train", {})
@@ -370,7 +372,7 @@ def _write_table(out: Path, rows: list[dict], final: dict | None = None) -> None
             cells += [f"{data.get('disagreement', math.nan):.3f}", str(data.get("labels", "")),
                       f"{data.get('learner_steps', data.get('env_steps', 0))} / {data.get('expert_steps', 0)}",
                       str(data.get("label_steps", "")),
-                      f"{data['seconds']:.0f} ({data.get('label_seconds', 0.0):.0f})",
+                      f"{data['seconds']:.0f} ({100 * data.get('label_fraction', 0.0):.0f} %)",
                       f"{trained.get('seconds', 0.0):.0f}", f"{row['eval']['seconds']:.0f}"]
         else:
             cells += ["", "", "", "", "", "", f"{row['eval']['seconds']:.0f}"]
