@@ -27,11 +27,12 @@ def checkpoint(tmp_path_factory):
     return train(make_tiny_config(root)).checkpoint
 
 
-def _config(checkpoint, out, rounds=2, **changes):
+def _config(checkpoint, out, rounds=2, episodes=2, **changes):
     return FinetuneConfig(checkpoint=str(checkpoint), out_dir=str(out), rounds=rounds, progress=False,
-                          rollout=RolloutConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2),
+                          rollout=RolloutConfig(episodes_per_task=episodes, max_steps=24, workers=1, envs=2),
                           train=RoundTrainConfig(steps=3, slices=2, checkpoint_every=0),
-                          eval=RoundEvalConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2), **changes)
+                          eval=RoundEvalConfig(episodes_per_task=episodes, max_steps=24, workers=1, envs=2),
+                          **changes)
 
 
 def test_dagger_rounds_gather_labelled_data_train_evaluate_and_resume_to_the_same_products(checkpoint, tmp_path):
@@ -96,3 +97,14 @@ def test_what_the_method_needs_is_checked_before_any_rollout(checkpoint, tmp_pat
     with pytest.raises(FinetuneRefused, match="budget_from"):
         finetune(_config(checkpoint, tmp_path / "e", method="demos"))
     assert not any((tmp_path / name).exists() for name in "abcde")  # nothing written
+
+
+@pytest.mark.parametrize("kind", ["flow_matching", "act", "diffusion"])
+def test_every_baseline_kind_fine_tunes_with_dagger(checkpoint, tmp_path, kind):
+    root = checkpoint.parent.parent  # the fixture's dataset
+    run = train(make_tiny_config(root, f"policy={kind}", f"run_dir={tmp_path / kind}",
+                                 "baseline.diffusion_steps=10")).checkpoint
+    result = finetune(_config(run, tmp_path / "ft", rounds=1, episodes=1, final_rollouts=False))
+    first = result["rounds"][1]
+    assert first["data"]["labels"] > 0 and first["train"]["steps"] == 3 and first["train"]["windows"] > 0
+    assert load_checkpoint(tmp_path / "ft" / "round-1" / "train" / "checkpoint.pt")["deployment"]["policy"] == kind
