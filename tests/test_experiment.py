@@ -216,6 +216,8 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         for variant, ablation in (("-MT, state on actions", "-MT"), ("-MT-VC-AED, state on actions", "-AED")):
             ladder = plans["state_conditioning"][(variant, seed)].cfg
             assert ladder.ablation == ablation and ladder.model_switches()["state_conditioning"] == "token+actions"
+        # DAgger fine-tunes state_conditioning's "state on actions" run: trained once for both
+        assert plans["dagger"][("Full, state on actions", seed)].cfg.run_dir == actions.cfg.run_dir
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
     alone, joint = plans["transfer"][("targets alone", 0)], plans["transfer"][("targets + auxiliary", 0)]
     assert alone.cfg.dataset != joint.cfg.dataset and alone.eval.tasks == joint.eval.tasks
@@ -251,3 +253,44 @@ def test_an_experiment_names_its_base_config_by_relative_path_absolute_path_or_s
     with pytest.raises(ex.ExperimentError, match=r"e\.toml: its base config .*nope is not a file, nor a shipped "
                                                  r"config's name \(\['demo_cpu', 'mt10_cpu', 'tiny'\]\)"):
         ex.load_experiment(path)
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_an_experiment_fine_tunes_each_run_with_dagger_then_its_control_and_compares_them(tmp_path):
+    path = tmp_path / "ft.toml"
+    path.write_text(f"""
+config = "{CONFIGS_DIR / 'tiny.toml'}"
+overrides = {json.dumps(TINY_BUDGET)}
+seeds = [0]
+finetune = ["dagger", "more_demos"]
+finetune_overrides = ["rounds=1", "final_rollouts=false", "rollout.episodes_per_task=1", "rollout.max_steps=12",
+                      "rollout.workers=1", "rollout.envs=1", "train.steps=2", "train.slices=2",
+                      "eval.episodes_per_task=1", "eval.max_steps=12", "eval.workers=1", "eval.envs=1"]
+[data]
+tasks = ["reach-v3"]
+episodes_per_task = 2
+image_size = 16
+max_steps = 100
+[eval]
+episodes_per_task = 1
+max_steps = 12
+[variants]
+full = []
+""")
+    spec = ex.load_experiment(path)
+    results = ex.run_experiment(spec, tmp_path / "out", progress=False)
+    dagger, control = results["finetune"]
+    assert (dagger["finetune"], control["finetune"]) == ("dagger", "more_demos")
+    assert len(dagger["success"]) == len(control["success"]) == 2  # round 0, round 1
+    assert dagger["vs_start"]["paired"] and control["vs"]["finetune"] == "dagger" and control["vs"]["paired"]
+    run = ex.plan_runs(spec, tmp_path / "out")[0]
+    spent = json.loads((run.finetune_dir("more_demos") / "round-1" / "round.json").read_text())["data"]
+    budget = json.loads((run.finetune_dir("dagger") / "round-1" / "round.json").read_text())["data"]
+    assert spent["budget"] == budget["expert_env_steps"]
+    report = (tmp_path / "out" / "ft" / "finetune.md").read_text()
+    assert "| full | 0 | more_demos |" in report and "McNemar p" in report
+    # one planned path per fine-tuning, keyed by what changes its results only
+    assert run.finetune_dir("dagger").name.startswith("finetune-dagger-")
+    assert ex.plan_runs(spec, tmp_path / "out", overrides=["finetune.threads=2"])[0].finetune_dir("dagger") == \
+        run.finetune_dir("dagger")

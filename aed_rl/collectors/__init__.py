@@ -1,4 +1,5 @@
-"""Envs, scripted experts, demonstration collection and evaluation rollouts.
+"""Envs, scripted experts, demonstration collection, evaluation rollouts and the expert-labelled rollouts of
+interactive imitation.
 
 Names are imported lazily: importing ``aed_rl.collectors.rendering`` must not
 import MuJoCo (TorchRL's envs do), so that ``select_mujoco_gl`` can still
@@ -25,6 +26,8 @@ _EXPORTS = {
     "ExpertLabeller": "expert_labels",
     "ExpertGate": "expert_gate",
     "GATE_MODES": "expert_gate",
+    "LabelledEpisode": "labelled_rollouts",
+    "labelled_rollouts": "labelled_rollouts",
     "video_format": "video",
     "write_video": "video",
     "DM_CONTROL_TASKS": "dm_control_env",

@@ -1,4 +1,4 @@
-"""The three steps of one run, each cached: collect its dataset, train it to its budget, evaluate it."""
+"""The steps of one run, each cached: collect its dataset, train it to its budget, evaluate it, fine-tune it."""
 from __future__ import annotations
 
 import shutil
@@ -8,9 +8,10 @@ from aed_rl.experiments.spec import DatasetSpec, EvalSpec
 from aed_rl.files import LOCK_NAME, exclusive_directory
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.configuration import TrainConfig
+from aed_rl.trainers.overrides import load_config
 from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
 
-__all__ = ["collect_dataset", "checkpoint_step", "train_to_budget", "evaluate_checkpoint"]
+__all__ = ["collect_dataset", "checkpoint_step", "train_to_budget", "evaluate_checkpoint", "finetune_checkpoint"]
 
 
 def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = True) -> Path:
@@ -82,3 +83,19 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
         torch.set_num_threads(threads)
     summary["checkpoint"] = str(checkpoint)
     return summary
+
+
+def finetune_checkpoint(checkpoint: Path, name: str, out_dir: Path, overrides: tuple[str, ...] = (), *,
+                        budget_from: Path | None = None, progress: bool = True) -> dict:
+    """Fine-tune ``checkpoint`` with the shipped fine-tuning config ``name`` (``aed_rl/configs/finetune/``) and
+    ``overrides`` into ``out_dir`` (resumed where a run stopped); ``budget_from``: the DAgger run whose expert
+    budget a ``method="demos"`` config spends."""
+    from aed_rl.configs import FINETUNE_DIR, find_config
+    from aed_rl.finetuning import FinetuneConfig, finetune
+
+    given = [f"checkpoint={checkpoint}", f"out_dir={out_dir}", f"progress={str(progress).lower()}"]
+    if budget_from is not None:
+        given.append(f"budget_from={budget_from}")
+    cfg = load_config(FinetuneConfig, find_config(name, FINETUNE_DIR, what="fine-tuning config"),
+                      [*overrides, *given])
+    return finetune(cfg)

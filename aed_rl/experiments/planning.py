@@ -17,7 +17,7 @@ __all__ = ["PlannedRun", "plan_runs", "run_key"]
 
 @dataclass
 class PlannedRun:
-    """One ``(variant, seed)``: its config (or why it has none), dataset and evaluation."""
+    """One ``(variant, seed)``: its config (or why it has none), dataset, evaluation and fine-tuning overrides."""
 
     variant: str
     seed: int
@@ -25,6 +25,7 @@ class PlannedRun:
     eval: EvalSpec
     cfg: TrainConfig | None = None
     error: str | None = None
+    finetune_overrides: tuple[str, ...] = ()
 
     @property
     def checkpoint(self) -> Path:
@@ -34,13 +35,21 @@ class PlannedRun:
     def eval_dir(self) -> Path:
         return Path(self.cfg.run_dir) / f"eval-{self.eval.key()}"
 
+    def finetune_dir(self, name: str) -> Path:
+        """Where the shipped fine-tuning ``name`` of this run goes, keyed by its overrides (but those of
+        :data:`~aed_rl.finetuning.rounds.RUNTIME_SETTINGS`, which change no result)."""
+        from aed_rl.finetuning.rounds import RUNTIME_SETTINGS
 
-def _route(overrides: Sequence[str]) -> tuple[list[str], list[str], list[str]]:
-    """``key=value`` overrides -> (training, ``data.``-prefixed, ``eval.``-prefixed ones, prefix removed)."""
-    routed: tuple[list[str], list[str], list[str]] = ([], [], [])
+        keyed = [o for o in self.finetune_overrides if o.split("=", 1)[0].strip() not in RUNTIME_SETTINGS]
+        return Path(self.cfg.run_dir) / f"finetune-{name}{f'-{fingerprint(keyed)}' if keyed else ''}"
+
+
+def _route(overrides: Sequence[str]) -> tuple[list[str], list[str], list[str], list[str]]:
+    """``key=value`` overrides -> (training, ``data.``-, ``eval.``-, ``finetune.``-prefixed ones, prefix removed)."""
+    routed: tuple[list[str], list[str], list[str], list[str]] = ([], [], [], [])
     for item in overrides:
         item = item.strip()
-        for target, prefix in ((1, "data."), (2, "eval.")):
+        for target, prefix in ((1, "data."), (2, "eval."), (3, "finetune.")):
             if item.startswith(prefix):
                 routed[target].append(item[len(prefix):])
                 break
@@ -79,8 +88,9 @@ def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, ove
     runs = []
     for seed in spec.seeds:
         for variant, variant_overrides in spec.variants.items():
-            train_ov, data_ov, eval_ov = _route([*spec.overrides, *variant_overrides, *overrides])
-            run = PlannedRun(variant, seed, spec.data, spec.eval)
+            train_ov, data_ov, eval_ov, finetune_ov = _route([*spec.overrides, *variant_overrides, *overrides])
+            run = PlannedRun(variant, seed, spec.data, spec.eval,
+                             finetune_overrides=(*spec.finetune_overrides, *finetune_ov))
             try:
                 run.data = apply_overrides(spec.data, data_ov)
                 run.eval = apply_overrides(spec.eval, eval_ov)

@@ -10,10 +10,18 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
+from aed_rl.analysis.significance import compare_evaluations, format_p, load_episode_records
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
-from aed_rl.experiments.pipeline import checkpoint_step, collect_dataset, evaluate_checkpoint, train_to_budget
+from aed_rl.experiments.pipeline import (
+    checkpoint_step,
+    collect_dataset,
+    evaluate_checkpoint,
+    finetune_checkpoint,
+    train_to_budget,
+)
 from aed_rl.experiments.planning import PlannedRun, plan_runs
 from aed_rl.experiments.spec import ExperimentError, ExperimentSpec
+from aed_rl.files import write_text_atomic
 from aed_rl.trainers.overrides import config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
@@ -29,18 +37,28 @@ def _write_run_info(run: PlannedRun) -> None:
                                     "first_variant": run.variant}, indent=1))
 
 
-def _execute(run: PlannedRun, out: Path, progress: bool) -> None:
-    """Collect (cached), train (skipped / resumed), evaluate (cached) one run."""
+def _execute(run: PlannedRun, out: Path, progress: bool, finetune: Sequence[str]) -> None:
+    """Collect (cached), train (skipped / resumed), evaluate (cached), fine-tune (resumed) one run."""
     if (run.eval_dir / "results.json").exists():
         print(f"{run.eval_dir} exists: evaluated, reused")
-        return
-    collect_dataset(run.data, out, progress=progress)
-    _write_run_info(run)
-    checkpoint = train_to_budget(run.cfg)
-    print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
-    summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress)
-    print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
-          f"({summary['seconds']:.0f} s)")
+    else:
+        collect_dataset(run.data, out, progress=progress)
+        _write_run_info(run)
+        checkpoint = train_to_budget(run.cfg)
+        print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
+        summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress)
+        print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
+              f"({summary['seconds']:.0f} s)")
+    dagger = None  # a more-demonstrations control spends the budget of the DAgger run before it
+    for name in finetune:
+        directory = run.finetune_dir(name)
+        print(f"fine-tuning: {name} -> {directory} (resumable)", flush=True)
+        result = finetune_checkpoint(run.checkpoint, name, directory, run.finetune_overrides, budget_from=dagger,
+                                     progress=progress)
+        if json.loads((directory / "finetune.json").read_text())["method"] == "dagger":
+            dagger = directory
+        last = result["rounds"][-1]
+        print(f"{name}: round {last['round']}, mean success {100 * last['eval']['success']:.1f} %")
 
 
 def _outcome(run: PlannedRun) -> RunOutcome:
@@ -125,12 +143,61 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         for i, run in enumerate(todo, 1):
             print(f"== [{i}/{len(todo)}] {spec.name}: {run.variant}, seed {run.seed} -> {run.cfg.run_dir} "
                   f"({time.perf_counter() - start:.0f} s so far)", flush=True)
-            _execute(run, out, progress)
+            _execute(run, out, progress, spec.finetune)
     variants = compare_variants([_outcome(r) for r in runs], list(spec.variants))
     for name, v in variants.items():
         v["overrides"] = spec.variants[name]
     results = {"experiment": spec.name, "description": spec.description,
                "settings": _settings(spec, runs, overrides), "variants": variants}
+    if spec.finetune:
+        results["finetune"] = _finetune_rows(spec, runs)
     paths = write_comparison(results, report_dir(spec, out, overrides))
+    if spec.finetune:
+        paths += (write_text_atomic(report_dir(spec, out, overrides) / "finetune.md",
+                                    _finetune_markdown(results["finetune"])),)
     print(f"results: {', '.join(map(str, paths))}")
     return results
+
+
+def _finetune_rows(spec: ExperimentSpec, runs: Sequence[PlannedRun]) -> list[dict]:
+    """Per run and fine-tuning: success per round and its last round against round 0 and, for a later
+    fine-tuning of the run, against the first one's last round (paired: the rounds share their episodes)."""
+    rows = []
+    for run in runs:
+        if run.cfg is None:
+            continue
+        finals = {}
+        for name in spec.finetune:
+            table = run.finetune_dir(name) / "rounds.json"
+            if not table.exists():
+                continue
+            rounds = json.loads(table.read_text())["rounds"]
+            evals = [run.finetune_dir(name) / f"round-{r['round']}" / "eval" for r in rounds]
+            row = {"variant": run.variant, "seed": run.seed, "finetune": name,
+                   "success": [r["eval"]["success"] for r in rounds],
+                   "vs_start": dataclasses.asdict(compare_evaluations(load_episode_records(evals[0]),
+                                                                      load_episode_records(evals[-1])))}
+            if finals:
+                first, last = next(iter(finals.items()))
+                row["vs"] = {"finetune": first, **dataclasses.asdict(compare_evaluations(
+                    load_episode_records(last), load_episode_records(evals[-1])))}
+            finals[name] = evals[-1]
+            rows.append(row)
+    return rows
+
+
+def _finetune_markdown(rows: Sequence[dict]) -> str:
+    lines = ["# Fine-tuning", "", "| variant | seed | fine-tuning | success by round | last vs round 0 "
+             "(paired) | against |", "|---|---|---|---|---|---|"]
+    for row in rows:
+        start = row["vs_start"]
+        against = ""
+        if "vs" in row:
+            vs = row["vs"]
+            against = (f"{row['finetune']} solves {vs['only_b']} episodes {vs['finetune']} does not, "
+                       f"{vs['only_a']} the other way; McNemar p = {format_p(vs['p_paired'])}")
+        lines.append(f"| {row['variant']} | {row['seed']} | {row['finetune']} | "
+                     f"{' → '.join(f'{100 * s:.1f}' for s in row['success'])} % | "
+                     f"+{start['only_b']} / −{start['only_a']} episodes, p = {format_p(start['p_paired'])} | "
+                     f"{against} |")
+    return "\n".join(lines) + "\n"

@@ -116,6 +116,8 @@ class ExperimentSpec:
     data: DatasetSpec = field(default_factory=DatasetSpec)
     eval: EvalSpec = field(default_factory=EvalSpec)
     variants: dict = field(default_factory=dict)
+    finetune: tuple[str, ...] = ()
+    finetune_overrides: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name, overrides in self.variants.items():

@@ -123,16 +123,19 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+#: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash).
+RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint")
+
+
 def _check_settings(out: Path, cfg: FinetuneConfig) -> None:
-    """Record the run's settings in ``out``, or refuse a rerun under other ones (progress bars and the
-    out dir itself may change)."""
+    """Record the run's settings in ``out``, or refuse a rerun under other ones (but
+    :data:`RUNTIME_SETTINGS`)."""
     settings = {**config_to_dict(cfg), "checkpoint_sha256": _sha256(Path(cfg.checkpoint))}
-    for name in ("progress", "out_dir"):
-        settings.pop(name)
     settings = json.loads(json.dumps(settings))  # tuples as the file holds them: lists
     path = out / SETTINGS_NAME
     if path.exists():
-        earlier = json.loads(path.read_text())
+        earlier = {k: v for k, v in json.loads(path.read_text()).items() if k not in RUNTIME_SETTINGS}
+        settings = {k: v for k, v in settings.items() if k not in RUNTIME_SETTINGS}
         if earlier != settings:
             changed = sorted(k for k in set(earlier) | set(settings) if earlier.get(k) != settings.get(k))
             raise FinetuneRefused(f"{out} holds a fine-tuning run with other settings ({', '.join(changed)}): "
