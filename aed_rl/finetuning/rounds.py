@@ -67,6 +67,8 @@ __all__ = ["finetune", "FinetuneRefused", "ROUND_NAME"]
 #: A finished round's summary, written last.
 ROUND_NAME = "round.json"
 SETTINGS_NAME = "finetune.json"
+#: A round's dataset statistics, inside the dataset directory (renamed into place with it).
+GATHER_NAME = "gather.json"
 #: Episode segments the disagreement is reported over (thirds of each episode's steps).
 PHASES = ("early", "middle", "late")
 
@@ -144,14 +146,6 @@ def _check_settings(out: Path, cfg: FinetuneConfig) -> None:
         write_text_atomic(path, json.dumps(settings, indent=1))
 
 
-def _replace_partial(final: Path) -> Path:
-    """``final``'s work directory (``final`` + ``.partial``), emptied: what a killed gather left is discarded."""
-    partial = final.with_name(final.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    return partial
-
-
 def _phase_means(values: torch.Tensor) -> dict[str, float]:
     """Mean of ``values [T]`` (NaN = undefined) over each third of the episode."""
     bounds = [0, *(round(len(values) * (i + 1) / len(PHASES)) for i in range(len(PHASES)))]
@@ -160,15 +154,15 @@ def _phase_means(values: torch.Tensor) -> dict[str, float]:
 
 
 def _gather_dagger(cfg: FinetuneConfig, round_index: int, policy_path: Path, demos: DemonstrationDataset,
-                   tasks: list[str], horizon: int, final: Path | None) -> dict:
-    """Round ``round_index``'s labelled rollouts of the policy at ``policy_path``, written to ``final`` (a
+                   tasks: list[str], horizon: int, path: Path | None) -> dict:
+    """Round ``round_index``'s labelled rollouts of the policy at ``policy_path``, written to ``path`` (a new
     labelled dataset; ``None``: measured only) -> their statistics."""
     start = time.perf_counter()
     policy = load_policy(policy_path)
     rc, manifest = cfg.rollout, demos.manifest
     writer = None
-    if final is not None:
-        writer = DatasetWriter(_replace_partial(final), tasks=manifest.tasks, instructions=manifest.instructions,
+    if path is not None:
+        writer = DatasetWriter(path, tasks=manifest.tasks, instructions=manifest.instructions,
                                cameras=manifest.cameras, image_size=manifest.image_size,
                                action_dim=manifest.action_dim, state_dim=manifest.state_dim,
                                arm_mask=manifest.arm_mask, label_horizon=horizon,
@@ -192,7 +186,6 @@ def _gather_dagger(cfg: FinetuneConfig, round_index: int, policy_path: Path, dem
         if not writer.manifest.episodes:
             raise RuntimeError(f"round {round_index}: every rollout failed ({failed[:3]}...)")
         writer.close()
-        writer.path.rename(final)
     return _stats(per_task, phases, failed, time.perf_counter() - start)
 
 
@@ -234,7 +227,7 @@ def _stats(per_task: dict, phases: dict, failed: list, seconds: float) -> dict:
             "label_fraction": totals["label_seconds"] / max(totals["rollout_seconds"], 1e-9), "tasks": tasks}
 
 
-def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDataset, final: Path) -> dict:
+def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDataset, path: Path) -> dict:
     """Round ``round_index``'s fresh expert demonstrations, the DAgger run ``budget_from``'s expert env
     steps of its round spread evenly over the tasks -> their statistics."""
     budget_file = Path(cfg.budget_from) / f"round-{round_index}" / ROUND_NAME
@@ -246,11 +239,9 @@ def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDat
     mean_length = demos.manifest.num_steps / max(len(manifest.episodes), 1)
     episodes = max(1, math.ceil(budget / (len(manifest.tasks) * mean_length)))
     start = time.perf_counter()
-    partial = _replace_partial(final)
-    report = collect_demonstrations(list(manifest.tasks), episodes, partial, image_size=manifest.image_size,
+    report = collect_demonstrations(list(manifest.tasks), episodes, path, image_size=manifest.image_size,
                                     seed=10_000 + cfg.rollout.seed * 1000 + round_index,
                                     workers=cfg.rollout.workers, progress=cfg.progress)
-    partial.rename(final)
     return {"episodes": sum(report.attempted.values()), "successes": sum(report.succeeded.values()),
             "expert_env_steps": report.env_steps, "budget": budget, "env_steps": report.env_steps,
             "seconds": time.perf_counter() - start, "failed": []}
@@ -322,9 +313,9 @@ def finetune(cfg: FinetuneConfig) -> dict:
             if (row := _finished(directory)) is None:
                 before = start if r == 1 else out / f"round-{r - 1}" / "train" / CHECKPOINT_NAME
                 data = directory / "data"
-                stats = (json.loads((directory / "data.json").read_text()) if data.exists()
-                         else _gather(cfg, r, before, demos, tasks, horizon, data))
-                write_text_atomic(directory / "data.json", json.dumps(stats, indent=1))
+                if not data.exists():
+                    _gather(cfg, r, before, demos, tasks, horizon, data)
+                stats = json.loads((data / GATHER_NAME).read_text())
                 trained = _train_round(cfg, train_cfg, demos, [out / f"round-{i}" / "data" for i in range(1, r + 1)],
                                        before, directory / "train")
                 row = _write_round(directory, {"round": r, "data": stats, "train": trained,
@@ -336,7 +327,7 @@ def finetune(cfg: FinetuneConfig) -> dict:
         if cfg.final_rollouts and cfg.method == "dagger":
             path = out / "final-rollouts.json"
             if not path.exists():
-                last = start if cfg.rounds == 0 else out / f"round-{cfg.rounds}" / "train" / CHECKPOINT_NAME
+                last = out / f"round-{cfg.rounds}" / "train" / CHECKPOINT_NAME
                 write_text_atomic(path, json.dumps(_gather_dagger(
                     dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, mode="learner")), cfg.rounds + 1,
                     last, demos, tasks, horizon, None), indent=1))
@@ -346,10 +337,18 @@ def finetune(cfg: FinetuneConfig) -> dict:
 
 
 def _gather(cfg: FinetuneConfig, r: int, before: Path, demos: DemonstrationDataset, tasks: list[str], horizon: int,
-            data: Path) -> dict:
+            data: Path) -> None:
+    """Round ``r``'s dataset at ``data`` with its statistics (``GATHER_NAME``), both written into the work
+    directory first and renamed together."""
+    partial = data.with_name(data.name + ".partial")
+    if partial.exists():  # what a killed gather left
+        shutil.rmtree(partial)
     if cfg.method == "dagger":
-        return _gather_dagger(cfg, r, before, demos, tasks, horizon, data)
-    return _gather_demos(cfg, r, demos, data)
+        stats = _gather_dagger(cfg, r, before, demos, tasks, horizon, partial)
+    else:
+        stats = _gather_demos(cfg, r, demos, partial)
+    write_text_atomic(partial / GATHER_NAME, json.dumps(stats, indent=1))
+    partial.rename(data)
 
 
 def _finished(directory: Path) -> dict | None:
