@@ -1,6 +1,5 @@
-"""aed-rl finetune end to end at tiny sizes: DAgger rounds on Meta-World, resumed after a kill, and the
-more-demonstrations control on DAgger's expert budget; refusals before any rollout."""
-import json
+"""aed-rl finetune end to end at tiny sizes: DAgger rounds on Meta-World, resumed after a kill, for every
+policy kind; refusals before any rollout. (The more-demonstrations control runs in tests/test_experiment.py.)"""
 import shutil
 
 import pytest
@@ -73,16 +72,6 @@ def test_dagger_rounds_gather_labelled_data_train_evaluate_and_resume_to_the_sam
     with pytest.raises(FinetuneRefused, match="other settings"):
         finetune(_config(checkpoint, out, rounds=3))
 
-    # the control: fresh demonstrations on round 1's expert budget, through the command line
-    control = tmp_path / "control"
-    assert main(["finetune", "--config", "more_demos", f"checkpoint={checkpoint}", f"out_dir={control}",
-                 f"budget_from={out}", "rounds=1", "progress=false", "rollout.workers=1", "train.steps=3",
-                 "train.slices=2", "train.checkpoint_every=0", "eval.episodes_per_task=2", "eval.max_steps=24",
-                 "eval.workers=1", "eval.envs=2"]) == 0
-    spent = json.loads((control / "round-1" / "round.json").read_text())["data"]
-    assert spent["budget"] == stats["expert_env_steps"] and spent["expert_env_steps"] > 0
-    assert DemonstrationDataset(control / "round-1" / "data").manifest.label_horizon == 0
-
 
 def test_what_the_method_needs_is_checked_before_any_rollout(checkpoint, tmp_path, tiny_dataset, tiny_config):
     with pytest.raises(FinetuneRefused, match="no such checkpoint"):
@@ -97,6 +86,7 @@ def test_what_the_method_needs_is_checked_before_any_rollout(checkpoint, tmp_pat
     with pytest.raises(FinetuneRefused, match="budget_from"):
         finetune(_config(checkpoint, tmp_path / "e", method="demos"))
     assert not any((tmp_path / name).exists() for name in "abcde")  # nothing written
+    assert main(["finetune", "--config", "more_demos", f"checkpoint={checkpoint}"]) == 2  # one line, no traceback
 
 
 @pytest.mark.parametrize("kind", ["flow_matching", "act", "diffusion"])
