@@ -243,8 +243,8 @@ def _gather_demos(cfg: FinetuneConfig, round_index: int, demos: DemonstrationDat
                                     seed=10_000 + cfg.rollout.seed * 1000 + round_index,
                                     workers=cfg.rollout.workers, progress=cfg.progress)
     return {"episodes": sum(report.attempted.values()), "successes": sum(report.succeeded.values()),
-            "expert_env_steps": report.env_steps, "budget": budget, "env_steps": report.env_steps,
-            "seconds": time.perf_counter() - start, "failed": []}
+            "learner_steps": 0, "expert_steps": report.env_steps, "expert_env_steps": report.env_steps,
+            "budget": budget, "env_steps": report.env_steps, "seconds": time.perf_counter() - start, "failed": []}
 
 
 def _train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset,
@@ -371,10 +371,11 @@ def _write_table(out: Path, rows: list[dict], final: dict | None = None) -> None
         data, trained = row.get("data", {}), row.get("train", {})
         cells = [str(row["round"]), f"{100 * row['eval']['success']:.1f} %"]
         if data:
-            cells += [f"{data.get('disagreement', math.nan):.3f}", str(data.get("labels", "")),
-                      f"{data.get('learner_steps', data.get('env_steps', 0))} / {data.get('expert_steps', 0)}",
+            cells += [f"{data['disagreement']:.3f}" if "disagreement" in data else "", str(data.get("labels", "")),
+                      f"{data.get('learner_steps', 0)} / {data.get('expert_steps', data['expert_env_steps'])}",
                       str(data.get("label_steps", "")),
-                      f"{data['seconds']:.0f} ({100 * data.get('label_fraction', 0.0):.0f} %)",
+                      f"{data['seconds']:.0f}" + (f" ({100 * data['label_fraction']:.0f} %)"
+                                                   if "label_fraction" in data else ""),
                       f"{trained.get('seconds', 0.0):.0f}", f"{row['eval']['seconds']:.0f}"]
         else:
             cells += ["", "", "", "", "", "", f"{row['eval']['seconds']:.0f}"]
@@ -395,6 +396,8 @@ def _plot(path: Path, rows: list[dict], final: dict | None) -> None:
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.2))
     left.plot([r["round"] for r in rows], [100 * r["eval"]["success"] for r in rows], marker="o")
+    for axis in (left, right):
+        axis.set_xticks([r["round"] for r in rows])
     left.set(xlabel="round", ylabel="evaluation success (%)", title="success")
     measured = [(r["round"] - 1, r["data"]["disagreement"]) for r in rows if "disagreement" in r.get("data", {})]
     if final is not None:
