@@ -107,3 +107,19 @@ def test_labels_out_of_step_with_the_replanning_fail_the_episodes_with_the_fix()
         ExpertGate(_learner(), mode="always")
     with pytest.raises(ValueError, match="beta"):
         ExpertGate(_learner(), mode="dagger", beta=2.0)
+
+
+def test_the_gate_and_a_labelled_batched_env_run_under_torchrls_collector():
+    from torchrl.collectors import Collector
+
+    make = lambda: TransformedEnv(make_env(TASK, image_size=16, max_steps=10), ExpertLabeller(make_expert(TASK), H, N))
+    env = TransformedEnv(BatchedEnv(make, 2), InitTracker())  # no queue: slots reset forever
+    collector = Collector(env, ExpertGate(_learner(), mode="hg", threshold=0.0), frames_per_batch=24, total_frames=24)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == torch.Size([2, 12])
+    assert batch[keys.EXPERT_ACTED_KEY].all()  # every chunk the expert's, across the auto-reset at step 10
+    replan = batch[keys.PLAN_STEP_KEY] == 0
+    assert batch[keys.EXPERT_CHUNK_VALID_KEY][..., 0][replan].all()
+    expert = batch[keys.EXPERT_CHUNK_KEY][..., 0, :][replan]
+    torch.testing.assert_close(batch[keys.ACTION_KEY][replan], expert)
