@@ -42,6 +42,7 @@ from aed_rl.collectors.batched_env import BatchedEnv
 from aed_rl.collectors.evaluation import evaluate
 from aed_rl.collectors.metaworld_env import STATE_DIM
 from aed_rl.config import get_preset
+from aed_rl.trainers.configuration import VAEConfig
 from aed_rl.modules import (
     AEDPolicy,
     AEDWorldActionModel,
@@ -53,11 +54,14 @@ from aed_rl.modules import (
 
 
 def untrained_policy(preset: str, request_frames: bool = True) -> AEDPolicy:
-    """An ``AEDPolicy`` with random weights at ``preset`` for a Meta-World env (4-D actions, 7-D state);
-    ``request_frames=False``: every frame rendered and encoded, as before frames on request."""
+    """An ``AEDPolicy`` with random weights at ``preset`` for a Meta-World env (4-D actions, 7-D state), its VAE
+    that of a training config's defaults (``VAEConfig``: 4 stages, ``R = 32`` latent tokens per 64x128 frame, as
+    ``mt10_cpu`` trains it); ``request_frames=False``: every frame rendered and encoded, as before frames on
+    request."""
     torch.manual_seed(0)
-    cfg = get_preset(preset)
-    vae = ConvVideoVAE(cfg.image_size, latent_channels=16).freeze()
+    cfg, vae_cfg = get_preset(preset), VAEConfig()
+    vae = ConvVideoVAE(cfg.image_size, latent_channels=vae_cfg.latent_channels, width=vae_cfg.width,
+                       stages=vae_cfg.stages).freeze()
     tok = FASTActionTokenizer.fit(torch.rand(4000, 4) * 2 - 1, vocab_size=cfg.dictionary_size,
                                   max_tokens=cfg.max_tokens)
     model = AEDWorldActionModel.from_config(cfg, action_dim=4, state_dim=STATE_DIM, latent_channels=16,

@@ -7,6 +7,7 @@ __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.cli.device_flag import add_device_argument
     from aed_rl.collectors._arguments import int_at_least
     from aed_rl.collectors.evaluation import DEFAULT_ENVS, EVAL_TASK_SET_SEED
 
@@ -37,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch threads in this process (default 1: small inference batches gain little from more, "
                              "and oversubscribed cores slow it down many times)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_device_argument(parser, default="auto")
 
 def run(args: argparse.Namespace) -> int:
     import hashlib
@@ -45,9 +47,11 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from aed_rl.collectors.evaluation import evaluate
+    from aed_rl.devices import resolve_device
     from aed_rl.trainers import load_policy
 
     torch.set_num_threads(args.threads)
+    resolve_device(args.device)  # a missing GPU is refused before the checkpoint loads
     policy_settings = {name: value for name, value in (("execute_steps", args.execute_steps),
                                                        ("steps", args.euler_steps)) if value is not None}
     policy = load_policy(args.checkpoint, **policy_settings)  # a foreign checkpoint, settings it does not take
@@ -62,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     evaluate(policy, tasks, args.episodes, out_dir=out, seed=args.seed, task_set_seed=args.task_set_seed,
              max_steps=args.max_steps, video_episodes=args.videos, workers=args.workers, envs=args.envs,
              progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
-             env_kwargs={"image_size": policy.image_size})  # load_policy records it
+             env_kwargs={"image_size": policy.image_size},  # load_policy records it
+             device=args.device)
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")
     return 0

@@ -13,10 +13,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from aed_rl.cli.device_flag import add_device_argument, with_device
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="dagger",
                         help="a shipped fine-tuning config (dagger, more_demos) or a path to a TOML file")
+    add_device_argument(parser)
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides, e.g. checkpoint=runs/x/checkpoint.pt rounds=2 train.steps=500")
 
@@ -28,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_config(FinetuneConfig, find_config(args.config, FINETUNE_DIR, what="fine-tuning config"),
-                          args.overrides)
+                          with_device(args.overrides, args.device))
     except TypeError as err:
         print(f"aed-rl finetune: {err}", file=sys.stderr)
         return 2

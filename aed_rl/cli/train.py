@@ -15,6 +15,7 @@ import sys
 import textwrap
 
 from aed_rl.cli.config_keys import ConfigKey, attribute_docs, config_keys
+from aed_rl.cli.device_flag import add_device_argument, with_device
 
 __all__ = ["add_arguments", "run", "train_config_keys"]
 
@@ -64,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a shipped config's name (tiny, demo_cpu, mt10_cpu) or a path to a TOML file")
     parser.add_argument("--resume", action="store_true",
                         help="continue <run_dir>/checkpoint.pt (same settings and data; optim.steps may grow)")
+    add_device_argument(parser)
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides, e.g. optim.steps=2000 model.layers=2 dataset=data/mt10")
 
@@ -78,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
     from aed_rl.trainers.trainer import train
 
     try:
-        cfg = load_config(TrainConfig, None if args.config is None else find_config(args.config), args.overrides)
+        cfg = load_config(TrainConfig, None if args.config is None else find_config(args.config),
+                          with_device(args.overrides, args.device))
     except TypeError as err:
         print(f"aed-rl train: {err}", file=sys.stderr)
         return 2

@@ -57,6 +57,7 @@ from aed_rl.collectors.episode_log import EPISODE_LOG_NAME, EpisodeLog
 from aed_rl.collectors.registry import make_env, resolve_tasks
 from aed_rl.collectors.video import write_video
 from aed_rl.collectors.workers import worker_pool
+from aed_rl.devices import resolve_device
 from aed_rl.files import exclusive_directory
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
@@ -266,9 +267,9 @@ def _close_quietly(env: EnvBase) -> None:
 _worker: dict = {}
 
 
-def _init_worker(policy, env_factory, envs) -> None:
+def _init_worker(policy, env_factory, envs, device) -> None:
     torch.set_num_threads(1)
-    _worker.update(policy=policy, env_factory=env_factory, envs=envs)
+    _worker.update(policy=policy if device is None else policy.to(device), env_factory=env_factory, envs=envs)
 
 
 def _run_job_in_worker(job: _Job) -> list[EpisodeRecord]:
@@ -292,6 +293,7 @@ def evaluate(
     env_kwargs: Mapping | None = None,
     policy_settings: Mapping | None = None,
     env_factory: Callable[..., EnvBase] = make_env,
+    device: str | torch.device | None = None,
 ) -> dict:
     """Roll ``policy`` out on every task and report success with 95 % Wilson intervals.
 
@@ -330,6 +332,8 @@ def evaluate(
             log must match.
         env_factory: ``(task, *, task_set_seed, max_steps, **env_kwargs) -> EnvBase`` (default
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
+        device: where an ``nn.Module`` policy runs (:func:`~aed_rl.devices.resolve_device`), moved there in
+            this process or in each worker (send it on the CPU); ``None``: where it is. The envs stay on the CPU.
 
     Returns:
         :func:`~aed_rl.collectors.success.summarize`'s dict (``tasks``, ``mean_success_rate``,
@@ -362,6 +366,7 @@ def evaluate(
                         f"got {type(policy).__name__}")
     if resume and out_dir is None:
         raise ValueError("evaluate: resume=True needs the out_dir whose episodes.jsonl to resume from")
+    device = None if device is None or not isinstance(policy, nn.Module) else resolve_device(device)
     start = time.perf_counter()
     settings = dict(tasks=tasks, episodes_per_task=episodes_per_task, seed=seed, task_set_seed=task_set_seed,
                     max_steps=max_steps, env_kwargs=dict(env_kwargs or {}))
@@ -399,10 +404,11 @@ def evaluate(
                    disable=not progress)
         stack.callback(bar.close)
         if workers == 1 or not jobs:  # nothing left to run after a resume: no pool
+            policy = policy if device is None else policy.to(device)
             batches = ([record] for job in jobs for record in _run_job(job, policy, env_factory, envs))
         else:
             pool = stack.enter_context(worker_pool(min(workers, len(jobs)), "evaluate", _init_worker,
-                                                   (policy, env_factory, envs)))
+                                                   (policy, env_factory, envs, device)))
             batches = (future.result() for future in as_completed([pool.submit(_run_job_in_worker, job)
                                                                    for job in jobs]))
         for batch in batches:

@@ -84,11 +84,11 @@ class ExpertGate(TensorDictModuleBase):
         self._last_state = self._stalled = None
 
     def _env_units(self, normalised: torch.Tensor) -> torch.Tensor:
-        low, high = self.learner.action_low, self.learner.action_high
+        low, high = self.learner.action_low.cpu(), self.learner.action_high.cpu()
         return low + (normalised + 1) / 2 * (high - low)
 
     def _normalised(self, action: torch.Tensor) -> torch.Tensor:
-        low, high = self.learner.action_low, self.learner.action_high
+        low, high = self.learner.action_low.cpu(), self.learner.action_high.cpu()
         return (action - low) / (high - low) * 2 - 1
 
     def _fresh(self, batch: int, horizon: int, action_dim: int) -> None:
@@ -101,7 +101,9 @@ class ExpertGate(TensorDictModuleBase):
         self._stalled = torch.zeros(batch, dtype=torch.long)
 
     def _gate(self, td: TensorDictBase, rows: torch.Tensor, plan: torch.Tensor) -> torch.Tensor:
-        """``learner.chunk_gate``: the chunk each replanning env ``rows`` executes (normalised ``[n, H, d_f]``)."""
+        """``learner.chunk_gate``: the chunk each replanning env ``rows`` executes (normalised ``[n, H, d_f]``,
+        on the learner's device; the gate itself works on the CPU, where the env's labels are)."""
+        device, plan = plan.device, plan.cpu()
         batch, (horizon, action_dim) = max(td.batch_size.numel(), 1), plan.shape[1:]
         n = self.learner.execute_steps
         if self._acted is None or self._acted.shape[0] != batch:
@@ -143,11 +145,11 @@ class ExpertGate(TensorDictModuleBase):
         takeover &= ~unlabelled
         self._acted[rows] = takeover
         if not takeover.any():
-            return plan
+            return plan.to(device)
         # the expert's chunk, its last action repeated past the end of its episode
         last = (expert_valid.sum(-1) - 1).clamp_min(0)
         filled = torch.where(expert_valid[..., None], expert, expert[torch.arange(len(rows)), last][:, None])
-        return torch.where(takeover[:, None, None], self._normalised(filled), plan)
+        return torch.where(takeover[:, None, None], self._normalised(filled), plan).to(device)
 
     def _stall(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
         """``bool [n]``: the replanning envs whose state moved less than ``stall_distance`` over each of the

@@ -25,6 +25,7 @@ from aed_rl.collectors.expert_gate import ExpertGate
 from aed_rl.collectors.expert_labels import ExpertLabeller
 from aed_rl.collectors.registry import make_env, make_expert
 from aed_rl.collectors.workers import worker_pool
+from aed_rl.devices import resolve_device
 from aed_rl.keys import (
     ACTION_KEY,
     DISAGREEMENT_KEY,
@@ -126,9 +127,9 @@ def _run_job(job: _Job, policy: nn.Module, envs: int) -> list[LabelledEpisode]:
 _worker: dict = {}
 
 
-def _init_worker(policy: nn.Module, envs: int) -> None:
+def _init_worker(policy: nn.Module, envs: int, device: torch.device | None) -> None:
     torch.set_num_threads(1)
-    _worker.update(policy=policy, envs=envs)
+    _worker.update(policy=policy if device is None else policy.to(device), envs=envs)
 
 
 def _run_job_in_worker(job: _Job) -> list[LabelledEpisode]:
@@ -137,7 +138,8 @@ def _run_job_in_worker(job: _Job) -> list[LabelledEpisode]:
 
 def labelled_rollouts(policy: nn.Module, tasks: Sequence[str], episodes: Mapping[str, Sequence[int]] | int, *,
                       seed: int, horizon: int, max_steps: int, image_size: int, task_set_seed: int = 0,
-                      gate: Mapping | None = None, workers: int = 1, envs: int = 4) -> Iterator[LabelledEpisode]:
+                      gate: Mapping | None = None, workers: int = 1, envs: int = 4,
+                      device: str | torch.device | None = None) -> Iterator[LabelledEpisode]:
     """Every episode of every task, as each job (a task's episodes) ends.
 
     Args:
@@ -150,15 +152,19 @@ def labelled_rollouts(policy: nn.Module, tasks: Sequence[str], episodes: Mapping
         task_set_seed: Meta-World's variation set (0: the demonstrations').
         gate: :class:`~aed_rl.collectors.ExpertGate` keyword arguments (``mode``, ``beta``, ...).
         workers: processes of one torch thread each. envs: slots per process.
+        device: where the policy runs (moved there in this process or in each worker; send it on the CPU);
+            ``None``: where it is.
     """
+    device = None if device is None else resolve_device(device)
     if isinstance(episodes, int):
         episodes = {task: range(episodes) for task in tasks}
     jobs = [_Job(task, tuple(episodes[task]), seed, image_size, max_steps, task_set_seed, horizon, dict(gate or {}))
             for task in tasks if len(episodes[task])]
     if workers == 1 or len(jobs) <= 1:
+        policy = policy if device is None else policy.to(device)
         for job in jobs:
             yield from _run_job(job, policy, envs)
         return
-    with worker_pool(min(workers, len(jobs)), "labelled rollouts", _init_worker, (policy, envs)) as pool:
+    with worker_pool(min(workers, len(jobs)), "labelled rollouts", _init_worker, (policy, envs, device)) as pool:
         for future in as_completed([pool.submit(_run_job_in_worker, job) for job in jobs]):
             yield from future.result()

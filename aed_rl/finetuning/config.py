@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
 from aed_rl.collectors.expert_gate import GATE_MODES
+from aed_rl.devices import check_device_name
 from aed_rl.trainers.checks import fraction, non_negative, positive
 
 __all__ = ["FinetuneConfig", "GateConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig", "METHODS"]
@@ -140,6 +141,8 @@ class FinetuneConfig:
             on) to measure its disagreement with the expert.
         threads: torch threads of this process (training).
         progress: tqdm bars.
+        device: where the rounds train, roll out and evaluate (:func:`~aed_rl.devices.resolve_device`; the
+            envs stay on the CPU).
     """
 
     checkpoint: str = ""
@@ -156,8 +159,10 @@ class FinetuneConfig:
     eval: RoundEvalConfig = field(default_factory=RoundEvalConfig)
     threads: int = 1
     progress: bool = True
+    device: str = "auto"
 
     def __post_init__(self) -> None:
+        check_device_name(self.device)
         if self.method not in METHODS:
             raise ValueError(f"FinetuneConfig: method={self.method!r}; expected one of {METHODS}")
         positive("FinetuneConfig", rounds=self.rounds, threads=self.threads)

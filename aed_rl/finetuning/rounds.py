@@ -35,6 +35,7 @@ from aed_rl.collectors import EXPERT_TASKS, METAWORLD_TASKS, collect_demonstrati
 from aed_rl.collectors.labelled_rollouts import LabelledEpisode, labelled_rollouts
 from aed_rl.config import RENAMED_FIELDS
 from aed_rl.data import DatasetWriter, DemonstrationDataset
+from aed_rl.devices import resolve_device
 from aed_rl.files import exclusive_directory, write_text_atomic
 from aed_rl.finetuning.config import FinetuneConfig
 from aed_rl.finetuning.extra_data import extra_buffer, extra_window_sampler, frozen_stages, mixed_buffer
@@ -126,7 +127,7 @@ def _sha256(path: Path) -> str:
 
 
 #: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash).
-RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint")
+RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device")
 
 
 def _check_settings(out: Path, cfg: FinetuneConfig) -> None:
@@ -173,7 +174,7 @@ def _gather_dagger(cfg: FinetuneConfig, round_index: int, policy_path: Path, dem
     episodes = labelled_rollouts(policy, tasks, rc.episodes_per_task, seed=rc.seed * 1000 + round_index,
                                  horizon=horizon, max_steps=rc.max_steps, image_size=manifest.image_size,
                                  task_set_seed=rc.task_set_seed, gate=cfg.gate.settings(round_index),
-                                 workers=rc.workers, envs=rc.envs)
+                                 workers=rc.workers, envs=rc.envs, device=cfg.device)
     for episode in tqdm(episodes, total=len(tasks) * rc.episodes_per_task, desc=f"round {round_index} rollouts",
                         unit="ep", disable=not cfg.progress):
         if episode.rollout is None:
@@ -252,14 +253,14 @@ def _train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstrati
     """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``."""
     tc = cfg.train
     round_cfg = dataclasses.replace(
-        train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress,
+        train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress, device=cfg.device,
         checkpoint_every=tc.checkpoint_every,
         optim=dataclasses.replace(train_cfg.optim, steps=tc.steps, lr=tc.lr, warmup_fraction=tc.warmup_fraction,
                                   final_lr=tc.final_lr))
     checkpoint = run_dir / CHECKPOINT_NAME
     if checkpoint.exists() and load_checkpoint(checkpoint).get("step") == tc.steps:
         return {"seconds": 0.0, "steps": tc.steps}
-    prepared = prepare_stages(demos, round_cfg)
+    prepared = prepare_stages(demos, round_cfg, resolve_device(cfg.device))
     states = state_normalizer(demos)
     dims = network_dims(round_cfg, demos, prepared)
     model = build_network(round_cfg.policy, dataclasses.asdict(round_cfg.model_config()), dims,
@@ -285,7 +286,7 @@ def _evaluate(cfg: FinetuneConfig, checkpoint: Path, tasks: list[str], out: Path
     summary = evaluate(policy, tasks, ec.episodes_per_task, out_dir=out, seed=ec.seed, task_set_seed=ec.task_set_seed,
                        max_steps=ec.max_steps, workers=ec.workers, envs=ec.envs, progress=cfg.progress, resume=True,
                        policy_settings={"checkpoint_sha256": _sha256(checkpoint)},
-                       env_kwargs={"image_size": policy.image_size})
+                       env_kwargs={"image_size": policy.image_size}, device=cfg.device)
     return {"success": summary["mean_success_rate"], "seconds": summary["seconds"],
             "tasks": {task: value["success_rate"] for task, value in summary["tasks"].items()}}
 

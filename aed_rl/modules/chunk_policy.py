@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from aed_rl import keys as K
+from aed_rl.devices import CPU
 from aed_rl.modules.instruction import InstructionEncoder
 from aed_rl.modules.video_vae import ConvVideoVAE
 
@@ -280,7 +281,7 @@ class ChunkPolicy(TensorDictModuleBase):
         self._executed(normalised, tensordict)
         action = self.action_low + (normalised + 1) / 2 * (self.action_high - self.action_low)
         shape = tensordict.batch_size
-        tensordict.set(self.action_key, action.reshape(*shape, -1))
+        tensordict.set(self.action_key, action.reshape(*shape, -1).to(tensordict.device or CPU))
         tensordict.set(K.PLAN_STEP_KEY, (self._cursor - 1).reshape(shape))
         if self.request_frames:
             tensordict.set(K.FRAME_REQUEST_KEY, self.reads_frame(self._t).reshape(shape))

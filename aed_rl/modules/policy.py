@@ -8,6 +8,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from aed_rl import keys as K
+from aed_rl.devices import CPU
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator
 from aed_rl.modules.chunk_policy import ChunkPolicy
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
@@ -192,7 +193,7 @@ class AEDPolicy(ChunkPolicy):
     def _executed(self, normalised: torch.Tensor, td: TensorDictBase) -> None:
         seen_history = self._actions.clone()
         self._actions = torch.cat([self._actions[:, 1:], normalised[:, None]], dim=1)
-        td.set(K.HISTORY_ACTION_KEY, seen_history.reshape(*td.batch_size, self.history, -1))
+        td.set(K.HISTORY_ACTION_KEY, seen_history.reshape(*td.batch_size, self.history, -1).to(td.device or CPU))
 
 
 def _check_aggregation(model: AEDWorldActionModel, aggregator: HistoryActionAggregator,

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from aed_rl.config import RENAMED_FIELDS, ModelConfig, get_preset
+from aed_rl.devices import check_device_name
 from aed_rl.modules import ActionTransformer, AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 from aed_rl.trainers.checks import fraction, non_negative, positive
@@ -47,7 +48,7 @@ __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "Featur
 #: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
 #: left out of an experiment's run key, and free to change when a run resumes.
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
-                  "logger")
+                  "logger", "device")
 #: The architecture switches allowed in ``[model]``: every built-in kind's (its network class's ``SWITCHES``;
 #: :class:`~aed_rl.modules.AEDWorldActionModel`'s hold all of them).
 MODEL_SWITCHES = switch_names()
@@ -240,6 +241,9 @@ class TrainConfig:
         checkpoint_every: steps between checkpoints (0: at the end only).
         logger: ``"csv"``, ``"tensorboard"`` (when installed) or ``"none"``.
         progress: show tqdm bars.
+        device: where the stages and the model train (:func:`~aed_rl.devices.resolve_device`: ``"auto"``, the
+            default, is the first CUDA GPU when torch sees one, else the CPU). A runtime setting: a run may
+            resume on another device, and its checkpoint loads on any.
     """
 
     dataset: str = ""
@@ -262,8 +266,10 @@ class TrainConfig:
     checkpoint_every: int = 0
     logger: str = "csv"
     progress: bool = True
+    device: str = "auto"
 
     def __post_init__(self) -> None:
+        check_device_name(self.device)
         if self.policy not in KINDS:
             raise ValueError(f"TrainConfig: policy={self.policy!r}; expected one of {tuple(KINDS)}")
         kind = self.kind()

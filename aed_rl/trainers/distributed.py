@@ -20,7 +20,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from aed_rl.trainers.schedule import make_optimizer
 
-__all__ = ["DistInfo", "init_distributed", "wrap_ddp", "make_distributed_optimizer", "barrier"]
+__all__ = ["DistInfo", "init_distributed", "process_device", "wrap_ddp", "make_distributed_optimizer", "barrier"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,16 @@ def init_distributed(backend: str | None = None) -> DistInfo:
         backend = backend or ("nccl" if torch.cuda.is_available() else "gloo")
         dist.init_process_group(backend)
     return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size())
+
+
+def process_device(device: torch.device, info: DistInfo) -> torch.device:
+    """This process's device: under ``torchrun`` on GPUs, ``cuda:LOCAL_RANK`` (one GPU per process, made current);
+    otherwise ``device`` itself."""
+    if device.type != "cuda" or not info.enabled or device.index is not None:
+        return device
+    local = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    torch.cuda.set_device(local)
+    return local
 
 
 def barrier(info: DistInfo) -> None:

@@ -10,6 +10,7 @@ import torch
 
 from aed_rl.config import ModelConfig
 from aed_rl.data import MinMaxNormalizer
+from aed_rl.devices import resolve_device
 from aed_rl.modules import ChunkPolicy, InstructionEncoder
 from aed_rl.trainers.checkpoint import CheckpointError, load_checkpoint
 from aed_rl.trainers.configuration import BaselineConfig, FeatureConfig, VAEConfig
@@ -60,7 +61,8 @@ def deployed_weights(state: dict) -> dict:
     return {name[len("module."):]: value for name, value in state["ema"].items() if name.startswith("module.")}
 
 
-def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPolicy:
+def load_policy(checkpoint_path: str | os.PathLike, *, device: str | torch.device = "cpu",
+                **policy_kwargs) -> ChunkPolicy:
     """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's
     history aggregation and tokenizer).
 
@@ -75,6 +77,9 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
         checkpoint_path: a checkpoint written by :func:`~aed_rl.trainers.train`.
 
     Keyword Args:
+        device: where the policy runs (:func:`~aed_rl.devices.resolve_device`; the checkpoint may come from any
+            device). Its inputs may live on the CPU (an env's): it moves them, and writes its outputs on the
+            input tensordict's device.
         **policy_kwargs: override :class:`~aed_rl.modules.AEDPolicy` arguments (``execute_steps``,
             ``steps``, ``cached``, keys...) or, for a baseline, :class:`~aed_rl.modules.ChunkPolicy`
             ones (and ``steps``/``shift`` for flow matching); defaults come from the training config.
@@ -126,4 +131,4 @@ def load_policy(checkpoint_path: str | os.PathLike, **policy_kwargs) -> ChunkPol
     policy.kind = kind
     policy.image_size, policy.cameras, policy.tasks = deploy["image_size"], deploy["cameras"], deploy["tasks"]
     policy.state_dim = deploy["dims"]["state_dim"]  # evaluate checks it against the env's
-    return policy
+    return policy.to(resolve_device(device))

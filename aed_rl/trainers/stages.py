@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.data import DemonstrationDataset, MinMaxNormalizer, WindowSampler
 from aed_rl.data.memmap import open_memmap
+from aed_rl.devices import CPU
 from aed_rl.keys import AGGREGATED_ACTION_KEY, IMAGE_KEY, TOKEN_IDS_KEY, TOKEN_MASK_KEY
 from aed_rl.modules import (
     AggregationMode,
@@ -159,26 +160,27 @@ def make_vae(image_size: int, cfg: VAEConfig) -> ConvVideoVAE:
                         kl_weight=cfg.kl_weight)
 
 
-def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache) -> tuple[ConvVideoVAE, str]:
-    """Stage b -> ``(frozen VAE, fingerprint)``; Adam on uniformly drawn frames."""
+def train_vae_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache,
+                    device: torch.device = CPU) -> tuple[ConvVideoVAE, str]:
+    """Stage b -> ``(frozen VAE on the CPU, fingerprint)``; Adam on uniformly drawn frames, on ``device``."""
     key = fingerprint("vae", cache.dataset_key(dataset), dataclasses.asdict(cfg.vae), cfg.seed)
     image_size = dataset.manifest.image_size
 
     def build(directory: Path) -> None:
         torch.manual_seed(cfg.seed)
-        vae = make_vae(image_size, cfg.vae)
+        vae = make_vae(image_size, cfg.vae).to(device)
         frames = dataset.steps.get(IMAGE_KEY)
         optimizer = torch.optim.Adam(vae.parameters(), lr=cfg.vae.lr)
         generator = torch.Generator().manual_seed(cfg.seed)
         bar = tqdm(range(cfg.vae.steps), desc="vae", disable=not cfg.progress, leave=False)
         for _ in bar:
             batch = frames.index_select(0, torch.randint(len(frames), (cfg.vae.batch_size,), generator=generator))
-            losses = vae.loss(batch)
+            losses = vae.loss(batch.to(device, non_blocking=True))
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()
             bar.set_postfix(recon=f"{losses['loss_recon'].item():.4f}")
-        save_checkpoint(directory / "vae.pt", step=cfg.vae.steps, model=vae.state_dict(),
+        save_checkpoint(directory / "vae.pt", step=cfg.vae.steps, model=vae.cpu().state_dict(),
                         config=dataclasses.asdict(cfg.vae), image_size=image_size,
                         recon=float(losses["loss_recon"].detach()))
 
@@ -198,8 +200,9 @@ def make_instruction_encoder(cfg: FeatureConfig) -> InstructionEncoder:
 
 @torch.no_grad()
 def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache, vae: ConvVideoVAE,
-                  vae_key: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
-    """Stage c -> ``(latents [N, R, c_z], targets [N, B_z, d_z], instructions [n_tasks, T_c, d_c], fingerprint)``."""
+                  vae_key: str, device: torch.device = CPU) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """Stage c -> ``(latents [N, R, c_z], targets [N, B_z, d_z], instructions [n_tasks, T_c, d_c], fingerprint)``,
+    on the CPU (the encoders run on ``device``)."""
     fc = cfg.features
     key = fingerprint("features", cache.dataset_key(dataset), vae_key, dataclasses.asdict(fc))
 
@@ -207,12 +210,15 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
         frames = dataset.steps.get(IMAGE_KEY)
         target = ConvTargetEncoder(dataset.manifest.image_size, feature_dim=fc.target_dim,
                                    stages=fc.target_stages, seed=cfg.seed) if fc.target_encoder == "conv" else None
+        vae.to(device)  # in place; back to the CPU below
+        target = target.to(device) if target is not None else None
         latents, targets = [], []
         for i in tqdm(range(0, len(frames), fc.batch_size), desc="features", disable=not cfg.progress, leave=False):
-            chunk = frames[i:i + fc.batch_size]
-            latents.append(vae.encode(chunk))
+            chunk = frames[i:i + fc.batch_size].to(device, non_blocking=True)
+            latents.append(vae.encode(chunk).cpu())
             if target is not None:
-                targets.append(target(chunk))
+                targets.append(target(chunk).cpu())
+        vae.cpu()
         out = TensorDict({"latents": torch.cat(latents)}, batch_size=[len(frames)])
         if target is not None:
             out["targets"] = torch.cat(targets)
@@ -229,8 +235,9 @@ def feature_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageC
     return latents, targets, instructions, key
 
 
-def prepare_stages(dataset: DemonstrationDataset, cfg: TrainConfig) -> PreparedStages:
-    """Run (or load from the cache) stages a, b, c."""
+def prepare_stages(dataset: DemonstrationDataset, cfg: TrainConfig, device: torch.device = CPU) -> PreparedStages:
+    """Run (or load from the cache) stages a, b, c; the VAE and the encoders run on ``device``, what they give
+    back (the frozen VAE, the features) is on the CPU."""
     cache = StageCache(cfg.cache_dir or Path(dataset.path) / "cache")
     tokenizer = ids = mask = aggregated = None
     if cfg.aggregation_mode() is AggregationMode.MLP:
@@ -239,8 +246,8 @@ def prepare_stages(dataset: DemonstrationDataset, cfg: TrainConfig) -> PreparedS
     else:
         tokenizer, ids, mask, history_key = fit_tokenizer_stage(dataset, cfg, cache)
         fingerprints = {"tokenizer": history_key}
-    vae, vae_key = train_vae_stage(dataset, cfg, cache)
-    latents, targets, instructions, feat_key = feature_stage(dataset, cfg, cache, vae, vae_key)
+    vae, vae_key = train_vae_stage(dataset, cfg, cache, device)
+    latents, targets, instructions, feat_key = feature_stage(dataset, cfg, cache, vae, vae_key, device)
     return PreparedStages(tokenizer=tokenizer, token_ids=ids, token_mask=mask, vae=vae, latents=latents,
                           targets=targets, instructions=instructions, aggregated_actions=aggregated,
                           fingerprints={**fingerprints, "vae": vae_key, "features": feat_key})

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.config import RENAMED_FIELDS
 from aed_rl.data import DemonstrationDataset, WindowSampler
+from aed_rl.devices import resolve_device, to_device
 from aed_rl.files import exclusive_directory
 from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
@@ -40,6 +41,7 @@ from aed_rl.trainers.distributed import (
     init_distributed,
     make_distributed_optimizer,
     optimizer_state,
+    process_device,
     wrap_ddp,
 )
 from aed_rl.trainers.overrides import config_differences, config_to_dict
@@ -166,14 +168,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | N
     """
     if not cfg.dataset:
         raise RunRefused("TrainConfig.dataset is empty: give the demonstration dataset's directory")
-    info = init_distributed()
+    try:
+        device = resolve_device(cfg.device)
+    except ValueError as err:
+        raise RunRefused(str(err)) from None
+    info = init_distributed("nccl" if device.type == "cuda" else "gloo")
     with exclusive_directory(cfg.run_dir, "aed-rl train") if info.is_main else nullcontext():
-        return _train(cfg, info, resume, loss_module, buffer, initial_weights)
+        return _train(cfg, info, process_device(device, info), resume, loss_module, buffer, initial_weights)
 
 
-def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModule | None,
+def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool, loss_module: LossModule | None,
            buffer: ReplayBuffer | None, initial_weights: dict | None) -> TrainResult:
-    """:func:`train`'s run, in the locked ``run_dir``."""
+    """:func:`train`'s run, in the locked ``run_dir``, on ``device``."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir)
@@ -189,10 +195,10 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
         raise RunRefused(str(err)) from err
     _check_fits_dataset(cfg, dataset, batch=buffer is None)
     if info.is_main:
-        prepared = prepare_stages(dataset, cfg)
+        prepared = prepare_stages(dataset, cfg, device)
     barrier(info)
     if not info.is_main:
-        prepared = prepare_stages(dataset, cfg)
+        prepared = prepare_stages(dataset, cfg, device)
     states = state_normalizer(dataset)
 
     # -- model, loss, optimiser, schedule
@@ -206,6 +212,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
         except RuntimeError as err:
             raise RunRefused(f"initial_weights do not fit the network of this config: "
                              f"{' '.join(str(err).split())[:300]}") from err
+    model.to(device)  # before the loss (which may share its parameters) and the optimiser see it
     if buffer is None:
         sampler = make_window_sampler(dataset, cfg, prepared, states)
         _check_batch_memory(cfg, sampler)
@@ -213,6 +220,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
                                       history_dropout=make_history_dropout(cfg, model, dataset, prepared))
     if loss_module is None:
         loss_module = make_policy_loss(cfg, model, dims)
+    loss_module.to(device)  # its own buffers (a target encoder, tables)
     params = [p for p in loss_module.parameters() if p.requires_grad]
     optimizer = make_distributed_optimizer(params, info, zero=cfg.optim.zero, lr=cfg.optim.lr,
                                            betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
@@ -251,7 +259,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool, loss_module: LossModu
     loss_module.train()
     for step in bar:
         t0 = time.perf_counter()
-        batch = buffer.sample()
+        batch = to_device(buffer.sample(), device)
         t1 = time.perf_counter()
         try:
             metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip,
