@@ -116,13 +116,13 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
     checkpoint = _stage("train (stages + world model)", timings, lambda: train_to_budget(cfg))
     summary = {"checkpoint": str(checkpoint)}
     if evaluate_policy:
-        summary = _stage("evaluate", timings, lambda: _evaluate(checkpoint, settings, Path(cfg.run_dir)))
+        summary = _stage("evaluate", timings, lambda: _evaluate(checkpoint, settings, Path(cfg.run_dir), cfg.device))
     summary["timings"] = timings
     return summary
 
 
-def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path) -> dict:
+def _evaluate(checkpoint: Path, settings: DemoSettings, run_dir: Path, device: str) -> dict:
     spec = EvalSpec(settings.tasks, settings.eval_episodes, settings.eval_max_steps, settings.seed,
                     settings.eval_workers, settings.eval_envs)
     out_dir = run_dir / f"eval-{spec.key()}"  # keyed as an experiment's: other settings evaluate anew
-    return dict(evaluate_checkpoint(checkpoint, spec, out_dir), eval_dir=str(out_dir))
+    return dict(evaluate_checkpoint(checkpoint, spec, out_dir, device=device), eval_dir=str(out_dir))

@@ -9,6 +9,10 @@ share of the fp32 matmul peak measured in the same run, MT on vs off, and
 bf16 autocast vs fp32. Prints a Markdown table:
 
     PYTHONPATH=. python benchmarks/bench_training.py --threads 2
+
+``--profile``: instead, where a step's time goes (``torch.profiler``, 5 steps of the fp32 FM + MT setting):
+the self CPU time of the top ops, and their shares grouped as matmul / attention / elementwise and
+copies / norms and activations / optimiser / the rest.
 """
 from __future__ import annotations
 
@@ -87,12 +91,60 @@ def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> d
             "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
 
 
+#: ``--profile``'s groups: an op goes to the first whose name fragment it contains (else "the rest").
+OP_GROUPS = {"matmul (mm, addmm, bmm)": ("aten::mm", "aten::addmm", "aten::bmm"),
+             "attention (SDPA forward and backward)": ("scaled_dot_product", "flash_attention"),
+             "norms and activations": ("norm", "gelu", "silu", "softmax"),
+             "optimiser (fused AdamW, zero_grad)": ("adam", "zero_grad"),
+             "elementwise, copies, reductions": ("aten::mul", "aten::add", "aten::copy_", "aten::cat", "aten::sum",
+                                                 "aten::fill_", "aten::div", "aten::pow", "aten::sub", "aten::where",
+                                                 "aten::index", "aten::clone", "aten::_to_copy", "aten::addcmul",
+                                                 "aten::empty", "aten::as_strided", "aten::view", "aten::t",
+                                                 "aten::transpose", "aten::mean", "aten::neg", "aten::exp")}
+
+
+def profile_step(cfg: TrainConfig, dataset, prepared, *, steps: int = 5, top: int = 15) -> None:
+    """Print where ``steps`` training steps spend their time: the ``top`` ops, then the groups of :data:`OP_GROUPS`."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.manual_seed(0)
+    sampler = make_window_sampler(dataset, cfg, prepared, state_normalizer(dataset))
+    buffer = make_training_buffer(dataset, sampler, cfg.optim.batch_size)
+    dims = model_dims(dataset, prepared.latents, prepared.targets, prepared.instructions,
+                      prepared.tokenizer.vocab_size, cfg.loss_config().transition)
+    loss = make_aed_loss(build_world_model(dataclasses.asdict(cfg.model_config()), cfg.model_switches(), dims),
+                         cfg.loss_config())
+    params = [p for p in loss.parameters() if p.requires_grad]
+    optimizer = make_optimizer(params, lr=1e-4)
+    batch = buffer.sample()
+    for _ in range(2):
+        train_step(loss, batch, optimizer, params)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            train_step(loss, batch, optimizer, params)
+    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in events)
+    print(f"{total / steps / 1e3:.0f} ms of self CPU time per step")
+    print("| op | calls per step | ms per step | share |\n|---|---|---|---|")
+    for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]:
+        print(f"| `{e.key[:60]}` | {e.count // steps} | {e.self_cpu_time_total / steps / 1e3:.1f} | "
+              f"{100 * e.self_cpu_time_total / total:.1f} % |")
+    groups = dict.fromkeys([*OP_GROUPS, "the rest"], 0.0)
+    for e in events:
+        name = next((g for g, parts in OP_GROUPS.items() if any(p in e.key.lower() for p in parts)), "the rest")
+        groups[name] += e.self_cpu_time_total
+    print("\n| group | ms per step | share |\n|---|---|---|")
+    for name, value in groups.items():
+        print(f"| {name} | {value / steps / 1e3:.1f} | {100 * value / total:.1f} % |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--demo", action="store_true", help="the demo's model instead of the cpu preset")
+    parser.add_argument("--profile", action="store_true", help="where a step's time goes, instead of the table")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     root = Path(tempfile.mkdtemp())
@@ -105,6 +157,9 @@ def main() -> None:
                           features=FeatureConfig(target_dim=64, target_stages=4))
     cfg = cfg.replace(progress=False, optim=dataclasses.replace(cfg.optim, batch_size=args.batch))
     prepared = prepare_stages(dataset, cfg)
+    if args.profile:
+        profile_step(cfg, dataset, prepared)
+        return
     fp32_peak, bf16_peak = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     mc = cfg.model_config()
     print(f"{'demo' if args.demo else 'cpu'} model: V={mc.intervals} H={mc.horizon} "

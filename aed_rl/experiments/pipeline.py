@@ -59,8 +59,10 @@ def train_to_budget(cfg: TrainConfig) -> Path:
     return result.checkpoint
 
 
-def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | Path, *, progress: bool = True) -> dict:
-    """Evaluate a trained checkpoint on ``spec.tasks``; writes ``out_dir/results.{json,md}``.
+def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | Path, *, progress: bool = True,
+                        device: str = "auto") -> dict:
+    """Evaluate a trained checkpoint on ``spec.tasks`` with its policy on ``device``; writes
+    ``out_dir/results.{json,md}``.
 
     Resumes from the episodes ``out_dir/episodes.jsonl`` logged: ``out_dir`` is the run's, keyed by
     what it learnt and how it is evaluated, so its episodes are this checkpoint's."""
@@ -77,8 +79,7 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
         policy = load_policy(checkpoint)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
                            max_steps=spec.max_steps, workers=spec.workers, envs=spec.envs, progress=progress,
-                           resume=True,
-                           env_kwargs={"image_size": policy.image_size})
+                           resume=True, env_kwargs={"image_size": policy.image_size}, device=device)
     finally:
         torch.set_num_threads(threads)
     summary["checkpoint"] = str(checkpoint)

@@ -130,11 +130,17 @@ class TimeEmbedding(nn.Module):
         self.to_mod = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
 
     def forward(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``tau: [B]`` in ``[0, 1]`` -> ``([B, d], [B, 6, d])``."""
+        """``tau: [B]`` in ``[0, 1]`` -> ``([B, d], [B, 6, d])`` of the parameters' dtype.
+
+        The sinusoids are computed in float32 (in float64 for a float64 model): the arguments reach
+        ``1000 tau``, where a 16-bit float has a resolution of several radians.
+        """
+        dtype = self.mlp[0].weight.dtype
+        precision = torch.promote_types(dtype, torch.float32)
         half = self.frequencies // 2
-        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device) / half)
-        args = 1000.0 * tau.float()[:, None] * freqs[None]
-        emb = self.mlp(torch.cat([args.cos(), args.sin()], dim=-1))
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=tau.device, dtype=precision) / half)
+        args = 1000.0 * tau.to(precision)[:, None] * freqs[None]
+        emb = self.mlp(torch.cat([args.cos(), args.sin()], dim=-1).to(dtype))
         return emb, self.to_mod(emb).unflatten(-1, (6, -1))
 
 

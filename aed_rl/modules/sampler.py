@@ -39,8 +39,9 @@ class FlowMatchingSampler(TensorDictModuleBase):
 
     Args:
         model: the world action model; with ``cached=False``, any module with
-            ``action_velocity(td, x, tau)``, ``horizon``, ``action_dim`` and
-            ``condition_keys`` (e.g. :class:`~aed_rl.modules.FlowMatchingActionModel`).
+            ``action_velocity(td, x, tau)``, ``horizon``, ``action_dim``, ``param_dtype`` and
+            ``condition_keys`` (e.g. :class:`~aed_rl.modules.FlowMatchingActionModel`). The chunk has the
+            model's ``param_dtype``; the flow times stay in float32 (float64 for a float64 model).
 
     Keyword Args:
         steps: ``K``. shift: ``s``. cached: use the K/V cache (needs the model's ``prefill``).
@@ -90,23 +91,26 @@ class FlowMatchingSampler(TensorDictModuleBase):
     @torch.inference_mode()  # cheaper per op than no_grad: no version counters
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``
-        (default: ``N(0, I)``, zeros under a deterministic exploration type)."""
+        (default: ``N(0, I)``, zeros under a deterministic exploration type), of the model's ``param_dtype``."""
         model = self.model
+        dtype = model.param_dtype
         batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
         shape = (batch, model.horizon, model.action_dim)
         if noise is None:
             draw = torch.zeros if deterministic_sampling() else torch.randn
-            noise = draw(shape, device=self.taus.device)
-        elif tuple(noise.shape) != shape:
-            raise ValueError(f"noise: expected shape {list(shape)}, got {list(noise.shape)}")
+            noise = draw(shape, device=self.taus.device, dtype=dtype)
+        elif tuple(noise.shape) != shape or noise.dtype != dtype:
+            raise ValueError(f"noise: expected shape {list(shape)} and dtype {dtype}, got {list(noise.shape)} "
+                             f"and {noise.dtype}")
+        taus = self.taus.to(torch.promote_types(dtype, torch.float32))
         x = noise
         cache = model.prefill(tensordict) if self.cached else None
         if cache is not None:  # everything that depends only on tau, for the whole grid at once
-            emb, mod = model.mot.action_time(self.taus[:-1])
+            emb, mod = model.mot.action_time(taus[:-1])
             grid = [m.unbind(0) for m in model.mot.step_modulations(mod)]  # per layer, K x [6, d_a]
-        dts = (self.taus[1:] - self.taus[:-1]).unbind(0)
+        dts = (taus[1:] - taus[:-1]).unbind(0)
         for i in range(self.steps):
-            tau = self.taus[i].expand(batch)
+            tau = taus[i].expand(batch)
             if cache is not None:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
                 # the first step also caches the prefix (eager: it runs once per chunk)

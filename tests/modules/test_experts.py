@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from aed_rl.modules.experts import (
@@ -7,6 +8,7 @@ from aed_rl.modules.experts import (
     PREFIX,
     MixtureOfTransformers,
     Stream,
+    TimeEmbedding,
     joint_mask,
 )
 
@@ -110,3 +112,18 @@ def test_cached_action_step_equals_general_path():
     _, ref, _ = mot(None, Stream(actions, [(ACTION, H)], [ta]), context, past=past)
     fast, _ = mot.cached_action_step(actions, mot.step_modulations(ta), past)
     torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_time_embedding_in_half_precision_keeps_the_float32_sinusoids(dtype):
+    # 1000 tau reaches 1000 rad, where bf16 steps by 4 and fp16 by 0.5: sinusoids computed in the
+    # parameters' dtype are off by ~27 % (bf16) and ~5 % (fp16) here; in float32, only the MLP's rounding is left
+    torch.manual_seed(0)
+    reference = TimeEmbedding(32)
+    low = TimeEmbedding(32)
+    low.load_state_dict(reference.state_dict())
+    low.to(dtype)
+    tau = torch.rand(64)
+    for expected, got in zip(reference(tau), low(tau)):
+        assert got.dtype == dtype
+        assert float((got.double() - expected.double()).norm() / expected.double().norm()) < 0.02

@@ -6,6 +6,7 @@ import torch
 from aed_rl import keys as K
 from aed_rl.config import get_preset
 from aed_rl.modules import AEDWorldActionModel, FlowMatchingSampler, tau_grid
+from aed_rl.objectives import LossConfig, make_aed_loss, total_loss
 
 # the same data-dependent sizes as conftest's factories
 DIMS = dict(action_dim=4, state_dim=5, latent_channels=8, latent_tokens=6, vocab_size=64, text_dim=12)
@@ -179,6 +180,87 @@ class TestInference:
         sampler = FlowMatchingSampler(model, steps=2)
         assert K.TOKEN_IDS_KEY in sampler.in_keys and sampler.out_keys == [K.ACTION_CHUNK_KEY]
         assert sampler(make_batch())[K.ACTION_CHUNK_KEY].shape == (2, 8, 4)
+
+
+def _cast(td, dtype):
+    """``td`` with every float entry cast to ``dtype`` (ids and masks kept)."""
+    return td.apply(lambda t: t.to(dtype) if t.is_floating_point() else t)
+
+
+def _loss_batch(td):
+    """``td`` plus the targets the AED loss reads (tiny sizes: H = 8, V = 4; MT features ``[B, V+1, 5, 16]``)."""
+    g = torch.Generator().manual_seed(1)
+    B, V = td.batch_size[0], get_preset("tiny").intervals
+    td = td.clone()
+    td[K.ACTION_CHUNK_KEY] = torch.randn(B, get_preset("tiny").horizon, DIMS["action_dim"], generator=g)
+    td[K.FUTURE_LATENT_KEY] = torch.randn(B, V, DIMS["latent_tokens"], DIMS["latent_channels"], generator=g)
+    td[K.TRANSITION_FEATURES_KEY] = torch.randn(B, V + 1, 5, 16, generator=g)
+    return td
+
+
+def _relative_error(low, reference):
+    return float((low.double() - reference.double()).norm() / reference.double().norm())
+
+
+class TestDtypes:
+    """The model after ``.double()``, ``.half()``, ``.bfloat16()``: its computations follow the parameters' dtype."""
+
+    SWITCHES = [dict(), dict(prefix="none"), dict(injection="cross_attention"),
+                dict(action_encoding="mlp", memory_source="video_tokens", state_conditioning="token+actions")]
+    OUTPUTS = (K.ACTION_VELOCITY_KEY, K.VIDEO_VELOCITY_KEY, K.ACTION_HIDDEN_KEY)
+
+    @pytest.mark.parametrize("switches", SWITCHES)
+    def test_float64_gives_the_float32_results(self, make_model, make_batch, switches):
+        # same weights, same inputs cast: float32's rounding (~1e-6 here) is all that may differ
+        reference, model = make_model(**switches), make_model(**switches).double()
+        td, noise = make_batch(), torch.randn(2, 8, 4)
+        with torch.no_grad():
+            expected, out = reference(td.clone()), model(_cast(td, torch.float64))
+        for key in self.OUTPUTS:
+            assert out[key].dtype == torch.float64
+            torch.testing.assert_close(out[key].float(), expected[key], rtol=1e-5, atol=1e-5)
+        chunk32 = FlowMatchingSampler(reference, steps=3).sample(td, noise)
+        cached = FlowMatchingSampler(model, steps=3).sample(_cast(td, torch.float64), noise.double())
+        uncached = FlowMatchingSampler(model, steps=3, cached=False).sample(_cast(td, torch.float64), noise.double())
+        assert cached.dtype == uncached.dtype == torch.float64
+        torch.testing.assert_close(cached.float(), chunk32, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(cached, uncached, rtol=1e-10, atol=1e-10)
+
+    @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+    @pytest.mark.parametrize("switches", SWITCHES)
+    def test_half_precision_runs_finite_near_float32(self, make_model, make_batch, switches, dtype):
+        reference, model = make_model(**switches), make_model(**switches).to(dtype)
+        td, noise = make_batch(), torch.randn(2, 8, 4)
+        with torch.no_grad():
+            expected, out = reference(td.clone()), model(_cast(td, dtype))
+        for key in self.OUTPUTS:
+            assert out[key].dtype == dtype and out[key].isfinite().all()
+            assert _relative_error(out[key], expected[key]) < 0.05  # 16-bit rounding, not a wrong computation
+        chunk32 = FlowMatchingSampler(reference, steps=3).sample(td, noise)
+        for cached in (True, False):
+            chunk = FlowMatchingSampler(model, steps=3, cached=cached).sample(_cast(td, dtype), noise.to(dtype))
+            assert chunk.dtype == dtype and chunk.isfinite().all()
+            assert _relative_error(chunk, chunk32) < 0.05
+        drawn = FlowMatchingSampler(model, steps=3).sample(_cast(td, dtype))  # the sampler's own noise
+        assert drawn.dtype == dtype and drawn.isfinite().all()
+
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16, torch.float16])
+    def test_the_aed_loss_trains_in_every_dtype(self, make_model, make_batch, dtype):
+        model = make_model().to(dtype)
+        out = make_aed_loss(model, LossConfig())(_cast(_loss_batch(make_batch()), dtype))
+        assert {"loss_action_fm", "loss_video_fm", "loss_transition"} <= set(out.keys())
+        loss = total_loss(out)
+        assert loss.dtype == dtype and loss.isfinite()
+        loss.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        assert len(grads) == sum(1 for _ in model.parameters())  # G included: MT ran
+        assert all(g.dtype == dtype and g.isfinite().all() for g in grads)
+
+    def test_noise_of_another_dtype_is_refused(self, make_model, make_batch):
+        model = make_model().double()
+        with pytest.raises(ValueError, match=r"noise: expected shape \[2, 8, 4\] and dtype torch.float64, got "
+                                             r"\[2, 8, 4\] and torch.float32"):
+            FlowMatchingSampler(model, steps=2).sample(_cast(make_batch(), torch.float64), torch.randn(2, 8, 4))
 
 
 class TestBadInput:
