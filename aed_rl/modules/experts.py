@@ -29,6 +29,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from aed_rl.modules._init import modulation_table, redraw_
 from aed_rl.modules.attention import Attention, FeedForward
@@ -269,6 +270,12 @@ class MixtureOfTransformers(nn.Module):
         injection_dim: width of tokens injected into the action expert by
             residual cross-attention (``None``: no such modules).
 
+    Attributes:
+        activation_checkpointing: when set (``TrainConfig.activation_checkpointing``), a forward that records
+            gradients keeps only each joint layer's input tokens and recomputes the layer in backward
+            (``torch.utils.checkpoint``, non-reentrant): activation memory of one layer instead of all, for
+            about one more forward of compute; the same gradients.
+
     Examples:
         >>> import torch
         >>> mot = MixtureOfTransformers(32, 16, layers=2, heads=2, head_dim=8, context_dim=12)
@@ -306,6 +313,7 @@ class MixtureOfTransformers(nn.Module):
             ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
             for _ in range(layers)
         )
+        self.activation_checkpointing = False
 
     def context_keys_values(self, context: torch.Tensor, expert: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer text/state cross-attention K/V of ``expert`` (``"video"`` or ``"action"``)."""
@@ -382,22 +390,36 @@ class MixtureOfTransformers(nn.Module):
         if return_cache:
             action_context = context_kv["action"] or self.context_keys_values(context, "action")
             cache = KVCache(groups=q_groups, action_context=action_context)
+        streams = [s for s in (video, action) if s is not None]
         for i, (v_layer, a_layer) in enumerate(zip(self.video_layers, self.action_layers)):
             pairs = [(s, layer, name) for s, layer, name in ((video, v_layer, "video"), (action, a_layer, "action"))
                      if s is not None]
-            mods = [layer.layer_mods(s) for s, layer, _ in pairs]
-            qkv = [layer.project(s.x, m, s.lengths) for (s, layer, _), m in zip(pairs, mods)]
-            q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
-            if cache is not None:
-                cache.keys.append(k)
-                cache.values.append(v)
-            if past is not None:
-                k = torch.cat([past.keys[i], k], dim=2)
-                v = torch.cat([past.values[i], v], dim=2)
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-            out = out.split([s.x.shape[1] for s, _, _ in pairs], dim=2)
-            for (s, layer, name), m, o in zip(pairs, mods, out):
-                s.x = layer.finish(s.x, m, o, context_kv[name][i], injected if name == "action" else None, s.lengths)
+
+            def depth(*xs: torch.Tensor, i: int = i, pairs: list = pairs) -> tuple[torch.Tensor, ...]:
+                """One joint layer: the streams' tokens ``xs`` in, their updated tokens out."""
+                for s, x in zip(streams, xs):
+                    s.x = x
+                mods = [layer.layer_mods(s) for s, layer, _ in pairs]
+                qkv = [layer.project(s.x, m, s.lengths) for (s, layer, _), m in zip(pairs, mods)]
+                q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
+                if cache is not None:
+                    cache.keys.append(k)
+                    cache.values.append(v)
+                if past is not None:
+                    k = torch.cat([past.keys[i], k], dim=2)
+                    v = torch.cat([past.values[i], v], dim=2)
+                out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+                out = out.split([s.x.shape[1] for s, _, _ in pairs], dim=2)
+                return tuple(layer.finish(s.x, m, o, context_kv[name][i], injected if name == "action" else None,
+                                          s.lengths) for (s, layer, name), m, o in zip(pairs, mods, out))
+
+            xs = tuple(s.x for s in streams)
+            if self.activation_checkpointing and torch.is_grad_enabled() and cache is None:
+                xs = checkpoint(depth, *xs, use_reentrant=False)  # its activations recomputed in backward
+            else:
+                xs = depth(*xs)
+            for s, x in zip(streams, xs):
+                s.x = x
         return (
             video.x if video is not None else None,
             action.x if action is not None else None,

@@ -48,7 +48,7 @@ __all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "Featur
 #: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
 #: left out of an experiment's run key, and free to change when a run resumes.
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
-                  "logger", "device")
+                  "logger", "device", "activation_checkpointing")
 #: The architecture switches allowed in ``[model]``: every built-in kind's (its network class's ``SWITCHES``;
 #: :class:`~aed_rl.modules.AEDWorldActionModel`'s hold all of them).
 MODEL_SWITCHES = switch_names()
@@ -244,6 +244,9 @@ class TrainConfig:
         device: where the stages and the model train (:func:`~aed_rl.devices.resolve_device`: ``"auto"``, the
             default, is the first CUDA GPU when torch sees one, else the CPU). A runtime setting: a run may
             resume on another device, and its checkpoint loads on any.
+        activation_checkpointing: recompute each joint transformer layer in backward instead of keeping its
+            activations (:class:`~aed_rl.modules.experts.MixtureOfTransformers`): less memory, ~1/3 more
+            compute, the same gradients; a runtime setting.
     """
 
     dataset: str = ""
@@ -267,6 +270,7 @@ class TrainConfig:
     logger: str = "csv"
     progress: bool = True
     device: str = "auto"
+    activation_checkpointing: bool = False
 
     def __post_init__(self) -> None:
         check_device_name(self.device)

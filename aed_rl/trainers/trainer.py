@@ -30,6 +30,7 @@ from aed_rl.config import RENAMED_FIELDS
 from aed_rl.data import DemonstrationDataset, WindowSampler
 from aed_rl.devices import resolve_device, to_device
 from aed_rl.files import exclusive_directory
+from aed_rl.modules.experts import MixtureOfTransformers
 from aed_rl.objectives import total_loss
 from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
@@ -213,6 +214,8 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
             raise RunRefused(f"initial_weights do not fit the network of this config: "
                              f"{' '.join(str(err).split())[:300]}") from err
     model.to(device)  # before the loss (which may share its parameters) and the optimiser see it
+    if cfg.activation_checkpointing:
+        _checkpoint_activations(model, cfg.policy)
     if buffer is None:
         sampler = make_window_sampler(dataset, cfg, prepared, states)
         _check_batch_memory(cfg, sampler)
@@ -294,6 +297,16 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     if info.is_main and cfg.logger == "csv":
         plot_loss_curve(run_dir, run_dir / "loss_curve.png", names=("loss", "loss_action_fm", "loss_video_fm"))
     return result
+
+
+def _checkpoint_activations(model: torch.nn.Module, policy: str) -> None:
+    """Turn on activation checkpointing in every joint transformer of ``model``; refused when it has none."""
+    joint = [m for m in model.modules() if isinstance(m, MixtureOfTransformers)]
+    if not joint:
+        raise RunRefused(f"activation_checkpointing: policy={policy!r} has no joint transformer layers to "
+                         "recompute (only the AED world model has them)")
+    for module in joint:
+        module.activation_checkpointing = True
 
 
 def _check_fits_dataset(cfg: TrainConfig, dataset: DemonstrationDataset, *, batch: bool) -> None:
