@@ -24,8 +24,9 @@ from aed_rl.collectors.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
 
-#: How far a run got: trained and evaluated, trained only, checkpointed part-way, untouched, unbuildable.
-STATUSES = ("evaluated", "trained", "partial", "not started", "invalid")
+#: How far a run got: trained and evaluated, trained only, checkpointed part-way, untouched, unbuildable, or
+#: failed in this sitting (an experiment's launcher reports the error; the others go on).
+STATUSES = ("evaluated", "trained", "partial", "not started", "invalid", "failed")
 
 
 @dataclass
@@ -39,7 +40,7 @@ class RunOutcome:
         steps / target_steps: optimiser steps in its checkpoint, and its budget.
         train_seconds: seconds of the training loop over every sitting (``None``: unknown).
         evaluation: :func:`~aed_rl.collectors.evaluate`'s summary, once evaluated.
-        error: why the run's configuration is invalid.
+        error: why the run's configuration is invalid, or why it failed.
     """
 
     variant: str
@@ -160,7 +161,8 @@ def _markdown(results: Mapping) -> str:
         runs = v["runs"]
         per_seed = ", ".join(_percent(r, 0) for r in v["per_seed"]) or "-"
         steps = sorted({r["steps"] for r in runs if r["status"] in ("evaluated", "trained")})
-        times = [r["train_seconds"] for r in runs if r["train_seconds"] is not None and r["status"] != "partial"]
+        times = [r["train_seconds"] for r in runs
+                 if r["train_seconds"] is not None and r["status"] not in ("partial", "failed")]
         lines.append(f"| {name} | {_percent(v['mean_success_rate'])} | {_interval(v['ci95'])} | {per_seed} "
                      f"({v['seeds']}/{len(runs)} seeds) | {v['episodes']} | {', '.join(map(str, steps)) or '-'} | "
                      f"{_duration(sum(times) / len(times)) if times else '-'} |")

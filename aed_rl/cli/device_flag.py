@@ -20,9 +20,8 @@ def _device_name(text: str) -> str:
 def add_device_argument(parser: argparse.ArgumentParser, *, default: str | None = None) -> None:
     """``--device auto|cpu|cuda|cuda:N`` (``default`` ``None``: the config's ``device``, itself ``auto``)."""
     parser.add_argument("--device", type=_device_name, default=default, metavar="DEVICE",
-                        help="auto (a CUDA GPU when torch sees one, else the CPU), cpu, cuda or cuda:N"
-                             + ("" if default is None else f" (default {default})")
-                             + ("; = the override device=DEVICE" if default is None else ""))
+                        help="auto (a CUDA GPU when torch sees one, else the CPU), cpu, cuda or cuda:N (default: "
+                             + (default if default is not None else "the config's device, itself auto") + ")")
 
 
 def with_device(overrides: Sequence[str], device: str | None) -> list[str]:

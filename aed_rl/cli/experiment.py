@@ -3,12 +3,17 @@
     aed-rl experiment ablation                   # aed_rl/configs/experiments/ablation.toml
     aed-rl experiment ablation --only Full --seeds 0 --steps 500 eval.episodes_per_task=2
     aed-rl experiment ablation --report          # the table of whatever has finished
+    aed-rl experiment ablation --launcher local --jobs 2        # two runs at once, one core each
+    aed-rl experiment ablation --launcher submitit --slurm-partition cpu --slurm-time 240   # SLURM jobs
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
+
+from aed_rl.cli.device_flag import add_device_argument
 
 __all__ = ["add_arguments", "run"]
 
@@ -18,6 +23,24 @@ def _seed_list(text: str) -> tuple[int, ...]:
         return tuple(int(s) for s in text.split(",") if s.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"--seeds takes comma-separated integers, got {text!r}") from None
+
+
+def _count(flag: str, least: int):
+    """An argparse type: an int >= ``least``, the message naming ``flag``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < least:
+            raise argparse.ArgumentTypeError(f"{flag} takes an integer >= {least}, got {text!r}")
+        return value
+    return parse
+
+
+#: ``--launcher submitit``'s flags -> the keyword of :class:`~aed_rl.experiments.SubmititLauncher` each sets.
+_SUBMITIT_FLAGS = {"--submitit-cluster": "cluster", "--slurm-partition": "partition", "--slurm-time": "time_minutes",
+                   "--slurm-cpus": "cpus_per_task", "--slurm-gpus": "gpus_per_node"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +58,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps per run (= optim.steps=N)")
     parser.add_argument("--report", action="store_true", help="aggregate what has finished; run nothing")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_device_argument(parser)
+    parser.add_argument("--launcher", choices=("local", "submitit"), default="local",
+                        help="local (default): on this machine, one run after another in this process, or up to "
+                             "--jobs runs at once in worker processes of one torch thread each; submitit: every run "
+                             "a SLURM job (pip install 'aed-rl[cluster]'). With --jobs > 1 or submitit this process "
+                             "collects the datasets first and writes the report once every run has ended, and a "
+                             "run that fails is reported while the others go on (exit 1)")
+    parser.add_argument("--jobs", type=_count("--jobs", 1), default=None,
+                        help="runs at once: local, at most the usable cores (default 1: the sequential path); "
+                             "submitit, the jobs of the array running at once (default: as many as SLURM gives)")
+    parser.add_argument("--log-dir", default=None,
+                        help="the launchers' logs (default OUT/logs): local --jobs > 1, one RUN-KEY.log per run "
+                             "directory; submitit, its folder (job pickles and logs)")
+    slurm = parser.add_argument_group("--launcher submitit")
+    slurm.add_argument("--submitit-cluster", choices=("slurm", "local"), default=None,
+                       help="slurm (default), or local: submitit runs the jobs on this machine, all at once "
+                            "(to try a set-up)")
+    slurm.add_argument("--slurm-partition", default=None, help="the partition (default: the cluster's)")
+    slurm.add_argument("--slurm-time", type=_count("--slurm-time", 1), default=None, metavar="MINUTES",
+                       help="each job's time limit (default 720)")
+    slurm.add_argument("--slurm-cpus", type=_count("--slurm-cpus", 1), default=None, metavar="N",
+                       help="cores per job, its torch threads (default 4)")
+    slurm.add_argument("--slurm-gpus", type=_count("--slurm-gpus", 0), default=None, metavar="N",
+                       help="GPUs per job (default 0; with one, training runs on it)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="overrides of every run: training config keys, data.* and eval.*")
+
+
+def _launcher(args: argparse.Namespace, name: str):
+    """The launcher the flags ask for (its jobs named ``name``); ``None``: one run after another in this
+    process (the default)."""
+    from aed_rl.experiments import ExperimentError, LocalLauncher, SubmititLauncher
+
+    given = {flag: value for flag in _SUBMITIT_FLAGS  # read by the flag's argparse dest
+             if (value := vars(args)[flag[2:].replace("-", "_")]) is not None}
+    log_dir = args.log_dir or Path(args.out) / "logs"
+    if args.launcher == "submitit":
+        return SubmititLauncher(log_dir, jobs=args.jobs, name=f"aed-rl-{name}",
+                                **{_SUBMITIT_FLAGS[flag]: value for flag, value in given.items()})
+    if given:
+        raise ExperimentError(f"{', '.join(given)}: settings of --launcher submitit, not of --launcher local")
+    return None if args.jobs in (None, 1) else LocalLauncher(args.jobs, log_dir)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,13 +107,20 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         spec = load_experiment(args.name)
+        launcher = None if args.report else _launcher(args, spec.name)  # refused before anything runs
         if args.seeds:
             spec = dataclasses.replace(spec, seeds=args.seeds)
         overrides = [*args.overrides, *([f"optim.steps={args.steps}"] if args.steps else [])]
-        run_experiment(spec, args.out, only=args.only, overrides=overrides, report_only=args.report,
-                       progress=not args.no_progress)
+        results = run_experiment(spec, args.out, only=args.only, overrides=overrides, report_only=args.report,
+                                 progress=not args.no_progress, launcher=launcher, device=args.device)
     except ExperimentError as err:
         print(f"aed-rl experiment: {err}", file=sys.stderr)
         return 2
     print((report_dir(spec, args.out, overrides) / "results.md").read_text(), end="")
+    failed = [f"{r['variant']} (seed {r['seed']})" for v in results["variants"].values() for r in v["runs"]
+              if r["status"] == "failed"]
+    if failed:
+        print(f"aed-rl experiment: {len(failed)} run(s) failed: {', '.join(failed)}; their errors are in the "
+              "report's Runs table", file=sys.stderr)
+        return 1
     return 0

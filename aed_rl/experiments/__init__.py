@@ -26,16 +26,27 @@ seed 0 first, so a budget cut short still compares all variants):
 Rerunning the command continues where it stopped; ``report_only`` aggregates
 whatever has finished and runs nothing.
 
+By default the runs go one after another in the calling process, and an error stops the experiment. A
+launcher (:mod:`~aed_rl.experiments.launchers`; ``aed-rl experiment --launcher local --jobs N`` or
+``--launcher submitit``) runs them in parallel instead: :class:`LocalLauncher` in up to ``N`` worker
+processes of one torch thread each, :class:`SubmititLauncher` as a SLURM job array. The calling process
+collects the datasets first, and assembles the report once every run has ended; the run keys, directories,
+resumption and report are the sequential path's, and a run that fails is reported (status ``failed``, its
+error) while the others go on.
+
 One concept a file: :mod:`~aed_rl.experiments.spec` (the file: datasets, evaluations, variants),
 :mod:`~aed_rl.experiments.planning` (runs and their keys), :mod:`~aed_rl.experiments.pipeline` (collect,
-train, evaluate one run, cached), :mod:`~aed_rl.experiments.running` (all runs, then the report). The
+train, evaluate one run, cached), :mod:`~aed_rl.experiments.launchers` (worker processes, SLURM jobs),
+:mod:`~aed_rl.experiments.running` (all runs, then the report). The
 package sits above ``trainers``, ``collectors`` and ``analysis``: it drives all three.
 
     aed-rl experiment ablation                   # aed_rl/configs/experiments/ablation.toml
     aed-rl experiment ablation --only Full --seeds 0 --steps 500 eval.episodes_per_task=2
     aed-rl experiment ablation --report
+    aed-rl experiment ablation --launcher local --jobs 2
 """
 from aed_rl.configs import EXPERIMENTS_DIR
+from aed_rl.experiments.launchers import LocalLauncher, SubmititLauncher
 from aed_rl.experiments.pipeline import checkpoint_step, collect_dataset, evaluate_checkpoint, train_to_budget
 from aed_rl.experiments.planning import PlannedRun, plan_runs, run_key
 from aed_rl.experiments.running import report_dir, run_experiment
@@ -43,4 +54,4 @@ from aed_rl.experiments.spec import DatasetSpec, EvalSpec, ExperimentError, Expe
 
 __all__ = ["DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPERIMENTS_DIR", "load_experiment",
            "PlannedRun", "plan_runs", "run_key", "run_experiment", "report_dir", "collect_dataset",
-           "checkpoint_step", "train_to_budget", "evaluate_checkpoint"]
+           "checkpoint_step", "train_to_budget", "evaluate_checkpoint", "LocalLauncher", "SubmititLauncher"]

@@ -1,4 +1,5 @@
-"""Running an experiment: every planned run through the pipeline, seed by seed, then the comparison."""
+"""Running an experiment: every planned run through the pipeline, seed by seed (or through a launcher,
+:mod:`~aed_rl.experiments.launchers`), then the comparison."""
 from __future__ import annotations
 
 import dataclasses
@@ -6,12 +7,16 @@ import json
 import os
 import re
 import time
+import traceback
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
 from aed_rl.analysis.significance import compare_evaluations, format_p, load_episode_records
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
+from aed_rl.devices import resolve_device
+from aed_rl.experiments.launchers import LocalLauncher, SubmititLauncher
 from aed_rl.experiments.pipeline import (
     checkpoint_step,
     collect_dataset,
@@ -46,7 +51,7 @@ def _execute(run: PlannedRun, out: Path, progress: bool, finetune: Sequence[str]
         _write_run_info(run)
         checkpoint = train_to_budget(run.cfg)
         print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
-        summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress)
+        summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress, device=run.cfg.device)
         print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
               f"({summary['seconds']:.0f} s)")
     dagger = None  # a more-demonstrations control spends the budget of the DAgger run before it
@@ -61,16 +66,90 @@ def _execute(run: PlannedRun, out: Path, progress: bool, finetune: Sequence[str]
         print(f"{name}: round {last['round']}, mean success {100 * last['eval']['success']:.1f} %")
 
 
-def _outcome(run: PlannedRun) -> RunOutcome:
+def _one_line(err: BaseException) -> str:
+    return f"{type(err).__name__}: {' '.join(str(err).split())}"
+
+
+@dataclass(frozen=True)
+class _RunGroup:
+    """The runs that share one run directory (they differ in their evaluation or fine-tuning only), one
+    :class:`~aed_rl.experiments.launchers.Task` of a launcher: run one after another in its process, each
+    run's error returned (its traceback printed to the task's log)."""
+
+    runs: tuple[PlannedRun, ...]
+    out: Path
+    finetune: tuple[str, ...]
+
+    @property
+    def label(self) -> str:
+        return f"{'; '.join(f'{r.variant}, seed {r.seed}' for r in self.runs)} -> {self.runs[0].cfg.run_dir}"
+
+    @property
+    def name(self) -> str:
+        return Path(self.runs[0].cfg.run_dir).name  # the run key
+
+    @property
+    def size(self) -> int:
+        return len(self.runs)
+
+    def __call__(self, threads: int) -> list[str | None]:
+        import torch
+
+        torch.set_num_threads(threads)
+        errors = []
+        for run in self.runs:
+            # threads and progress are runtime settings: the run's key and directories stay its own
+            run = dataclasses.replace(run, cfg=run.cfg.replace(threads=threads, progress=False),
+                                      finetune_overrides=(*run.finetune_overrides, f"threads={threads}"))
+            try:
+                _execute(run, self.out, False, self.finetune)
+                errors.append(None)
+            except Exception as err:  # noqa: BLE001 — reported by the parent; the group's other runs go on
+                traceback.print_exc()
+                errors.append(_one_line(err))
+        return errors
+
+
+def _launch(runs: Sequence[PlannedRun], out: Path, spec: ExperimentSpec, launcher: LocalLauncher | SubmititLauncher,
+            progress: bool) -> dict[tuple[str, int], str]:
+    """Run ``runs`` through ``launcher``: the evaluated ones (without fine-tuning to do) skipped, their
+    datasets collected here first, each run directory's runs one task; ``(variant, seed)`` -> the error of
+    each run that failed."""
+    waiting = []
+    for run in runs:
+        if not spec.finetune and (run.eval_dir / "results.json").exists():
+            print(f"{run.eval_dir} exists: evaluated, reused")
+        else:
+            waiting.append(run)
+    broken = {}
+    for key, data in {run.data.key(): run.data for run in waiting}.items():
+        try:
+            collect_dataset(data, out, progress=progress)
+        except Exception as err:  # noqa: BLE001 — its runs fail, the others go on
+            broken[key] = f"collecting its dataset failed: {_one_line(err)}"
+    failures, groups = {}, {}
+    for run in waiting:
+        if run.data.key() in broken:
+            failures[(run.variant, run.seed)] = broken[run.data.key()]
+        else:
+            groups.setdefault(run.cfg.run_dir, []).append(run)
+    tasks = [_RunGroup(tuple(group), out, tuple(spec.finetune)) for group in groups.values()]
+    for task, errors in zip(tasks, launcher.launch(tasks)):
+        failures.update({(r.variant, r.seed): error for r, error in zip(task.runs, errors) if error})
+    return failures
+
+
+def _outcome(run: PlannedRun, error: str | None = None) -> RunOutcome:
     if run.cfg is None:
         return RunOutcome(run.variant, run.seed, "invalid", error=run.error)
     step, seconds = checkpoint_step(run.checkpoint)
     target = run.cfg.optim.steps
     results = run.eval_dir / "results.json"
     evaluation = json.loads(results.read_text()) if results.exists() else None
-    status = "evaluated" if evaluation else "trained" if step >= target else "partial" if step else "not started"
+    status = "failed" if error else "evaluated" if evaluation else "trained" if step >= target \
+        else "partial" if step else "not started"
     return RunOutcome(run.variant, run.seed, status, run_dir=run.cfg.run_dir, steps=step, target_steps=target,
-                      train_seconds=seconds, evaluation=evaluation)
+                      train_seconds=seconds, evaluation=evaluation, error=error)
 
 
 def _shown(path: str) -> str:
@@ -111,7 +190,8 @@ def report_dir(spec: ExperimentSpec, out: str | Path, overrides: Sequence[str] =
 
 
 def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, only: Sequence[str] = (),
-                   overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True) -> dict:
+                   overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True,
+                   launcher: LocalLauncher | SubmititLauncher | None = None, device: str | None = None) -> dict:
     """Train, evaluate and compare every run of ``spec`` that is not done yet; returns the results dict.
 
     Args:
@@ -124,6 +204,14 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
             ``data.episodes_per_task=2``, ``eval.episodes_per_task=2``).
         report_only: run nothing; aggregate what has finished.
         progress: progress bars.
+        launcher: ``None`` runs the runs one after another in this process, and the first error stops the
+            experiment. A launcher (:mod:`~aed_rl.experiments.launchers`) gets the runs after this process
+            has collected their datasets, one task per run directory; a run that fails is reported with
+            status ``"failed"`` and its error (``results["variants"][name]["runs"]``, ``results.md``,
+            printed), and the other runs go on. The report is assembled here either way, once every run
+            has ended, from what the runs left on disk.
+        device: where every run trains, evaluates and fine-tunes (``None``: its config's ``device``, ``auto``
+            by default); a runtime setting, so the run keys and the report's directory do not change.
 
     Raises:
         ExperimentError: an unknown variant in ``only``, or a variant to run whose config is invalid.
@@ -134,17 +222,27 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         raise ExperimentError(f"experiment {spec.name!r}: unknown variant(s) {unknown}; "
                               f"variants: {list(spec.variants)}")
     runs = plan_runs(spec, out, overrides=overrides, progress=progress)
+    if device is not None:
+        runs = [r if r.cfg is None else dataclasses.replace(
+            r, cfg=r.cfg.replace(device=device), finetune_overrides=(*r.finetune_overrides, f"device={device}"))
+            for r in runs]
     todo = [r for r in runs if not only or r.variant in only]
+    failures = {}
     if not report_only:
         invalid = [f"{r.variant} (seed {r.seed}): {r.error}" for r in todo if r.error]
         if invalid:
             raise ExperimentError(f"experiment {spec.name!r}: invalid variant config(s): " + "; ".join(invalid))
-        start = time.perf_counter()
-        for i, run in enumerate(todo, 1):
-            print(f"== [{i}/{len(todo)}] {spec.name}: {run.variant}, seed {run.seed} -> {run.cfg.run_dir} "
-                  f"({time.perf_counter() - start:.0f} s so far)", flush=True)
-            _execute(run, out, progress, spec.finetune)
-    variants = compare_variants([_outcome(r) for r in runs], list(spec.variants))
+        for name in sorted({r.cfg.device for r in todo}):
+            resolve_device(name)  # a missing GPU is refused before any dataset is collected
+        if launcher is not None:
+            failures = _launch(todo, out, spec, launcher, progress)
+        else:
+            start = time.perf_counter()
+            for i, run in enumerate(todo, 1):
+                print(f"== [{i}/{len(todo)}] {spec.name}: {run.variant}, seed {run.seed} -> {run.cfg.run_dir} "
+                      f"({time.perf_counter() - start:.0f} s so far)", flush=True)
+                _execute(run, out, progress, spec.finetune)
+    variants = compare_variants([_outcome(r, failures.get((r.variant, r.seed))) for r in runs], list(spec.variants))
     for name, v in variants.items():
         v["overrides"] = spec.variants[name]
     results = {"experiment": spec.name, "description": spec.description,
@@ -155,6 +253,8 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
     if spec.finetune:
         paths += (write_text_atomic(report_dir(spec, out, overrides) / "finetune.md",
                                     _finetune_markdown(results["finetune"])),)
+    for (variant, seed), error in failures.items():
+        print(f"failed: {variant}, seed {seed}: {error}")
     print(f"results: {', '.join(map(str, paths))}")
     return results
 

@@ -37,6 +37,9 @@ def test_the_commands_refuse_a_bad_device_in_one_line(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "checkpoint.pt"), "--device", "cuda"]) == 2
     err = capsys.readouterr().err  # refused before the (missing) checkpoint is opened
     assert err.startswith("aed-rl eval: device='cuda': torch sees no CUDA GPU") and "Traceback" not in err
+    assert main(["experiment", "ablation", "--out", str(tmp_path / "exp"), "--device", "cuda"]) == 2
+    assert "device='cuda': torch sees no CUDA GPU" in capsys.readouterr().err
+    assert not list((tmp_path / "exp").glob("data-*"))  # nothing collected
 
 
 def test_a_device_less_cpu_batch_is_not_copied():
