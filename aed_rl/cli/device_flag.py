@@ -4,12 +4,12 @@ from __future__ import annotations
 import argparse
 from typing import Sequence
 
-from aed_rl.devices import check_device_name
-
 __all__ = ["add_device_argument", "with_device"]
 
 
 def _device_name(text: str) -> str:
+    from aed_rl.devices import check_device_name  # imports torch: only once a flag is parsed
+
     try:
         check_device_name(text)
     except ValueError as err:

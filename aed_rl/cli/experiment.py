@@ -25,25 +25,13 @@ def _seed_list(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"--seeds takes comma-separated integers, got {text!r}") from None
 
 
-def _count(flag: str, least: int):
-    """An argparse type: an int >= ``least``, the message naming ``flag``."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < least:
-            raise argparse.ArgumentTypeError(f"{flag} takes an integer >= {least}, got {text!r}")
-        return value
-    return parse
-
-
 #: ``--launcher submitit``'s flags -> the keyword of :class:`~aed_rl.experiments.SubmititLauncher` each sets.
 _SUBMITIT_FLAGS = {"--submitit-cluster": "cluster", "--slurm-partition": "partition", "--slurm-time": "time_minutes",
                    "--slurm-cpus": "cpus_per_task", "--slurm-gpus": "gpus_per_node"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from aed_rl.collectors._arguments import int_at_least
     from aed_rl.configs import EXPERIMENTS_DIR, shipped
 
     parser.add_argument("name", help=f"a shipped experiment ({', '.join(shipped(EXPERIMENTS_DIR))}) "
@@ -65,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "a SLURM job (pip install 'aed-rl[cluster]'). With --jobs > 1 or submitit this process "
                              "collects the datasets first and writes the report once every run has ended, and a "
                              "run that fails is reported while the others go on (exit 1)")
-    parser.add_argument("--jobs", type=_count("--jobs", 1), default=None,
+    parser.add_argument("--jobs", type=int_at_least(1), default=None,
                         help="runs at once: local, at most the usable cores (default 1: the sequential path); "
                              "submitit, the jobs of the array running at once (default: as many as SLURM gives)")
     parser.add_argument("--log-dir", default=None,
@@ -76,11 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="slurm (default), or local: submitit runs the jobs on this machine, all at once "
                             "(to try a set-up)")
     slurm.add_argument("--slurm-partition", default=None, help="the partition (default: the cluster's)")
-    slurm.add_argument("--slurm-time", type=_count("--slurm-time", 1), default=None, metavar="MINUTES",
+    slurm.add_argument("--slurm-time", type=int_at_least(1), default=None, metavar="MINUTES",
                        help="each job's time limit (default 720)")
-    slurm.add_argument("--slurm-cpus", type=_count("--slurm-cpus", 1), default=None, metavar="N",
+    slurm.add_argument("--slurm-cpus", type=int_at_least(1), default=None, metavar="N",
                        help="cores per job, its torch threads (default 4)")
-    slurm.add_argument("--slurm-gpus", type=_count("--slurm-gpus", 0), default=None, metavar="N",
+    slurm.add_argument("--slurm-gpus", type=int_at_least(0), default=None, metavar="N",
                        help="GPUs per job (default 0; with one, training runs on it)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="overrides of every run: training config keys, data.* and eval.*")
