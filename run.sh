@@ -4,7 +4,7 @@
 #   ./run.sh demo      the main job (aed-rl demo: collect, train, evaluate; --quick for a smoke run)
 # Set-up: Debian packages for headless MuJoCo rendering (Mesa EGL + OSMesa),
 # a virtual environment in .venv (override with AED_VENV), the CPU wheel of
-# torch, then this package with its extras (dev, hf, text, video, cluster), so every test runs.
+# torch, then this package with its extras (dev, hf, text, video, cluster, lerobot, trackers), so every test runs.
 set -euo pipefail
 cd "$(dirname "$0")"
 VENV="${AED_VENV:-.venv}"
@@ -38,7 +38,7 @@ setup_python() {
     # torch first, pinned: on this machine that takes the local CPU wheel; an
     # unpinned torch (or one pulled in by a dependency) is a multi-GB CUDA build.
     "$py" -m pip install -q "torch==2.13.0"
-    "$py" -m pip install -q -e ".[dev,hf,text,video,cluster]"
+    "$py" -m pip install -q -e ".[dev,hf,text,video,cluster,lerobot,trackers]"
     touch "$stamp"
   fi
 }

@@ -16,6 +16,7 @@ dropout 0.5), two torch threads and the training steps they buy in the same time
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,8 @@ from aed_rl.trainers.overrides import apply_overrides, config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
 __all__ = ["DemoSettings", "DEMO", "DEMO_OVERRIDES", "QUICK", "demo_config", "run_demo"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -81,11 +84,11 @@ def demo_config(workdir: str | Path, dataset: str | Path, *, quick: bool = False
 
 
 def _stage(name: str, timings: dict, fn: Callable):
-    print(f"== {name}", flush=True)
+    log.info("== %s", name)
     start = time.perf_counter()
     out = fn()
     timings[name] = time.perf_counter() - start
-    print(f"== {name}: {timings[name]:.0f} s", flush=True)
+    log.info("== %s: %.0f s", name, timings[name])
     return out
 
 
@@ -112,7 +115,9 @@ def run_demo(workdir: str | Path = "runs/demo", *, quick: bool = False, override
     timings: dict[str, float] = {}
     dataset = _stage("collect", timings, lambda: _collect(settings, workdir))
     cfg = apply_overrides(demo_config(workdir, dataset, quick=quick), overrides)
-    cfg = cfg.replace(run_dir=str(workdir / f"run-{fingerprint(config_to_dict(cfg.replace(run_dir='')))}"))
+    keyed = {k: v for k, v in config_to_dict(cfg.replace(run_dir="")).items()
+             if k != "eval"}  # how the run is evaluated, not what it learns: the key stays the one from before it
+    cfg = cfg.replace(run_dir=str(workdir / f"run-{fingerprint(keyed)}"))
     checkpoint = _stage("train (stages + world model)", timings, lambda: train_to_budget(cfg))
     summary = {"checkpoint": str(checkpoint)}
     if evaluate_policy:

@@ -1,12 +1,13 @@
 import hashlib
 import json
+import logging
 import subprocess
 import sys
 
 import pytest
 
 import aed_rl
-from aed_rl.cli import COMMANDS, main
+from aed_rl.cli import COMMANDS, info, main
 from aed_rl.cli.train import train_config_keys
 
 
@@ -14,6 +15,40 @@ def test_info_prints_versions_and_presets(capsys):
     assert main(["info", "--no-gl"]) == 0
     out = capsys.readouterr().out
     assert "torchrl 0.14" in out and "preset paper" in out and "d_a=1024" in out
+
+
+@pytest.fixture
+def library_logger():
+    """The ``aed_rl`` logger, its level and handlers put back as they were after the test."""
+    logger = logging.getLogger("aed_rl")
+    level, handlers = logger.level, list(logger.handlers)
+    yield logger
+    logger.setLevel(level)
+    logger.handlers[:] = handlers
+
+
+@pytest.mark.parametrize("flags, shown", [((), ["info", "warning"]), (("-v",), ["debug", "info", "warning"]),
+                                          (("--quiet",), ["warning"])])
+def test_the_librarys_notes_go_to_stderr_at_the_level_of_v_and_q(capsys, monkeypatch, library_logger, flags, shown):
+    def notes(args):
+        for level in ("debug", "info", "warning"):
+            getattr(logging.getLogger("aed_rl.demo"), level)(f"a {level} note")
+        print("the result")
+        return 0
+
+    monkeypatch.setattr(info, "run", notes)
+    assert main([*flags, "info"]) == 0
+    out, err = capsys.readouterr()
+    assert out == "the result\n" and err == "".join(f"a {level} note\n" for level in shown)
+    assert main(["info"]) == 0 and len(capsys.readouterr().err.splitlines()) == 2  # set up again, not twice
+
+
+def test_v_and_q_go_before_the_sub_command_and_exclude_each_other(capsys):
+    with pytest.raises(SystemExit):
+        main(["-v", "-q", "info"])
+    assert "not allowed with argument" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["info", "-q"])
 
 
 def test_console_entry_point_runs_as_a_module():
@@ -94,6 +129,38 @@ def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, cap
     assert "execute_steps=99 must lie in [1, horizon=" in capsys.readouterr().err
 
 
+def test_eval_takes_its_training_configs_eval_table_then_a_config_file_then_overrides_then_flags(tmp_path, capsys):
+    from aed_rl.data import write_synthetic_dataset
+    from aed_rl.trainers import train
+    from tests.tiny_runs import make_tiny_config
+
+    write_synthetic_dataset(tmp_path / "ds", lengths=(30, 25))
+    trained = train(make_tiny_config(tmp_path, "vae.steps=1", "vae.batch_size=4", "optim.steps=1", "optim.batch_size=2",
+                                     'eval.tasks=["reach-v3"]', "eval.episodes=2", "eval.max_steps=3", "eval.envs=1",
+                                     "eval.seed=7")).checkpoint
+
+    def settings(out):
+        return json.loads((tmp_path / out / "results.json").read_text())["settings"]
+
+    assert main(["eval", str(trained), "--out", str(tmp_path / "table"), "--no-progress"]) == 0
+    table = settings("table")
+    assert (table["tasks"], table["episodes_per_task"], table["seed"], table["max_steps"], table["envs"]) == (
+        ["reach-v3"], 2, 7, 3, 1)
+    (tmp_path / "eval.toml").write_text('episodes = 1\nseed = 5\ntasks = ["reach-v3"]\nenvs = 2\n')
+    assert main(["eval", str(trained), "--config", str(tmp_path / "eval.toml"), "max_steps=2", "seed=6",
+                 "--episodes", "3", "--out", str(tmp_path / "mixed"), "--no-progress"]) == 0
+    mixed = settings("mixed")
+    assert (mixed["episodes_per_task"], mixed["seed"], mixed["max_steps"], mixed["envs"]) == (3, 6, 2, 2)
+    capsys.readouterr()
+    (tmp_path / "bad.toml").write_text("episode = 1\n")
+    for argv, message in ((["--config", str(tmp_path / "bad.toml")], "unknown key(s) ['episode']"),
+                          (["episodes=0"], "EvalConfig: episodes must be"), (["episodes=ten"], "expected an integer"),
+                          (["--config", str(tmp_path / "none.toml")], "none.toml not found")):
+        assert main(["eval", str(trained), *argv, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("aed-rl eval: ") and message in err and err.count("\n") == 1
+
+
 def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_path, capsys, monkeypatch):
     import aed_rl.trainers
 
@@ -101,6 +168,7 @@ def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_pa
         tasks, image_size = ["task-0"], 16  # a synthetic dataset's task: no env of that name
 
     monkeypatch.setattr(aed_rl.trainers, "load_policy", lambda path: Policy())
+    monkeypatch.setattr(aed_rl.trainers, "load_checkpoint", lambda path: {"config": {}})  # no [eval] table
     (tmp_path / "ckpt.pt").write_bytes(b"")  # hashed to tell checkpoints apart
     assert main(["eval", str(tmp_path / "ckpt.pt"), "--no-progress"]) == 2
     assert "unknown task 'task-0'" in capsys.readouterr().err

@@ -87,7 +87,7 @@ def test_the_submitit_launcher_runs_a_job_through_submitits_local_executor(out):
     (run,) = results["variants"]["full"]["runs"]
     assert run["status"] == "evaluated" and run["steps"] == 2
     assert load_checkpoint(Path(run["run_dir"]) / "checkpoint.pt")["step"] == 2
-    (log,) = (out / "logs").glob("*_0_log.out")  # the job's output, in submitit's folder
+    (log,) = (out / "logs").glob("*_0_log.err")  # the job's progress notes (logging: stderr), in submitit's folder
     assert "trained 2 steps" in log.read_text()
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -38,10 +39,42 @@ from aed_rl.keys import IMAGE_KEY
 from aed_rl.modules import ActionExperienceDictionary
 from aed_rl.objectives import interval_distribution
 
-__all__ = ["run_analyses", "parse_families"]
+__all__ = ["run_analyses", "parse_families", "AnalyzeConfig"]
 
 #: The paper's figure uses V = 8 (its four-action intervals).
 PAPER_INTERVALS = 8
+
+
+@dataclass(frozen=True)
+class AnalyzeConfig:
+    """What ``aed-rl analyze`` runs (:func:`run_analyses`): the keys of an ``aed-rl analyze --config`` file.
+
+    Attributes:
+        dataset: the demonstration dataset (empty: the training one).
+        out: the results directory (empty: ``analysis/`` beside the checkpoint).
+        windows_per_task: windows per task through the model (similarity, composition).
+        top_ids: the most shared dictionary ids in the heat map.
+        skill_families: ``TASK=FAMILY,...`` for tasks that are not Meta-World names (families: reach, pick,
+            push, pull).
+        seed: the window choice and the flow-matching noise.
+        batch_size: windows per model forward.
+        figures: draw the PNGs (false: JSON and Markdown only).
+        threads: torch threads (0: torch's default).
+    """
+
+    dataset: str = ""
+    out: str = ""
+    windows_per_task: int = 32
+    top_ids: int = 20
+    skill_families: str = ""
+    seed: int = 0
+    batch_size: int = 64
+    figures: bool = True
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.threads < 0:
+            raise ValueError(f"AnalyzeConfig: threads must be >= 0 (0: torch's default), got {self.threads}")
 
 
 def _draw(figures: Path | None, name: str, plot, *args, **kwargs) -> dict:

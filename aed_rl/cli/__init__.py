@@ -1,12 +1,14 @@
 """The ``aed-rl`` command line: one module a sub-command, each an ``add_arguments(parser)`` / ``run(args)`` pair.
 
 The library functions they call live in the library (``collect_demonstrations``, ``train``, ``evaluate``,
-``run_experiment``, ...); this package is the glue: flags, printing, exit codes. The first line of each
-sub-command module's docstring is its line in ``aed-rl --help``.
+``run_experiment``, ...); this package is the glue: flags, printing, exit codes, and the library's progress
+notes (:mod:`aed_rl.logs`) shown on stderr, at INFO unless ``aed-rl -v`` (DEBUG) or ``-q`` (WARNING). The first
+line of each sub-command module's docstring is its line in ``aed-rl --help``.
 """
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from types import ModuleType
@@ -14,6 +16,8 @@ from typing import Callable
 
 import aed_rl
 from aed_rl.cli import analyze, collect, compare, demo, evaluate, experiment, finetune, info, train
+from aed_rl.cli.lerobot import ExportLeRobot, ImportLeRobot
+from aed_rl.logs import configure_logging
 
 #: The line under ``aed-rl --help``'s usage.
 DESCRIPTION = "The Action Experience Dictionary for World Action Models: collect, train, evaluate, analyse."
@@ -26,6 +30,7 @@ __all__ = ["main", "COMMANDS", "TRACEBACK_ENV"]
 COMMANDS: dict[str, ModuleType] = {
     "info": info, "collect": collect, "train": train, "eval": evaluate, "demo": demo, "analyze": analyze,
     "experiment": experiment, "compare": compare, "finetune": finetune,
+    "import-lerobot": ImportLeRobot, "export-lerobot": ExportLeRobot,
 }
 
 
@@ -33,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``aed-rl`` parser with every sub-command's flags."""
     parser = argparse.ArgumentParser(prog="aed-rl", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"aed-rl {aed_rl.__version__}")
+    chatter = parser.add_mutually_exclusive_group()
+    chatter.add_argument("-v", "--verbose", action="store_true", help="also the library's debug notes (on stderr)")
+    chatter.add_argument("-q", "--quiet", action="store_true",
+                         help="only the library's warnings (no progress notes on stderr); results still print")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, command in COMMANDS.items():
         summary = command.__doc__.strip().splitlines()[0]
@@ -51,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if extra:
         args.overrides += extra
+    configure_logging(logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO)
     return _run(args.command, COMMANDS[args.command].run, args)
 
 

@@ -39,9 +39,10 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+import textwrap
 from typing import NamedTuple
 
-__all__ = ["ConfigKey", "attribute_docs", "config_keys", "one_line"]
+__all__ = ["ConfigKey", "attribute_docs", "config_keys", "keys_text", "one_line"]
 
 _ROLE = re.compile(r":\w+:`~?([^`]+)`")  # :class:`~a.b.C` -> a.b.C (the tilde: the last part only)
 
@@ -106,3 +107,18 @@ def config_keys(config, prefix: str = "") -> list[ConfigKey]:
         else:
             keys.append(ConfigKey(prefix + f.name, repr(value), docs.get(f.name, "")))
     return keys
+
+
+def keys_text(keys: list[ConfigKey], note: str = "", column: int = 34, width: int = 110) -> str:
+    """The keys as ``  name=default   doc`` lines under a heading (ending in ``note``), the docs wrapped in a
+    column from ``column`` to ``width``."""
+    lines = [f"config keys, as key=default (TOML keys of --config files, and key=value overrides{note}):"]
+    for key in keys:
+        head = f"  {key.name}={key.default}"
+        body = textwrap.wrap(key.doc, width - column - 3) or [""]
+        if len(head) > column:
+            lines.append(head)
+            head = ""
+        lines.append(f"{head:<{column}} {body[0]}".rstrip())
+        lines += [f"{'':<{column}} {rest}" for rest in body[1:]]
+    return "\n".join(lines)

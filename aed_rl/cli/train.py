@@ -12,9 +12,8 @@ import argparse
 import dataclasses
 import inspect
 import sys
-import textwrap
 
-from aed_rl.cli.config_keys import ConfigKey, attribute_docs, config_keys
+from aed_rl.cli.config_keys import ConfigKey, attribute_docs, config_keys, keys_text
 from aed_rl.cli.device_flag import add_device_argument, with_device
 
 __all__ = ["add_arguments", "run", "train_config_keys"]
@@ -44,23 +43,8 @@ def train_config_keys() -> list[ConfigKey]:
     return keys
 
 
-def _keys_text(keys: list[ConfigKey], column: int = 34, width: int = 110) -> str:
-    """The keys as ``  name=default   doc`` lines, the docs wrapped in a column from ``column`` to ``width``."""
-    lines = ["config keys, as key=default (TOML keys of --config files, and key=value overrides; <preset>: the "
-             "size the preset gives):"]
-    for key in keys:
-        head = f"  {key.name}={key.default}"
-        body = textwrap.wrap(key.doc, width - column - 3) or [""]
-        if len(head) > column:
-            lines.append(head)
-            head = ""
-        lines.append(f"{head:<{column}} {body[0]}".rstrip())
-        lines += [f"{'':<{column}} {rest}" for rest in body[1:]]
-    return "\n".join(lines)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.epilog = _keys_text(train_config_keys())
+    parser.epilog = keys_text(train_config_keys(), "; <preset>: the size the preset gives")
     parser.add_argument("--config", default=None,
                         help="a shipped config's name (tiny, demo_cpu, mt10_cpu) or a path to a TOML file")
     parser.add_argument("--resume", action="store_true",

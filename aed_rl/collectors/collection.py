@@ -37,10 +37,38 @@ from aed_rl.data import DatasetManifest, DatasetWriter, step_schema
 from aed_rl.files import exclusive_directory, require_free_space
 from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
-__all__ = ["collect_demonstrations", "CollectionReport", "POST_SUCCESS_STEPS"]
+__all__ = ["collect_demonstrations", "CollectConfig", "CollectionReport", "POST_SUCCESS_STEPS"]
 
 #: Expert steps recorded after an episode's first success, by default.
 POST_SUCCESS_STEPS = 5
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What ``aed-rl collect`` collects (:func:`collect_demonstrations`, which checks the values): the keys of an
+    ``aed-rl collect --config`` file.
+
+    Attributes:
+        tasks: task names or groups.
+        episodes: expert episodes attempted per task.
+        out: the new dataset's directory.
+        image_size: the side of each camera view.
+        max_steps: the env's step limit (unset: the env's own).
+        post_success_steps: steps recorded after the first success.
+        action_noise: the std of Gaussian noise on the executed expert actions; the clean ones are recorded (DART).
+        seed: the collection seed.
+        workers: processes (unset: one per core; in this process below 20 episodes).
+    """
+
+    tasks: tuple[str, ...] = ("mt10",)
+    episodes: int = 10
+    out: str = ""
+    image_size: int = 64
+    max_steps: int | None = None
+    post_success_steps: int = POST_SUCCESS_STEPS
+    action_noise: float = 0.0
+    seed: int = 0
+    workers: int | None = None
 
 _ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
 #: Below this many episodes in all, ``workers=None`` collects in this process.

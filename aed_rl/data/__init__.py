@@ -1,6 +1,7 @@
 """On-disk demonstration datasets, training windows and normalisation statistics."""
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.data.history_dropout import HistoryDropout
+from aed_rl.data.lerobot import from_lerobot, to_lerobot
 from aed_rl.data.manifest import FORMAT_VERSION, MANIFEST_NAME, DatasetManifest
 from aed_rl.data.normalization import DEFAULT_SCALE_FLOOR, MinMaxNormalizer
 from aed_rl.data.synthetic import write_synthetic_dataset
@@ -19,6 +20,8 @@ __all__ = [
     "WindowFeature",
     "WindowSampler",
     "WindowTransform",
+    "from_lerobot",
     "step_schema",
+    "to_lerobot",
     "write_synthetic_dataset",
 ]

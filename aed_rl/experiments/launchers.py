@@ -8,6 +8,7 @@ process dies or whose job is killed fails its own runs only: the other tasks go 
 """
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -19,6 +20,8 @@ from typing import Protocol
 from aed_rl.experiments.spec import ExperimentError
 
 __all__ = ["Task", "LocalLauncher", "SubmititLauncher", "SUBMITIT_CLUSTERS"]
+
+log = logging.getLogger(__name__)
 
 #: submitit's executors that :class:`SubmititLauncher` takes: SLURM, or this machine (to try a set-up).
 SUBMITIT_CLUSTERS = ("slurm", "local")
@@ -47,7 +50,7 @@ def _report_end(index: int, tasks: Sequence[Task], errors: Sequence[str | None],
     array's submission): done, or why its runs failed."""
     failed = dict.fromkeys(error for error in errors if error)  # a dead worker fails its runs with one error
     outcome = f"FAILED: {'; '.join(failed)}" if failed else "done"
-    print(f"== [{index + 1}/{len(tasks)}] {tasks[index].label}: {outcome} ({seconds:.0f} s)", flush=True)
+    log.info("== [%d/%d] %s: %s (%.0f s)", index + 1, len(tasks), tasks[index].label, outcome, seconds)
 
 
 class LocalLauncher:
@@ -86,15 +89,15 @@ class LocalLauncher:
             while waiting or running:
                 while waiting and len(running) < self.jobs:
                     i = waiting.pop(0)
-                    log = self.log_dir / f"{tasks[i].name}.log"
+                    log_path = self.log_dir / f"{tasks[i].name}.log"
                     answer, sender = context.Pipe(duplex=False)
-                    process = context.Process(target=_work, args=(tasks[i], log, sender))
+                    process = context.Process(target=_work, args=(tasks[i], log_path, sender))
                     process.start()
                     sender.close()  # the worker holds the only sending end: the pipe ends with the worker
-                    running[answer] = (i, process, log, time.perf_counter())
-                    print(f"== [{i + 1}/{len(tasks)}] started: {tasks[i].label} (log: {log})", flush=True)
+                    running[answer] = (i, process, log_path, time.perf_counter())
+                    log.info("== [%d/%d] started: %s (log: %s)", i + 1, len(tasks), tasks[i].label, log_path)
                 for answer in wait(list(running)):
-                    i, process, log, start = running.pop(answer)
+                    i, process, log_path, start = running.pop(answer)
                     try:
                         errors[i] = answer.recv()
                     except EOFError:  # the worker ended without answering
@@ -103,7 +106,7 @@ class LocalLauncher:
                     process.join()
                     if errors[i] is None:
                         errors[i] = [f"its worker process ended without an answer (exit code "
-                                     f"{process.exitcode}); see {log}"] * tasks[i].size
+                                     f"{process.exitcode}); see {log_path}"] * tasks[i].size
                     _report_end(i, tasks, errors[i], time.perf_counter() - start)
         finally:  # an error or Ctrl-C here: the workers still running stop too
             for _, process, _, _ in running.values():
@@ -111,10 +114,10 @@ class LocalLauncher:
         return errors
 
 
-def _work(task: Task, log: Path, answer: Connection) -> None:
-    """A worker process of :class:`LocalLauncher`: its output into ``log``, one torch thread, the task's
+def _work(task: Task, log_path: Path, answer: Connection) -> None:
+    """A worker process of :class:`LocalLauncher`: its output into ``log_path``, one torch thread, the task's
     errors sent back through ``answer``."""
-    with open(log, "a") as stream:
+    with open(log_path, "a") as stream:
         os.dup2(stream.fileno(), 1)
         os.dup2(stream.fileno(), 2)
     for stream in (sys.stdout, sys.stderr):
@@ -178,8 +181,8 @@ class SubmititLauncher:
         with self._clean_env(), self.executor.batch():
             jobs = [self.executor.submit(task, self.cpus_per_task) for task in tasks]
         for i, (job, task) in enumerate(zip(jobs, tasks), 1):
-            print(f"== [{i}/{len(tasks)}] submitted: {task.label} (job {job.job_id}, log: {job.paths.stdout})",
-                  flush=True)
+            log.info("== [%d/%d] submitted: %s (job %s, log: %s)", i, len(tasks), task.label, job.job_id,
+                     job.paths.stderr)
         errors: list[list[str | None]] = []
         try:
             for i, (job, task) in enumerate(zip(jobs, tasks)):

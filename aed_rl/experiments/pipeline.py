@@ -1,6 +1,7 @@
 """The steps of one run, each cached: collect its dataset, train it to its budget, evaluate it, fine-tune it."""
 from __future__ import annotations
 
+import logging
 import shutil
 from pathlib import Path
 
@@ -13,6 +14,8 @@ from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
 
 __all__ = ["collect_dataset", "checkpoint_step", "train_to_budget", "evaluate_checkpoint", "finetune_checkpoint"]
 
+log = logging.getLogger(__name__)
+
 
 def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = True) -> Path:
     """``<root>/data-<spec.key()>``, collected unless a complete one is there (an interrupted one is redone)."""
@@ -21,7 +24,7 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
 
     path = Path(root) / f"data-{spec.key()}"
     if (path / MANIFEST_NAME).exists():
-        print(f"dataset {path} exists: reused")
+        log.info("dataset %s exists: reused", path)
         return path
     if path.exists():  # an interrupted collection (the writer refuses it), unless one is still running there
         with exclusive_directory(path, "aed-rl collect"):
@@ -32,7 +35,7 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
                                     image_size=spec.image_size, seed=spec.seed, max_steps=spec.max_steps,
                                     action_noise=spec.action_noise, post_success_steps=spec.post_success_steps,
                                     progress=progress)
-    print(report.table())
+    log.info("%s", report.table())
     return path
 
 
@@ -49,13 +52,13 @@ def train_to_budget(cfg: TrainConfig) -> Path:
     checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
     step, _ = checkpoint_step(checkpoint)
     if step >= cfg.optim.steps:
-        print(f"{checkpoint} is trained ({step} steps): reused")
+        log.info("%s is trained (%d steps): reused", checkpoint, step)
         return checkpoint
     if step:
-        print(f"resuming {checkpoint} at step {step}/{cfg.optim.steps}")
+        log.info("resuming %s at step %d/%d", checkpoint, step, cfg.optim.steps)
     result = train(cfg, resume=checkpoint.exists())
-    print(f"trained {result.steps} steps, final loss {result.losses[-1]:.4f}, "
-          f"{result.samples_per_second:.0f} samples/s")
+    log.info("trained %d steps, final loss %.4f, %.0f samples/s", result.steps, result.losses[-1],
+             result.samples_per_second)
     return result.checkpoint
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import re
 import time
@@ -27,10 +28,13 @@ from aed_rl.experiments.pipeline import (
 from aed_rl.experiments.planning import PlannedRun, plan_runs
 from aed_rl.experiments.spec import ExperimentError, ExperimentSpec
 from aed_rl.files import write_text_atomic
+from aed_rl.logs import LOGGER_NAME, configure_logging
 from aed_rl.trainers.overrides import config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
 
 __all__ = ["run_experiment", "report_dir"]
+
+log = logging.getLogger(__name__)
 
 
 def _write_run_info(run: PlannedRun) -> None:
@@ -45,25 +49,25 @@ def _write_run_info(run: PlannedRun) -> None:
 def _execute(run: PlannedRun, out: Path, progress: bool, finetune: Sequence[str]) -> None:
     """Collect (cached), train (skipped / resumed), evaluate (cached), fine-tune (resumed) one run."""
     if (run.eval_dir / "results.json").exists():
-        print(f"{run.eval_dir} exists: evaluated, reused")
+        log.info("%s exists: evaluated, reused", run.eval_dir)
     else:
         collect_dataset(run.data, out, progress=progress)
         _write_run_info(run)
         checkpoint = train_to_budget(run.cfg)
-        print(f"evaluating (resumable; finished episodes: {run.eval_dir / EPISODE_LOG_NAME})", flush=True)
+        log.info("evaluating (resumable; finished episodes: %s)", run.eval_dir / EPISODE_LOG_NAME)
         summary = evaluate_checkpoint(checkpoint, run.eval, run.eval_dir, progress=progress, device=run.cfg.device)
-        print(f"mean success {100 * summary['mean_success_rate']:.1f} % over {summary['episodes']} episodes "
-              f"({summary['seconds']:.0f} s)")
+        log.info("mean success %.1f %% over %d episodes (%.0f s)", 100 * summary["mean_success_rate"],
+                 summary["episodes"], summary["seconds"])
     dagger = None  # a more-demonstrations control spends the budget of the DAgger run before it
     for name in finetune:
         directory = run.finetune_dir(name)
-        print(f"fine-tuning: {name} -> {directory} (resumable)", flush=True)
+        log.info("fine-tuning: %s -> %s (resumable)", name, directory)
         result = finetune_checkpoint(run.checkpoint, name, directory, run.finetune_overrides, budget_from=dagger,
                                      progress=progress)
         if json.loads((directory / "finetune.json").read_text())["method"] == "dagger":
             dagger = directory
         last = result["rounds"][-1]
-        print(f"{name}: round {last['round']}, mean success {100 * last['eval']['success']:.1f} %")
+        log.info("%s: round %d, mean success %.1f %%", name, last["round"], 100 * last["eval"]["success"])
 
 
 def _one_line(err: BaseException) -> str:
@@ -74,11 +78,13 @@ def _one_line(err: BaseException) -> str:
 class _RunGroup:
     """The runs that share one run directory (they differ in their evaluation or fine-tuning only), one
     :class:`~aed_rl.experiments.launchers.Task` of a launcher: run one after another in its process, each
-    run's error returned (its traceback printed to the task's log)."""
+    run's error returned (its traceback printed to the task's log), its progress notes logged there at
+    ``log_level`` (the launching process's)."""
 
     runs: tuple[PlannedRun, ...]
     out: Path
     finetune: tuple[str, ...]
+    log_level: int = logging.INFO
 
     @property
     def label(self) -> str:
@@ -96,6 +102,7 @@ class _RunGroup:
         import torch
 
         torch.set_num_threads(threads)
+        configure_logging(self.log_level)  # a process of its own: the command line's set-up is not there
         errors = []
         for run in self.runs:
             # threads and progress are runtime settings: the run's key and directories stay its own
@@ -118,7 +125,7 @@ def _launch(runs: Sequence[PlannedRun], out: Path, spec: ExperimentSpec, launche
     waiting = []
     for run in runs:
         if not spec.finetune and (run.eval_dir / "results.json").exists():
-            print(f"{run.eval_dir} exists: evaluated, reused")
+            log.info("%s exists: evaluated, reused", run.eval_dir)
         else:
             waiting.append(run)
     broken = {}
@@ -133,7 +140,8 @@ def _launch(runs: Sequence[PlannedRun], out: Path, spec: ExperimentSpec, launche
             failures[(run.variant, run.seed)] = broken[run.data.key()]
         else:
             groups.setdefault(run.cfg.run_dir, []).append(run)
-    tasks = [_RunGroup(tuple(group), out, tuple(spec.finetune)) for group in groups.values()]
+    level = logging.getLogger(LOGGER_NAME).getEffectiveLevel()
+    tasks = [_RunGroup(tuple(group), out, tuple(spec.finetune), level) for group in groups.values()]
     for task, errors in zip(tasks, launcher.launch(tasks)):
         failures.update({(r.variant, r.seed): error for r, error in zip(task.runs, errors) if error})
     return failures
@@ -239,8 +247,8 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         else:
             start = time.perf_counter()
             for i, run in enumerate(todo, 1):
-                print(f"== [{i}/{len(todo)}] {spec.name}: {run.variant}, seed {run.seed} -> {run.cfg.run_dir} "
-                      f"({time.perf_counter() - start:.0f} s so far)", flush=True)
+                log.info("== [%d/%d] %s: %s, seed %d -> %s (%.0f s so far)", i, len(todo), spec.name, run.variant,
+                         run.seed, run.cfg.run_dir, time.perf_counter() - start)
                 _execute(run, out, progress, spec.finetune)
     variants = compare_variants([_outcome(r, failures.get((r.variant, r.seed))) for r in runs], list(spec.variants))
     for name, v in variants.items():
@@ -254,8 +262,8 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         paths += (write_text_atomic(report_dir(spec, out, overrides) / "finetune.md",
                                     _finetune_markdown(results["finetune"])),)
     for (variant, seed), error in failures.items():
-        print(f"failed: {variant}, seed {seed}: {error}")
-    print(f"results: {', '.join(map(str, paths))}")
+        log.warning("failed: %s, seed %d: %s", variant, seed, error)
+    log.info("results: %s", ", ".join(map(str, paths)))
     return results
 
 

@@ -4,6 +4,7 @@ from aed_rl.trainers.checkpoint import CheckpointError, get_rng_state, load_chec
 from aed_rl.trainers.configuration import (
     POLICY_KINDS,
     BaselineConfig,
+    EvalConfig,
     FeatureConfig,
     OptimConfig,
     TokenizerConfig,
@@ -24,6 +25,7 @@ __all__ = [
     "POLICY_KINDS",
     "BaselineConfig",
     "CheckpointError",
+    "EvalConfig",
     "FeatureConfig",
     "NonFiniteLoss",
     "OptimConfig",

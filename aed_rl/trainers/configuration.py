@@ -35,20 +35,23 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from aed_rl.collectors.evaluation import DEFAULT_ENVS, EVAL_TASK_SET_SEED
 from aed_rl.config import RENAMED_FIELDS, ModelConfig, get_preset
 from aed_rl.devices import check_device_name
 from aed_rl.modules import ActionTransformer, AggregationMode
 from aed_rl.objectives import ABLATIONS, LossConfig, ablation_loss_config
 from aed_rl.trainers.checks import fraction, non_negative, positive
 from aed_rl.trainers.policy_kinds import KINDS, POLICY_KINDS, PolicyKind, Switches, switch_names
+from aed_rl.trainers.run_logging import LOGGERS
 
-__all__ = ["TrainConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig", "BaselineConfig",
-           "MODEL_SWITCHES", "ACTION_TRANSFORMER_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS", "TOKENIZER_AGGREGATIONS"]
+__all__ = ["TrainConfig", "EvalConfig", "OptimConfig", "VAEConfig", "TokenizerConfig", "FeatureConfig",
+           "BaselineConfig", "MODEL_SWITCHES", "ACTION_TRANSFORMER_SWITCHES", "POLICY_KINDS", "RUNTIME_FIELDS",
+           "TOKENIZER_AGGREGATIONS"]
 
 #: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
 #: left out of an experiment's run key, and free to change when a run resumes.
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
-                  "logger", "device", "activation_checkpointing")
+                  "logger", "device", "activation_checkpointing", "eval")
 #: The architecture switches allowed in ``[model]``: every built-in kind's (its network class's ``SWITCHES``;
 #: :class:`~aed_rl.modules.AEDWorldActionModel`'s hold all of them).
 MODEL_SWITCHES = switch_names()
@@ -202,6 +205,45 @@ class BaselineConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """How ``aed-rl eval`` evaluates a checkpoint (:func:`~aed_rl.collectors.evaluate`): the keys of an
+    ``aed-rl eval --config`` file, and the ``[eval]`` table of a training config, which ``aed-rl eval`` takes
+    as its defaults for that run's checkpoint.
+
+    Attributes:
+        tasks: task names or groups (empty: the checkpoint's training tasks).
+        episodes: evaluation episodes per task.
+        videos: videos of the first N episodes of each task.
+        seed: the evaluation seed.
+        task_set_seed: the Meta-World variation set (collection uses 0).
+        max_steps: the env's step limit (unset: the env's own).
+        execute_steps: actions executed per predicted chunk before replanning (unset: the training config's).
+        euler_steps: flow-matching Euler steps per chunk (unset: the training config's).
+        workers: processes, with one torch thread each, each stepping ``envs`` envs.
+        envs: envs of one task stepped in lockstep per process (1: the sequential path).
+        threads: torch threads of the evaluating process.
+    """
+
+    tasks: tuple[str, ...] = ()
+    episodes: int = 10
+    videos: int = 0
+    seed: int = 0
+    task_set_seed: int = EVAL_TASK_SET_SEED
+    max_steps: int | None = None
+    execute_steps: int | None = None
+    euler_steps: int | None = None
+    workers: int = 1
+    envs: int = DEFAULT_ENVS
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        positive("EvalConfig", episodes=self.episodes, workers=self.workers, envs=self.envs, threads=self.threads,
+                 **{name: getattr(self, name) for name in ("max_steps", "execute_steps", "euler_steps")
+                    if getattr(self, name) is not None})
+        non_negative("EvalConfig", videos=self.videos, seed=self.seed, task_set_seed=self.task_set_seed)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """A whole training run.
 
@@ -239,7 +281,9 @@ class TrainConfig:
         threads: ``torch.set_num_threads`` (0: leave torch's default).
         log_every: steps between logged rows / progress-bar updates.
         checkpoint_every: steps between checkpoints (0: at the end only).
-        logger: ``"csv"``, ``"tensorboard"`` (when installed) or ``"none"``.
+        logger: one of :data:`~aed_rl.trainers.run_logging.LOGGERS`, each writing under ``run_dir``: ``"csv"``
+            (default), ``"tensorboard"``, ``"wandb"`` (offline), ``"mlflow"`` (a local file store; these two need
+            the ``trackers`` extra) or ``"none"``.
         progress: show tqdm bars.
         device: where the stages and the model train (:func:`~aed_rl.devices.resolve_device`: ``"auto"``, the
             default, is the first CUDA GPU when torch sees one, else the CPU). A runtime setting: a run may
@@ -247,6 +291,8 @@ class TrainConfig:
         activation_checkpointing: recompute each joint transformer layer in backward instead of keeping its
             activations (:class:`~aed_rl.modules.experts.MixtureOfTransformers`): less memory, ~1/3 more
             compute, the same gradients; a runtime setting.
+        eval: the defaults of ``aed-rl eval`` for this run's checkpoint (:class:`EvalConfig`); a runtime
+            setting.
     """
 
     dataset: str = ""
@@ -271,6 +317,7 @@ class TrainConfig:
     progress: bool = True
     device: str = "auto"
     activation_checkpointing: bool = False
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:
         check_device_name(self.device)
@@ -311,8 +358,8 @@ class TrainConfig:
         if self.loss.tau_shift != mc.tau_shift:
             raise ValueError(f"TrainConfig: loss.tau_shift={self.loss.tau_shift} (the flow times training samples) "
                              f"must equal model.tau_shift={mc.tau_shift} (the deployed sampler's); set both")
-        if self.logger not in ("csv", "tensorboard", "none"):
-            raise ValueError(f"TrainConfig: logger={self.logger!r}; expected 'csv', 'tensorboard' or 'none'")
+        if self.logger not in LOGGERS:
+            raise ValueError(f"TrainConfig: logger={self.logger!r}; expected one of {tuple(LOGGERS)}")
         for name in ("threads", "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig: {name} must be >= 0, got {getattr(self, name)}")

@@ -15,13 +15,15 @@ the valid ones.
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict", "config_differences"]
+__all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict", "config_differences",
+           "flat_config", "config_to_toml"]
 
 C = TypeVar("C")
 
@@ -125,6 +127,86 @@ def _leaves(values: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def flat_config(cfg: Any) -> dict[str, Any]:
+    """A dataclass config as one flat ``{"section.field": value}`` dict (tuples as lists): the hyperparameters
+    a run logs.
+
+    Examples:
+        >>> from dataclasses import dataclass, field
+        >>> @dataclass(frozen=True)
+        ... class Optim:
+        ...     betas: tuple[float, float] = (0.9, 0.95)
+        >>> @dataclass(frozen=True)
+        ... class Train:
+        ...     seed: int = 0
+        ...     optim: Optim = field(default_factory=Optim)
+        >>> flat_config(Train())
+        {'seed': 0, 'optim.betas': [0.9, 0.95]}
+    """
+    return _leaves(config_to_dict(cfg))
+
+
+def config_to_toml(cfg: Any) -> str:
+    """A dataclass config as TOML that :func:`load_config` reads back to an equal config: the top-level fields,
+    then one table per section (``[optim]``, ``[model]``, nested ones as ``[loss.sub]``). TOML has no null, so a
+    ``None`` field (one whose default is ``None``) is left out.
+
+    Examples:
+        >>> from dataclasses import dataclass, field
+        >>> @dataclass(frozen=True)
+        ... class Optim:
+        ...     lr: float = 1e-4
+        ...     span: int | None = None
+        >>> @dataclass(frozen=True)
+        ... class Train:
+        ...     name: str = 'say "hi"'
+        ...     model: dict = field(default_factory=lambda: {"layers": 2})
+        ...     optim: Optim = field(default_factory=Optim)
+        >>> print(config_to_toml(Train()))
+        name = "say \\"hi\\""
+        <BLANKLINE>
+        [model]
+        layers = 2
+        <BLANKLINE>
+        [optim]
+        lr = 0.0001
+        <BLANKLINE>
+    """
+    return "\n".join(_toml_tables(config_to_dict(cfg), ()))
+
+
+def _toml_tables(values: dict, path: tuple[str, ...]) -> list[str]:
+    """The TOML lines of table ``values`` at ``path`` (its header unless top level), then of its sub-tables."""
+    lines = [f"[{'.'.join(_toml_key(part) for part in path)}]"] if path else []
+    lines += [f"{_toml_key(key)} = {_toml_value(value)}" for key, value in values.items()
+              if value is not None and not isinstance(value, dict)]
+    for key, value in values.items():
+        if isinstance(value, dict):
+            lines += ["", *_toml_tables(value, (*path, key))]
+    return lines + [""] if not path else lines
+
+
+def _toml_key(key: str) -> str:
+    return key if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key) else _toml_string(key)
+
+
+def _toml_string(text: str) -> str:
+    # JSON's escapes are TOML's basic-string ones; TOML also wants DEL escaped
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)  # repr(1e-06) == "1e-06", repr(float("inf")) == "inf": TOML floats
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, (list, tuple)):
+        return f"[{', '.join(_toml_value(item) for item in value)}]"
+    raise TypeError(f"config value {value!r}: no TOML form (expected a bool, number, string or list)")
+
+
 def _parse_value(text: str) -> Any:
     try:
         return tomllib.loads(f"v = {text}")["v"]
@@ -159,9 +241,11 @@ def apply_overrides(cfg: C, overrides: Sequence[str]) -> C:
     return _build(type(cfg), values, "")
 
 
-def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequence[str] = ()) -> C:
-    """``cls`` defaults, then the TOML file at ``path`` (if any), then ``overrides``."""
-    cfg = cls()
+def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequence[str] = (), *,
+                base: C | None = None) -> C:
+    """``cls`` defaults (or ``base``, a ``cls`` to start from), then the TOML file at ``path`` (if any), then
+    ``overrides``."""
+    cfg = cls() if base is None else base
     if path is not None:
         path = Path(path)
         try:

@@ -1,30 +1,119 @@
-"""Training logs through ``torchrl.record.loggers`` and the loss-curve PNG."""
+"""Training logs through TorchRL's loggers (``torchrl.record.loggers.get_logger``), the run's ``config.toml`` and
+the loss-curve PNG.
+
+``TrainConfig.logger`` picks one of :data:`LOGGERS`, each writing under the run directory and nowhere else:
+
+* ``"csv"`` (default): ``<run_dir>/train/scalars/<name>.csv`` (``step,value`` rows) and the hyperparameters in
+  ``<run_dir>/train/texts/hparams0.txt``;
+* ``"tensorboard"``: event files under ``<run_dir>/train`` (the ``tensorboard`` package);
+* ``"wandb"``: an offline Weights & Biases run under ``<run_dir>/wandb/`` (``WANDB_MODE=offline``: nothing is
+  sent; ``wandb sync`` uploads it later, if ever), the ``trackers`` extra;
+* ``"mlflow"``: MLflow's local file store ``file://<run_dir>/mlruns`` (``metrics/`` and ``params/`` of each run),
+  the ``trackers`` extra;
+* ``"none"``.
+
+Each sitting of a resumed run is a run of its own for W&B and MLflow; the CSV files go on
+(:func:`discard_rows_after`).
+"""
 from __future__ import annotations
 
 import csv
+import importlib.util
+import logging
 import os
 from pathlib import Path
+from typing import Any
 
-from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.record.loggers import Logger, MLFlowLogger, get_logger
 
-__all__ = ["make_logger", "plot_loss_curve", "discard_rows_after"]
+from aed_rl.files import write_text_atomic
+from aed_rl.trainers.overrides import config_to_toml, flat_config
+
+__all__ = ["LOGGERS", "CONFIG_NAME", "check_logger", "make_logger", "close_logger", "log_hparams", "write_config",
+           "plot_loss_curve", "discard_rows_after"]
+
+log = logging.getLogger(__name__)
 
 EXPERIMENT = "train"
+#: The resolved config of a run, beside its checkpoint (``aed-rl train --config <run_dir>/config.toml``).
+CONFIG_NAME = "config.toml"
+#: ``TrainConfig.logger`` values -> the packages each needs and how to install them (``""``: nothing to install).
+LOGGERS: dict[str, tuple[tuple[str, ...], str]] = {
+    "csv": ((), ""),
+    "tensorboard": (("tensorboard",), "pip install tensorboard"),
+    "wandb": (("wandb",), "pip install 'aed-rl[trackers]' (the trackers extra)"),
+    # TorchRL's MLFlowLogger.log_hparams imports omegaconf whatever it is given
+    "mlflow": (("mlflow", "omegaconf"), "pip install 'aed-rl[trackers]' (the trackers extra)"),
+    "none": ((), ""),
+}
+
+
+def check_logger(kind: str) -> None:
+    """Refuse a ``kind`` whose packages are missing (``ValueError`` naming them and the extra), before a run
+    starts rather than after its stages: TorchRL's loggers import their package late."""
+    packages, install = LOGGERS[kind]
+    missing = [name for name in packages if importlib.util.find_spec(name) is None]
+    if missing:
+        raise ValueError(f"logger={kind!r} needs the {', '.join(missing)} package(s), not installed: {install}, "
+                         f"or use logger='csv'")
 
 
 def make_logger(kind: str, run_dir: str | Path) -> Logger | None:
-    """``CSVLogger`` (``kind="csv"``), ``TensorboardLogger`` (``"tensorboard"``, needs the package) or ``None``."""
+    """The TorchRL logger ``kind`` (one of :data:`LOGGERS`) writing under ``run_dir``; ``None`` for ``"none"``.
+
+    W&B runs offline and MLflow into a local file store, both under ``run_dir`` (the module's docstring);
+    end it with :func:`close_logger`.
+    """
+    check_logger(kind)
+    run_dir = Path(run_dir).absolute()
     if kind == "none":
         return None
-    if kind == "tensorboard":
-        try:
-            import tensorboard  # noqa: F401  (TorchRL's logger imports it lazily and fails late)
-        except ImportError as err:
-            raise ValueError("logger='tensorboard' needs the tensorboard package; install it or use 'csv'") from err
-        from torchrl.record.loggers import TensorboardLogger
+    if kind == "wandb":
+        os.environ["WANDB_MODE"] = "offline"  # for every W&B call of this process, not only this run's init
+        os.environ.setdefault("WANDB_ERROR_REPORTING", "false")
+        import wandb
 
-        return TensorboardLogger(EXPERIMENT, log_dir=str(run_dir))
-    return CSVLogger(EXPERIMENT, log_dir=str(run_dir))
+        logger = get_logger("wandb", str(run_dir), EXPERIMENT, wandb_kwargs={
+            "offline": True, "mode": "offline", "project": "aed_rl",
+            "settings": wandb.Settings(silent=True, console="off", x_disable_stats=True)})
+        log.info("wandb: offline run in %s", logger.experiment.dir.removesuffix("/files"))
+        return logger
+    if kind == "mlflow":
+        os.environ["MLFLOW_ALLOW_FILE_STORE"] = "true"  # MLflow 3.10+ refuses a file store without it
+        os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+        logger = get_logger("mlflow", str(run_dir / "mlruns"), EXPERIMENT)
+        log.info("mlflow: run %s in %s", logger.experiment.info.run_id, (run_dir / "mlruns").as_uri())
+        return logger
+    return get_logger(kind, str(run_dir), EXPERIMENT)
+
+
+def close_logger(logger: Logger | None) -> None:
+    """Flush and close ``logger`` (W&B: finish the run; MLflow: end it, so that a next run can start)."""
+    if logger is None:
+        return
+    logger.shutdown()
+    if isinstance(logger, MLFlowLogger):
+        import mlflow
+
+        mlflow.end_run()
+
+
+def _hparam(value: Any) -> Any:
+    """A config leaf as every logger takes it: numbers, strings and booleans as they are, lists as text."""
+    return value if isinstance(value, (bool, int, float, str)) else str(value)
+
+
+def log_hparams(logger: Logger | None, cfg: Any) -> None:
+    """Log the config dataclass ``cfg`` flattened (``{"optim.lr": 1e-4, ...}``) as ``logger``'s hyperparameters;
+    a ``None`` field (TOML and MLflow have no null) is left out."""
+    if logger is not None:
+        logger.log_hparams({key: _hparam(value) for key, value in flat_config(cfg).items() if value is not None})
+
+
+def write_config(cfg: Any, run_dir: str | Path) -> Path:
+    """Write ``cfg`` as ``<run_dir>/config.toml`` (atomically), which ``aed-rl train --config`` reloads to ``cfg``."""
+    header = "# The resolved config of this run: `aed-rl train --config config.toml` reloads it.\n"
+    return write_text_atomic(Path(run_dir) / CONFIG_NAME, header + config_to_toml(cfg))
 
 
 def _read_scalar(path: Path) -> tuple[list[int], list[float]]:

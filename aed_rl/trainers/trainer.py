@@ -53,7 +53,15 @@ from aed_rl.trainers.parameter_order import (
     saved_parameter_names,
 )
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
-from aed_rl.trainers.run_logging import discard_rows_after, make_logger, plot_loss_curve
+from aed_rl.trainers.run_logging import (
+    check_logger,
+    close_logger,
+    discard_rows_after,
+    log_hparams,
+    make_logger,
+    plot_loss_curve,
+    write_config,
+)
 from aed_rl.trainers.schedule import warmup_cosine_schedule
 from aed_rl.trainers.stages import PreparedStages, prepare_stages
 from aed_rl.trainers.training_buffer import (
@@ -72,7 +80,8 @@ RESUME_KEYS = ("optimizer", "scheduler", "rng", "config")
 
 class RunRefused(ValueError):
     """:func:`train` will not run ``cfg``: no (valid) dataset, a checkpoint it would overwrite, or one it cannot
-    resume, stage settings the dataset's frames do not fit, a batch the dataset or the memory cannot hold."""
+    resume, stage settings the dataset's frames do not fit, a batch the dataset or the memory cannot hold, a
+    logger whose package is not installed."""
 
 
 class NonFiniteLoss(ValueError):
@@ -127,15 +136,14 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
 
 
 def _log(logger, metrics: dict[str, float], step: int, extra: dict[str, float]) -> None:
-    if logger is None:
-        return
-    for name, value in {**metrics, **extra}.items():
-        logger.log_scalar(name, value, step=step)
+    if logger is not None:
+        logger.log_metrics({**metrics, **extra}, step=step)  # one row of W&B's history, one call to MLflow
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, loss_module: LossModule | None = None,
           buffer: ReplayBuffer | None = None, initial_weights: dict | None = None) -> TrainResult:
-    """Run the stages (cached) and train the world model; write ``<run_dir>/checkpoint.pt``.
+    """Run the stages (cached) and train the world model; write ``<run_dir>/checkpoint.pt``, and the resolved
+    config as ``<run_dir>/config.toml`` before the stages (:mod:`~aed_rl.trainers.run_logging`, with the logs).
 
     The run holds ``run_dir``'s lock (:func:`~aed_rl.files.exclusive_directory`, rank 0 under DDP)
     from start to end: a second run into it is refused, not interleaved.
@@ -188,6 +196,10 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     if not resume and info.is_main and checkpoint_path.exists():
         raise RunRefused(f"{checkpoint_path} exists: pass resume=True (--resume) or choose another run_dir")
     saved_state = _resumable_state(checkpoint_path, cfg, info) if resume else None  # refused before any stage runs
+    try:
+        check_logger(cfg.logger)
+    except ValueError as err:
+        raise RunRefused(str(err)) from None
 
     # -- data: cached stages (rank 0 builds, the others then read the cache) and the buffer
     try:
@@ -196,6 +208,7 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
         raise RunRefused(str(err)) from err
     _check_fits_dataset(cfg, dataset, batch=buffer is None)
     if info.is_main:
+        write_config(cfg, run_dir)
         prepared = prepare_stages(dataset, cfg, device)
     barrier(info)
     if not info.is_main:
@@ -254,46 +267,50 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     if info.is_main and cfg.logger == "csv":
         discard_rows_after(run_dir, start)  # a killed run's rows past its checkpoint are logged again
     logger = make_logger(cfg.logger, run_dir) if info.is_main else None
-    result = TrainResult(checkpoint=checkpoint_path, steps=start, parameters=sum(p.numel() for p in params))
-    bar = tqdm(range(start, cfg.optim.steps), desc="train", initial=start, total=cfg.optim.steps,
-               disable=not (cfg.progress and info.is_main))
-    wait = compute = 0.0
-    samples = 0
-    loss_module.train()
-    for step in bar:
-        t0 = time.perf_counter()
-        batch = to_device(buffer.sample(), device)
-        t1 = time.perf_counter()
-        try:
-            metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip,
-                                 bf16=cfg.optim.bf16)
-        except NonFiniteLoss as err:
-            bar.close()
-            kept = (f"{checkpoint_path} keeps step {saved_step}" if saved_step is not None
-                    else "no checkpoint was written")
-            raise NonFiniteLoss(f"step {step + 1}: {err}; stopped before its update, {kept} (check the data "
-                                f"and optim.lr)") from None
-        scheduler.step()
-        if ema is not None:
-            ema.update_parameters(model)
-        t2 = time.perf_counter()
-        wait, compute = wait + t1 - t0, compute + t2 - t1
-        samples += batch.numel() * info.world_size
-        result.losses.append(metrics["loss"])
-        result.steps = step + 1
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.optim.steps:
-            rate = samples / (wait + compute)
-            _log(logger, metrics, step + 1, {"lr": scheduler.get_last_lr()[0], "samples_per_second": rate})
-            bar.set_postfix(loss=f"{metrics['loss']:.4f}", samples_s=f"{rate:.0f}")
-        if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.optim.steps:
-            save(step + 1)
-    bar.close()
-    save(result.steps)
-    elapsed = wait + compute
-    result.seconds = elapsed
-    if result.losses:
-        result.samples_per_second = samples / elapsed
-        result.data_wait_fraction = wait / elapsed
+    try:
+        log_hparams(logger, cfg)
+        result = TrainResult(checkpoint=checkpoint_path, steps=start, parameters=sum(p.numel() for p in params))
+        bar = tqdm(range(start, cfg.optim.steps), desc="train", initial=start, total=cfg.optim.steps,
+                   disable=not (cfg.progress and info.is_main))
+        wait = compute = 0.0
+        samples = 0
+        loss_module.train()
+        for step in bar:
+            t0 = time.perf_counter()
+            batch = to_device(buffer.sample(), device)
+            t1 = time.perf_counter()
+            try:
+                metrics = train_step(forward, batch, optimizer, params, grad_clip=cfg.optim.grad_clip,
+                                     bf16=cfg.optim.bf16)
+            except NonFiniteLoss as err:
+                bar.close()
+                kept = (f"{checkpoint_path} keeps step {saved_step}" if saved_step is not None
+                        else "no checkpoint was written")
+                raise NonFiniteLoss(f"step {step + 1}: {err}; stopped before its update, {kept} (check the data "
+                                    f"and optim.lr)") from None
+            scheduler.step()
+            if ema is not None:
+                ema.update_parameters(model)
+            t2 = time.perf_counter()
+            wait, compute = wait + t1 - t0, compute + t2 - t1
+            samples += batch.numel() * info.world_size
+            result.losses.append(metrics["loss"])
+            result.steps = step + 1
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.optim.steps:
+                rate = samples / (wait + compute)
+                _log(logger, metrics, step + 1, {"lr": scheduler.get_last_lr()[0], "samples_per_second": rate})
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", samples_s=f"{rate:.0f}")
+            if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.optim.steps:
+                save(step + 1)
+        bar.close()
+        save(result.steps)
+        elapsed = wait + compute
+        result.seconds = elapsed
+        if result.losses:
+            result.samples_per_second = samples / elapsed
+            result.data_wait_fraction = wait / elapsed
+    finally:
+        close_logger(logger)
     if info.is_main and cfg.logger == "csv":
         plot_loss_curve(run_dir, run_dir / "loss_curve.png", names=("loss", "loss_action_fm", "loss_video_fm"))
     return result

@@ -46,6 +46,21 @@ def test_analyze_command_end_to_end(runs, tmp_path, capsys):
     assert "| 1 | 37.04 % | 14.29 % | 0.00 % |" in markdown and "(composition.png)" in markdown
 
 
+def test_analyze_takes_a_config_file_then_overrides_then_flags(runs, tmp_path, capsys):
+    config = tmp_path / "analyze.toml"
+    config.write_text(f'dataset = "{runs["dataset"]}"\nwindows_per_task = 2\nseed = 3\nfigures = false\n'
+                      'skill_families = "task-0=pick,task-1=push"\nthreads = 1\n')
+    out = tmp_path / "analysis"
+    assert main(["analyze", str(runs["full"]), "--config", str(config), "windows_per_task=3", "seed=4",
+                 "--seed", "5", "--out", str(out)]) == 0
+    report = _strict_json(out / "analysis.json")
+    assert report["dataset"]["model_windows"] == 6 and report["dataset"]["seed"] == 5  # override, then flag
+    assert sorted(report["files"]) == ["analysis.json", "analysis.md"]  # figures = false, from the file
+    capsys.readouterr()
+    assert main(["analyze", str(runs["full"]), "--config", str(config), "figures=maybe"]) == 2
+    assert "figures: expected true/false, got 'maybe'" in capsys.readouterr().err
+
+
 def test_without_mt_or_skill_families_the_report_says_why(runs, tmp_path):
     report = run_analyses(runs["-MT"], out=tmp_path, windows_per_task=2, figures=False)
     assert "trained without the MT loss" in report["composition"]["skipped"]

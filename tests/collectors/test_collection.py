@@ -79,6 +79,20 @@ def test_collect_command(tmp_path, capsys):
     assert DemonstrationDataset(tmp_path / "ds").manifest.tasks == ["reacher-easy"]
 
 
+@pytest.mark.render
+def test_collect_takes_a_config_file_then_overrides_then_flags(tmp_path, capsys):
+    config = tmp_path / "collect.toml"
+    config.write_text(f'tasks = ["reacher-easy"]\nepisodes = 3\nimage_size = 16\nworkers = 1\n'
+                      f'out = "{tmp_path / "ds"}"\n')
+    assert main(["collect", "--config", str(config), "episodes=1", "seed=4", "--image-size", "8", "--no-progress"]) == 0
+    assert f"dataset: {tmp_path / 'ds'}" in capsys.readouterr().out
+    manifest = DemonstrationDataset(tmp_path / "ds").manifest
+    assert manifest.tasks == ["reacher-easy"] and manifest.image_size == 8  # the flag wins over the file
+    assert manifest.expert_success["reacher-easy"]["attempted"] == 1  # the override wins over the file
+    assert main(["collect", "--config", str(config), "out=", "--no-progress"]) == 2
+    assert "no dataset directory: give --out DIR" in capsys.readouterr().err
+
+
 def test_task_names_are_checked(tmp_path):
     assert resolve_tasks("mt10")[0] == "reach-v3"
     with pytest.raises(ValueError, match=r"unknown task 'reach-v2'.*'reach-v3'.*'point_mass-easy'"):

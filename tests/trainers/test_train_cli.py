@@ -1,3 +1,4 @@
+import logging
 from pathlib import Path
 
 from aed_rl import demo
@@ -39,14 +40,17 @@ def test_train_command_names_bad_input_without_a_traceback(tmp_path, capsys):
 TINY = [*TINY_OVERRIDES, "model={}", "vae.steps=2", "vae.batch_size=4", "optim.steps=2", "optim.batch_size=2"]
 
 
-def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, capsys):
+def test_demo_trains_and_then_reuses_its_cached_run(tmp_path, monkeypatch, caplog):
     # the demo's train part on a tiny synthetic dataset (collection and evaluation have their own tests)
     monkeypatch.setattr(demo, "_collect", lambda settings, workdir: write_synthetic_dataset(
         workdir / "data", lengths=(30, 25)).path if not (workdir / "data").exists() else workdir / "data")
     first = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
     assert Path(first["checkpoint"]).is_file() and set(first["timings"]) == {"collect", "train (stages + world model)"}
-    second = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
-    assert second["checkpoint"] == first["checkpoint"] and "reused" in capsys.readouterr().out
+    with caplog.at_level(logging.INFO, logger="aed_rl"):
+        second = demo.run_demo(tmp_path, quick=True, overrides=TINY, evaluate_policy=False)
+    assert second["checkpoint"] == first["checkpoint"]
+    assert f"{first['checkpoint']} is trained (2 steps): reused" in caplog.messages
+    assert "== train (stages + world model)" in caplog.messages  # the stage lines a user reads
 
 
 def test_bad_stage_settings_and_corrupt_checkpoints_are_refused_before_any_stage_runs(tmp_path, capsys):

@@ -1,0 +1,105 @@
+"""Training logs through TorchRL's loggers: CSV (default), W&B offline and MLflow's local file store, each read back
+from the files the tool writes; the run's ``config.toml``; a logger whose package is missing refused up front."""
+import glob
+import importlib.util
+import json
+import struct
+from pathlib import Path
+
+import pytest
+
+from aed_rl.trainers import RunRefused, TrainConfig, load_config, train
+from aed_rl.trainers import run_logging
+from aed_rl.trainers.overrides import config_to_toml, flat_config
+
+LOGGED = ("loss", "grad_norm", "lr", "samples_per_second")
+
+
+def test_config_toml_reloads_to_the_same_config(tmp_path):
+    cfg = load_config(TrainConfig, None, ["preset=tiny", "model.layers=1", "model.prefix=aed", 'run_dir=a "b"\\c\u00e9',
+                                          "loss.interval_sampler=fixed", "loss.fixed_span=3", "optim.final_lr=1e-6",
+                                          "optim.betas=[0.8, 0.9]"])
+    path = tmp_path / "config.toml"
+    path.write_text(config_to_toml(cfg))
+    assert load_config(TrainConfig, path) == cfg
+    path.write_text(config_to_toml(TrainConfig()))  # fixed_span=None is left out, and reloads as its default
+    assert "fixed_span" not in path.read_text() and load_config(TrainConfig, path) == TrainConfig()
+
+
+def test_csv_run_writes_its_config_and_hparams_beside_the_scalars(tmp_path, tiny_dataset, tiny_config):
+    cfg = tiny_config("model.layers=1")
+    train(cfg)
+    run = tmp_path / "run"
+    assert load_config(TrainConfig, run / run_logging.CONFIG_NAME) == cfg
+    assert {f"{name}.csv" for name in LOGGED} <= {p.name for p in (run / "train" / "scalars").iterdir()}
+    assert (run / "train" / "scalars" / "loss.csv").read_text().count("\n") == 3  # steps 2, 4, 6
+    hparams = (run / "train" / "texts" / "hparams0.txt").read_text()
+    assert "optim.lr: 0.0001" in hparams and "model.layers: 1" in hparams and "optim.betas: [0.9, 0.95]" in hparams
+
+
+def _wandb_records(path: Path):
+    """The protobuf records of a W&B ``.wandb`` file (a LevelDB-style log: a 7-byte header, then 32 KiB blocks of
+    records each with a 7-byte ``crc, length, type`` header; type 1 a whole record, 2/3/4 its first/middle/last
+    part)."""
+    from wandb.proto import wandb_internal_pb2
+
+    data, block, pos, parts = path.read_bytes(), 32768, 7, b""
+    assert data[:4] == b":W&B"
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:  # a block's tail too short for a header is padding
+            pos += block - pos % block
+            continue
+        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        body, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
+        parts = body if kind in (1, 2) else parts + body
+        if kind in (1, 4):
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(parts)
+            yield record
+
+
+def test_wandb_logs_offline_under_the_run_dir(tmp_path, tiny_dataset, tiny_config, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "online")  # the run turns it offline; monkeypatch then restores the variables
+    monkeypatch.setenv("WANDB_ERROR_REPORTING", "false")
+    cfg = tiny_config("logger=wandb")
+    result = train(cfg)
+    runs = glob.glob(str(tmp_path / "run" / "wandb" / "offline-run-*" / "run-*.wandb"))
+    assert len(runs) == 1  # offline: the run is a local file, nothing synced
+    history, config = {}, {}
+    for record in _wandb_records(Path(runs[0])):
+        kind = record.WhichOneof("record_type")
+        if kind == "history":
+            row = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in record.history.item}
+            history[row["step"]] = row
+        elif kind == "config":
+            config.update({item.key: json.loads(item.value_json) for item in record.config.update})
+    assert sorted(history) == [2, 4, 6] and all(set(LOGGED) <= set(row) for row in history.values())
+    assert history[6]["loss"] == pytest.approx(result.losses[-1])
+    assert config["optim.lr"] == 1e-4 and config["preset"] == "tiny" and config["logger"] == "wandb"
+
+
+def test_mlflow_logs_into_a_file_store_under_the_run_dir(tmp_path, tiny_dataset, tiny_config, monkeypatch):
+    pytest.importorskip("mlflow")
+    for name in ("MLFLOW_ALLOW_FILE_STORE", "MLFLOW_DISABLE_TELEMETRY"):  # the run sets them; restored afterwards
+        monkeypatch.setenv(name, "true")
+    cfg = tiny_config("logger=mlflow")
+    result = train(cfg)
+    runs = [p for p in (tmp_path / "run" / "mlruns").glob("*/*") if (p / "metrics").is_dir()]
+    assert len(runs) == 1
+    metrics, params = runs[0] / "metrics", runs[0] / "params"
+    assert set(LOGGED) <= {p.name for p in metrics.iterdir()}
+    rows = [line.split() for line in (metrics / "loss").read_text().splitlines()]  # timestamp value step
+    assert [int(step) for _, _, step in rows] == [2, 4, 6]
+    assert float(rows[-1][1]) == pytest.approx(result.losses[-1])
+    assert (params / "optim.lr").read_text() == "0.0001" and (params / "preset").read_text() == "tiny"
+    assert len(list(params.iterdir())) == len([v for v in flat_config(cfg).values() if v is not None])
+    train(cfg.replace(run_dir=str(tmp_path / "again")))  # the first run was ended: a second one starts
+
+
+def test_a_logger_without_its_package_is_refused_before_any_stage(tmp_path, tiny_dataset, tiny_config, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mlflow" else real(name, *a))
+    with pytest.raises(RunRefused, match=r"logger='mlflow' needs the mlflow package.*trackers"):
+        train(tiny_config("logger=mlflow"))
+    assert not (tmp_path / "ds" / "cache").exists() and not (tmp_path / "run" / run_logging.CONFIG_NAME).exists()
