@@ -7,7 +7,7 @@
 #   bash benchmarks/gpu_check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PYTHON=${PYTHON:-.venv/bin/python}
+PYTHON=${PYTHON:-${AED_VENV:-.venv}/bin/python}  # the venv run.sh set up (AED_VENV as run.sh reads it)
 LIMIT_S=420  # 8 minutes, less the GPU probe, the device smoke run and the interpreters' start
 
 if [ ! -x "$PYTHON" ]; then

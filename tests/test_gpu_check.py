@@ -3,7 +3,9 @@ fit falls back to a smaller one, and ``gpu_check.sh`` refuses clearly where no G
 run that ``gpu_check.sh`` starts with passes its checks on the CPU."""
 import argparse
 import importlib
+import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -73,7 +75,7 @@ def test_a_training_batch_that_does_not_fit_falls_back(gpu_check, monkeypatch, c
 @pytest.mark.skipif(torch.cuda.is_available(), reason="with a GPU the script runs the whole paper-preset check")
 def test_the_shell_script_refuses_without_a_gpu():
     done = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh")], capture_output=True, text=True,
-                          timeout=60)
+                          timeout=60, env={**os.environ, "PYTHON": sys.executable})  # this test's interpreter
     assert done.returncode == 2 and done.stdout == ""
     assert "gpu_check: no CUDA GPU is visible to torch" in done.stderr and "nothing was measured" in done.stderr
 
