@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from aed_rl.collectors.evaluation import evaluate
     from aed_rl.devices import resolve_device
     from aed_rl.trainers import load_checkpoint, load_policy
+    from aed_rl.trainers.run_logging import log_evaluation
     from aed_rl.trainers.configuration import EvalConfig
     from aed_rl.trainers.overrides import config_from_dict
 
@@ -88,11 +89,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.checkpoint).parent / "eval"
     with open(args.checkpoint, "rb") as f:  # which checkpoint: a resumed evaluation must be of the same one
         policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
-    evaluate(policy, tasks, cfg.episodes, out_dir=out, seed=cfg.seed, task_set_seed=cfg.task_set_seed,
+    summary = evaluate(policy, tasks, cfg.episodes, out_dir=out, seed=cfg.seed, task_set_seed=cfg.task_set_seed,
              max_steps=cfg.max_steps, video_episodes=cfg.videos, workers=cfg.workers, envs=cfg.envs,
              progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
              env_kwargs={"image_size": policy.image_size},  # load_policy records it
              device=args.device)
+    log_evaluation(args.checkpoint, summary)  # to the tracker the run trained with
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")
     return 0

@@ -65,7 +65,8 @@ def train_to_budget(cfg: TrainConfig) -> Path:
 def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | Path, *, progress: bool = True,
                         device: str = "auto") -> dict:
     """Evaluate a trained checkpoint on ``spec.tasks`` with its policy on ``device``; writes
-    ``out_dir/results.{json,md}``.
+    ``out_dir/results.{json,md}`` and logs the success rates to the run's tracker
+    (:func:`~aed_rl.trainers.run_logging.log_evaluation`).
 
     Resumes from the episodes ``out_dir/episodes.jsonl`` logged: ``out_dir`` is the run's, keyed by
     what it learnt and how it is evaluated, so its episodes are this checkpoint's."""
@@ -73,9 +74,11 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
 
     from aed_rl.collectors import evaluate
     from aed_rl.trainers.policy_loading import load_policy
+    from aed_rl.trainers.run_logging import log_evaluation
 
     if not spec.tasks:
         raise ValueError("evaluate_checkpoint: EvalSpec.tasks is empty; name the tasks to evaluate")
+    fresh = not (Path(out_dir) / "results.json").exists()  # a finished evaluation is logged once
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small batches of inference gain little from a second thread; workers take the cores
     try:
@@ -85,6 +88,8 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
                            resume=True, env_kwargs={"image_size": policy.image_size}, device=device)
     finally:
         torch.set_num_threads(threads)
+    if fresh:
+        log_evaluation(checkpoint, summary)
     summary["checkpoint"] = str(checkpoint)
     return summary
 

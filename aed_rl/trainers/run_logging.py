@@ -27,10 +27,11 @@ from typing import Any
 from torchrl.record.loggers import Logger, MLFlowLogger, get_logger
 
 from aed_rl.files import write_text_atomic
+from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.overrides import config_to_toml, flat_config
 
 __all__ = ["LOGGERS", "CONFIG_NAME", "check_logger", "make_logger", "close_logger", "log_hparams", "write_config",
-           "plot_loss_curve", "discard_rows_after"]
+           "log_evaluation", "plot_loss_curve", "discard_rows_after"]
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +109,26 @@ def log_hparams(logger: Logger | None, cfg: Any) -> None:
     a ``None`` field (TOML and MLflow have no null) is left out."""
     if logger is not None:
         logger.log_hparams({key: _hparam(value) for key, value in flat_config(cfg).items() if value is not None})
+
+
+def log_evaluation(checkpoint: str | Path, summary: dict) -> None:
+    """Log an evaluation of ``checkpoint`` (``summary``: :func:`~aed_rl.collectors.evaluate`'s) to the tracker its
+    run trained with (its config's ``logger``, under the checkpoint's directory), at the checkpoint's step:
+    ``eval_success`` (the mean over tasks) and ``eval_success_<task>``. W&B and MLflow log it as a run of its own,
+    like each sitting of a training run; ``"none"`` logs nothing. A run directory that cannot be written or a
+    tracker not installed here is a warning, not an error: the evaluation's own results are written already."""
+    state = load_checkpoint(checkpoint)
+    metrics = {"eval_success": summary["mean_success_rate"],
+               **{f"eval_success_{task}": result["success_rate"] for task, result in summary["tasks"].items()}}
+    try:
+        logger = make_logger(state.get("config", {}).get("logger", "csv"), Path(checkpoint).parent)
+        try:
+            if logger is not None:
+                logger.log_metrics(metrics, step=int(state["step"]))
+        finally:
+            close_logger(logger)
+    except (OSError, ImportError, ValueError) as err:  # a read-only run dir, a tracker not installed here
+        log.warning("the evaluation was not logged to %s's tracker: %s", checkpoint, err)
 
 
 def write_config(cfg: Any, run_dir: str | Path) -> Path:

@@ -3,6 +3,7 @@ from the files the tool writes; the run's ``config.toml``; a logger whose packag
 import glob
 import importlib.util
 import json
+import shutil
 import struct
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 from aed_rl.trainers import RunRefused, TrainConfig, load_config, train
 from aed_rl.trainers import run_logging
+from aed_rl.trainers.run_logging import log_evaluation
 from aed_rl.trainers.overrides import config_to_toml, flat_config
 
 LOGGED = ("loss", "grad_norm", "lr", "samples_per_second")
@@ -103,3 +105,21 @@ def test_a_logger_without_its_package_is_refused_before_any_stage(tmp_path, tiny
     with pytest.raises(RunRefused, match=r"logger='mlflow' needs the mlflow package.*trackers"):
         train(tiny_config("logger=mlflow"))
     assert not (tmp_path / "ds" / "cache").exists() and not (tmp_path / "run" / run_logging.CONFIG_NAME).exists()
+
+
+def test_an_evaluation_is_logged_to_the_runs_tracker_at_its_step(tmp_path, tiny_dataset, tiny_config, caplog):
+    summary = {"mean_success_rate": 0.75, "tasks": {"reach-v3": {"success_rate": 0.5}, "push-v3": {"success_rate": 1.0}}}
+    checkpoint = train(tiny_config()).checkpoint  # csv, 6 steps
+    log_evaluation(checkpoint, summary)
+    scalars = tmp_path / "run" / "train" / "scalars"
+    assert (scalars / "eval_success.csv").read_text().split() == ["6,0.75"]
+    assert (scalars / "eval_success_push-v3.csv").read_text().split() == ["6,1.0"]
+    other = train(tiny_config("logger=mlflow", run_dir=str(tmp_path / "ml"))).checkpoint
+    log_evaluation(other, summary)
+    runs = [p for p in (tmp_path / "ml" / "mlruns").glob("*/*") if (p / "metrics" / "eval_success").exists()]
+    assert len(runs) == 1  # a run of its own, beside the training run
+    assert (runs[0] / "metrics" / "eval_success").read_text().split()[1:] == ["0.75", "6"]  # timestamp value step
+    shutil.rmtree(tmp_path / "run" / "train")
+    (tmp_path / "run" / "train").write_text("")  # where the CSV logger cannot write: a warning, the results stand
+    log_evaluation(checkpoint, summary)
+    assert f"the evaluation was not logged to {checkpoint}'s tracker" in caplog.text
