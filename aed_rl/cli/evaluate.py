@@ -66,12 +66,13 @@ def run(args: argparse.Namespace) -> int:
     from aed_rl.collectors.evaluation import evaluate
     from aed_rl.devices import resolve_device
     from aed_rl.trainers import load_checkpoint, load_policy
-    from aed_rl.trainers.run_logging import log_evaluation
     from aed_rl.trainers.configuration import EvalConfig
     from aed_rl.trainers.overrides import config_from_dict
+    from aed_rl.trainers.run_logging import log_evaluation
 
     resolve_device(args.device)  # a missing GPU is refused before the checkpoint loads
-    trained = load_checkpoint(args.checkpoint).get("config", {}).get("eval")  # the run's [eval] table
+    state = load_checkpoint(args.checkpoint)
+    trained = state.get("config", {}).get("eval")  # the run's [eval] table
     flags = {key: getattr(args, key) for key in FLAGS}
     if flags["tasks"] is not None:
         flags["tasks"] = tuple(name.strip() for name in flags["tasks"].split(",") if name.strip())
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
              progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
              env_kwargs={"image_size": policy.image_size},  # load_policy records it
              device=args.device)
-    log_evaluation(args.checkpoint, summary)  # to the tracker the run trained with
+    log_evaluation(args.checkpoint, summary, state)  # to the tracker the run trained with
     print((out / "results.md").read_text(), end="")
     print(f"results: {out / 'results.json'}, {out / 'results.md'}")
     return 0

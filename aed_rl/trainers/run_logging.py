@@ -111,13 +111,14 @@ def log_hparams(logger: Logger | None, cfg: Any) -> None:
         logger.log_hparams({key: _hparam(value) for key, value in flat_config(cfg).items() if value is not None})
 
 
-def log_evaluation(checkpoint: str | Path, summary: dict) -> None:
+def log_evaluation(checkpoint: str | Path, summary: dict, state: dict | None = None) -> None:
     """Log an evaluation of ``checkpoint`` (``summary``: :func:`~aed_rl.collectors.evaluate`'s) to the tracker its
-    run trained with (its config's ``logger``, under the checkpoint's directory), at the checkpoint's step:
+    run trained with (its config's ``logger``, under the checkpoint's directory), at the checkpoint's step
+    (``state``: the checkpoint as the caller already loaded it; default: loaded here):
     ``eval_success`` (the mean over tasks) and ``eval_success_<task>``. W&B and MLflow log it as a run of its own,
     like each sitting of a training run; ``"none"`` logs nothing. A run directory that cannot be written or a
     tracker not installed here is a warning, not an error: the evaluation's own results are written already."""
-    state = load_checkpoint(checkpoint)
+    state = load_checkpoint(checkpoint) if state is None else state
     metrics = {"eval_success": summary["mean_success_rate"],
                **{f"eval_success_{task}": result["success_rate"] for task, result in summary["tasks"].items()}}
     try:
