@@ -40,15 +40,24 @@ def worker_pool(workers: int, what: str, initializer: Callable[..., None],
                                initializer=initializer, initargs=initargs)
     try:
         yield pool
-    except BrokenProcessPool as err:
+    except (BrokenProcessPool, OSError) as err:
+        # Python 3.11's executor may also fail a submit with EBADF once a dead worker has broken it (its wake-up
+        # pipe closed under the submitting thread): the same death, not a file error of the block
+        if isinstance(err, OSError) and not pool._broken:
+            _terminate(pool)
+            raise
         raise WorkerDied(f"{what}: a worker process died (a crash outside Python such as a MuJoCo abort or a "
                          "kill, or a script that starts workers without `if __name__ == '__main__':`); "
                          "rerun with one worker to see the error") from err
     except BaseException:
-        # the block failed (an error, Ctrl-C): stop the workers' running jobs too, or the interpreter's exit
-        # would wait for them (Python 3.11 has no public ``terminate_workers``)
-        for process in list((pool._processes or {}).values()):
-            process.terminate()
+        _terminate(pool)
         raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """The block failed (an error, Ctrl-C): stop the workers' running jobs too, or the interpreter's exit would
+    wait for them (Python 3.11 has no public ``terminate_workers``)."""
+    for process in list((pool._processes or {}).values()):
+        process.terminate()

@@ -38,3 +38,18 @@ def test_a_failed_block_terminates_the_workers_running_jobs():
     for process in processes:
         process.join(10)
     assert all(not process.is_alive() for process in processes)
+
+
+@pytest.mark.timeout(120)
+def test_a_bad_file_descriptor_after_a_death_is_worker_died_and_before_it_stays_itself():
+    # Python 3.11's executor can fail a submit with EBADF once a dead worker has broken it
+    with pytest.raises(WorkerDied, match="evaluate: a worker process died"):
+        with worker_pool(1, "evaluate", _nothing) as pool:
+            future = pool.submit(_die)
+            with pytest.raises(Exception):
+                future.result()
+            assert pool._broken
+            raise OSError(9, "Bad file descriptor")
+    with pytest.raises(OSError, match="Bad file descriptor"):  # a file error of the block itself
+        with worker_pool(1, "evaluate", _nothing) as pool:
+            raise OSError(9, "Bad file descriptor")

@@ -5,6 +5,7 @@ import importlib.util
 import json
 import shutil
 import struct
+import time
 from pathlib import Path
 
 import pytest
@@ -68,6 +69,10 @@ def test_wandb_logs_offline_under_the_run_dir(tmp_path, tiny_dataset, tiny_confi
     result = train(cfg)
     runs = glob.glob(str(tmp_path / "run" / "wandb" / "offline-run-*" / "run-*.wandb"))
     assert len(runs) == 1  # offline: the run is a local file, nothing synced
+    deadline = time.monotonic() + 30  # W&B's service writes the file behind the run: wait for its exit record
+    while not any(r.WhichOneof("record_type") == "exit" for r in _wandb_records(Path(runs[0]))):
+        assert time.monotonic() < deadline, "the offline run was never finished"
+        time.sleep(0.2)
     history, config = {}, {}
     for record in _wandb_records(Path(runs[0])):
         kind = record.WhichOneof("record_type")
