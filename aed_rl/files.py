@@ -5,8 +5,8 @@
   directory is refused instead of silently overwriting the first. The lock dies
   with its process: a killed run leaves no stale lock.
 * :func:`require_free_space` refuses a write that cannot fit before it starts.
-* :func:`write_text_atomic` writes a text file through a temporary one renamed into place, so a killed
-  run never leaves half a file.
+* :func:`write_text_atomic` (and :func:`write_bytes_atomic`) writes a file through a temporary one renamed into
+  place, so a killed run never leaves half a file.
 * :func:`disk_full_as_error` turns the errors a full disk raises deep inside
   NumPy, tensordict or ``torch.save`` (``ENOSPC``, ``EFBIG``, torch's
   ``PytorchStreamWriter failed writing``) into one :class:`DiskFull` naming the path.
@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["DirectoryBusy", "DiskFull", "LOCK_NAME", "exclusive_directory", "require_free_space",
-           "disk_full_as_error", "disk_full_cause", "write_text_atomic"]
+           "disk_full_as_error", "disk_full_cause", "write_text_atomic", "write_bytes_atomic"]
 
 LOCK_NAME = ".lock"
 _FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
@@ -138,19 +138,24 @@ def disk_full_as_error(path: str | os.PathLike) -> Iterator[None]:
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same directory, then rename it into place.
+    """Write ``text`` (UTF-8) to ``path`` through a temporary file in the same directory, then rename it into place.
 
     Examples:
         >>> import tempfile
         >>> write_text_atomic(tempfile.mkdtemp() + "/a/b.txt", "hi").read_text()
         'hi'
     """
+    return write_bytes_atomic(path, text.encode())
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` as :func:`write_text_atomic` writes text: a reader never sees half of it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

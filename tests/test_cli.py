@@ -116,7 +116,9 @@ def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, cap
     out = capsys.readouterr().out
     assert "| reach-v3 | 0 % |" in out and "**mean**" in out
     results = checkpoint.parent / "eval"
-    assert (results / "results.json").is_file() and len(list((results / "videos").iterdir())) == 1
+    assert (results / "results.json").is_file() and len(videos := list((results / "videos").iterdir())) == 1
+    logged = checkpoint.parent / "train" / "videos" / f"eval_video_{videos[0].stem}_1{videos[0].suffix}"  # step 1
+    assert logged.read_bytes() == videos[0].read_bytes()  # and to the run's (CSV) tracker
 
     # replanning every action with one Euler step: recorded with the results
     replan = tmp_path / "replan"

@@ -5,7 +5,7 @@ the loss-curve PNG.
 
 * ``"csv"`` (default): ``<run_dir>/train/scalars/<name>.csv`` (``step,value`` rows) and the hyperparameters in
   ``<run_dir>/train/texts/hparams0.txt``;
-* ``"tensorboard"``: event files under ``<run_dir>/train`` (the ``tensorboard`` package);
+* ``"tensorboard"``: event files under ``<run_dir>/train`` (the ``tensorboard`` package, the ``trackers`` extra);
 * ``"wandb"``: an offline Weights & Biases run under ``<run_dir>/wandb/`` (``WANDB_MODE=offline``: nothing is
   sent; ``wandb sync`` uploads it later, if ever), the ``trackers`` extra;
 * ``"mlflow"``: MLflow's local file store ``file://<run_dir>/mlruns`` (``metrics/`` and ``params/`` of each run),
@@ -21,17 +21,22 @@ import csv
 import importlib.util
 import logging
 import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
-from torchrl.record.loggers import Logger, MLFlowLogger, get_logger
+import numpy as np
+import torch
+from torchrl.record.loggers import CSVLogger, Logger, MLFlowLogger, TensorboardLogger, WandbLogger, get_logger
 
-from aed_rl.files import write_text_atomic
+from aed_rl.collectors.video import write_video
+from aed_rl.files import write_bytes_atomic, write_text_atomic
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.overrides import config_to_toml, flat_config
 
 __all__ = ["LOGGERS", "CONFIG_NAME", "check_logger", "make_logger", "close_logger", "log_hparams", "write_config",
-           "log_evaluation", "plot_loss_curve", "discard_rows_after"]
+           "log_evaluation", "log_video_file", "plot_loss_curve", "discard_rows_after"]
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +46,7 @@ CONFIG_NAME = "config.toml"
 #: ``TrainConfig.logger`` values -> the packages each needs and how to install them (``""``: nothing to install).
 LOGGERS: dict[str, tuple[tuple[str, ...], str]] = {
     "csv": ((), ""),
-    "tensorboard": (("tensorboard",), "pip install tensorboard"),
+    "tensorboard": (("tensorboard",), "pip install 'aed-rl[trackers]' (the trackers extra)"),
     "wandb": (("wandb",), "pip install 'aed-rl[trackers]' (the trackers extra)"),
     # TorchRL's MLFlowLogger.log_hparams imports omegaconf whatever it is given
     "mlflow": (("mlflow", "omegaconf"), "pip install 'aed-rl[trackers]' (the trackers extra)"),
@@ -115,21 +120,73 @@ def log_evaluation(checkpoint: str | Path, summary: dict, state: dict | None = N
     """Log an evaluation of ``checkpoint`` (``summary``: :func:`~aed_rl.collectors.evaluate`'s) to the tracker its
     run trained with (its config's ``logger``, under the checkpoint's directory), at the checkpoint's step
     (``state``: the checkpoint as the caller already loaded it; default: loaded here):
-    ``eval_success`` (the mean over tasks) and ``eval_success_<task>``. W&B and MLflow log it as a run of its own,
-    like each sitting of a training run; ``"none"`` logs nothing. A run directory that cannot be written or a
-    tracker not installed here is a warning, not an error: the evaluation's own results are written already."""
+    ``eval_success`` (the mean over tasks), ``eval_success_<task>`` and the episodes' videos
+    (:func:`log_video_file`). W&B and MLflow log it as a run of its own, like each sitting of a training run;
+    ``"none"`` logs nothing. A run directory that cannot be written or a tracker not installed here is a warning,
+    not an error: the evaluation's own results are written already."""
     state = load_checkpoint(checkpoint) if state is None else state
+    step = int(state["step"])
     metrics = {"eval_success": summary["mean_success_rate"],
                **{f"eval_success_{task}": result["success_rate"] for task, result in summary["tasks"].items()}}
+    videos = [Path(record["video"]) for record in summary.get("records", ()) if record.get("video")]
     try:
         logger = make_logger(state.get("config", {}).get("logger", "csv"), Path(checkpoint).parent)
         try:
             if logger is not None:
-                logger.log_metrics(metrics, step=int(state["step"]))
+                logger.log_metrics(metrics, step=step)
+                for video in videos:
+                    log_video_file(logger, f"eval_video_{video.stem}", video, step)
         finally:
             close_logger(logger)
     except (OSError, ImportError, ValueError) as err:  # a read-only run dir, a tracker not installed here
         log.warning("the evaluation was not logged to %s's tracker: %s", checkpoint, err)
+
+
+def log_video_file(logger: Logger, name: str, video: str | Path, step: int) -> None:
+    """Log the written ``video`` (an ``.mp4`` or ``.gif`` of :func:`~aed_rl.collectors.write_video`) as ``name`` at
+    ``step``, the file itself wherever the tracker stores files (no re-encoding, and none of the encoders TorchRL's
+    ``log_video`` needs for a tensor):
+
+    * CSV: a copy in ``<run_dir>/train/videos/<name>_<step>.<ext>`` (where TorchRL's CSV logger puts videos);
+    * W&B: a ``wandb.Video`` of the file; MLflow: an artifact ``videos/<name>_<step>.<ext>``;
+    * TensorBoard: an animated GIF in its images tab (an MP4 is decoded, which needs the ``video`` extra).
+    """
+    video = Path(video)
+    file_name = f"{name}_{step}{video.suffix}"
+    if isinstance(logger, CSVLogger):
+        write_bytes_atomic(Path(logger.experiment.log_dir) / "videos" / file_name, video.read_bytes())
+    elif isinstance(logger, WandbLogger):
+        import wandb
+
+        logger.log_metrics({name: wandb.Video(str(video))}, step=step)
+    elif isinstance(logger, MLFlowLogger):
+        import mlflow
+
+        with tempfile.TemporaryDirectory() as tmp:
+            shutil.copyfile(video, Path(tmp) / file_name)
+            mlflow.log_artifact(str(Path(tmp) / file_name), "videos")
+    elif isinstance(logger, TensorboardLogger):
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        gif, (height, width) = _as_gif(video)
+        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif)
+        logger.experiment._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=name, image=image)]), step)
+    else:
+        raise ValueError(f"log_video_file: no way to log a video file to {type(logger).__name__}")
+
+
+def _as_gif(video: Path) -> tuple[bytes, tuple[int, int]]:
+    """``(GIF bytes, (height, width))`` of ``video``: a GIF as it is, an MP4 decoded and encoded as a GIF."""
+    from PIL import Image
+
+    if video.suffix == ".gif":
+        with Image.open(video) as gif:
+            return video.read_bytes(), (gif.height, gif.width)
+    import imageio.v2 as imageio
+
+    frames = torch.from_numpy(np.stack(imageio.mimread(video, memtest=False))).permute(0, 3, 1, 2)
+    with tempfile.TemporaryDirectory() as tmp:
+        return write_video(frames, Path(tmp) / "video.gif", fmt="gif").read_bytes(), tuple(frames.shape[-2:])
 
 
 def write_config(cfg: Any, run_dir: str | Path) -> Path:

@@ -3,7 +3,7 @@
 The hand-built dataset follows LeRobot's v3 layout as its documentation and code define it: ``meta/info.json``
 (features, fps, path templates), ``meta/tasks.parquet`` (the task text as pandas' named index ``task``),
 ``meta/episodes/chunk-000/file-000.parquet`` and one data parquet and one MP4 per camera holding both episodes,
-the second episode located by its ``videos/<key>/from_timestamp``.
+the second episode located by its ``videos/<key>/from_timestamp``; and one spread over several chunks and files.
 """
 import json
 import sys
@@ -31,7 +31,7 @@ HEIGHT, WIDTH = 24, 32  # the source videos are not square: the import resizes t
 
 def level(camera: int, frame: int) -> int:
     """The grey level of global frame ``frame`` of camera ``camera`` in the hand-built videos."""
-    return 20 + 30 * frame if camera == 0 else 235 - 30 * frame
+    return 20 + 15 * frame if camera == 0 else 235 - 15 * frame  # 14 frames at most
 
 
 def write_video(path, levels):
@@ -47,12 +47,17 @@ def write_video(path, levels):
         container.mux(stream.encode())
 
 
-def make_v3_dataset(root):
-    """Two episodes (tasks 1 then 0) of 4 and 3 frames, two cameras, everything in chunk 0, file 0."""
-    n = sum(LENGTHS)
-    starts = np.cumsum((0,) + LENGTHS[:-1])
-    episode = np.repeat(np.arange(len(LENGTHS)), LENGTHS)
-    frame = np.concatenate([np.arange(T) for T in LENGTHS])
+#: Where each episode's rows live: ``(data file, video file, episodes-metadata file)``, each ``(chunk, file)``.
+ONE_FILE = ((0, 0), (0, 0), (0, 0))
+
+
+def make_v3_dataset(root, lengths=LENGTHS, tasks=(1, 0), placement=(ONE_FILE, ONE_FILE)):
+    """Episodes of ``lengths`` frames and task indices ``tasks``, two cameras, written where ``placement`` says:
+    by default two episodes (tasks 1 then 0) of 4 and 3 frames, everything in chunk 0, file 0. The episodes of a
+    file follow each other in episode order; a video's frames of global frame ``g`` show :func:`level` ``(c, g)``.
+    Returns the actions and states of every frame, in episode order."""
+    n = sum(lengths)
+    starts = np.cumsum((0,) + tuple(lengths[:-1]))
     actions = np.arange(n * 3, dtype=np.float32).reshape(n, 3) / 10
     states = -np.arange(n * 2, dtype=np.float32).reshape(n, 2)
     features = {
@@ -64,8 +69,8 @@ def make_v3_dataset(root):
            [("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"), ("index", "int64"),
             ("task_index", "int64")]},
     }
-    info = {"codebase_version": "v3.0", "robot_type": "so101", "total_episodes": 2, "total_frames": n,
-            "total_tasks": 2, "chunks_size": 1000, "fps": FPS, "splits": {"train": "0:2"},
+    info = {"codebase_version": "v3.0", "robot_type": "so101", "total_episodes": len(lengths), "total_frames": n,
+            "total_tasks": 2, "chunks_size": 1000, "fps": FPS, "splits": {"train": f"0:{len(lengths)}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
             "features": features}
@@ -76,25 +81,40 @@ def make_v3_dataset(root):
                             schema=pa.schema([("task_index", pa.int64()), ("task", pa.string())],
                                              metadata={"pandas": json.dumps(pandas_meta)})),
                    root / "meta" / "tasks.parquet")
-    episodes = {"episode_index": [0, 1], "tasks": [[TASKS[1]], [TASKS[0]]], "length": list(LENGTHS),
-                "data/chunk_index": [0, 0], "data/file_index": [0, 0],
-                "dataset_from_index": starts.tolist(), "dataset_to_index": (starts + LENGTHS).tolist()}
-    for cam in CAMERAS:
-        episodes |= {f"videos/{cam}/chunk_index": [0, 0], f"videos/{cam}/file_index": [0, 0],
-                     f"videos/{cam}/from_timestamp": (starts / FPS).tolist(),
-                     f"videos/{cam}/to_timestamp": ((starts + LENGTHS) / FPS).tolist()}
-    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
-    pq.write_table(pa.table(episodes), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
-    data = pa.table({
-        "action": pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), 3),
-        "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(states.reshape(-1)), 2),
-        "timestamp": pa.array(frame / FPS, pa.float32()), "frame_index": frame, "episode_index": episode,
-        "index": np.arange(n), "task_index": np.where(episode == 0, 1, 0),
-    })
-    (root / "data" / "chunk-000").mkdir(parents=True)
-    pq.write_table(data, root / "data" / "chunk-000" / "file-000.parquet")
-    for c, cam in enumerate(CAMERAS):
-        write_video(root / "videos" / cam / "chunk-000" / "file-000.mp4", [level(c, g) for g in range(n)])
+    data, videos, metas = {}, {}, {}  # (chunk, file) -> the episodes placed there
+    for e, (data_at, video_at, meta_at) in enumerate(placement):
+        data.setdefault(data_at, []).append(e)
+        videos.setdefault(video_at, []).append(e)
+        metas.setdefault(meta_at, []).append(e)
+    video_start = {e: sum(lengths[o] for o in eps[:eps.index(e)]) / FPS for eps in videos.values() for e in eps}
+    for (chunk, file), eps in metas.items():
+        rows = [{"episode_index": e, "tasks": [TASKS[tasks[e]]], "length": lengths[e],
+                 "data/chunk_index": placement[e][0][0], "data/file_index": placement[e][0][1],
+                 "dataset_from_index": int(starts[e]), "dataset_to_index": int(starts[e] + lengths[e]),
+                 **{f"videos/{cam}/{column}": value for cam in CAMERAS for column, value in
+                    [("chunk_index", placement[e][1][0]), ("file_index", placement[e][1][1]),
+                     ("from_timestamp", video_start[e]), ("to_timestamp", video_start[e] + lengths[e] / FPS)]}}
+                for e in eps]
+        path = root / "meta" / "episodes" / f"chunk-{chunk:03d}" / f"file-{file:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(rows), path)
+    for (chunk, file), eps in data.items():
+        frames = np.concatenate([np.arange(starts[e], starts[e] + lengths[e]) for e in eps])
+        episode = np.repeat(eps, [lengths[e] for e in eps])
+        frame = frames - starts[episode]
+        path = root / "data" / f"chunk-{chunk:03d}" / f"file-{file:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table({
+            "action": pa.FixedSizeListArray.from_arrays(pa.array(actions[frames].reshape(-1)), 3),
+            "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(states[frames].reshape(-1)), 2),
+            "timestamp": pa.array(frame / FPS, pa.float32()), "frame_index": frame, "episode_index": episode,
+            "index": frames, "task_index": np.asarray(tasks)[episode],
+        }), path)
+    for (chunk, file), eps in videos.items():
+        frames = [g for e in eps for g in range(starts[e], starts[e] + lengths[e])]
+        for c, cam in enumerate(CAMERAS):
+            write_video(root / "videos" / cam / f"chunk-{chunk:03d}" / f"file-{file:03d}.mp4",
+                        [level(c, g) for g in frames])
     return actions, states
 
 
@@ -137,6 +157,26 @@ def test_a_v3_dataset_imports_with_frames_located_by_the_episode_timestamps_and_
         wrist, top = images[g, :, :, :8].mean(), images[g, :, :, 8:].mean()
         assert abs(wrist - level(1, g)) <= CODEC_TOLERANCE and abs(top - level(0, g)) <= CODEC_TOLERANCE, g
     assert not ds.steps.get(SUCCESS_KEY).any()
+
+
+def test_episodes_spread_over_chunks_and_files_import_in_episode_order(tmp_path):
+    """As LeRobot splits a large dataset: data, videos and episode metadata each over several chunks and files,
+    not in the same way (episode 2's rows open their data file but follow episode 1 in the video file), and the
+    metadata files listing the episodes out of order."""
+    lengths, tasks = (4, 3, 5, 2), (1, 0, 0, 1)
+    placement = (((0, 0), (0, 0), (0, 1)), ((0, 1), (0, 0), (0, 1)),
+                 ((1, 0), (0, 0), (0, 0)), ((1, 0), (1, 0), (0, 0)))
+    actions, states = make_v3_dataset(tmp_path / "lr", lengths, tasks, placement)
+    assert len(list((tmp_path / "lr" / "data").rglob("*.parquet"))) == 3
+    ds = from_lerobot(tmp_path / "lr", tmp_path / "ds", image_size=8)
+    assert [(ep["task_id"], ep["length"]) for ep in ds.manifest.episodes] == list(zip(tasks, lengths))
+    assert torch.equal(ds.steps.get(ACTION_KEY), torch.from_numpy(actions))
+    assert torch.equal(ds.steps.get(STATE_KEY), torch.from_numpy(states))
+    assert ds.steps.get(STEP_KEY).tolist() == [t for T in lengths for t in range(T)]
+    images = ds.steps.get(IMAGE_KEY).float()
+    for g in range(sum(lengths)):  # the last episode's frames start its own video file, from 0 s
+        top, wrist = images[g, :, :, :8].mean(), images[g, :, :, 8:].mean()
+        assert abs(top - level(0, g)) <= CODEC_TOLERANCE and abs(wrist - level(1, g)) <= CODEC_TOLERANCE, g
 
 
 def _drop_last_row(root):

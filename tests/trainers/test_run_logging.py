@@ -1,7 +1,8 @@
-"""Training logs through TorchRL's loggers: CSV (default), W&B offline and MLflow's local file store, each read back
-from the files the tool writes; the run's ``config.toml``; a logger whose package is missing refused up front."""
+"""Training logs through TorchRL's loggers: CSV (default), TensorBoard, W&B offline and MLflow's local file store,
+each read back from the files the tool writes; evaluations and their videos; the run's ``config.toml``; a logger whose package is missing refused up front."""
 import glob
 import importlib.util
+import io
 import json
 import shutil
 import struct
@@ -9,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from aed_rl.trainers import RunRefused, TrainConfig, load_config, train
 from aed_rl.trainers import run_logging
@@ -128,3 +130,77 @@ def test_an_evaluation_is_logged_to_the_runs_tracker_at_its_step(tmp_path, tiny_
     (tmp_path / "run" / "train").write_text("")  # where the CSV logger cannot write: a warning, the results stand
     log_evaluation(checkpoint, summary)
     assert f"the evaluation was not logged to {checkpoint}'s tracker" in caplog.text
+
+
+def _tensorboard_events(run_dir: Path):
+    """Every event of the TensorBoard files under ``run_dir`` (``add_hparams`` writes its own sub-directory), as
+    written (TensorBoard's own loader turns images into tensors on reading)."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+
+    for path in sorted(run_dir.rglob("events.out.tfevents.*")):
+        yield from (Event.FromString(record) for record in RawEventFileLoader(str(path)).Load())
+
+
+def test_tensorboard_logs_scalars_and_hparams_under_the_run_dir(tmp_path, tiny_dataset, tiny_config):
+    pytest.importorskip("tensorboard")
+    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
+    result = train(tiny_config("logger=tensorboard"))
+    scalars, hparams = {}, {}
+    for event in _tensorboard_events(tmp_path / "run" / "train"):
+        for value in event.summary.value:
+            if value.metadata.plugin_data.plugin_name == "hparams":
+                data = HParamsPluginData.FromString(value.metadata.plugin_data.content)
+                for key, hparam in data.session_start_info.hparams.items():
+                    hparams[key] = hparam.WhichOneof("kind") and getattr(hparam, hparam.WhichOneof("kind"))
+            elif value.HasField("simple_value") or value.HasField("tensor"):
+                number = value.simple_value if value.HasField("simple_value") else value.tensor.float_val[0]
+                scalars.setdefault(value.tag, {})[event.step] = number
+    assert set(LOGGED) <= set(scalars) and sorted(scalars["loss"]) == [2, 4, 6]
+    assert scalars["loss"][6] == pytest.approx(result.losses[-1], rel=1e-6)  # float32 in the event file
+    assert hparams["optim.lr"] == pytest.approx(1e-4) and hparams["preset"] == "tiny"
+    assert hparams["optim.betas"] == "[0.9, 0.95]"  # a list as its text
+
+
+@pytest.mark.parametrize("kind", ["csv", "tensorboard", "wandb", "mlflow"])
+def test_an_evaluations_videos_go_to_the_runs_tracker(tmp_path, tiny_dataset, tiny_config, monkeypatch, kind):
+    """Each tracker gets the written files at the checkpoint's step: the GIF as it is, the MP4 as it is (or, for
+    TensorBoard, which shows no MP4, decoded into a GIF of the same frames)."""
+    pytest.importorskip({"csv": "csv", "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}[kind])
+    from PIL import Image
+
+    from aed_rl.collectors.video import video_format, write_video
+
+    if video_format() != "mp4":
+        pytest.skip("the mp4 half needs the video extra")
+    for name in ("MLFLOW_ALLOW_FILE_STORE", "MLFLOW_DISABLE_TELEMETRY", "WANDB_MODE", "WANDB_ERROR_REPORTING"):
+        monkeypatch.setenv(name, "true" if name.startswith("MLFLOW") else "offline")  # restored afterwards
+    frames = torch.randint(0, 256, (5, 3, 16, 32), dtype=torch.uint8)
+    gif = write_video(frames, tmp_path / "eval" / "reach-v3_episode000", fmt="gif")
+    mp4 = write_video(frames, tmp_path / "eval" / "push-v3_episode000", fmt="mp4")
+    summary = {"mean_success_rate": 0.5, "tasks": {"reach-v3": {"success_rate": 1.0}, "push-v3": {"success_rate": 0.0}},
+               "records": [{"video": str(gif)}, {"video": None}, {"video": str(mp4)}]}
+    checkpoint = train(tiny_config(f"logger={kind}")).checkpoint  # 6 steps
+    log_evaluation(checkpoint, summary)
+    run = tmp_path / "run"
+    if kind == "csv":
+        videos = run / "train" / "videos"
+        assert (videos / "eval_video_reach-v3_episode000_6.gif").read_bytes() == gif.read_bytes()
+        assert (videos / "eval_video_push-v3_episode000_6.mp4").read_bytes() == mp4.read_bytes()
+    elif kind == "mlflow":
+        artifacts = {p.name: p for p in (run / "mlruns").glob("**/artifacts/videos/*")}  # TorchRL: <run id>/artifacts
+        assert artifacts["eval_video_reach-v3_episode000_6.gif"].read_bytes() == gif.read_bytes()
+        assert artifacts["eval_video_push-v3_episode000_6.mp4"].read_bytes() == mp4.read_bytes()
+    elif kind == "wandb":
+        media = sorted(run.glob("wandb/offline-run-*/files/media/videos/*"))
+        assert sorted(p.suffix for p in media) == [".gif", ".mp4"]
+        assert {p.read_bytes() for p in media} == {gif.read_bytes(), mp4.read_bytes()}
+    else:
+        images = {value.tag: (event.step, value.image) for event in _tensorboard_events(run / "train")
+                  for value in event.summary.value if value.HasField("image")}
+        step, image = images["eval_video_reach-v3_episode000"]
+        assert step == 6 and image.encoded_image_string == gif.read_bytes() and (image.height, image.width) == (16, 32)
+        step, image = images["eval_video_push-v3_episode000"]
+        with Image.open(io.BytesIO(image.encoded_image_string)) as decoded:
+            assert step == 6 and decoded.format == "GIF" and decoded.n_frames == 5 and decoded.size == (32, 16)
