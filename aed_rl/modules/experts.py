@@ -23,6 +23,7 @@ Euler steps of inference (:class:`KVCache`).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -45,6 +46,8 @@ __all__ = [
     "KVCache",
     "TimeEmbedding",
     "ExpertLayer",
+    "JointLayer",
+    "current_layer_name",
     "MixtureOfTransformers",
 ]
 
@@ -251,6 +254,76 @@ class ExpertLayer(nn.Module):
         return self.finish(x, [mods], attn, context_kv, injected), k, v
 
 
+class JointLayer(nn.Module):
+    """One depth of :class:`MixtureOfTransformers`: the video and the action expert's layers around their one
+    joint attention.
+
+    Everything a depth computes from its weights happens inside :meth:`forward`, so a depth can be one unit of a
+    sharding engine (FSDP2's ``fully_shard`` gathers a unit's weights in its forward hooks) or of activation
+    checkpointing.
+    """
+
+    def __init__(self, video: ExpertLayer, action: ExpertLayer) -> None:
+        super().__init__()
+        self.video, self.action = video, action
+
+    def forward(self, xs: Sequence[torch.Tensor], streams: Sequence[tuple[str, Stream]], mask: torch.Tensor,
+                contexts: dict[str, torch.Tensor | tuple[torch.Tensor, torch.Tensor]], *,
+                injected: torch.Tensor | None = None,
+                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
+        """The streams' tokens through this depth.
+
+        Args:
+            xs: per stream its tokens ``[B, T_s, d_s]`` (the streams' own ``x`` is not read).
+            streams: ``("video" | "action", stream)`` in token order, for their segments and modulations.
+            mask: bool ``[T_q, T_p + T_q]`` over ``past`` and the streams' tokens (:func:`joint_mask`).
+            contexts: per expert in ``streams``, its embedded conditioning tokens ``[B, T_c, d_s]`` or their
+                K/V ``[B, heads, T_c, head_dim]`` already computed (an inference cache's).
+            injected: ``[B, V, d_a]`` for the action expert's injection cross-attention.
+            past: cached K/V ``[B, heads, T_p, head_dim]`` the streams' queries also attend to.
+
+        Returns:
+            the updated tokens per stream, and this depth's K, V of the streams' tokens
+            ``[B, heads, sum T_s, head_dim]``.
+        """
+        layers = [getattr(self, name) for name, _ in streams]
+        mods = [layer.layer_mods(s) for layer, (_, s) in zip(layers, streams)]
+        qkv = [layer.project(x, m, s.lengths) for layer, x, m, (_, s) in zip(layers, xs, mods, streams)]
+        q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
+        keys, values = (k, v) if past is None else (torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2))
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask).split([x.shape[1] for x in xs], dim=2)
+        xs = tuple(layer.finish(x, m, o, self._context_kv(layer, contexts[name]),
+                                injected if name == "action" else None, s.lengths)
+                   for layer, x, m, o, (name, s) in zip(layers, xs, mods, out, streams))
+        return xs, k, v
+
+    @staticmethod
+    def _context_kv(layer: ExpertLayer, context: torch.Tensor | tuple[torch.Tensor, torch.Tensor]):
+        return context if isinstance(context, tuple) else layer.context_attn.keys_values(context)
+
+
+#: A depth's parameter names before each depth became one :class:`JointLayer` module.
+_FORMER_LAYER_NAME = re.compile(r"(^|\.)(video|action)_layers\.(\d+)\.")
+
+
+def current_layer_name(name: str) -> str:
+    """A parameter name from before each depth was one :class:`JointLayer`, as it is now
+    (``mot.video_layers.1.qkv.weight`` -> ``mot.layers.1.video.qkv.weight``); other names as they are.
+
+    Examples:
+        >>> current_layer_name("mot.action_layers.0.out.bias"), current_layer_name("mot.video_time.mlp.0.bias")
+        ('mot.layers.0.action.out.bias', 'mot.video_time.mlp.0.bias')
+    """
+    return _FORMER_LAYER_NAME.sub(r"\1layers.\3.\2.", name)
+
+
+def _rename_former_layer_keys(module: nn.Module, state_dict: dict, prefix: str, *args) -> None:
+    """``load_state_dict`` pre-hook: a state_dict from before the :class:`JointLayer` modules loads."""
+    for key in [key for key in state_dict if key.startswith(prefix)]:
+        if (now := prefix + current_layer_name(key[len(prefix):])) != key:
+            state_dict[now] = state_dict.pop(key)
+
+
 def _context_embedding(context_dim: int, dim: int) -> nn.Module:
     return nn.Sequential(nn.Linear(context_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
@@ -306,14 +379,23 @@ class MixtureOfTransformers(nn.Module):
         # layers' cross-attention reads expert-width tokens, not d_c-wide ones.
         self.video_context = _context_embedding(context_dim, video_dim)
         self.action_context = _context_embedding(context_dim, model_dim)
-        self.video_layers = nn.ModuleList(
-            ExpertLayer(video_dim, heads, head_dim, video_dim, mlp_ratio=mlp_ratio) for _ in range(layers)
-        )
-        self.action_layers = nn.ModuleList(
-            ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio, injection_dim=injection_dim)
-            for _ in range(layers)
-        )
+        # drawn in this order (every video layer, then every action layer), as before the depths were modules
+        video_layers = [ExpertLayer(video_dim, heads, head_dim, video_dim, mlp_ratio=mlp_ratio) for _ in range(layers)]
+        action_layers = [ExpertLayer(model_dim, heads, head_dim, model_dim, mlp_ratio=mlp_ratio,
+                                     injection_dim=injection_dim) for _ in range(layers)]
+        self.layers = nn.ModuleList(JointLayer(v, a) for v, a in zip(video_layers, action_layers))
         self.activation_checkpointing = False
+        self.register_load_state_dict_pre_hook(_rename_former_layer_keys)
+
+    @property
+    def video_layers(self) -> tuple[ExpertLayer, ...]:
+        """The video expert's layer of each depth."""
+        return tuple(depth.video for depth in self.layers)
+
+    @property
+    def action_layers(self) -> tuple[ExpertLayer, ...]:
+        """The action expert's layer of each depth."""
+        return tuple(depth.action for depth in self.layers)
 
     def context_keys_values(self, context: torch.Tensor, expert: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-layer text/state cross-attention K/V of ``expert`` (``"video"`` or ``"action"``)."""
@@ -372,56 +454,30 @@ class MixtureOfTransformers(nn.Module):
         Returns:
             final video tokens, final action tokens, the cache (or ``None``).
         """
-        # Copies, so the caller's streams keep their input tokens.
-        video = None if video is None else Stream(video.x, video.segments, video.mods)
-        action = None if action is None else Stream(action.x, action.segments, action.mods)
-        streams = [s for s in (video, action) if s is not None]
-        q_groups = torch.cat([s.groups() for s in streams])
+        streams = [(name, s) for name, s in (("video", video), ("action", action)) if s is not None]
+        q_groups = torch.cat([s.groups() for _, s in streams])
         k_groups = q_groups if past is None else torch.cat([past.groups, q_groups])
         mask = joint_mask(q_groups, k_groups)  # no empty rows: every group sees itself
-        context_kv = {
-            "video": None if video is None else self.context_keys_values(context, "video"),
-            "action": None if action is None else (
-                past.action_context if past is not None and past.action_context
-                else self.context_keys_values(context, "action")
-            ),
-        }
+        # each depth computes its layers' conditioning K/V from the embedded tokens, unless a cache holds them
+        cached = past.action_context if past is not None and past.action_context else None
         cache = None
         if return_cache:
-            action_context = context_kv["action"] or self.context_keys_values(context, "action")
-            cache = KVCache(groups=q_groups, action_context=action_context)
-        streams = [s for s in (video, action) if s is not None]
-        for i, (v_layer, a_layer) in enumerate(zip(self.video_layers, self.action_layers)):
-            pairs = [(s, layer, name) for s, layer, name in ((video, v_layer, "video"), (action, a_layer, "action"))
-                     if s is not None]
-
-            def depth(*xs: torch.Tensor, i: int = i, pairs: list = pairs) -> tuple[torch.Tensor, ...]:
-                """One joint layer: the streams' tokens ``xs`` in, their updated tokens out."""
-                for s, x in zip(streams, xs):
-                    s.x = x
-                mods = [layer.layer_mods(s) for s, layer, _ in pairs]
-                qkv = [layer.project(s.x, m, s.lengths) for (s, layer, _), m in zip(pairs, mods)]
-                q, k, v = (t[0] if len(qkv) == 1 else torch.cat(t, dim=2) for t in zip(*qkv))
-                if cache is not None:
-                    cache.keys.append(k)
-                    cache.values.append(v)
-                if past is not None:
-                    k = torch.cat([past.keys[i], k], dim=2)
-                    v = torch.cat([past.values[i], v], dim=2)
-                out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-                out = out.split([s.x.shape[1] for s, _, _ in pairs], dim=2)
-                return tuple(layer.finish(s.x, m, o, context_kv[name][i], injected if name == "action" else None,
-                                          s.lengths) for (s, layer, name), m, o in zip(pairs, mods, out))
-
-            xs = tuple(s.x for s in streams)
+            cached = cached or self.context_keys_values(context, "action")
+            cache = KVCache(groups=q_groups, action_context=cached)
+        tokens = {name: (self.video_context if name == "video" else self.action_context)(context)
+                  for name, _ in streams if not (name == "action" and cached)}
+        xs = tuple(s.x for _, s in streams)
+        for i, depth in enumerate(self.layers):
+            contexts = {name: cached[i] if name == "action" and cached else tokens[name] for name, _ in streams}
+            kv = None if past is None else (past.keys[i], past.values[i])
             if self.activation_checkpointing and torch.is_grad_enabled() and cache is None:
-                xs = checkpoint(depth, *xs, use_reentrant=False)  # its activations recomputed in backward
+                # its activations recomputed in backward
+                xs, k, v = checkpoint(depth, xs, streams, mask, contexts, injected=injected, past=kv,
+                                      use_reentrant=False)
             else:
-                xs = depth(*xs)
-            for s, x in zip(streams, xs):
-                s.x = x
-        return (
-            video.x if video is not None else None,
-            action.x if action is not None else None,
-            cache,
-        )
+                xs, k, v = depth(xs, streams, mask, contexts, injected=injected, past=kv)
+            if cache is not None:
+                cache.keys.append(k)
+                cache.values.append(v)
+        final = dict(zip((name for name, _ in streams), xs))
+        return final.get("video"), final.get("action"), cache

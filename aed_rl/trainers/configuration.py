@@ -51,7 +51,7 @@ __all__ = ["TrainConfig", "EvalConfig", "OptimConfig", "VAEConfig", "TokenizerCo
 #: ``TrainConfig`` fields that do not change what a run learns (where its files are, how it reports):
 #: left out of an experiment's run key, and free to change when a run resumes.
 RUNTIME_FIELDS = ("dataset", "run_dir", "cache_dir", "progress", "threads", "log_every", "checkpoint_every",
-                  "logger", "device", "activation_checkpointing", "eval")
+                  "logger", "device", "activation_checkpointing", "fsdp", "eval")
 #: The architecture switches allowed in ``[model]``: every built-in kind's (its network class's ``SWITCHES``;
 #: :class:`~aed_rl.modules.AEDWorldActionModel`'s hold all of them).
 MODEL_SWITCHES = switch_names()
@@ -291,6 +291,10 @@ class TrainConfig:
         activation_checkpointing: recompute each joint transformer layer in backward instead of keeping its
             activations (:class:`~aed_rl.modules.experts.MixtureOfTransformers`): less memory, ~1/3 more
             compute, the same gradients; a runtime setting.
+        fsdp: under ``torchrun``, shard parameters, gradients and optimiser state over the processes (FSDP2,
+            :mod:`~aed_rl.trainers.sharding`) instead of replicating the model (DDP); the same updates, and
+            checkpoints in the same format (a runtime setting: a run may resume under either). Not with
+            ``optim.zero`` or ``optim.ema_decay``; ignored by a single process.
         eval: the defaults of ``aed-rl eval`` for this run's checkpoint (:class:`EvalConfig`); a runtime
             setting.
     """
@@ -317,6 +321,7 @@ class TrainConfig:
     progress: bool = True
     device: str = "auto"
     activation_checkpointing: bool = False
+    fsdp: bool = False
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:

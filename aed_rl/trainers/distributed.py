@@ -5,7 +5,8 @@
 group (gloo on CPU, nccl on GPU). The loss module is wrapped in
 ``DistributedDataParallel`` (gradients averaged across processes in
 ``backward``), and :func:`make_distributed_optimizer` optionally shards
-AdamW's state with ``ZeroRedundancyOptimizer`` (the paper's ZeRO-1).
+AdamW's state with ``ZeroRedundancyOptimizer`` (the paper's ZeRO-1). Sharding the parameters and gradients
+too is FSDP2's job (:mod:`~aed_rl.trainers.sharding`, ``TrainConfig.fsdp``).
 """
 from __future__ import annotations
 

@@ -5,8 +5,9 @@ resumes correctly only while the network lists its parameters in the same order.
 the names in that order (``parameter_names``); :func:`optimizer_state_in_order` moves a saved state
 to the order of the network it resumes into. Checkpoints from before the names were kept list them
 implicitly: their ``model`` state_dict holds the parameters in the order they were trained in, under
-the names they had then (renamed as the network's ``load_state_dict`` renames them:
-:data:`~aed_rl.modules.world_action_model.LEGACY_PARAMETER_NAMES`).
+the names they had then. Former names, kept or implicit, are renamed as the network's ``load_state_dict``
+renames them (:data:`~aed_rl.modules.world_action_model.LEGACY_PARAMETER_NAMES`,
+:func:`~aed_rl.modules.experts.current_layer_name`).
 
 Examples:
     >>> state = {"state": {0: "moments of a", 1: "moments of b"}, "param_groups": [{"lr": 1.0, "params": [0, 1]}]}
@@ -20,6 +21,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import torch
 from torch import nn
 
+from aed_rl.modules.experts import current_layer_name
 from aed_rl.modules.world_action_model import LEGACY_PARAMETER_NAMES
 
 __all__ = ["parameter_names", "saved_parameter_names", "optimizer_state_in_order", "check_state_shapes"]
@@ -36,14 +38,17 @@ def saved_parameter_names(checkpoint: Mapping, current: Sequence[str]) -> list[s
     """The names of the optimiser's parameters when ``checkpoint`` was written: its ``parameter_names``, or
     (a checkpoint from before they were kept) its ``model`` state_dict's parameter entries, in their order,
     renamed to today's names; ``None`` when neither gives the same set of names as ``current``."""
+    known = set(current)
     names = checkpoint.get("parameter_names")
     if names is None:
-        known = set(current)
         names = [name for name in (_renamed(key, known) for key in checkpoint.get("model", {})) if name in known]
-    return list(names) if sorted(names) == sorted(current) else None
+    else:
+        names = [_renamed(name, known) for name in names]
+    return names if sorted(names) == sorted(current) else None
 
 
 def _renamed(key: str, known: set[str]) -> str:
+    key = current_layer_name(key)
     for before, now in LEGACY_PARAMETER_NAMES:
         if key.startswith(before) and key not in known and (renamed := now + key[len(before):]) in known:
             return renamed

@@ -15,7 +15,8 @@ import math
 import os
 import random
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,6 +54,14 @@ from aed_rl.trainers.parameter_order import (
     saved_parameter_names,
 )
 from aed_rl.trainers.policy_kinds import build_network, make_policy_loss, network_dims
+from aed_rl.trainers.sharding import (
+    full_model_state,
+    full_optimizer_state,
+    full_tensor,
+    load_optimizer_shards,
+    networks_called_apart,
+    shard_fsdp,
+)
 from aed_rl.trainers.run_logging import (
     check_logger,
     close_logger,
@@ -123,7 +132,7 @@ def train_step(loss_module: torch.nn.Module, batch: TensorDictBase, optimizer: t
         loss = total_loss(out)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    grad_norm = full_tensor(torch.nn.utils.clip_grad_norm_(params, grad_clip))  # FSDP: the norm over all shards
     metrics = {"loss": float(loss.detach()), **{key: float(value.detach()) for key, value in out.items()
                                                 if isinstance(key, str) and value.numel() == 1},
                "grad_norm": float(grad_norm)}
@@ -200,6 +209,9 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
         check_logger(cfg.logger)
     except ValueError as err:
         raise RunRefused(str(err)) from None
+    sharded = cfg.fsdp and info.enabled
+    if cfg.fsdp:
+        _check_fsdp(cfg, loss_module)
 
     # -- data: cached stages (rank 0 builds, the others then read the cache) and the buffer
     try:
@@ -229,6 +241,12 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     model.to(device)  # before the loss (which may share its parameters) and the optimiser see it
     if cfg.activation_checkpointing:
         _checkpoint_activations(model, cfg.policy)
+    if resume:  # whole weights into the whole model, before FSDP shards it
+        _load_weights(saved_state, checkpoint_path, prepared.fingerprints, cfg, model)
+    if sharded:
+        with torch.random.fork_rng(devices=[]):  # a loss built only to find its networks draws nothing
+            networks = networks_called_apart(make_policy_loss(cfg, model, dims), model)
+        shard_fsdp(model, networks)
     if buffer is None:
         sampler = make_window_sampler(dataset, cfg, prepared, states)
         _check_batch_memory(cfg, sampler)
@@ -245,17 +263,18 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
     ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
     names = parameter_names(model, params)
-    start, seconds_before = (_resume(saved_state, checkpoint_path, cfg, prepared.fingerprints, model, params,
-                                     names, optimizer, scheduler, info, ema) if resume else (0, 0.0))
-    forward = wrap_ddp(loss_module, info)
+    start, seconds_before = (_resume(saved_state, checkpoint_path, params, names, optimizer, scheduler, info, ema,
+                                     sharded) if resume else (0, 0.0))
+    forward = loss_module if sharded else wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
     saved_step = start if resume else None  # what checkpoint_path holds
 
     def save(step: int) -> None:
         nonlocal saved_step
-        state = optimizer_state(optimizer, info)
+        state = full_optimizer_state(optimizer) if sharded else optimizer_state(optimizer, info)
+        weights = full_model_state(model) if sharded else model.state_dict()  # every process gathers
         if info.is_main:
-            save_checkpoint(checkpoint_path, step=step, model=model.state_dict(), optimizer=state,
+            save_checkpoint(checkpoint_path, step=step, model=weights, optimizer=state,
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
                             deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
                             train_seconds=seconds_before + wait + compute,
@@ -400,34 +419,60 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     return state
 
 
-def _resume(state: dict, path: Path, cfg: TrainConfig, fingerprints: dict, model: torch.nn.Module,
-            params: list[torch.Tensor], names: list[str] | None, optimizer: torch.optim.Optimizer, scheduler, info: DistInfo,
-            ema: torch.nn.Module | None) -> tuple[int, float]:
-    """Load model, optimiser, schedule and RNG from the checkpoint ``state`` (of :func:`_resumable_state`)
-    once its stage outputs match ``fingerprints``; the optimiser's moments go to the parameters they were
-    kept for, by name (``names``: those of ``params``, the optimiser's, in ``model``;
-    :mod:`~aed_rl.trainers.parameter_order`), and must have their shapes.
-    Returns the step to continue from and the loop seconds spent reaching it."""
+def _load_weights(state: dict, path: Path, fingerprints: dict, cfg: TrainConfig, model: torch.nn.Module) -> None:
+    """Load the model's weights from the checkpoint ``state`` (of :func:`_resumable_state`) once its stage
+    outputs match ``fingerprints``."""
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
                          f"run's: is {cfg.dataset} the dataset it was trained on? (a checkpoint from before "
                          f"the stage fingerprints covered the step data cannot be resumed; it still deploys)")
-    if ema is not None and "ema" not in state:
+    if cfg.optim.ema_decay and "ema" not in state:
         raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
-    try:
+    with _unfit_as_checkpoint_error(path):
         model.load_state_dict(state["model"])
+
+
+def _resume(state: dict, path: Path, params: list[torch.Tensor], names: list[str] | None,
+            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo, ema: torch.nn.Module | None,
+            sharded: bool) -> tuple[int, float]:
+    """Load optimiser, schedule, EMA and RNG from the checkpoint ``state`` (the weights are in already:
+    :func:`_load_weights`); the optimiser's moments go to the parameters they were kept for, by name (``names``:
+    those of ``params``, the optimiser's, in the model; :mod:`~aed_rl.trainers.parameter_order`), must have their
+    shapes, and are cut to this process's shards when ``sharded``.
+    Returns the step to continue from and the loop seconds spent reaching it."""
+    with _unfit_as_checkpoint_error(path):
         saved = saved_parameter_names(state, names) if names is not None else None
         optimizer_state = state["optimizer"] if saved is None else optimizer_state_in_order(state["optimizer"],
                                                                                             saved, names)
         check_state_shapes(optimizer_state, params)
-        optimizer.load_state_dict(optimizer_state)
+        if sharded:
+            load_optimizer_shards(optimizer, optimizer_state, params)
+        else:
+            optimizer.load_state_dict(optimizer_state)
         scheduler.load_state_dict(state["scheduler"])
         if ema is not None:
             ema.load_state_dict(state["ema"])
         if info.rank == 0:
             set_rng_state(state["rng"])
-    except (KeyError, RuntimeError, TypeError, ValueError) as err:  # a corrupt entry: torch's messages span lines
+    return int(state["step"]), float(state.get("train_seconds", 0.0))
+
+
+@contextmanager
+def _unfit_as_checkpoint_error(path: Path) -> Iterator[None]:
+    """A corrupt or unfitting checkpoint entry as one :class:`CheckpointError` naming ``path``."""
+    try:
+        yield
+    except (KeyError, RuntimeError, TypeError, ValueError) as err:  # torch's messages span lines
         raise CheckpointError(f"resume: {path} does not fit this run's model, optimiser or schedule: "
                               f"{' '.join(str(err).split())[:300]}") from err
-    return int(state["step"]), float(state.get("train_seconds", 0.0))
+
+
+def _check_fsdp(cfg: TrainConfig, loss_module: LossModule | None) -> None:
+    """Refuse what ``fsdp=true`` does not combine with, before any stage runs."""
+    if cfg.optim.zero:
+        raise RunRefused("fsdp=true shards the optimiser state already: drop optim.zero (ZeRO-1 is DDP's)")
+    if cfg.optim.ema_decay:
+        raise RunRefused("fsdp=true does not keep an EMA of the sharded weights yet: set optim.ema_decay=0")
+    if loss_module is not None:
+        raise RunRefused("fsdp=true builds the loss on the sharded model itself: pass no loss_module")

@@ -9,6 +9,7 @@ from aed_rl.modules.experts import (
     MixtureOfTransformers,
     Stream,
     TimeEmbedding,
+    current_layer_name,
     joint_mask,
 )
 
@@ -127,3 +128,19 @@ def test_time_embedding_in_half_precision_keeps_the_float32_sinusoids(dtype):
     for expected, got in zip(reference(tau), low(tau)):
         assert got.dtype == dtype
         assert float((got.double() - expected.double()).norm() / expected.double().norm()) < 0.02
+
+
+def test_a_state_dict_from_before_the_joint_layers_loads_and_gives_the_same_outputs():
+    """``video_layers.<i>.*`` / ``action_layers.<i>.*`` (each expert's layers in a list of their own) load as
+    ``layers.<i>.video.*`` / ``.action.*``; one depth's two layers are one module now."""
+    mot = _make_mot()
+    former = {key.replace("layers.0.video.", "video_layers.0.").replace("layers.1.video.", "video_layers.1.")
+              .replace("layers.0.action.", "action_layers.0.").replace("layers.1.action.", "action_layers.1."): value
+              for key, value in mot.state_dict().items()}
+    assert "video_layers.1.qkv.weight" in former and not any(key.startswith("layers.") for key in former)
+    assert {current_layer_name(key) for key in former} == set(mot.state_dict())
+    torch.manual_seed(5)
+    fresh = MixtureOfTransformers(24, 16, layers=2, heads=2, head_dim=8, context_dim=12)
+    fresh.load_state_dict(former)
+    for got, want in zip(_run(fresh, *_inputs()), _run(mot, *_inputs())):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)

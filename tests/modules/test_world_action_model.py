@@ -68,9 +68,9 @@ class TestAblations:
         mlp = make_model(action_encoding="mlp")
         assert _param_names(mlp, "prefix.action_encoder.mlp") and not _param_names(mlp, "prefix.action_encoder.table")
         cross = make_model(injection="cross_attention")
-        assert _param_names(cross, "mot.action_layers.0.injection_attn")
-        assert not _param_names(full, "mot.action_layers.0.injection_attn")
-        assert not _param_names(make_model(prefix="none", injection="cross_attention"), "mot.action_layers.0.injection")
+        assert _param_names(cross, "mot.layers.0.action.injection_attn")
+        assert not _param_names(full, "mot.layers.0.action.injection_attn")
+        assert not _param_names(make_model(prefix="none", injection="cross_attention"), "mot.layers.0.action.injection")
         # the dictionary input is read only where an action encoder exists
         assert full.history_keys == no_vc.history_keys == [K.TOKEN_IDS_KEY, K.TOKEN_MASK_KEY]
         assert mlp.history_keys == [K.AGGREGATED_ACTION_KEY] and none.history_keys == vision.history_keys == []
@@ -315,7 +315,7 @@ def test_paper_preset_builds_on_meta():
                                                 latent_tokens=392, vocab_size=2048, text_dim=4096,
                                                 transition_dim=1024)
     video = sum(p.numel() for n, p in model.named_parameters() if "video" in n)
-    action = sum(p.numel() for n, p in model.named_parameters() if n.startswith("mot.action"))
+    action = sum(p.numel() for n, p in model.named_parameters() if n.startswith("mot.action") or ".action." in n)
     assert 3.5e9 < video < 6e9  # Wan2.2-TI2V-5B-sized video expert
     assert 0.5e9 < action < 1.5e9  # d_a=1024 attending with 24 x 128 heads
     assert model.action_encoder.table.weight.shape == (2049, 1024)

@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from aed_rl.modules.experts import current_layer_name
 from aed_rl.modules.world_action_model import LEGACY_PARAMETER_NAMES
 from aed_rl.trainers import load_checkpoint, load_policy
 
@@ -84,7 +85,7 @@ def test_an_interrupted_legacy_run_resumes_as_it_would_have(tmp_path):
         "optim.steps=6", "optim.batch_size=4", "optim.lr=1e-3"])
     end = load_checkpoint(train(cfg, resume=True).checkpoint)["model"]
     expected = torch.load(LEGACY / "aed_run_end.pt", weights_only=True)
-    renamed = {now + name[len(before):]: value for name, value in expected.items()
+    renamed = {current_layer_name(now + name[len(before):]): value for name, value in expected.items()
                for before, now in [next(((b, n) for b, n in LEGACY_PARAMETER_NAMES if name.startswith(b)), ("", ""))]}
     assert renamed.keys() == end.keys()
     for name, summary in renamed.items():

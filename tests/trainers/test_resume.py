@@ -95,3 +95,7 @@ def test_optimiser_moments_follow_their_parameters_by_name():
     assert saved_parameter_names(old, ["spatial_pos", "mot.w", "prefix.queries"]) == [
         "spatial_pos", "prefix.queries", "mot.w"]
     assert saved_parameter_names(old, ["spatial_pos", "other"]) is None  # not the same parameters: left as saved
+    # names kept from before each depth was one module (mot.layers.<i>.video / .action)
+    kept = {"parameter_names": ["mot.action_layers.1.qkv.weight", "mot.video_layers.1.qkv.weight", "mot.w"]}
+    assert saved_parameter_names(kept, ["mot.w", "mot.layers.1.video.qkv.weight", "mot.layers.1.action.qkv.weight"]) \
+        == ["mot.layers.1.action.qkv.weight", "mot.layers.1.video.qkv.weight", "mot.w"]
