@@ -294,7 +294,7 @@ class TrainConfig:
         fsdp: under ``torchrun``, shard parameters, gradients and optimiser state over the processes (FSDP2,
             :mod:`~aed_rl.trainers.sharding`) instead of replicating the model (DDP); the same updates, and
             checkpoints in the same format (a runtime setting: a run may resume under either). Not with
-            ``optim.zero`` or ``optim.ema_decay``; ignored by a single process.
+            ``optim.zero``; ignored by a single process.
         eval: the defaults of ``aed-rl eval`` for this run's checkpoint (:class:`EvalConfig`); a runtime
             setting.
     """

@@ -11,7 +11,8 @@ only the unit at work is whole. The units (:func:`shard_fsdp`):
 * each network a loss calls on its own, apart from the model's forward (the MT loss's transition predictor):
   FSDP gathers a unit in the unit's own forward hooks, so a network called from outside the root's forward
   must be a unit of its own;
-* the model itself, the root unit holding the rest (embeddings, heads, the prefix).
+* the model itself, the root unit holding the rest (embeddings, heads, the prefix);
+* an EMA of the weights, sharded as the weights are.
 
 Checkpoints stay the single-process format: the model's and the optimiser's full state, gathered to rank 0
 (:func:`full_model_state`, :func:`full_optimizer_state`), so a checkpoint trained under FSDP resumes under
@@ -26,6 +27,7 @@ from torch import nn
 from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
 from torch.distributed.fsdp import fully_shard
 from torch.distributed.tensor import DTensor, distribute_tensor
+from torch.optim.swa_utils import AveragedModel
 
 from aed_rl.modules.experts import JointLayer
 
@@ -41,13 +43,19 @@ def networks_called_apart(loss: nn.Module, model: nn.Module) -> list[nn.Module]:
             if isinstance(network, nn.Module) and id(network) in inside]
 
 
-def shard_fsdp(model: nn.Module, networks: Iterable[nn.Module] = ()) -> None:
+def shard_fsdp(model: nn.Module, networks: Iterable[nn.Module] = (), average: AveragedModel | None = None) -> None:
     """Shard ``model`` in place over every process: each :class:`~aed_rl.modules.experts.JointLayer` and each
     of ``networks`` (:func:`networks_called_apart`) a unit, ``model`` the root unit. Build the loss and the
-    optimiser on ``model`` afterwards: they must hold the sharded parameters."""
+    optimiser on ``model`` afterwards: they must hold the sharded parameters.
+
+    ``average``, an EMA of ``model`` (never run, only updated and saved), is sharded as one unit: FSDP cuts
+    every parameter along its first dimension whatever its unit, so each process averages its own shards.
+    """
     for module in [m for m in model.modules() if isinstance(m, JointLayer)] + list(networks):
         fully_shard(module)
     fully_shard(model)
+    if average is not None:
+        fully_shard(average.module)
 
 
 def full_tensor(value: torch.Tensor) -> torch.Tensor:
@@ -56,7 +64,8 @@ def full_tensor(value: torch.Tensor) -> torch.Tensor:
 
 
 def full_model_state(model: nn.Module) -> dict[str, torch.Tensor]:
-    """``model``'s state_dict with whole tensors on the CPU, on rank 0 (empty elsewhere); every process calls it."""
+    """``model``'s state_dict (of a sharded model, or of an EMA holding one) with whole tensors on the CPU, on
+    rank 0 (empty elsewhere); every process calls it."""
     return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 

@@ -241,12 +241,13 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     model.to(device)  # before the loss (which may share its parameters) and the optimiser see it
     if cfg.activation_checkpointing:
         _checkpoint_activations(model, cfg.policy)
+    ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
     if resume:  # whole weights into the whole model, before FSDP shards it
-        _load_weights(saved_state, checkpoint_path, prepared.fingerprints, cfg, model)
+        _load_weights(saved_state, checkpoint_path, prepared.fingerprints, model, ema, cfg.dataset)
     if sharded:
         with torch.random.fork_rng(devices=[]):  # a loss built only to find its networks draws nothing
             networks = networks_called_apart(make_policy_loss(cfg, model, dims), model)
-        shard_fsdp(model, networks)
+        shard_fsdp(model, networks, ema)
     if buffer is None:
         sampler = make_window_sampler(dataset, cfg, prepared, states)
         _check_batch_memory(cfg, sampler)
@@ -261,9 +262,8 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
     scheduler = warmup_cosine_schedule(optimizer, cfg.optim.steps, warmup_fraction=cfg.optim.warmup_fraction,
                                        final_lr=cfg.optim.final_lr)
     seed_everything(cfg.seed + info.rank)  # each process samples its own windows and noise
-    ema = make_ema(model, cfg.optim.ema_decay) if cfg.optim.ema_decay else None
     names = parameter_names(model, params)
-    start, seconds_before = (_resume(saved_state, checkpoint_path, params, names, optimizer, scheduler, info, ema,
+    start, seconds_before = (_resume(saved_state, checkpoint_path, params, names, optimizer, scheduler, info,
                                      sharded) if resume else (0, 0.0))
     forward = loss_module if sharded else wrap_ddp(loss_module, info)
     deployment = deployment_state(cfg, dataset, prepared, dims, states)
@@ -273,13 +273,14 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, resume: bool,
         nonlocal saved_step
         state = full_optimizer_state(optimizer) if sharded else optimizer_state(optimizer, info)
         weights = full_model_state(model) if sharded else model.state_dict()  # every process gathers
+        average = None if ema is None else full_model_state(ema) if sharded else ema.state_dict()
         if info.is_main:
             save_checkpoint(checkpoint_path, step=step, model=weights, optimizer=state,
                             scheduler=scheduler.state_dict(), rng=get_rng_state(), config=config_to_dict(cfg),
                             deployment=deployment, fingerprints=prepared.fingerprints, world_size=info.world_size,
                             train_seconds=seconds_before + wait + compute,
                             **({"parameter_names": names} if names is not None else {}),
-                            **({"ema": ema.state_dict()} if ema is not None else {}))
+                            **({"ema": average} if ema is not None else {}))
         saved_step = step
 
     # -- loop
@@ -419,24 +420,26 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     return state
 
 
-def _load_weights(state: dict, path: Path, fingerprints: dict, cfg: TrainConfig, model: torch.nn.Module) -> None:
-    """Load the model's weights from the checkpoint ``state`` (of :func:`_resumable_state`) once its stage
-    outputs match ``fingerprints``."""
+def _load_weights(state: dict, path: Path, fingerprints: dict, model: torch.nn.Module, ema: torch.nn.Module | None,
+                  dataset: str) -> None:
+    """Load the model's weights and their EMA from the checkpoint ``state`` (of :func:`_resumable_state`) once
+    its stage outputs match ``fingerprints``."""
     if state.get("fingerprints", fingerprints) != fingerprints:
         changed = sorted(k for k in fingerprints if state["fingerprints"].get(k) != fingerprints[k])
         raise RunRefused(f"resume: {path} was trained on other {', '.join(changed)} stage outputs than this "
-                         f"run's: is {cfg.dataset} the dataset it was trained on? (a checkpoint from before "
+                         f"run's: is {dataset} the dataset it was trained on? (a checkpoint from before "
                          f"the stage fingerprints covered the step data cannot be resumed; it still deploys)")
-    if cfg.optim.ema_decay and "ema" not in state:
+    if ema is not None and "ema" not in state:
         raise RunRefused(f"resume: {path} has no EMA weights, but this run keeps one (optim.ema_decay > 0)")
     with _unfit_as_checkpoint_error(path):
         model.load_state_dict(state["model"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
 
 
 def _resume(state: dict, path: Path, params: list[torch.Tensor], names: list[str] | None,
-            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo, ema: torch.nn.Module | None,
-            sharded: bool) -> tuple[int, float]:
-    """Load optimiser, schedule, EMA and RNG from the checkpoint ``state`` (the weights are in already:
+            optimizer: torch.optim.Optimizer, scheduler, info: DistInfo, sharded: bool) -> tuple[int, float]:
+    """Load optimiser, schedule and RNG from the checkpoint ``state`` (the weights and their EMA are in already:
     :func:`_load_weights`); the optimiser's moments go to the parameters they were kept for, by name (``names``:
     those of ``params``, the optimiser's, in the model; :mod:`~aed_rl.trainers.parameter_order`), must have their
     shapes, and are cut to this process's shards when ``sharded``.
@@ -451,8 +454,6 @@ def _resume(state: dict, path: Path, params: list[torch.Tensor], names: list[str
         else:
             optimizer.load_state_dict(optimizer_state)
         scheduler.load_state_dict(state["scheduler"])
-        if ema is not None:
-            ema.load_state_dict(state["ema"])
         if info.rank == 0:
             set_rng_state(state["rng"])
     return int(state["step"]), float(state.get("train_seconds", 0.0))
@@ -472,7 +473,5 @@ def _check_fsdp(cfg: TrainConfig, loss_module: LossModule | None) -> None:
     """Refuse what ``fsdp=true`` does not combine with, before any stage runs."""
     if cfg.optim.zero:
         raise RunRefused("fsdp=true shards the optimiser state already: drop optim.zero (ZeRO-1 is DDP's)")
-    if cfg.optim.ema_decay:
-        raise RunRefused("fsdp=true does not keep an EMA of the sharded weights yet: set optim.ema_decay=0")
     if loss_module is not None:
         raise RunRefused("fsdp=true builds the loss on the sharded model itself: pass no loss_module")

@@ -15,9 +15,10 @@ def main(root: str, run: str, *overrides: str) -> None:
     torch.set_num_threads(1)
     shard = trainer.shard_fsdp
 
-    def shard_and_record(model, networks):  # the trainer's own sharding, then what each rank holds
-        shard(model, networks)
-        units = sorted(type(m).__name__ for m in model.modules() if isinstance(m, FSDPModule))
+    def shard_and_record(model, networks, average):  # the trainer's own sharding, then what each rank holds
+        shard(model, networks, average)
+        units = sorted(type(m).__name__ for m in [*model.modules(), *(average.modules() if average else ())]
+                       if isinstance(m, FSDPModule))
         params = list(model.parameters())
         torch.save({"units": units, "local": sum(p.to_local().numel() for p in params),
                     "whole": sum(p.numel() for p in params)}, Path(root) / run / f"shards_{dist.get_rank()}.pt")

@@ -37,31 +37,32 @@ def _assert_same_run(got: dict, want: dict) -> None:
         for key, value in entry.items():
             torch.testing.assert_close(got_moments[i][key], value, rtol=1e-4, atol=1e-6)
     assert got["parameter_names"] == want["parameter_names"]
+    assert got["ema"].keys() == want["ema"].keys()  # the EMA of the weights, as the weights
+    for name, value in want["ema"].items():
+        torch.testing.assert_close(got["ema"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m: f"ema {name}: {m}")
 
 
 @pytest.mark.slow
 def test_fsdp_trains_resumes_and_checkpoints_as_ddp_does(tmp_path, tiny_dataset, tiny_config):
     prepare_stages(tiny_dataset, tiny_config())  # cached once here, read by every rank
-    ddp = _torchrun(tmp_path, "ddp")
-    fsdp = _torchrun(tmp_path, "fsdp", "fsdp=true")
+    ddp = _torchrun(tmp_path, "ddp", "optim.ema_decay=0.9")
+    fsdp = _torchrun(tmp_path, "fsdp", "fsdp=true", "optim.ema_decay=0.9")
     _assert_same_run(fsdp, ddp)  # 6 steps of 2 x 4 windows, the same batches per rank
     shards = [torch.load(tmp_path / "fsdp" / f"shards_{rank}.pt") for rank in range(WORLD)]
     depths = {name.split(".")[2] for name in fsdp["model"] if name.startswith("mot.layers.")}
-    assert shards[0]["units"] == shards[1]["units"] == sorted(
-        ["FSDPAEDWorldActionModel", "FSDPTransitionPredictor"] + ["FSDPJointLayer"] * len(depths))
+    assert shards[0]["units"] == shards[1]["units"] == sorted(  # the EMA's copy: one unit
+        ["FSDPAEDWorldActionModel"] * 2 + ["FSDPTransitionPredictor"] + ["FSDPJointLayer"] * len(depths))
     assert sum(s["local"] for s in shards) == shards[0]["whole"]  # each rank holds its half, no more
     assert not (tmp_path / "ddp" / "shards_0.pt").exists()
-    assert all(not isinstance(v, torch.distributed.tensor.DTensor) for v in fsdp["model"].values())
+    assert not any(isinstance(v, torch.distributed.tensor.DTensor) for v in [*fsdp["model"].values(),
+                                                                            *fsdp["ema"].values()])
     for run in ("ddp_more", "fsdp_more"):  # DDP's checkpoint, 2 steps more under DDP and under FSDP
         shutil.copytree(tmp_path / "ddp", tmp_path / run)
-    more = ["optim.steps=8", "--resume"]
+    more = ["optim.steps=8", "optim.ema_decay=0.9", "--resume"]
     _assert_same_run(_torchrun(tmp_path, "fsdp_more", "fsdp=true", *more), _torchrun(tmp_path, "ddp_more", *more))
 
 
-@pytest.mark.parametrize("override, message", [
-    ("optim.zero=true", "drop optim.zero"), ("optim.ema_decay=0.99", "set optim.ema_decay=0")])
-def test_what_fsdp_does_not_combine_with_is_refused_before_any_stage(tmp_path, tiny_dataset, tiny_config,
-                                                                     override, message):
-    with pytest.raises(RunRefused, match=message):
-        train(tiny_config("fsdp=true", override))
+def test_what_fsdp_does_not_combine_with_is_refused_before_any_stage(tmp_path, tiny_dataset, tiny_config):
+    with pytest.raises(RunRefused, match="drop optim.zero"):
+        train(tiny_config("fsdp=true", "optim.zero=true"))
     assert not (tmp_path / "ds" / "cache").exists()
