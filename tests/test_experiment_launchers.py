@@ -108,3 +108,28 @@ def test_the_submitit_launcher_without_submitit_is_refused_naming_the_extra(tmp_
     err = capsys.readouterr().err
     assert "needs the submitit package" in err and "pip install 'aed-rl[cluster]'" in err
     assert not (tmp_path / "out").exists()
+
+
+class _ReportGPU:
+    """A task writing the ``CUDA_VISIBLE_DEVICES`` its worker process sees into ``<root>/<name>``."""
+
+    size = 1
+
+    def __init__(self, root: Path, name: str) -> None:
+        self.root, self.name, self.label = root, name, name
+
+    def __call__(self, threads: int) -> list[str | None]:
+        (self.root / self.name).write_text(os.environ.get("CUDA_VISIBLE_DEVICES", "unset"))
+        return [None]
+
+
+@pytest.mark.slow
+@two_cores
+def test_each_local_worker_slot_sees_one_gpu_of_the_machines(tmp_path, monkeypatch):
+    from aed_rl.experiments import launchers
+
+    monkeypatch.setattr(launchers, "visible_gpus", lambda: ["3", "5"])  # as on a machine with GPUs 3 and 5
+    tasks = [_ReportGPU(tmp_path, f"task{i}") for i in range(3)]
+    assert launchers.LocalLauncher(2, tmp_path / "logs").launch(tasks) == [[None]] * 3
+    seen = [(tmp_path / f"task{i}").read_text() for i in range(3)]
+    assert sorted(seen[:2]) == ["3", "5"] and seen[2] in ("3", "5")  # the third takes the slot freed first

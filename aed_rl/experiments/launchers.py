@@ -19,7 +19,7 @@ from typing import Protocol
 
 from aed_rl.experiments.spec import ExperimentError
 
-__all__ = ["Task", "LocalLauncher", "SubmititLauncher", "SUBMITIT_CLUSTERS"]
+__all__ = ["Task", "LocalLauncher", "SubmititLauncher", "SUBMITIT_CLUSTERS", "visible_gpus"]
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +53,26 @@ def _report_end(index: int, tasks: Sequence[Task], errors: Sequence[str | None],
     log.info("== [%d/%d] %s: %s (%.0f s)", index + 1, len(tasks), tasks[index].label, outcome, seconds)
 
 
+def visible_gpus() -> list[str]:
+    """The GPUs this process may use, as ``CUDA_VISIBLE_DEVICES`` names them (``[]`` without one)."""
+    import torch
+
+    if not torch.cuda.is_available():
+        return []
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible:
+        return [name.strip() for name in visible.split(",") if name.strip()]
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
 class LocalLauncher:
     """Up to ``jobs`` tasks at once, each in a ``spawn``\\ ed process of its own with one torch thread.
 
     A task's output is appended to ``<log_dir>/<task.name>.log``. A process that ends without answering
-    (a crash outside Python, a kill) fails its own task's runs, with its exit code.
+    (a crash outside Python, a kill) fails its own task's runs, with its exit code. On a machine with GPUs
+    each of the ``jobs`` worker slots sees one GPU (``CUDA_VISIBLE_DEVICES``: slot ``i`` the ``i mod n``-th of
+    the :func:`visible_gpus`), so runs on ``device=auto`` or ``cuda`` spread over the GPUs instead of all
+    taking the first.
 
     Args:
         jobs: tasks at once; at most the cores this process may use (``os.sched_getaffinity``), so that no
@@ -84,20 +99,24 @@ class LocalLauncher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         errors: list[list[str | None] | None] = [None] * len(tasks)
         waiting = list(range(len(tasks)))
-        running = {}  # the pipe a worker answers on -> (its task's index, its process, its log, its start)
+        gpus, free_slots = visible_gpus(), list(range(self.jobs))
+        running = {}  # a worker's answer pipe -> (its task's index, its process, its log, its start, its slot)
         try:
             while waiting or running:
                 while waiting and len(running) < self.jobs:
-                    i = waiting.pop(0)
+                    i, slot = waiting.pop(0), free_slots.pop(0)
+                    gpu = gpus[slot % len(gpus)] if gpus else None
                     log_path = self.log_dir / f"{tasks[i].name}.log"
                     answer, sender = context.Pipe(duplex=False)
-                    process = context.Process(target=_work, args=(tasks[i], log_path, sender))
+                    process = context.Process(target=_work, args=(tasks[i], log_path, sender, gpu))
                     process.start()
                     sender.close()  # the worker holds the only sending end: the pipe ends with the worker
-                    running[answer] = (i, process, log_path, time.perf_counter())
-                    log.info("== [%d/%d] started: %s (log: %s)", i + 1, len(tasks), tasks[i].label, log_path)
+                    running[answer] = (i, process, log_path, time.perf_counter(), slot)
+                    log.info("== [%d/%d] started: %s (log: %s%s)", i + 1, len(tasks), tasks[i].label, log_path,
+                             "" if gpu is None else f", GPU {gpu}")
                 for answer in wait(list(running)):
-                    i, process, log_path, start = running.pop(answer)
+                    i, process, log_path, start, slot = running.pop(answer)
+                    free_slots.append(slot)
                     try:
                         errors[i] = answer.recv()
                     except EOFError:  # the worker ended without answering
@@ -109,14 +128,16 @@ class LocalLauncher:
                                      f"{process.exitcode}); see {log_path}"] * tasks[i].size
                     _report_end(i, tasks, errors[i], time.perf_counter() - start)
         finally:  # an error or Ctrl-C here: the workers still running stop too
-            for _, process, _, _ in running.values():
+            for _, process, _, _, _ in running.values():
                 process.terminate()
         return errors
 
 
-def _work(task: Task, log_path: Path, answer: Connection) -> None:
-    """A worker process of :class:`LocalLauncher`: its output into ``log_path``, one torch thread, the task's
-    errors sent back through ``answer``."""
+def _work(task: Task, log_path: Path, answer: Connection, gpu: str | None = None) -> None:
+    """A worker process of :class:`LocalLauncher`: its output into ``log_path``, one torch thread, only ``gpu``
+    visible (when given; before anything initialises CUDA), the task's errors sent back through ``answer``."""
+    if gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
     with open(log_path, "a") as stream:
         os.dup2(stream.fileno(), 1)
         os.dup2(stream.fileno(), 2)
