@@ -9,6 +9,7 @@ else AED-specific lives under a few sub-tensordicts:
 - ``"aed"``: intermediate products of the Action Experience Dictionary;
 - ``"flow"``: flow-matching inputs and predictions;
 - ``"expert"``: the scripted expert's labels and who acted (interactive imitation);
+- ``"critic"``: a chunk critic's values (fine-tuning from reward);
 - ``"baseline"``: the flat inputs of TorchRL's ACT and diffusion baselines.
 
 Shape symbols used across the package (documented once here):
@@ -94,6 +95,7 @@ __all__ = [
     # flat inputs of TorchRL's ACT / diffusion baselines
     "FLAT_OBSERVATION_KEY",
     "FLAT_ACTION_CHUNK_KEY",
+    "CHUNK_VALUE_KEY",
 ]
 
 # -- dataset / env bookkeeping ------------------------------------------------
@@ -212,3 +214,9 @@ DISAGREEMENT_KEY = ("expert", "disagreement")
 FLAT_OBSERVATION_KEY = ("baseline", "observation")
 #: The normalised action chunk flattened ``float [*B, H d_f]`` (``DiffusionBCLoss``'s clean action).
 FLAT_ACTION_CHUNK_KEY = ("baseline", "action_chunk")
+
+# -- fine-tuning from reward ---------------------------------------------------------------------
+#: A chunk critic's value of executing the chunk from this observation, per ensemble member
+#: ``float [*B, E]`` (:class:`~aed_rl.modules.ChunkCritic`); for the chunk a best-of-N planner chose, the
+#: value it was chosen by ``float [*B]``.
+CHUNK_VALUE_KEY = ("critic", "chunk_value")

@@ -5,6 +5,8 @@ from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator,
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
+from aed_rl.modules.best_of_n import BestOfNPlanner
+from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
 from aed_rl.modules.diffusion_policy import ChunkDenoiser, DiffusionPlanner, make_diffusion_actor
 from aed_rl.modules.dictionary import ActionExperienceDictionary
@@ -28,6 +30,8 @@ from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCach
 
 __all__ = [
     "ACTPlanner",
+    "BestOfNPlanner",
+    "ChunkCritic",
     "ActionTransformer",
     "ChunkDenoiser",
     "ChunkPlanner",

@@ -9,6 +9,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from aed_rl.flow_schedule import shift_tau, tau_grid
 from aed_rl.keys import ACTION_CHUNK_KEY
+from aed_rl.modules._checks import check_positive_int
 from aed_rl.modules.world_action_model import AEDWorldActionModel
 
 __all__ = ["FlowMatchingSampler", "deterministic_sampling", "shift_tau", "tau_grid"]
@@ -92,26 +93,49 @@ class FlowMatchingSampler(TensorDictModuleBase):
     def sample(self, tensordict: TensorDictBase, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The chunk ``[B, H, d_f]``; ``noise`` (same shape) fixes the starting point ``x at tau=1``
         (default: ``N(0, I)``, zeros under a deterministic exploration type), of the model's ``param_dtype``."""
-        model = self.model
-        dtype = model.param_dtype
         batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
-        shape = (batch, model.horizon, model.action_dim)
+        return self._integrate(tensordict, self._noise(noise, (batch, self.horizon, self.action_dim)))
+
+    @torch.inference_mode()
+    def sample_many(self, tensordict: TensorDictBase, n: int, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """``n`` chunks per observation, ``[B, n, H, d_f]``, in one batched call: the video expert and the prefix
+        run once per observation (the cache is repeated ``n`` times), the K Euler steps on ``B n`` chunks.
+        ``noise`` ``[B, n, H, d_f]``: their starting points (default ``N(0, I)``; zeros under a deterministic
+        exploration type, which makes the ``n`` chunks equal). Chunk ``(b, j)`` is what :meth:`sample` gives
+        observation ``b`` from ``noise[b, j]``, to float tolerance."""
+        check_positive_int("FlowMatchingSampler.sample_many", "n", n)
+        batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
+        shape = (batch, n, self.horizon, self.action_dim)
+        x = self._noise(noise, shape).flatten(0, 1)
+        return self._integrate(tensordict, x, repeats=n).unflatten(0, (batch, n))
+
+    def _noise(self, noise: torch.Tensor | None, shape: tuple[int, ...]) -> torch.Tensor:
+        dtype = self.model.param_dtype
         if noise is None:
             draw = torch.zeros if deterministic_sampling() else torch.randn
-            noise = draw(shape, device=self.taus.device, dtype=dtype)
-        elif tuple(noise.shape) != shape or noise.dtype != dtype:
+            return draw(shape, device=self.taus.device, dtype=dtype)
+        if tuple(noise.shape) != shape or noise.dtype != dtype:
             raise ValueError(f"noise: expected shape {list(shape)} and dtype {dtype}, got {list(noise.shape)} "
                              f"and {noise.dtype}")
-        taus = self.taus.to(torch.promote_types(dtype, torch.float32))
-        x = noise
-        cache = model.prefill(tensordict) if self.cached else None
-        if cache is not None:  # everything that depends only on tau, for the whole grid at once
-            emb, mod = model.mot.action_time(taus[:-1])
+        return noise
+
+    def _integrate(self, tensordict: TensorDictBase, x: torch.Tensor, repeats: int = 1) -> torch.Tensor:
+        """The K Euler steps from ``x [B repeats, H, d_f]`` at ``tau = 1``; observation ``b`` conditions rows
+        ``b repeats .. (b + 1) repeats - 1``."""
+        model = self.model
+        taus = self.taus.to(torch.promote_types(model.param_dtype, torch.float32))
+        batch = x.shape[0]
+        if self.cached:
+            cache = model.prefill(tensordict)
+            cache = cache.repeat_interleave(repeats) if repeats > 1 else cache
+            emb, mod = model.mot.action_time(taus[:-1])  # everything that depends only on tau, for the whole grid
             grid = [m.unbind(0) for m in model.mot.step_modulations(mod)]  # per layer, K x [6, d_a]
+        elif repeats > 1:
+            tensordict = tensordict.repeat_interleave(repeats, dim=0)
         dts = (taus[1:] - taus[:-1]).unbind(0)
         for i in range(self.steps):
             tau = taus[i].expand(batch)
-            if cache is not None:
+            if self.cached:
                 time = (emb[i].expand(batch, -1), mod[i].expand(batch, -1, -1))
                 # the first step also caches the prefix (eager: it runs once per chunk)
                 step = self._step if cache.pending_prefix is None else model.cached_action_velocity

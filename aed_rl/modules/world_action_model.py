@@ -85,6 +85,21 @@ class InferenceCache:
     #: what every action token gets added besides its position: ``[B, 1, d_a]``, or ``0.0``
     action_offset: torch.Tensor | float = 0.0
 
+    def repeat_interleave(self, n: int) -> "InferenceCache":
+        """This cache for ``n`` chunks per observation: every per-sample tensor ``[B, ...]`` repeated to
+        ``[B n, ...]`` (sample ``b`` at rows ``b n .. b n + n - 1``), as ``Tensor.repeat_interleave`` orders them."""
+
+        def rep(t):
+            return t.repeat_interleave(n, dim=0) if torch.is_tensor(t) else t
+
+        kv = KVCache(keys=[rep(k) for k in self.kv.keys], values=[rep(v) for v in self.kv.values], groups=self.kv.groups,
+                     action_context=[(rep(k), rep(v)) for k, v in self.kv.action_context])
+        prefix = self.pending_prefix
+        if prefix is not None:
+            prefix = Stream(rep(prefix.x), prefix.segments, [rep(m) for m in prefix.mods])
+        return InferenceCache(kv=kv, context=rep(self.context), injected=rep(self.injected), pending_prefix=prefix,
+                              action_offset=rep(self.action_offset))
+
 
 @dataclass
 class Conditioning:

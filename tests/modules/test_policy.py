@@ -376,3 +376,18 @@ def test_a_latent_the_policy_did_not_encode_never_reaches_the_model(kind):
     env = TransformedEnv(PointPixelEnv(lengths=(9, 9)), InitTracker())
     with pytest.raises(RuntimeError, match="a replan reads a frame the policy did not encode"):
         env.rollout(6, policy)
+
+
+def test_an_aed_policy_acts_with_the_best_of_n_chunks_of_a_critic():
+    """The planner swapped for a :class:`~aed_rl.modules.BestOfNPlanner`: the policy rolls out executing the
+    chunk its critic chose among 4 per replan, on the inputs the AED model reads."""
+    from aed_rl.modules import BestOfNPlanner, ChunkCritic
+
+    policy = _make_policy(execute_steps=3)
+    model = policy.planner.model
+    critic = ChunkCritic(latent_tokens=model.latent_tokens, latent_channels=8, state_dim=D_S, text_tokens=16,
+                         text_dim=16, action_dim=D_F, chunk_steps=3, hidden=16)
+    policy.planner = BestOfNPlanner(policy.planner, critic, n=4)
+    rollout = TransformedEnv(PointPixelEnv(lengths=(5, 8)), InitTracker()).rollout(7, policy, break_when_any_done=False)
+    assert rollout["action"].shape == (2, 7, D_F)
+    assert policy.planner.last_scores.shape[1] == 4 and policy.planner.last_choice.max() < 4

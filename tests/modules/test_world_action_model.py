@@ -175,6 +175,25 @@ class TestInference:
         v = model.cached_action_velocity(model.prefill(td), td[K.NOISY_ACTION_KEY], td[K.ACTION_TAU_KEY])
         torch.testing.assert_close(v, ref, rtol=1e-4, atol=1e-5)
 
+    @pytest.mark.parametrize("switches", [dict(), dict(injection="cross_attention"),
+                                          dict(prefix="none", state_conditioning="token+actions")])
+    @pytest.mark.parametrize("cached", [True, False])
+    def test_many_chunks_per_observation_are_each_observations_own(self, make_model, make_batch, switches, cached):
+        """``sample_many``: chunk ``(b, j)`` from ``noise[b, j]`` is the chunk ``sample`` gives observation ``b``
+        from it (the cache repeated, not recomputed, for the ``n`` chunks)."""
+        model, td = make_model(**switches), make_batch(batch=3)
+        sampler = FlowMatchingSampler(model, steps=3, cached=cached)
+        noise = torch.randn(3, 5, 8, 4)
+        many = sampler.sample_many(td, 5, noise)
+        assert many.shape == (3, 5, 8, 4)
+        for j in range(5):
+            torch.testing.assert_close(many[:, j], sampler.sample(td, noise[:, j].contiguous()), rtol=1e-4, atol=1e-5)
+        assert not torch.allclose(many[:, 0], many[:, 1])  # different noises, different chunks
+        with pytest.raises(ValueError, match="n must be a positive int, got 0"):
+            sampler.sample_many(td, 0)
+        with pytest.raises(ValueError, match=r"noise: expected shape \[3, 2, 8, 4\]"):
+            sampler.sample_many(td, 2, noise)
+
     def test_sampler_module_keys(self, make_model, make_batch):
         model = make_model()
         sampler = FlowMatchingSampler(model, steps=2)
