@@ -96,6 +96,7 @@ __all__ = [
     "FLAT_OBSERVATION_KEY",
     "FLAT_ACTION_CHUNK_KEY",
     "CHUNK_VALUE_KEY",
+    "CHUNK_DISCOUNT_KEY",
 ]
 
 # -- dataset / env bookkeeping ------------------------------------------------
@@ -220,3 +221,6 @@ FLAT_ACTION_CHUNK_KEY = ("baseline", "action_chunk")
 #: ``float [*B, E]`` (:class:`~aed_rl.modules.ChunkCritic`); for the chunk a best-of-N planner chose, the
 #: value it was chosen by ``float [*B]``.
 CHUNK_VALUE_KEY = ("critic", "chunk_value")
+#: The bootstrap factor of a chunk transition ``float [*B]``: ``gamma^L`` for a chunk of ``L`` executed actions,
+#: 0 where the episode terminated within it (:func:`~aed_rl.data.chunk_transitions.chunk_transitions`).
+CHUNK_DISCOUNT_KEY = ("critic", "discount")

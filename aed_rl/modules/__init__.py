@@ -6,7 +6,7 @@ from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.best_of_n import BestOfNPlanner
-from aed_rl.modules.chunk_critic import ChunkCritic
+from aed_rl.modules.chunk_critic import ChunkCritic, ObservationValue
 from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
 from aed_rl.modules.diffusion_policy import ChunkDenoiser, DiffusionPlanner, make_diffusion_actor
 from aed_rl.modules.dictionary import ActionExperienceDictionary
@@ -32,6 +32,7 @@ __all__ = [
     "ACTPlanner",
     "BestOfNPlanner",
     "ChunkCritic",
+    "ObservationValue",
     "ActionTransformer",
     "ChunkDenoiser",
     "ChunkPlanner",

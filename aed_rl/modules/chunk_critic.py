@@ -15,7 +15,7 @@ from torch import nn
 from aed_rl import keys as K
 from aed_rl.modules._checks import check_positive_int, check_shape, get_input
 
-__all__ = ["ChunkCritic"]
+__all__ = ["ChunkCritic", "ObservationValue"]
 
 
 def _member(in_dim: int, hidden: int) -> nn.Sequential:
@@ -114,3 +114,23 @@ class ChunkCritic(TensorDictModuleBase):
         chunk = tensordict.get(self.in_keys[3])
         tensordict.set(self.out_keys[0], self.value(self.read_observation(tensordict), chunk))
         return tensordict
+
+
+class ObservationValue(nn.Module):
+    """``V(o)``: the value of an observation, read as :class:`ChunkCritic` reads it (its :meth:`~ChunkCritic.observe`
+    vector, ``[*B, D]``), one MLP of the critic's shape. IQL's value (Kostrikov et al. 2022): an expectile of the
+    critic's values over the chunks the data took from ``o``, the bootstrap target of the critic.
+
+    Examples:
+        >>> import torch
+        >>> ObservationValue(65, hidden=32)(torch.randn(2, 65)).shape
+        torch.Size([2])
+    """
+
+    def __init__(self, observation_dim: int, *, hidden: int = 256) -> None:
+        super().__init__()
+        check_positive_int("ObservationValue", "hidden", hidden)
+        self.mlp = _member(observation_dim, hidden)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.mlp(observation)[..., 0]
