@@ -44,6 +44,9 @@ class LossConfig:
         time_weighting: weight the FM loss by a Gaussian bump in ``tau``.
         time_weight_center: the bump's centre.
         time_weight_width: the bump's standard deviation.
+        time_weight_subtract_minimum: subtract the bump's minimum over ``[0, 1]``, so the weight is 0 at both
+            ends (with the default centre and width: the Fast-WAM reference code's training weight,
+            :class:`~aed_rl.objectives.GaussianTimeWeight`).
         transition_weight: ``lambda_m``.
         interval_sampler: ``start_span`` | ``span_start`` | ``fixed`` |
             ``none``; ``none`` turns the MT loss off.
@@ -69,6 +72,7 @@ class LossConfig:
     time_weighting: bool = False
     time_weight_center: float = 0.5
     time_weight_width: float = 0.5
+    time_weight_subtract_minimum: bool = False
     transition_weight: float = 0.01
     interval_sampler: str = "start_span"
     fixed_start: int = 1
@@ -157,7 +161,8 @@ def make_aed_loss(
         True
     """
     time_weight = (
-        GaussianTimeWeight(config.time_weight_center, config.time_weight_width, shift=config.tau_shift)
+        GaussianTimeWeight(config.time_weight_center, config.time_weight_width, shift=config.tau_shift,
+                           subtract_minimum=config.time_weight_subtract_minimum)
         if config.time_weighting
         else None
     )

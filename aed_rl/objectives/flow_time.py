@@ -52,11 +52,16 @@ def sample_flow_time(
 class GaussianTimeWeight(nn.Module):
     """Per-time loss weight ``w(tau)``: a Gaussian bump with mean 1 under the schedule.
 
-    ``w(tau) = exp(-(tau - c)^2 / (2 sigma^2)) / Z`` with
-    ``Z = E_{tau ~ schedule}[exp(-(tau - c)^2 / (2 sigma^2))]``, so weighting
-    rescales the loss across flow times without changing its overall scale
-    (``E[w(tau)] = 1``). ``Z`` is a midpoint rule over the uniform variable
+    ``w(tau) = (b(tau) - m) / Z`` with the bump ``b(tau) = exp(-(tau - c)^2 / (2 sigma^2))``, ``m = 0``
+    (or, ``subtract_minimum``, the bump's minimum over ``[0, 1]``) and
+    ``Z = E_{tau ~ schedule}[b(tau) - m]``, so weighting rescales the loss across flow times without
+    changing its overall scale (``E[w(tau)] = 1``). ``Z`` is a midpoint rule over the uniform variable
     ``u`` of the shifted schedule, exact to ~1e-7 at the default resolution.
+
+    With ``subtract_minimum`` and the defaults (``c = sigma = 0.5``, shift 5) this is the training weight of
+    the Fast-WAM reference code, on by default there and absent from the paper: ``w(0) = w(1) = 0``,
+    ``w(0.5) = 2.076``; the noisiest times (``tau > 0.9``) are 35.7 % of the samples and 10.1 % of the
+    weighted loss.
 
     Args:
         center: ``c``, the flow time with the largest weight.
@@ -64,6 +69,7 @@ class GaussianTimeWeight(nn.Module):
 
     Keyword Args:
         shift: the schedule's shift ``s`` (must match the loss's sampler).
+        subtract_minimum: subtract the bump's minimum over ``[0, 1]`` (the weight is 0 there).
         quadrature_points: midpoint-rule resolution of ``Z``.
 
     Examples:
@@ -74,10 +80,14 @@ class GaussianTimeWeight(nn.Module):
         True
         >>> bool(weight(torch.tensor(0.5)) > weight(torch.tensor(0.95)))
         True
+        >>> reference = GaussianTimeWeight(subtract_minimum=True)
+        >>> [round(float(reference(torch.tensor(t))), 3) for t in (0.0, 0.5, 1.0)]
+        [0.0, 2.076, 0.0]
     """
 
     def __init__(
-        self, center: float = 0.5, width: float = 0.5, *, shift: float = 5.0, quadrature_points: int = 4096
+        self, center: float = 0.5, width: float = 0.5, *, shift: float = 5.0, subtract_minimum: bool = False,
+        quadrature_points: int = 4096,
     ) -> None:
         super().__init__()
         if not 0.0 <= center <= 1.0:
@@ -89,15 +99,19 @@ class GaussianTimeWeight(nn.Module):
         self.center = float(center)
         self.width = float(width)
         self.shift = float(shift)
+        self.subtract_minimum = bool(subtract_minimum)
+        # the bump falls off both sides of its centre: its minimum over [0, 1] is at an end
+        ends = self._bump(torch.tensor([0.0, 1.0], dtype=torch.float64))
+        self.minimum = float(ends.min()) if self.subtract_minimum else 0.0
         u = (torch.arange(quadrature_points, dtype=torch.float64) + 0.5) / quadrature_points
-        self.normaliser = float(self._bump(shift_tau(u, self.shift)).mean())
+        self.normaliser = float(self._bump(shift_tau(u, self.shift)).mean()) - self.minimum
 
     def _bump(self, tau: torch.Tensor) -> torch.Tensor:
         return torch.exp(-((tau - self.center) ** 2) / (2 * self.width**2))
 
     def forward(self, tau: torch.Tensor) -> torch.Tensor:
         """Weights of the same shape as ``tau``."""
-        return self._bump(tau) / self.normaliser
+        return (self._bump(tau) - self.minimum) / self.normaliser
 
     def extra_repr(self) -> str:
-        return f"center={self.center}, width={self.width}, shift={self.shift}"
+        return f"center={self.center}, width={self.width}, shift={self.shift}, subtract_minimum={self.subtract_minimum}"

@@ -1,6 +1,8 @@
 """FlowMatchingLoss: target, time schedule, masking, weights and key routing (paper Eq. 1)."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from scipy import stats
@@ -155,6 +157,24 @@ class TestFlowMatchingLoss:
             GaussianTimeWeight(width=0.0)
         with pytest.raises(ValueError, match="normalised for shift"):
             FlowMatchingLoss(_make_zero_model(), tau_shift=1.0, time_weight=weight)
+
+    def test_the_reference_codes_weight_is_zero_at_both_ends_and_208_at_the_middle(self):
+        """Fast-WAM's training weight: ``(exp(-2 (tau - 0.5)^2) - exp(-1/2)) / Z``, ``Z`` its mean under the
+        shift-5 schedule; hand-computed at three times, and its share of the weighted loss above 0.9."""
+        weight = GaussianTimeWeight(center=0.5, width=0.5, shift=5.0, subtract_minimum=True)
+        u = (torch.arange(100_000, dtype=torch.float64) + 0.5) / 100_000
+        tau = 5 * u / (1 + 4 * u)  # the schedule's quantiles
+        z = (torch.exp(-2 * (tau - 0.5) ** 2) - math.exp(-0.5)).mean()
+        for t in (0.0, 0.25, 0.5, 1.0):
+            expected = (math.exp(-2 * (t - 0.5) ** 2) - math.exp(-0.5)) / z
+            torch.testing.assert_close(weight(torch.tensor(t, dtype=torch.float64)), expected.double(), rtol=1e-6, atol=1e-9)
+        assert abs(float(weight(torch.tensor(0.5))) - 2.076) < 1e-3
+        w = weight(tau)
+        assert abs(float(w.mean()) - 1) < 1e-6
+        assert abs(float((tau > 0.9).double().mean()) - 0.3571) < 1e-3  # 35.7 % of the samples ...
+        assert abs(float(w[tau > 0.9].sum() / w.sum()) - 0.1009) < 1e-3  # ... 10.1 % of the weighted loss
+        plain = GaussianTimeWeight(center=0.5, width=0.5, shift=5.0)
+        assert float(plain(torch.tensor(0.0))) > 0.7  # without the subtraction the ends keep most of their weight
 
     def test_action_only_skips_the_video_term(self):
         class ActionOnly(nn.Module):
