@@ -21,6 +21,7 @@ from aed_rl.objectives.flow_matching import FlowMatchingLoss
 from aed_rl.objectives.flow_time import GaussianTimeWeight, sample_flow_time
 from aed_rl.objectives.interval_samplers import (
     INTERVAL_SAMPLERS,
+    CurrentFrameStartSpanSampler,
     FixedWindowSampler,
     IntervalSampler,
     NoIntervalSampler,
@@ -48,6 +49,7 @@ __all__ = [
     "sample_flow_time",
     "IntervalSampler",
     "StartSpanSampler",
+    "CurrentFrameStartSpanSampler",
     "SpanStartSampler",
     "FixedWindowSampler",
     "NoIntervalSampler",

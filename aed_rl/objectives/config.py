@@ -48,8 +48,9 @@ class LossConfig:
             ends (with the default centre and width: the Fast-WAM reference code's training weight,
             :class:`~aed_rl.objectives.GaussianTimeWeight`).
         transition_weight: ``lambda_m``.
-        interval_sampler: ``start_span`` | ``span_start`` | ``fixed`` |
-            ``none``; ``none`` turns the MT loss off.
+        interval_sampler: ``start_span`` | ``start_span_from_current`` (the reference code's: from the
+            current frame, one interval per batch) | ``span_start`` | ``fixed`` | ``none``; ``none`` turns the
+            MT loss off.
         fixed_start: ``r`` of the ``fixed`` sampler.
         fixed_span: ``Delta`` of the ``fixed`` sampler (None: to the last frame).
         transition_loss: ``mse`` (paper) | ``normalized_mse`` (reference code).

@@ -2,7 +2,8 @@
 
 An interval is a start offset ``r`` and a span ``Delta`` in visual intervals:
 the MT loss predicts the feature change from frame ``t + r k`` to frame
-``t + (r + Delta) k``. Each sampler draws one interval per sample, among the
+``t + (r + Delta) k``. Each sampler draws one interval per sample (the reference code's
+:class:`CurrentFrameStartSpanSampler`: one per batch), among the
 ``n`` future frames that sample actually has (``n = V`` unless the window
 runs past the episode end), and states its exact distribution ``P(r, Delta)``
 for ``n = V`` so that tests and analyses never re-derive it by hand.
@@ -20,6 +21,7 @@ import torch
 __all__ = [
     "IntervalSampler",
     "StartSpanSampler",
+    "CurrentFrameStartSpanSampler",
     "SpanStartSampler",
     "FixedWindowSampler",
     "NoIntervalSampler",
@@ -117,6 +119,53 @@ class StartSpanSampler(IntervalSampler):
             for r in range(1, intervals)
             for d in range(1, intervals - r + 1)
         }
+
+
+class CurrentFrameStartSpanSampler(IntervalSampler):
+    """Start->Span from the current frame, as the reference code samples: ``r ~ U{0..V-1}`` (``r = 0`` is the
+    current frame ``t``), then ``Delta ~ U{1..V-r}``.
+
+    ``P(r, Delta) = 1 / (V (V - r))``; for ``V = 8``: 36 intervals (the paper's support ``r >= 1`` has 28),
+    ``P(Delta = 1) = H_8 / 8 = 33.97 %`` (paper: 37.04 %).
+
+    Args:
+        per_batch: one interval for the whole batch, drawn over the batch's most usable frames, as the
+            reference draws it (samples without its frames get none); ``False``: one per sample.
+
+    Examples:
+        >>> import torch
+        >>> from aed_rl.objectives import CurrentFrameStartSpanSampler, interval_distribution
+        >>> joint, marginal = interval_distribution(CurrentFrameStartSpanSampler(), 8)
+        >>> len(joint), round(float(marginal[1]) * 100, 2)
+        (36, 33.97)
+        >>> CurrentFrameStartSpanSampler().from_uniform(torch.tensor([0.0, 0.9]), torch.tensor([0.99, 0.0]),
+        ...                                             torch.tensor([8, 5]))
+        (tensor([0, 0]), tensor([8, 0]))
+    """
+
+    def __init__(self, per_batch: bool = True) -> None:
+        self.per_batch = bool(per_batch)
+
+    def from_uniform(self, u_first, u_second, num_frames):
+        if self.per_batch and len(num_frames):
+            frames = num_frames.max()
+            start = torch.floor(u_first[:1] * frames.to(u_first.dtype)).long().expand_as(num_frames)
+            span = _uniform_index(u_second[:1], frames - start[:1]).expand_as(num_frames)
+            return _where_valid(start, span, start + span <= num_frames)
+        start = torch.floor(u_first * num_frames.to(u_first.dtype)).long()
+        span = _uniform_index(u_second, num_frames - start)
+        return _where_valid(start, span, num_frames >= 1)
+
+    def distribution(self, intervals):
+        _check_intervals(intervals)
+        return {
+            (r, d): Fraction(1, intervals) * Fraction(1, intervals - r)
+            for r in range(intervals)
+            for d in range(1, intervals - r + 1)
+        }
+
+    def __repr__(self) -> str:
+        return f"CurrentFrameStartSpanSampler(per_batch={self.per_batch})"
 
 
 class SpanStartSampler(IntervalSampler):
@@ -240,6 +289,7 @@ def interval_distribution(
 #: Sampler names accepted by :func:`make_interval_sampler` and the loss config.
 INTERVAL_SAMPLERS: dict[str, type[IntervalSampler]] = {
     "start_span": StartSpanSampler,
+    "start_span_from_current": CurrentFrameStartSpanSampler,
     "span_start": SpanStartSampler,
     "fixed": FixedWindowSampler,
     "none": NoIntervalSampler,
@@ -247,9 +297,10 @@ INTERVAL_SAMPLERS: dict[str, type[IntervalSampler]] = {
 
 
 def make_interval_sampler(name: str, **kwargs) -> IntervalSampler:
-    """Build a sampler by name (``start_span``, ``span_start``, ``fixed``, ``none``).
+    """Build a sampler by name (``start_span``, ``start_span_from_current``, ``span_start``, ``fixed``, ``none``).
 
-    ``kwargs`` go to the sampler (only ``fixed`` takes any: ``start``, ``span``).
+    ``kwargs`` go to the sampler (``fixed`` takes ``start``, ``span``; ``start_span_from_current``
+    ``per_batch``).
 
     Examples:
         >>> make_interval_sampler("fixed", start=2, span=3)

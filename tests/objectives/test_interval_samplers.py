@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from aed_rl.objectives import (
+    CurrentFrameStartSpanSampler,
     FixedWindowSampler,
     NoIntervalSampler,
     SpanStartSampler,
@@ -78,6 +79,41 @@ class TestStartSpanSampler:
         assert bool((start + span <= num_frames)[has_interval].all())
         # a sample with n usable frames is sampled as if V = n
         assert _grid_distribution(StartSpanSampler(), 5) == interval_distribution(StartSpanSampler(), 5)[0]
+
+
+class TestCurrentFrameStartSpanSampler:
+    """The reference code's support: starts from the current frame, one interval per batch."""
+
+    def test_36_intervals_and_the_reference_marginal(self):
+        V = 8
+        joint, marginal = interval_distribution(CurrentFrameStartSpanSampler(), V)
+        assert joint == {(r, d): Fraction(1, V * (V - r)) for r in range(V) for d in range(1, V - r + 1)}
+        assert len(joint) == 36 and sum(joint.values()) == 1
+        assert marginal[1] == Fraction(761, 2240) and round(float(marginal[1]) * 100, 2) == 33.97  # H_8 / 8
+
+    def test_per_sample_draws_are_the_distribution_by_enumeration(self):
+        V = 8
+        n1, n2 = V, math.lcm(*range(1, V + 1))  # a start among V, then a span among V - r
+        u1 = ((torch.arange(n1, dtype=torch.float64) + 0.5) / n1).repeat_interleave(n2)
+        u2 = ((torch.arange(n2, dtype=torch.float64) + 0.5) / n2).repeat(n1)
+        start, span = CurrentFrameStartSpanSampler(per_batch=False).from_uniform(u1, u2, torch.full((n1 * n2,), V))
+        counts = Counter(zip(start.tolist(), span.tolist()))
+        assert {k: Fraction(c, n1 * n2) for k, c in counts.items()} == interval_distribution(
+            CurrentFrameStartSpanSampler(), V)[0]
+
+    def test_one_interval_per_batch_and_none_for_samples_without_its_frames(self):
+        sampler = CurrentFrameStartSpanSampler()
+        draws = set()
+        generator = torch.Generator().manual_seed(0)
+        for _ in range(400):
+            start, span = sampler.sample(torch.tensor([8, 8, 8, 3]), generator=generator)
+            assert len(set(zip(start[:3].tolist(), span[:3].tolist()))) == 1  # the batch shares it
+            r, d = int(start[0]), int(span[0])
+            draws.add((r, d))
+            assert (int(start[3]), int(span[3])) == ((r, d) if r + d <= 3 else (0, 0))
+        assert draws == set(interval_distribution(sampler, 8)[0])  # every interval of the support is drawn
+        start, span = CurrentFrameStartSpanSampler(per_batch=False).sample(torch.tensor([0, 1]))
+        assert span.tolist()[0] == 0 and (start.tolist()[1], span.tolist()[1]) == (0, 1)
 
 
 class TestSpanStartSampler:

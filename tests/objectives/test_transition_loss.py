@@ -12,6 +12,7 @@ from torch import nn
 
 from aed_rl import keys
 from aed_rl.objectives import (
+    CurrentFrameStartSpanSampler,
     IntervalSampler,
     MotionAwareTransitionLoss,
     NoIntervalSampler,
@@ -162,6 +163,18 @@ class TestLossValue:
         if loss_type == "mse":
             direct = _direct_interval_loss(predictor, data, b, r, d)
             torch.testing.assert_close(loss.sample_losses(data, start, span)[0][0], direct)
+
+    def test_an_interval_from_the_current_frame_predicts_from_it(self):
+        """The reference code's ``r = 0``: ``h_t`` is the current frame's features, ``u`` the first actions."""
+        data, predictor = _make_data(), _LinearPredictor()
+        for u_first, u_second, (r, d) in ((0.0, 0.0, (0, 1)), (0.0, 0.99, (0, V))):
+            sampler = _FixedUniforms(CurrentFrameStartSpanSampler(), u_first, u_second)
+            start, span = sampler.sample(torch.full((data.shape[0],), V))
+            assert set(start.tolist()) == {r} and set(span.tolist()) == {d}
+            loss = MotionAwareTransitionLoss(predictor, interval_sampler=sampler)
+            per_sample = loss.sample_losses(data, start, span)[0]
+            for b in range(data.shape[0]):
+                torch.testing.assert_close(per_sample[b], _direct_interval_loss(predictor, data, b, r, d))
 
     def test_none_sampler_is_zero_without_calling_the_predictor(self):
         recorder = _Recorder()
