@@ -7,15 +7,31 @@ where the episode terminated within the chunk. An episode cut by the step limit 
 chunk bootstraps from the observation after the last step.
 
 Rewards are Meta-World's dense shaped reward, or the sparse success reward (:func:`success_reward`): 1 at the
-first step that solves the task, which ends the episode there.
+first step that solves the task, which ends the episode there. :class:`ChunkTransitionSampler` gathers a
+dataset's transitions under the success reward (the datasets keep the success flag of every step, not the
+shaped reward) as the batches a chunk critic trains on.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+from tensordict import TensorDict
 
-__all__ = ["ChunkTransitions", "chunk_transitions", "success_reward", "REWARDS"]
+from aed_rl.data.dataset import DemonstrationDataset
+from aed_rl.data.normalization import MinMaxNormalizer
+from aed_rl.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_KEY,
+    CHUNK_DISCOUNT_KEY,
+    CURRENT_LATENT_KEY,
+    INSTRUCTION_EMBEDDING_KEY,
+    STATE_KEY,
+    SUCCESS_KEY,
+    TASK_ID_KEY,
+)
+
+__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "chunk_transitions", "success_reward", "REWARDS"]
 
 #: The rewards a critic can learn from: Meta-World's shaped reward, or 1 at the first success.
 REWARDS = ("dense", "success")
@@ -86,3 +102,84 @@ def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, t
         discount[-1] = 0.0
     return ChunkTransitions(start=start, length=length, reward=returns.to(reward.dtype), discount=discount.to(reward.dtype),
                             next_start=start + length)
+
+
+class ChunkTransitionSampler:
+    """Every chunk transition of ``dataset``'s episodes under the success reward, gathered into batches.
+
+    Transition ``i`` starts at dataset row ``rows[i]``; a batch (``sampler(index)``, ``index: long [B]``) holds
+    what :class:`~aed_rl.objectives.ChunkCriticLoss` reads: ``CURRENT_LATENT_KEY`` ``[B, R, c_z]``, the
+    normalised ``STATE_KEY`` ``[B, d_s]`` and ``INSTRUCTION_EMBEDDING_KEY`` ``[B, T_c, d_c]`` at the chunk's
+    start and under ``"next"`` where it ends, the executed chunk ``ACTION_CHUNK_KEY`` ``[B, n, d_f]``
+    (normalised; a shorter last chunk repeats its last action), the return ``("next", "reward")`` and
+    ``CHUNK_DISCOUNT_KEY`` ``[B]``.
+
+    A chunk that ends after an unsolved episode's last stored step is left out: the observation it ends in
+    is not in the dataset. A terminal chunk (it reaches the first success) does not bootstrap; its
+    ``"next"`` observation is the episode's solving step, read but weighted 0.
+
+    Args:
+        dataset: the episodes.
+        latents: ``[N, R, c_z]``, the frozen VAE's latents of every row (the stages' cache).
+        instructions: ``[n_tasks, T_c, d_c]``, each task's instruction embedding.
+        states: the state's min-max statistics (the policy's).
+
+    Keyword Args:
+        chunk_steps: ``n``, the actions the policy executes per chunk.
+        gamma: the per-step discount.
+        normalizer: the actions' statistics (default the dataset's).
+
+    Raises:
+        ValueError: ``latents`` not one per row; no transition (every episode too short to bootstrap).
+    """
+
+    def __init__(self, dataset: DemonstrationDataset, latents: torch.Tensor, instructions: torch.Tensor,
+                 states: MinMaxNormalizer, *, chunk_steps: int, gamma: float,
+                 normalizer: MinMaxNormalizer | None = None) -> None:
+        if latents.ndim != 3 or len(latents) != len(dataset):
+            raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
+                             f"{dataset.path}), got {list(latents.shape)}")
+        success = dataset.steps.get(SUCCESS_KEY)
+        rows, next_rows, rewards, discounts = [], [], [], []
+        for ep in dataset.manifest.episodes:
+            start, length = ep["start"], ep["length"]
+            reward, steps, terminal = success_reward(success[start:start + length])
+            t = chunk_transitions(reward, chunk_steps, gamma, terminal=terminal)
+            keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
+            rows.append(start + t.start[keep])
+            next_rows.append(start + t.next_start[keep].clamp(max=steps - 1))
+            rewards.append(t.reward[keep])
+            discounts.append(t.discount[keep])
+        self.rows, self.next_rows = torch.cat(rows), torch.cat(next_rows)
+        self.reward, self.discount = torch.cat(rewards), torch.cat(discounts)
+        if not len(self.rows):
+            raise ValueError(f"ChunkTransitionSampler: no episode of {dataset.path} has a chunk of {chunk_steps} "
+                             "actions with a stored observation after it")
+        self.dataset, self.latents, self.instructions, self.states = dataset, latents, instructions, states
+        self.normalizer = dataset.normalizer if normalizer is None else normalizer
+        self.chunk_steps = chunk_steps
+        self._episode_end = torch.repeat_interleave(
+            torch.tensor([ep["start"] + ep["length"] for ep in dataset.manifest.episodes]),
+            torch.tensor([ep["length"] for ep in dataset.manifest.episodes]))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _observation(self, rows: torch.Tensor) -> dict:
+        """What the critic reads at dataset ``rows``."""
+        steps = self.dataset.steps
+        return {CURRENT_LATENT_KEY: self.latents[rows],
+                STATE_KEY: self.states.normalize(steps.get(STATE_KEY)[rows].float()),
+                INSTRUCTION_EMBEDDING_KEY: self.instructions[steps.get(TASK_ID_KEY)[rows]]}
+
+    def __call__(self, index: torch.Tensor) -> TensorDict:
+        rows, next_rows = self.rows[index], self.next_rows[index]
+        steps = torch.minimum(rows[:, None] + torch.arange(self.chunk_steps), self._episode_end[rows, None] - 1)
+        chunk = self.normalizer.normalize(self.dataset.steps.get(ACTION_KEY)[steps.flatten()].float())
+        batch = len(index)
+        return TensorDict({
+            **self._observation(rows),
+            ACTION_CHUNK_KEY: chunk.reshape(batch, self.chunk_steps, -1),
+            CHUNK_DISCOUNT_KEY: self.discount[index],
+            "next": TensorDict({**self._observation(next_rows), "reward": self.reward[index]}, batch_size=[batch]),
+        }, batch_size=[batch])

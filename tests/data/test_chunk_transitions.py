@@ -45,3 +45,73 @@ def test_a_chunk_of_one_action_is_the_one_step_view():
 def test_bad_settings_are_refused(args, message):
     with pytest.raises(ValueError, match=message):
         chunk_transitions(*args, terminal=False)
+
+
+def _dataset(tmp_path, lengths, solved):
+    """Episodes of ``lengths`` steps; a solved one succeeds from its second-to-last step on (as the synthetic
+    datasets do), an unsolved one never."""
+    from tensordict import TensorDict
+
+    from aed_rl.data import DatasetWriter, DemonstrationDataset
+    from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+
+    writer = DatasetWriter(tmp_path / "ds", tasks=["a", "b"], instructions=["Do a.", "Do b."], cameras=["c"],
+                           image_size=4, action_dim=2, state_dim=3, arm_mask=[True, False], capacity=sum(lengths))
+    row = 0
+    for e, (T, ok) in enumerate(zip(lengths, solved)):
+        rows = torch.arange(row, row + T, dtype=torch.float32)
+        writer.add_episode(TensorDict({
+            IMAGE_KEY: torch.zeros(T, 3, 4, 4, dtype=torch.uint8), STATE_KEY: rows[:, None].expand(T, 3).clone(),
+            ACTION_KEY: torch.stack([rows / 100, -rows / 100], -1),
+            SUCCESS_KEY: (torch.arange(T) >= T - 2) & ok}, batch_size=[T]), task_id=e % 2)
+        row += T
+    writer.close()
+    return DemonstrationDataset(tmp_path / "ds")
+
+
+def test_a_datasets_transitions_gather_the_critics_batches(tmp_path):
+    """Episodes of 12 (solved at step 10), 7 (solved at 5), 3 (solved at 1) and 6 (unsolved) steps, 4 actions a
+    chunk, gamma 0.5: the transitions by hand, and the rows each batch entry is read from."""
+    from aed_rl.data import MinMaxNormalizer
+    from aed_rl.data.chunk_transitions import ChunkTransitionSampler
+    from aed_rl.keys import ACTION_CHUNK_KEY, CHUNK_DISCOUNT_KEY, CURRENT_LATENT_KEY, INSTRUCTION_EMBEDDING_KEY, STATE_KEY
+
+    ds = _dataset(tmp_path, (12, 7, 3, 6), (True, True, True, False))
+    latents = torch.arange(len(ds), dtype=torch.float32)[:, None, None].expand(-1, 2, 3).clone()  # row r -> r
+    instructions = torch.tensor([[[1.0, 1.0]], [[2.0, 2.0]]])  # task 0 -> 1, task 1 -> 2
+    states = MinMaxNormalizer(torch.zeros(3), torch.full((3,), 2.0))  # x -> x - 1
+    sampler = ChunkTransitionSampler(ds, latents, instructions, states, chunk_steps=4, gamma=0.5)
+    # episode 0 (rows 0-11): chunks at 0, 4, 8; the third holds the success (step 10, gamma^2) and terminates
+    # episode 1 (12-18): chunks at 12, 16, success at 17 (gamma^1); episode 2 (19-21): one chunk, success at 20
+    # episode 3 (22-27, unsolved): chunks at 22 (ends in 26, stored) and 26 (ends after the last row: left out)
+    assert sampler.rows.tolist() == [0, 4, 8, 12, 16, 19, 22]
+    assert sampler.next_rows.tolist() == [4, 8, 10, 16, 17, 20, 26]
+    torch.testing.assert_close(sampler.reward, torch.tensor([0, 0, 0.25, 0, 0.5, 0.5, 0]))
+    torch.testing.assert_close(sampler.discount, torch.tensor([0.0625, 0.0625, 0, 0.0625, 0, 0, 0.0625]))
+    batch = sampler(torch.tensor([2, 5, 6]))
+    assert batch[CURRENT_LATENT_KEY][:, 0, 0].tolist() == [8, 19, 22]
+    assert batch["next", CURRENT_LATENT_KEY][:, 0, 0].tolist() == [10, 20, 26]
+    torch.testing.assert_close(batch[STATE_KEY][:, 0], torch.tensor([7.0, 18.0, 21.0]))
+    assert batch[INSTRUCTION_EMBEDDING_KEY][:, 0, 0].tolist() == [1.0, 1.0, 2.0]  # tasks 0, 0 (episode 2), 1
+    rows = ds.normalizer.unnormalize(batch[ACTION_CHUNK_KEY])[..., 0] * 100
+    torch.testing.assert_close(rows, torch.tensor([[8.0, 9, 10, 11], [19, 20, 21, 21], [22, 23, 24, 25]]))
+    torch.testing.assert_close(batch["next", "reward"], torch.tensor([0.25, 0.5, 0.0]))
+    torch.testing.assert_close(batch[CHUNK_DISCOUNT_KEY], torch.tensor([0.0, 0.0, 0.0625]))
+    with pytest.raises(ValueError, match=r"latents: expected \[28, R, c_z\]"):
+        ChunkTransitionSampler(ds, latents[:5], instructions, states, chunk_steps=4, gamma=0.5)
+
+
+def test_the_critics_loss_reads_the_samplers_batches(tmp_path):
+    from aed_rl.data import MinMaxNormalizer
+    from aed_rl.data.chunk_transitions import ChunkTransitionSampler
+    from aed_rl.modules import ChunkCritic, ObservationValue
+    from aed_rl.objectives import ChunkCriticLoss
+
+    ds = _dataset(tmp_path, (12, 7), (True, True))
+    sampler = ChunkTransitionSampler(ds, torch.randn(len(ds), 2, 3), torch.randn(2, 1, 2),
+                                     MinMaxNormalizer(torch.zeros(3), torch.ones(3)), chunk_steps=4, gamma=0.9)
+    critic = ChunkCritic(latent_tokens=2, latent_channels=3, state_dim=3, text_tokens=1, text_dim=2, action_dim=2,
+                         chunk_steps=4, hidden=8)
+    out = ChunkCriticLoss(critic, ObservationValue(critic.observation_dim, hidden=8))(sampler(torch.arange(len(sampler))))
+    (out["loss_q"] + out["loss_value"]).backward()
+    assert all(p.grad is not None for p in critic.parameters())
