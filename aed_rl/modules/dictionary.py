@@ -7,7 +7,11 @@ from torch import nn
 from aed_rl.modules._checks import check_positive_int, check_shape
 from aed_rl.modules._init import position_table, redraw_
 
-__all__ = ["ActionExperienceDictionary"]
+__all__ = ["ActionExperienceDictionary", "PROJECTIONS"]
+
+#: Where the dictionary's learned projection sits: after the pooling (this project's reading of Eq. 3) or on
+#: every retrieved row before it (the reference code's).
+PROJECTIONS = ("pooled", "per_token")
 
 
 class ActionExperienceDictionary(nn.Module):
@@ -15,7 +19,10 @@ class ActionExperienceDictionary(nn.Module):
 
     Implements ``f_j = p_j + W mean_{l valid} D(zeta_j[l])`` (paper Eq. 3, with
     a learned projection ``W`` after the pooling: docs/design.md, "Dictionary") and stacks
-    ``f* = [f_1 .. f_V]`` (Eq. 4).
+    ``f* = [f_1 .. f_V]`` (Eq. 4). ``projection="per_token"`` projects every retrieved row before the
+    pooling instead, as the reference code does (App. F.1: "lookup and projection, followed by mean
+    pooling"): ``f_j = p_j + mean_{l valid} P(D(zeta_j[l]))``, ``P`` each row through LayerNorm,
+    Linear(d_a, 2 d_a), GELU, Linear(2 d_a, d_a), LayerNorm.
     The mean runs over the *valid* ids of an interval only; an interval with
     none pools to zeros (then ``f_j = W(0) + p_j``), never NaN. The PAD row is
     ``nn.Embedding``'s ``padding_idx`` and is masked out, so it gets no gradient.
@@ -32,8 +39,12 @@ class ActionExperienceDictionary(nn.Module):
         dim: embedding width ``d_a``.
         intervals: history intervals ``V`` (rows of the positional table ``p``).
 
+    Keyword Args:
+        projection: one of :data:`PROJECTIONS`: ``"pooled"`` (``W`` after the mean) or ``"per_token"``
+            (``P`` on every row, then the mean).
+
     Raises:
-        ValueError: a size that is not a positive int.
+        ValueError: a size that is not a positive int; an unknown ``projection``.
 
     Examples:
         >>> import torch
@@ -44,14 +55,20 @@ class ActionExperienceDictionary(nn.Module):
         torch.Size([2, 4, 32])
     """
 
-    def __init__(self, num_entries: int, dim: int, intervals: int) -> None:
+    def __init__(self, num_entries: int, dim: int, intervals: int, *, projection: str = "pooled") -> None:
         num_entries, dim, intervals = (check_positive_int("ActionExperienceDictionary", name, value) for name, value
                                        in (("num_entries", num_entries), ("dim", dim), ("intervals", intervals)))
+        if projection not in PROJECTIONS:
+            raise ValueError(f"ActionExperienceDictionary: projection={projection!r}; expected one of {PROJECTIONS}")
         super().__init__()
-        self.num_entries, self.dim, self.intervals = num_entries, dim, intervals
+        self.num_entries, self.dim, self.intervals, self.projection = num_entries, dim, intervals, projection
         self.table = nn.Embedding(num_entries + 1, dim, padding_idx=num_entries)
         self._init_table()
-        self.proj = nn.Linear(dim, dim)
+        if projection == "pooled":
+            self.proj = nn.Linear(dim, dim)
+        else:
+            self.proj = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim),
+                                      nn.LayerNorm(dim))
         self.position = nn.Parameter(position_table(intervals, dim))
 
     def _init_table(self) -> None:
@@ -83,7 +100,9 @@ class ActionExperienceDictionary(nn.Module):
             )
         valid = mask.bool() & (ids != self.pad_id)
         ids = ids.long().masked_fill(~valid, self.pad_id)
-        rows = self.table(ids) * valid.unsqueeze(-1)
+        rows = self.table(ids)
+        if self.projection == "per_token":
+            rows = self.proj(rows)
         count = valid.sum(-1, keepdim=True).clamp_min(1)
-        pooled = rows.sum(-2) / count
-        return self.proj(pooled) + self.position
+        pooled = (rows * valid.unsqueeze(-1)).sum(-2) / count
+        return (self.proj(pooled) if self.projection == "pooled" else pooled) + self.position

@@ -105,13 +105,19 @@ def _dictionary(sizes: PrefixSizes) -> ActionExperienceDictionary:
     return ActionExperienceDictionary(sizes.vocab_size, sizes.model_dim, sizes.intervals)
 
 
+def _dictionary_per_token(sizes: PrefixSizes) -> ActionExperienceDictionary:
+    return ActionExperienceDictionary(sizes.vocab_size, sizes.model_dim, sizes.intervals, projection="per_token")
+
+
 def _mlp(sizes: PrefixSizes) -> MLPActionEncoder:
     return MLPActionEncoder(sizes.action_dim, sizes.model_dim, sizes.intervals)
 
 
-#: ``tokens``: FAST ids -> dictionary (Eqs. 3-4); ``mlp``: aggregated endpoints -> MLP (App. H.2).
+#: ``tokens``: FAST ids -> dictionary (Eqs. 3-4); ``tokens_projected``: the same with every retrieved row
+#: projected before the pooling (the reference code's); ``mlp``: aggregated endpoints -> MLP (App. H.2).
 ACTION_ENCODINGS: dict[str, ActionEncoding] = {
     "tokens": ActionEncoding(("token_ids", "token_mask"), _dictionary, _read_token_ids),
+    "tokens_projected": ActionEncoding(("token_ids", "token_mask"), _dictionary_per_token, _read_token_ids),
     "mlp": ActionEncoding(("aggregated_action",), _mlp, _read_aggregated),
 }
 

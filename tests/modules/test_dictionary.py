@@ -63,6 +63,43 @@ class TestActionExperienceDictionary:
             ActionExperienceDictionary(*sizes)
 
 
+class TestPerTokenProjection:
+    """``projection="per_token"`` (the reference code's): every retrieved row through LN, Linear(d, 2d), GELU,
+    Linear(2d, d), LN, then the masked mean plus ``p_j``; the PAD row and masked ids still get no gradient."""
+
+    def _dictionary(self):
+        torch.manual_seed(0)
+        return ActionExperienceDictionary(num_entries=16, dim=8, intervals=3, projection="per_token")
+
+    def test_each_row_is_projected_then_pooled(self):
+        aed = self._dictionary()
+        ids = torch.tensor([[[3, 4, 16], [16, 16, 16], [6, 6, 6]]])
+        f = aed(ids, ids != 16)
+        table = aed.table.weight
+        norm_in, up, _, down, norm_out = aed.proj
+
+        def project(row):
+            h = torch.nn.functional.layer_norm(row, (8,), norm_in.weight, norm_in.bias, norm_in.eps)
+            h = down(torch.nn.functional.gelu(up(h)))
+            return torch.nn.functional.layer_norm(h, (8,), norm_out.weight, norm_out.bias, norm_out.eps)
+
+        torch.testing.assert_close(f[0, 0], (project(table[3]) + project(table[4])) / 2 + aed.position[0])
+        torch.testing.assert_close(f[0, 1], aed.position[1])  # nothing valid: the position alone
+        torch.testing.assert_close(f[0, 2], project(table[6]) + aed.position[2])
+        assert len(aed.proj) == 5 and up.out_features == 16 and down.in_features == 16
+
+    def test_gradient_reaches_exactly_the_retrieved_rows(self):
+        aed = self._dictionary()
+        ids = torch.tensor([[[1, 5, 16, 9], [5, 7, 2, 16], [16, 16, 16, 16]]])
+        mask = (ids != 16) & (ids != 9)  # 9: a real id the mask drops
+        aed(ids, mask).square().sum().backward()
+        assert set(torch.nonzero(aed.table.weight.grad.abs().sum(-1)).flatten().tolist()) == {1, 2, 5, 7}
+
+    def test_an_unknown_projection_is_refused(self):
+        with pytest.raises(ValueError, match="projection='mean'; expected one of"):
+            ActionExperienceDictionary(16, 8, 3, projection="mean")
+
+
 def test_mlp_encoder_matches_dictionary_interface():
     enc = MLPActionEncoder(action_dim=4, dim=8, intervals=3)
     assert enc(torch.randn(2, 3, 4)).shape == (2, 3, 8)

@@ -103,7 +103,8 @@ class TestAblations:
     @pytest.mark.parametrize(
         "switches",
         [dict(prefix="none"), dict(prefix="action_only"), dict(prefix="vision_only"),
-         dict(injection="cross_attention"), dict(action_encoding="mlp"), dict(memory_source="video_tokens"),
+         dict(injection="cross_attention"), dict(action_encoding="mlp"), dict(action_encoding="tokens_projected"),
+         dict(memory_source="video_tokens"),
          dict(state_conditioning="token+actions"), dict(prefix="none", state_conditioning="token+actions")],
     )
     def test_every_ablation_runs_and_samples(self, make_model, make_batch, switches):
