@@ -20,14 +20,16 @@ from aed_rl.modules.experts import (
 from aed_rl.modules.injections import INJECTIONS
 from aed_rl.modules.prefixes import ACTION_ENCODINGS, MEMORY_SOURCES, PREFIXES, PrefixSizes
 from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
-from aed_rl.modules.transition import TransitionPredictor
+from aed_rl.modules.transition import TRANSITION_INPUTS, TransitionPredictor
 
 __all__ = ["AEDWorldActionModel", "ModelKeys", "InferenceCache", "LEGACY_PARAMETER_NAMES"]
 
 #: Each architecture switch's registry: :mod:`aed_rl.modules.prefixes` (``prefix``, ``action_encoding``,
-#: ``memory_source``), :mod:`aed_rl.modules.injections`, :mod:`aed_rl.modules.state_conditioning`.
+#: ``memory_source``), :mod:`aed_rl.modules.injections`, :mod:`aed_rl.modules.state_conditioning`,
+#: :mod:`aed_rl.modules.transition` (``transition_inputs``).
 _REGISTRIES = {"prefix": PREFIXES, "injection": INJECTIONS, "action_encoding": ACTION_ENCODINGS,
-               "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS}
+               "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS,
+               "transition_inputs": TRANSITION_INPUTS}
 
 #: ``(name before, name now)`` prefixes of the parameters that moved when the prefix became a module of its
 #: own (``model.prefix``); a state_dict of the names before loads (a ``load_state_dict`` pre-hook renames them)
@@ -173,13 +175,15 @@ class AEDWorldActionModel(TensorDictModuleBase):
         action_dim: ``d_f``. state_dim: ``d_s``. latent_channels: ``c_z``.
         latent_tokens: ``R``. vocab_size: dictionary entries ``N`` (tokenizer's
         ``vocab_size``). text_dim: ``d_c``. transition_dim: ``d_z`` of the MT
-        targets (builds ``transition_predictor``; ``None``: none).
+        targets (builds ``transition_predictor``; ``None``: none). transition_tokens: ``B_z`` of the MT
+        targets (needed by ``transition_inputs="reference"``, whose ``G`` has a position per token).
         model_dim: ``d_a``. video_dim: ``d_v``. layers, heads, head_dim: experts.
         aed_heads: ``psi``. memory_queries: ``L``. memory_blocks, encoder_blocks,
         transition_blocks: block counts. intervals: ``V``. horizon: ``H``.
         mlp_ratio: FFN expansion.
-        prefix, injection, action_encoding, memory_source, state_conditioning: the switches, one value
-        each of :attr:`SWITCHES` (a ``ValueError`` naming the switch and its values otherwise).
+        prefix, injection, action_encoding, memory_source, state_conditioning, transition_inputs: the
+        switches, one value each of :attr:`SWITCHES` (a ``ValueError`` naming the switch and its values
+        otherwise).
 
     Examples:
         >>> import torch
@@ -231,10 +235,13 @@ class AEDWorldActionModel(TensorDictModuleBase):
         action_encoding: str = "tokens",
         memory_source: str = "latent",
         state_conditioning: str = "token",
+        transition_inputs: str = "paper",
+        transition_tokens: int | None = None,
     ) -> None:
         super().__init__()
         chosen = dict(prefix=prefix, injection=injection, action_encoding=action_encoding,
-                      memory_source=memory_source, state_conditioning=state_conditioning)
+                      memory_source=memory_source, state_conditioning=state_conditioning,
+                      transition_inputs=transition_inputs)
         strategy = {name: check_switch("AEDWorldActionModel", name, value, _REGISTRIES[name])
                     for name, value in chosen.items()}
         if model_dim % aed_heads:
@@ -271,10 +278,16 @@ class AEDWorldActionModel(TensorDictModuleBase):
         )
         self.video_head = OutputHead(video_dim, latent_channels)
         self.action_head = OutputHead(model_dim, action_dim)
-        self.transition_predictor = (
-            TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim, heads=aed_heads, blocks=transition_blocks)
-            if transition_dim is not None else None
-        )
+        self.transition_predictor = None
+        if transition_dim is not None:
+            positions = None
+            if strategy["transition_inputs"]:
+                if transition_tokens is None:
+                    raise ValueError("AEDWorldActionModel: transition_inputs='reference' needs transition_tokens (B_z)")
+                positions = (transition_tokens, horizon)
+            self.transition_predictor = TransitionPredictor(feature_dim=transition_dim, hidden_dim=model_dim,
+                                                            heads=aed_heads, blocks=transition_blocks,
+                                                            positions=positions)
         self.register_load_state_dict_pre_hook(_rename_legacy_keys)
 
     @property
@@ -291,12 +304,14 @@ class AEDWorldActionModel(TensorDictModuleBase):
     @classmethod
     def from_config(cls, cfg: ModelConfig, *, action_dim: int, state_dim: int, latent_channels: int,
                     latent_tokens: int, text_dim: int, vocab_size: int | None = None,
-                    transition_dim: int | None = None, **switches) -> "AEDWorldActionModel":
+                    transition_dim: int | None = None, transition_tokens: int | None = None,
+                    **switches) -> "AEDWorldActionModel":
         """Build from a preset; data-dependent sizes come as arguments (``vocab_size`` defaults to ``cfg.dictionary_size``)."""
         return cls(
             action_dim=action_dim, state_dim=state_dim, latent_channels=latent_channels, latent_tokens=latent_tokens,
             vocab_size=cfg.dictionary_size if vocab_size is None else vocab_size, text_dim=text_dim,
-            transition_dim=transition_dim, model_dim=cfg.model_dim, video_dim=cfg.video_dim, layers=cfg.layers,
+            transition_dim=transition_dim, transition_tokens=transition_tokens, model_dim=cfg.model_dim,
+            video_dim=cfg.video_dim, layers=cfg.layers,
             heads=cfg.heads, head_dim=cfg.head_dim, aed_heads=cfg.aed_heads, memory_queries=cfg.memory_queries,
             memory_blocks=cfg.memory_blocks, encoder_blocks=cfg.encoder_blocks,
             transition_blocks=cfg.transition_blocks, intervals=cfg.intervals, horizon=cfg.horizon,

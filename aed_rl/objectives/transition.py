@@ -240,7 +240,8 @@ class MotionAwareTransitionLoss(AEDLossModule):
         if rows.numel() == 0:
             return target, target, valid
         with self.transition_predictor_params.to_module(self.transition_predictor, preserve_module_state=False):
-            prediction = self.transition_predictor(h_start, u, u_valid)
+            reads_positions = getattr(self.transition_predictor, "reads_positions", False)
+            prediction = self.transition_predictor(h_start, u, u_valid, *([index] if reads_positions else []))
         if prediction.shape != target.shape:
             raise ValueError(
                 f"MotionAwareTransitionLoss: the transition predictor returned {tuple(prediction.shape)}, "

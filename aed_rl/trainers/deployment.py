@@ -41,7 +41,8 @@ def model_dims(dataset: DemonstrationDataset, latents: torch.Tensor, targets: to
     return {"action_dim": dataset.manifest.action_dim, "state_dim": dataset.manifest.state_dim,
             "latent_tokens": int(latents.shape[1]), "latent_channels": int(latents.shape[2]),
             "text_dim": int(instructions.shape[-1]), "vocab_size": None if vocab_size is None else int(vocab_size),
-            "transition_dim": int(targets.shape[-1]) if transition else None}
+            "transition_dim": int(targets.shape[-1]) if transition else None,
+            "transition_tokens": int(targets.shape[1]) if transition else None}
 
 
 def build_world_model(model_config: dict, switches: dict, dims: dict) -> AEDWorldActionModel:

@@ -1,4 +1,5 @@
-"""The switch registries (prefixes, action encodings, memory sources, injections, state conditionings)."""
+"""The switch registries (prefixes, action encodings, memory sources, injections, state conditionings, the
+transition predictor's inputs)."""
 import itertools
 import re
 
@@ -10,9 +11,11 @@ from aed_rl.modules import AEDWorldActionModel, ActionTransformer, FlowMatchingS
 from aed_rl.modules.injections import INJECTIONS
 from aed_rl.modules.prefixes import ACTION_ENCODINGS, MEMORY_SOURCES, PREFIXES
 from aed_rl.modules.state_conditioning import STATE_CONDITIONINGS
+from aed_rl.modules.transition import TRANSITION_INPUTS
 
 REGISTRIES = {"prefix": PREFIXES, "injection": INJECTIONS, "action_encoding": ACTION_ENCODINGS,
-              "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS}
+              "memory_source": MEMORY_SOURCES, "state_conditioning": STATE_CONDITIONINGS,
+              "transition_inputs": TRANSITION_INPUTS}
 
 
 def test_switches_are_the_registries():
@@ -20,7 +23,7 @@ def test_switches_are_the_registries():
     assert ActionTransformer.SWITCHES == {"state_conditioning": tuple(STATE_CONDITIONINGS)}
     # the paper's choice first: it is every switch's default
     assert [values[0] for values in AEDWorldActionModel.SWITCHES.values()] == [
-        "aed", "prefix", "tokens", "latent", "token"]
+        "aed", "prefix", "tokens", "latent", "token", "paper"]
 
 
 @pytest.mark.parametrize("switch", list(REGISTRIES))

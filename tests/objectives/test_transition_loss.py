@@ -176,6 +176,23 @@ class TestLossValue:
             for b in range(data.shape[0]):
                 torch.testing.assert_close(per_sample[b], _direct_interval_loss(predictor, data, b, r, d))
 
+    def test_a_predictor_that_reads_positions_gets_each_actions_step_in_the_chunk(self):
+        class PositionRecorder(_Recorder):
+            reads_positions = True
+
+            def forward(self, h, u, u_valid, positions):
+                self.calls.append(positions.clone())
+                return h * self.scale
+
+        data, recorder = _make_data(), PositionRecorder()
+        sampler = _FixedUniforms(StartSpanSampler(), 0.6, 0.3)
+        loss = MotionAwareTransitionLoss(recorder, interval_sampler=sampler)
+        start, span = sampler.sample(loss.num_frames(data))
+        loss.predict_change(data, start, span)
+        (positions,) = recorder.calls
+        r, d = int(start[0]), int(span[0])
+        assert positions[0, : d * K].tolist() == list(range(r * K, (r + d) * K))
+
     def test_none_sampler_is_zero_without_calling_the_predictor(self):
         recorder = _Recorder()
         out = MotionAwareTransitionLoss(recorder, interval_sampler=NoIntervalSampler())(_make_data())
