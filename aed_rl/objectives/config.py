@@ -54,6 +54,8 @@ class LossConfig:
         fixed_start: ``r`` of the ``fixed`` sampler.
         fixed_span: ``Delta`` of the ``fixed`` sampler (None: to the last frame).
         transition_loss: ``mse`` (paper) | ``normalized_mse`` (reference code).
+        transition_target_projection: the MT targets through a fixed orthogonal projection and a
+            non-affine LayerNorm first (reference code; :class:`~aed_rl.objectives.MotionAwareTransitionLoss`).
 
     Examples:
         >>> LossConfig().transition
@@ -79,6 +81,7 @@ class LossConfig:
     fixed_start: int = 1
     fixed_span: int | None = None
     transition_loss: Literal["mse", "normalized_mse"] = "mse"
+    transition_target_projection: bool = False
 
     def __post_init__(self) -> None:
         for name in ("action_weight", "video_weight", "transition_weight"):
@@ -193,6 +196,7 @@ def make_aed_loss(
         weight=config.transition_weight,
         interval_sampler=make_interval_sampler(config.interval_sampler, **sampler_kwargs),
         loss_type=config.transition_loss,
+        target_projection=config.transition_target_projection,
         reduction=reduction,
     )
     return AEDLoss(flow_matching, transition)

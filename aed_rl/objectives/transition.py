@@ -14,7 +14,26 @@ from aed_rl import keys
 from aed_rl.objectives.common import AEDLossModule
 from aed_rl.objectives.interval_samplers import IntervalSampler, StartSpanSampler
 
-__all__ = ["MotionAwareTransitionLoss"]
+__all__ = ["MotionAwareTransitionLoss", "target_projection_matrix"]
+
+#: The seed of :func:`target_projection_matrix`: the projection is fixed, the same in every run.
+TARGET_PROJECTION_SEED = 0
+
+
+def target_projection_matrix(dim: int) -> torch.Tensor:
+    """The fixed orthogonal ``dim x dim`` matrix the reference code passes its MT targets through (the Q of a QR
+    decomposition of a Gaussian matrix drawn from seed :data:`TARGET_PROJECTION_SEED`, float64, its columns'
+    signs fixed by ``R``'s diagonal).
+
+    Examples:
+        >>> q = target_projection_matrix(5)
+        >>> bool(torch.allclose(q @ q.T, torch.eye(5, dtype=q.dtype), atol=1e-12))
+        True
+    """
+    gaussian = torch.randn(dim, dim, generator=torch.Generator().manual_seed(TARGET_PROJECTION_SEED),
+                           dtype=torch.float64)
+    q, r = torch.linalg.qr(gaussian)
+    return q * torch.sign(torch.diagonal(r))
 
 
 class MotionAwareTransitionLoss(AEDLossModule):
@@ -62,6 +81,9 @@ class MotionAwareTransitionLoss(AEDLossModule):
         loss_type (str): ``"mse"`` (the paper's Eq. 7) or ``"normalized_mse"``
             (the reference code: prediction and target L2-normalised per
             feature token over ``d_z`` before the MSE).
+        target_projection (bool): pass the frozen features through a fixed orthogonal projection
+            (:func:`target_projection_matrix`) and a LayerNorm without affine, per token, before the
+            changes are taken, as the reference code does (it pairs them with ``"normalized_mse"``).
         reduction (str): ``"mean"`` over the valid samples (the formula above),
             ``"sum"``, or ``"none"`` (``[*B]``, zero for the samples left out).
 
@@ -128,6 +150,7 @@ class MotionAwareTransitionLoss(AEDLossModule):
         weight: float = 0.01,
         interval_sampler: IntervalSampler | None = None,
         loss_type: Literal["mse", "normalized_mse"] = "mse",
+        target_projection: bool = False,
         reduction: str = "mean",
     ) -> None:
         if weight < 0:
@@ -147,6 +170,8 @@ class MotionAwareTransitionLoss(AEDLossModule):
         self.weight = float(weight)
         self.interval_sampler = interval_sampler
         self.loss_type = loss_type
+        self.target_projection = bool(target_projection)
+        self._projections: dict[tuple[int, torch.device, torch.dtype], torch.Tensor] = {}
 
     def _default_out_keys(self) -> list[str]:
         return ["loss_transition", "transition_mse", "transition_valid_fraction", "transition_span_mean"]
@@ -176,6 +201,8 @@ class MotionAwareTransitionLoss(AEDLossModule):
                 "[V+1, B_z, d_z] and [H, d_a]"
             )
         features = features.detach()  # frozen encoder: no gradient
+        if self.target_projection:
+            features = self._project_targets(features)
         intervals, horizon = features.shape[1] - 1, hidden.shape[1]
         if intervals < 1 or horizon % intervals:
             raise ValueError(
@@ -190,6 +217,15 @@ class MotionAwareTransitionLoss(AEDLossModule):
         if keep is not None:
             num_frames = num_frames * keep.to(num_frames.device)
         return features, hidden, action_pad, num_frames
+
+    def _project_targets(self, features: torch.Tensor) -> torch.Tensor:
+        """``LayerNorm(h Q)`` per feature token (no affine), ``Q`` a fixed ``d_z x d_z`` orthogonal matrix
+        (:func:`target_projection_matrix`)."""
+        dim = features.shape[-1]
+        cache_key = (dim, features.device, features.dtype)
+        if cache_key not in self._projections:
+            self._projections[cache_key] = target_projection_matrix(dim).to(features.device, features.dtype)
+        return F.layer_norm(features @ self._projections[cache_key], (dim,))
 
     @staticmethod
     def _mask(tensordict: TensorDictBase, key: NestedKey, shape: tuple[int, ...], device) -> torch.Tensor:

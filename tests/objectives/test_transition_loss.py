@@ -193,6 +193,22 @@ class TestLossValue:
         r, d = int(start[0]), int(span[0])
         assert positions[0, : d * K].tolist() == list(range(r * K, (r + d) * K))
 
+    def test_the_reference_target_projection_takes_changes_of_the_normalised_projected_features(self):
+        from aed_rl.objectives.transition import target_projection_matrix
+
+        data, predictor = _make_data(), _LinearPredictor()
+        sampler = _FixedUniforms(StartSpanSampler(), 0.6, 0.3)
+        loss = MotionAwareTransitionLoss(predictor, interval_sampler=sampler, target_projection=True)
+        start, span = sampler.sample(loss.num_frames(data))
+        _, target, _ = loss.predict_change(data, start, span)
+        features = data[keys.TRANSITION_FEATURES_KEY]
+        q = target_projection_matrix(D_Z).to(features.dtype)
+        torch.testing.assert_close(q @ q.T, torch.eye(D_Z, dtype=q.dtype), atol=1e-6, rtol=0)
+        h = F.layer_norm(features @ q, (D_Z,))  # per token, no affine
+        r, d = int(start[0]), int(span[0])
+        torch.testing.assert_close(target[0], h[0, r + d] - h[0, r])
+        assert torch.equal(target_projection_matrix(D_Z), target_projection_matrix(D_Z))  # fixed, run to run
+
     def test_none_sampler_is_zero_without_calling_the_predictor(self):
         recorder = _Recorder()
         out = MotionAwareTransitionLoss(recorder, interval_sampler=NoIntervalSampler())(_make_data())
