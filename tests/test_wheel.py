@@ -59,6 +59,9 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs_outside_the_checkout(tmp_
                        "lengths=(30, 25))", cwd=work, env=env)
     out = _run(script, "train", "--config", "demo_cpu", "dataset=ds", "run_dir=run", *TINY, cwd=work, env=env)
     assert "trained 2 steps" in out and (work / "run" / "checkpoint.pt").is_file()
+    _run(python, "-c", "from aed_rl.trainers import TrainConfig, load_config; "  # the shipped profiles too
+                       "assert load_config(TrainConfig, None, ['profile=reference']).loss.time_weighting",
+         cwd=work, env=env)
     out = _run(script, "experiment", "ablation", "--report", "--no-progress", "--out", "experiments",
                cwd=work, env=env)
     assert "| Full |" in out and (work / "experiments" / "ablation" / "results.md").is_file()

@@ -3,7 +3,9 @@
 * training configs (``aed-rl train --config NAME``): ``tiny`` (seconds, tests), ``demo_cpu``
   (what ``aed-rl demo`` trains) and ``mt10_cpu`` (all of MT10 at the ``cpu`` preset);
 * experiments (``aed-rl experiment NAME``): ``experiments/NAME.toml`` (:mod:`aed_rl.experiments`);
-* online fine-tuning (``aed-rl finetune --config NAME``): ``finetune/NAME.toml`` (:mod:`aed_rl.finetuning`).
+* online fine-tuning (``aed-rl finetune --config NAME``): ``finetune/NAME.toml`` (:mod:`aed_rl.finetuning`);
+* profiles (the override ``profile=NAME`` of ``train`` and ``experiment``): ``profiles/NAME.toml``, a set of
+  training settings applied at once (``reference``: the released code's settings).
 
 They ship in the wheel as package data, so the commands find them without a source checkout.
 
@@ -22,7 +24,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["CONFIGS_DIR", "EXPERIMENTS_DIR", "FINETUNE_DIR", "find_config", "shipped"]
+__all__ = ["CONFIGS_DIR", "EXPERIMENTS_DIR", "FINETUNE_DIR", "PROFILES_DIR", "find_config", "shipped"]
 
 #: The shipped training configs.
 CONFIGS_DIR = Path(__file__).resolve().parent
@@ -30,6 +32,8 @@ CONFIGS_DIR = Path(__file__).resolve().parent
 EXPERIMENTS_DIR = CONFIGS_DIR / "experiments"
 #: The shipped fine-tuning files.
 FINETUNE_DIR = CONFIGS_DIR / "finetune"
+#: The shipped profiles (``profile=NAME``).
+PROFILES_DIR = CONFIGS_DIR / "profiles"
 
 
 def shipped(directory: Path = CONFIGS_DIR) -> list[str]:

@@ -10,7 +10,8 @@ Values are parsed as TOML literals (``3e-4``, ``true``, ``"pick-place"``,
 ``["reach", "push"]``); a bare word that is not a TOML literal is taken as a
 string, so ``tasks=["reach"]`` and ``preset=cpu`` both work. Every value is
 coerced to the field's declared type, and an unknown key is an error that lists
-the valid ones.
+the valid ones. ``profile=NAME`` merges a shipped profile (``aed_rl/configs/profiles/NAME.toml``, e.g.
+``reference``) at its place among the overrides: the ones after it win.
 """
 from __future__ import annotations
 
@@ -22,10 +23,14 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
+from aed_rl.configs import PROFILES_DIR, find_config
+
 __all__ = ["load_config", "apply_overrides", "config_to_dict", "config_from_dict", "config_differences",
            "flat_config", "config_to_toml"]
 
 C = TypeVar("C")
+#: The override that merges a shipped profile.
+PROFILE_KEY = "profile"
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
@@ -231,6 +236,9 @@ def apply_overrides(cfg: C, overrides: Sequence[str]) -> C:
         key, sep, text = item.partition("=")
         if not sep or not key:
             raise ValueError(f"override {item!r} must look like section.field=value")
+        if key.strip() == PROFILE_KEY:  # a shipped set of settings, merged here: later overrides win
+            values = _deep_merge(values, _read_toml(find_config(text.strip(), PROFILES_DIR, what="profile")))
+            continue
         *path, leaf = key.strip().split(".")
         node = values
         for part in path:
@@ -247,16 +255,18 @@ def load_config(cls: type[C], path: str | Path | None = None, overrides: Sequenc
     ``overrides``."""
     cfg = cls() if base is None else base
     if path is not None:
-        path = Path(path)
-        try:
-            values = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"config file {path} not found") from None
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"{path}: not valid TOML ({err})") from err
-        merged = _deep_merge(config_to_dict(cfg), values)
+        merged = _deep_merge(config_to_dict(cfg), _read_toml(Path(path)))
         cfg = _build(cls, merged, "")
     return apply_overrides(cfg, overrides)
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"config file {path} not found") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML ({err})") from err
 
 
 def _deep_merge(base: dict, update: dict) -> dict:

@@ -1,3 +1,4 @@
+import math
 from dataclasses import dataclass, field
 
 import pytest
@@ -64,3 +65,31 @@ def test_toml_file_then_overrides(tmp_path):
         load_config(_Train, path)
     with pytest.raises(FileNotFoundError, match="nope.toml"):
         load_config(_Train, tmp_path / "nope.toml")
+
+
+def test_the_reference_profile_sets_the_released_codes_settings_and_later_overrides_win():
+    from aed_rl.trainers import TrainConfig, load_config
+
+    cfg = load_config(TrainConfig, None, ["loss.transition_weight=0.5", "profile=reference", "loss.video_weight=2"])
+    loss = cfg.loss
+    assert (loss.time_weighting, loss.time_weight_subtract_minimum, loss.transition_loss) == (True, True, "normalized_mse")
+    assert (loss.transition_target_projection, loss.interval_sampler) == (True, "start_span_from_current")
+    assert loss.transition_weight == 0.003 and loss.video_weight == 2  # the profile over the earlier override
+    assert cfg.model == {"action_encoding": "tokens_projected", "transition_inputs": "reference"}
+    assert load_config(TrainConfig, None, ["profile=reference", "loss.transition_weight=0.01"]).loss.transition_weight == 0.01
+    with pytest.raises(ValueError, match=r"unknown profile 'nope'; available: \['reference'\]"):
+        load_config(TrainConfig, None, ["profile=nope"])
+
+
+@pytest.mark.slow
+def test_a_run_under_the_reference_profile_trains_resumes_and_deploys(tmp_path, tiny_dataset, tiny_config):
+    from aed_rl.trainers import load_checkpoint, load_policy, train
+
+    result = train(tiny_config("profile=reference", "optim.steps=4", "checkpoint_every=2"))
+    assert result.steps == 4 and all(map(math.isfinite, result.losses))
+    saved = load_checkpoint(result.checkpoint)
+    assert "transition_predictor.action_positions" in saved["model"] and saved["config"]["loss"]["time_weighting"]
+    policy = load_policy(result.checkpoint)
+    assert policy.model.action_encoding == "tokens_projected"
+    longer = train(tiny_config("profile=reference", "optim.steps=6", "checkpoint_every=2"), resume=True)
+    assert longer.steps == 6
