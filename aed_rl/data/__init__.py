@@ -1,4 +1,5 @@
-"""On-disk demonstration datasets, training windows and normalisation statistics."""
+"""On-disk demonstration datasets, training windows, chunk transitions and normalisation statistics."""
+from aed_rl.data.chunk_transitions import ChunkTransitionSampler, chunk_transitions, success_reward
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.data.history_dropout import HistoryDropout
 from aed_rl.data.lerobot import from_lerobot, to_lerobot
@@ -8,6 +9,7 @@ from aed_rl.data.synthetic import write_synthetic_dataset
 from aed_rl.data.windows import WINDOW_SPANS, WindowFeature, WindowSampler, WindowTransform
 
 __all__ = [
+    "ChunkTransitionSampler",
     "DatasetManifest",
     "DatasetWriter",
     "DemonstrationDataset",
@@ -20,8 +22,10 @@ __all__ = [
     "WindowFeature",
     "WindowSampler",
     "WindowTransform",
+    "chunk_transitions",
     "from_lerobot",
     "step_schema",
+    "success_reward",
     "to_lerobot",
     "write_synthetic_dataset",
 ]
