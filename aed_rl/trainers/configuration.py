@@ -19,7 +19,7 @@ Examples:
     >>> TrainConfig(preset="tiny", model={"depth": 3})
     Traceback (most recent call last):
         ...
-    ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix', 'state_conditioning']
+    ValueError: TrainConfig.model: unknown key(s) ['depth']; valid: ModelConfig fields and ['action_encoding', 'injection', 'memory_source', 'prefix', 'state_conditioning', 'transition_inputs']
     >>> TrainConfig(policy="bc")
     Traceback (most recent call last):
         ...
