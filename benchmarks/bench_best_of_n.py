@@ -60,7 +60,8 @@ def main() -> None:
         for n, ts in times.items():
             q1, median, q3 = _quartiles([1e3 * t for t in ts])
             r1, ratio, r3 = _quartiles([t / b for t, b in zip(ts, base)])
-            print(f"| {batch} | {n} | {median:.1f} [{q1:.1f}, {q3:.1f}] | {ratio:.2f} [{r1:.2f}, {r3:.2f}] |", flush=True)
+            print(f"| {batch} | {n} | {median:.1f} [{q1:.1f}, {q3:.1f}] | {ratio:.2f} [{r1:.2f}, {r3:.2f}] |",
+                  flush=True)
 
 
 if __name__ == "__main__":

@@ -100,8 +100,8 @@ def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, t
     discount = gamma ** length.double()
     if terminal:
         discount[-1] = 0.0
-    return ChunkTransitions(start=start, length=length, reward=returns.to(reward.dtype), discount=discount.to(reward.dtype),
-                            next_start=start + length)
+    return ChunkTransitions(start=start, length=length, reward=returns.to(reward.dtype),
+                            discount=discount.to(reward.dtype), next_start=start + length)
 
 
 class ChunkTransitionSampler:

@@ -270,7 +270,8 @@ class JointLayer(nn.Module):
     def forward(self, xs: Sequence[torch.Tensor], streams: Sequence[tuple[str, Stream]], mask: torch.Tensor,
                 contexts: dict[str, torch.Tensor | tuple[torch.Tensor, torch.Tensor]], *,
                 injected: torch.Tensor | None = None,
-                past: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
+                past: tuple[torch.Tensor, torch.Tensor] | None = None,
+                ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
         """The streams' tokens through this depth.
 
         Args:

@@ -94,8 +94,8 @@ class InferenceCache:
         def rep(t):
             return t.repeat_interleave(n, dim=0) if torch.is_tensor(t) else t
 
-        kv = KVCache(keys=[rep(k) for k in self.kv.keys], values=[rep(v) for v in self.kv.values], groups=self.kv.groups,
-                     action_context=[(rep(k), rep(v)) for k, v in self.kv.action_context])
+        kv = KVCache(keys=[rep(k) for k in self.kv.keys], values=[rep(v) for v in self.kv.values],
+                     groups=self.kv.groups, action_context=[(rep(k), rep(v)) for k, v in self.kv.action_context])
         prefix = self.pending_prefix
         if prefix is not None:
             prefix = Stream(rep(prefix.x), prefix.segments, [rep(m) for m in prefix.mods])

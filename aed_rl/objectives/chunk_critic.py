@@ -102,12 +102,13 @@ class ChunkCriticLoss(AEDLossModule):
         target = reward + discount * next_v
         q_loss = torch.where(valid, (q - target[:, None]).square().sum(-1), 0.0)
         n = valid.sum().clamp_min(1)
+        td_error = (q - target[:, None]).abs()
         return TensorDict({
             "loss_value": self._reduced(value_loss, valid, tensordict),
             "loss_q": self._reduced(q_loss, valid, tensordict),
             "q_mean": (torch.where(valid[:, None], q, 0.0).sum() / (n * q.shape[-1])).detach(),
             "value_mean": (torch.where(valid, v, 0.0).sum() / n).detach(),
-            "td_error": (torch.where(valid[:, None], (q - target[:, None]).abs(), 0.0).sum() / (n * q.shape[-1])).detach(),
+            "td_error": (torch.where(valid[:, None], td_error, 0.0).sum() / (n * q.shape[-1])).detach(),
         }, batch_size=[])
 
     def _reduced(self, loss: torch.Tensor, valid: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
