@@ -108,6 +108,9 @@ EPISODE_ID_KEY = "episode_id"
 STEP_KEY = "step"
 #: Whether the task is solved at this step ``bool [*B]``.
 SUCCESS_KEY = "success"
+#: The env's reward for the action taken at this step, ``float [*B]`` (a dataset's row ``t``: TorchRL's
+#: ``("next", "reward")`` of step ``t``; Meta-World's dense shaped reward).
+REWARD_KEY = "reward"
 #: Precomputed instruction embedding ``float [*B, T_c, d_c]`` (text tokens).
 INSTRUCTION_EMBEDDING_KEY = ("observation", "instruction_embedding")
 #: Frozen video latents of the current frame ``float [*B, R, c_z]`` (what the baselines see of the image).

@@ -35,7 +35,7 @@ from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_
 from aed_rl.collectors.workers import worker_pool
 from aed_rl.data import DatasetManifest, DatasetWriter, step_schema
 from aed_rl.files import exclusive_directory, require_free_space
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["collect_demonstrations", "CollectConfig", "CollectionReport", "POST_SUCCESS_STEPS"]
 
@@ -70,7 +70,7 @@ class CollectConfig:
     seed: int = 0
     workers: int | None = None
 
-_ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
+_ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, REWARD_KEY)
 #: Below this many episodes in all, ``workers=None`` collects in this process.
 _MIN_EPISODES_FOR_WORKERS = 20
 
@@ -178,6 +178,7 @@ def _run_job(job: _Job) -> list[tuple[int, dict[str, np.ndarray] | None]]:
         ok = bool(rollout.get(("next", SUCCESS_KEY)).any())
         if job.action_noise:
             rollout.set(ACTION_KEY, rollout.get(_CLEAN_ACTION_KEY))
+        rollout.set(REWARD_KEY, rollout.get(("next", "reward")).reshape(-1))
         rows = {str(key): rollout.get(key).numpy() for key in _ROW_KEYS} if ok else None
         out.append((rollout.shape[0], rows))
     return out
@@ -306,7 +307,7 @@ def _collect(tasks: list[str], dims: list[dict], episodes_per_task: int, path: P
     writer = DatasetWriter(path, tasks=tasks, instructions=[d["instruction"] for d in dims],
                            cameras=dims[0]["cameras"], image_size=image_size, action_dim=dims[0]["action_dim"],
                            state_dim=dims[0]["state_dim"], arm_mask=arm_mask(tasks[0], dims[0]["action_dim"]),
-                           capacity=capacity)
+                           capacity=capacity, rewards=True)
     # The step files are memory-mapped sparse files: on a full disk a write into them kills the
     # process with SIGBUS, without a message. Refuse up front instead.
     storage_bytes = capacity * _row_bytes(writer.manifest)

@@ -1,5 +1,12 @@
 """On-disk demonstration datasets, training windows, chunk transitions and normalisation statistics."""
-from aed_rl.data.chunk_transitions import ChunkTransitionSampler, chunk_transitions, success_reward
+from aed_rl.data.chunk_transitions import (
+    REWARDS,
+    ChunkTransitionSampler,
+    check_reward,
+    chunk_transitions,
+    success_reward,
+    transition_buffer,
+)
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.data.history_dropout import HistoryDropout
 from aed_rl.data.lerobot import from_lerobot, to_lerobot
@@ -22,10 +29,13 @@ __all__ = [
     "WindowFeature",
     "WindowSampler",
     "WindowTransform",
+    "REWARDS",
+    "check_reward",
     "chunk_transitions",
     "from_lerobot",
     "step_schema",
     "success_reward",
     "to_lerobot",
+    "transition_buffer",
     "write_synthetic_dataset",
 ]

@@ -6,17 +6,20 @@ the chunk ``a_{kn : kn+L}`` runs (``L = n``, fewer at the episode's end) and ear
 where the episode terminated within the chunk. An episode cut by the step limit is not terminal: its last
 chunk bootstraps from the observation after the last step.
 
-Rewards are Meta-World's dense shaped reward, or the sparse success reward (:func:`success_reward`): 1 at the
-first step that solves the task, which ends the episode there. :class:`ChunkTransitionSampler` gathers a
-dataset's transitions under the success reward (the datasets keep the success flag of every step, not the
-shaped reward) as the batches a chunk critic trains on.
+Rewards are the env's dense reward (Meta-World's shaped reward, kept per step by datasets with
+``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 at the first step that solves
+the task. Under both, the first success ends the episode there (evaluation and rollouts stop at it; the
+demonstrations' steps recorded after it are left out). :class:`ChunkTransitionSampler` gathers a dataset's
+transitions as the batches a chunk critic trains on.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs.transforms import Transform
 
 from aed_rl.data.dataset import DemonstrationDataset
 from aed_rl.data.normalization import MinMaxNormalizer
@@ -26,15 +29,19 @@ from aed_rl.keys import (
     CHUNK_DISCOUNT_KEY,
     CURRENT_LATENT_KEY,
     INSTRUCTION_EMBEDDING_KEY,
+    REWARD_KEY,
     STATE_KEY,
     SUCCESS_KEY,
     TASK_ID_KEY,
 )
 
-__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "chunk_transitions", "success_reward", "REWARDS"]
+__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "check_reward", "chunk_transitions", "success_reward",
+           "transition_buffer", "REWARDS", "TRANSITION_INDEX_KEY"]
 
 #: The rewards a critic can learn from: Meta-World's shaped reward, or 1 at the first success.
 REWARDS = ("dense", "success")
+#: What a :func:`transition_buffer` stores: the index of each transition of its sampler ``long [*B]``.
+TRANSITION_INDEX_KEY = "transition"
 
 
 @dataclass
@@ -104,8 +111,17 @@ def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, t
                             discount=discount.to(reward.dtype), next_start=start + length)
 
 
+def check_reward(dataset: DemonstrationDataset, reward: str) -> None:
+    """Raise ``ValueError`` unless ``dataset`` holds what ``reward`` (one of :data:`REWARDS`) reads."""
+    if reward not in REWARDS:
+        raise ValueError(f"reward={reward!r}; expected one of {REWARDS}")
+    if reward == "dense" and not dataset.manifest.rewards:
+        raise ValueError(f"{dataset.path} holds no per-step rewards ({REWARD_KEY!r}; written before aed_rl recorded "
+                         "them): use reward='success', or collect the data again")
+
+
 class ChunkTransitionSampler:
-    """Every chunk transition of ``dataset``'s episodes under the success reward, gathered into batches.
+    """Every chunk transition of ``dataset``'s episodes under ``reward``, gathered into batches.
 
     Transition ``i`` starts at dataset row ``rows[i]``; a batch (``sampler(index)``, ``index: long [B]``) holds
     what :class:`~aed_rl.objectives.ChunkCriticLoss` reads: ``CURRENT_LATENT_KEY`` ``[B, R, c_z]``, the
@@ -127,24 +143,30 @@ class ChunkTransitionSampler:
     Keyword Args:
         chunk_steps: ``n``, the actions the policy executes per chunk.
         gamma: the per-step discount.
+        reward: one of :data:`REWARDS`.
         normalizer: the actions' statistics (default the dataset's).
 
     Raises:
-        ValueError: ``latents`` not one per row; no transition (every episode too short to bootstrap).
+        ValueError: ``latents`` not one per row; ``reward="dense"`` on a dataset without rewards; no
+            transition (every episode too short to bootstrap).
     """
 
     def __init__(self, dataset: DemonstrationDataset, latents: torch.Tensor, instructions: torch.Tensor,
-                 states: MinMaxNormalizer, *, chunk_steps: int, gamma: float,
+                 states: MinMaxNormalizer, *, chunk_steps: int, gamma: float, reward: str = "success",
                  normalizer: MinMaxNormalizer | None = None) -> None:
         if latents.ndim != 3 or len(latents) != len(dataset):
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
+        check_reward(dataset, reward)
         success = dataset.steps.get(SUCCESS_KEY)
+        dense = dataset.steps.get(REWARD_KEY) if reward == "dense" else None
         rows, next_rows, rewards, discounts = [], [], [], []
         for ep in dataset.manifest.episodes:
             start, length = ep["start"], ep["length"]
-            reward, steps, terminal = success_reward(success[start:start + length])
-            t = chunk_transitions(reward, chunk_steps, gamma, terminal=terminal)
+            earned, steps, terminal = success_reward(success[start:start + length])
+            if dense is not None:
+                earned = dense[start:start + steps].float()
+            t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal)
             keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
             rows.append(start + t.start[keep])
             next_rows.append(start + t.next_start[keep].clamp(max=steps - 1))
@@ -183,3 +205,25 @@ class ChunkTransitionSampler:
             CHUNK_DISCOUNT_KEY: self.discount[index],
             "next": TensorDict({**self._observation(next_rows), "reward": self.reward[index]}, batch_size=[batch]),
         }, batch_size=[batch])
+
+
+class _TransitionTransform(Transform):
+    """Replay-buffer transform: sampled :data:`TRANSITION_INDEX_KEY` -> the :class:`ChunkTransitionSampler` batch."""
+
+    def __init__(self, sampler: ChunkTransitionSampler) -> None:
+        super().__init__(in_keys=[TRANSITION_INDEX_KEY], out_keys=[])
+        self.sampler = sampler
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.sampler(tensordict.get(TRANSITION_INDEX_KEY).reshape(-1)).reshape(tensordict.shape)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self.forward(next_tensordict)
+
+
+def transition_buffer(sampler: ChunkTransitionSampler, batch_size: int) -> TensorDictReplayBuffer:
+    """A TorchRL replay buffer over ``sampler``'s transitions, uniformly, ``batch_size`` a batch (mix several
+    with ``ReplayBufferEnsemble``, as :func:`~aed_rl.finetuning.mixed_buffer` does)."""
+    index = TensorDict({TRANSITION_INDEX_KEY: torch.arange(len(sampler))}, batch_size=[len(sampler)])
+    return TensorDictReplayBuffer(storage=TensorStorage(index), sampler=RandomSampler(), batch_size=batch_size,
+                                  transform=_TransitionTransform(sampler))

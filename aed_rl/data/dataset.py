@@ -27,7 +27,8 @@ A dataset of a learner's rollouts labelled by the scripted expert (``manifest.la
 also holds, per step: ``EXPERT_CHUNK_KEY`` ``float32 (H, d_f)`` (the expert's next ``H`` actions from that
 state, zeros where not valid), ``EXPERT_CHUNK_VALID_KEY`` ``bool (H,)`` (all False on an unlabelled step)
 and ``EXPERT_ACTED_KEY`` ``bool ()`` (the executed ``ACTION_KEY`` came from the expert). ``ACTION_KEY`` is
-always what was executed: the history the policy saw.
+always what was executed: the history the policy saw. A dataset with ``manifest.rewards`` holds
+``REWARD_KEY`` ``float32 ()`` too: the env's reward for the action taken at ``t``.
 
 No pickle anywhere: tensordict's memmap format is JSON metadata + raw arrays.
 """
@@ -52,6 +53,7 @@ from aed_rl.keys import (
     EXPERT_CHUNK_KEY,
     EXPERT_CHUNK_VALID_KEY,
     IMAGE_KEY,
+    REWARD_KEY,
     STATE_KEY,
     STEP_KEY,
     SUCCESS_KEY,
@@ -60,9 +62,8 @@ from aed_rl.keys import (
 
 __all__ = ["DatasetWriter", "DemonstrationDataset", "step_schema"]
 
-#: What an episode handed to :meth:`DatasetWriter.add_episode` must hold (and, with labels, ``LABEL_KEYS``).
-EPISODE_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY)
-LABEL_KEYS = (EXPERT_CHUNK_KEY, EXPERT_CHUNK_VALID_KEY, EXPERT_ACTED_KEY)
+#: The per-step keys :meth:`DatasetWriter.add_episode` fills in; an episode brings every other key of the schema.
+FILLED_KEYS = (EPISODE_ID_KEY, TASK_ID_KEY, STEP_KEY)
 
 
 def step_schema(manifest: DatasetManifest) -> dict:
@@ -83,6 +84,8 @@ def step_schema(manifest: DatasetManifest) -> dict:
             EXPERT_CHUNK_VALID_KEY: (torch.bool, (manifest.label_horizon,)),
             EXPERT_ACTED_KEY: (torch.bool, scalar),
         })
+    if manifest.rewards:
+        schema[REWARD_KEY] = (torch.float32, scalar)
     return schema
 
 
@@ -103,7 +106,8 @@ class DatasetWriter:
         arm_mask: see :class:`~aed_rl.data.manifest.DatasetManifest`.
         capacity: the most rows the dataset may get.
         scale_floor: floor on ``max - min`` of the action scaling.
-        label_horizon: ``H`` of the expert chunk labels every episode brings (``LABEL_KEYS``); 0: none.
+        label_horizon: ``H`` of the expert chunk labels every episode brings; 0: none.
+        rewards: every episode brings ``REWARD_KEY`` ``[T]``, the env's reward of each step's action.
 
     Examples:
         >>> import tempfile, torch
@@ -137,6 +141,7 @@ class DatasetWriter:
         capacity: int,
         scale_floor: float = DEFAULT_SCALE_FLOOR,
         label_horizon: int = 0,
+        rewards: bool = False,
     ) -> None:
         self.path = Path(path)
         if (self.path / MANIFEST_NAME).exists():
@@ -151,6 +156,7 @@ class DatasetWriter:
             action_dim=action_dim, state_dim=state_dim, arm_mask=[bool(m) for m in arm_mask],
             action_min=[0.0] * action_dim, action_max=[0.0] * action_dim, action_scale_floor=scale_floor,
             episodes=[], num_steps=0, label_horizon=label_horizon,
+            rewards=rewards,
         )
         self.manifest.validate("DatasetWriter")
         self.path.mkdir(parents=True, exist_ok=True)
@@ -165,7 +171,8 @@ class DatasetWriter:
 
         Args:
             episode: a ``[T]`` TensorDict with ``IMAGE_KEY``, ``STATE_KEY``,
-                ``ACTION_KEY`` and ``SUCCESS_KEY`` (and the ``LABEL_KEYS`` when ``label_horizon``;
+                ``ACTION_KEY`` and ``SUCCESS_KEY`` (and the expert's labels when ``label_horizon``,
+                ``REWARD_KEY`` with ``rewards``;
                 shapes and dtypes as in the module docstring; the ids are filled in here).
             task_id: index into ``tasks``.
 
@@ -181,7 +188,7 @@ class DatasetWriter:
         if n + T > self.capacity:
             raise ValueError(f"DatasetWriter.add_episode: {n} + {T} rows exceed capacity={self.capacity}")
         rows = TensorDict(batch_size=[T])
-        for key in EPISODE_KEYS + (LABEL_KEYS if self.manifest.label_horizon else ()):
+        for key in (key for key in self._schema if key not in FILLED_KEYS):
             dtype, shape = self._schema[key]
             value = episode.get(key, None)
             if value is None or tuple(value.shape[1:]) != tuple(shape):

@@ -48,6 +48,8 @@ class DatasetManifest:
         label_horizon: ``H`` of the expert chunk labels each step stores (``EXPERT_CHUNK_KEY``
             ``(H, d_f)``, ``EXPERT_CHUNK_VALID_KEY`` ``(H,)``, ``EXPERT_ACTED_KEY`` ``()``): a learner's
             rollouts labelled by the scripted expert (interactive imitation); 0: demonstrations, no labels.
+        rewards: each step stores the env's reward for its action (``REWARD_KEY`` ``float32 ()``);
+            False in datasets written before aed_rl recorded it.
         format: always :data:`FORMAT_NAME`.
         format_version: :data:`FORMAT_VERSION`.
     """
@@ -68,6 +70,7 @@ class DatasetManifest:
     storage: str = "steps"
     step_hashes: dict[str, str] = field(default_factory=dict)
     label_horizon: int = 0
+    rewards: bool = False
     format: str = FORMAT_NAME
     format_version: int = FORMAT_VERSION
 

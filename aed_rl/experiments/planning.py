@@ -37,8 +37,8 @@ class PlannedRun:
 
     def finetune_dir(self, name: str) -> Path:
         """Where the shipped fine-tuning ``name`` of this run goes, keyed by its overrides (but those of
-        :data:`~aed_rl.finetuning.rounds.RUNTIME_SETTINGS`, which change no result)."""
-        from aed_rl.finetuning.rounds import RUNTIME_SETTINGS
+        :data:`~aed_rl.finetuning.round_steps.RUNTIME_SETTINGS`, which change no result)."""
+        from aed_rl.finetuning.round_steps import RUNTIME_SETTINGS
 
         keyed = [o for o in self.finetune_overrides if o.split("=", 1)[0].strip() not in RUNTIME_SETTINGS]
         return Path(self.cfg.run_dir) / f"finetune-{name}{f'-{fingerprint(keyed)}' if keyed else ''}"

@@ -8,14 +8,17 @@ from dataclasses import dataclass, field
 
 from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
 from aed_rl.collectors.expert_gate import GATE_MODES
+from aed_rl.data import REWARDS
 from aed_rl.devices import check_device_name
 from aed_rl.trainers.checks import fraction, non_negative, positive
 
-__all__ = ["FinetuneConfig", "GateConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig", "METHODS"]
+__all__ = ["CriticConfig", "FinetuneConfig", "GateConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig",
+           "METHODS"]
 
 #: ``"dagger"``: roll the learner out, label with the expert, aggregate, retrain. ``"demos"``: the control,
-#: the same expert env steps spent on fresh demonstrations instead (plain BC on more demos).
-METHODS = ("dagger", "demos")
+#: the same expert env steps spent on fresh demonstrations instead (plain BC on more demos). ``"critic"``:
+#: from reward alone, a chunk critic choosing the best of N sampled chunks, distilled back into the policy.
+METHODS = ("dagger", "demos", "critic")
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,57 @@ class RoundEvalConfig:
 
 
 @dataclass(frozen=True)
+class CriticConfig:
+    """``method="critic"``: the chunk critic, how it acts, and when the policy is distilled.
+
+    Attributes:
+        reward: one of :data:`~aed_rl.data.REWARDS` (``"dense"`` needs datasets that keep rewards).
+        gamma: the per-step discount (a chunk of ``n`` actions bootstraps with ``gamma^n``).
+        expectile: IQL's value expectile.
+        ensemble, hidden: the critic's members and their width.
+        steps: critic optimiser steps per round (round 0: on the demonstrations alone), from the previous
+            round's critic. lr, batch_size: its AdamW and batches. tau: the target critic's soft update.
+        online_fraction: share of each critic batch drawn from the rollouts (rounds >= 1).
+        n: chunks sampled per replan by the best-of-N rollouts and evaluations. temperature: the rollouts'
+            softmax over the critic's scores (0: the best; evaluation always takes the best).
+        distill_every: train the policy on its own rollouts (PA-RL) after every this many rounds (0: never;
+            the weights then stay the starting checkpoint's).
+        checkpoint: start from this critic (``critic.pt`` of another run over the same observation layout)
+            instead of training round 0's.
+        checkpoint_every: critic steps between its checkpoints (resume within a round).
+    """
+
+    reward: str = "success"
+    gamma: float = 0.99
+    expectile: float = 0.7
+    ensemble: int = 2
+    hidden: int = 256
+    steps: int = 2000
+    lr: float = 3e-4
+    batch_size: int = 256
+    tau: float = 0.005
+    online_fraction: float = 0.5
+    n: int = 16
+    temperature: float = 0.0
+    distill_every: int = 1
+    checkpoint: str = ""
+    checkpoint_every: int = 500
+
+    def __post_init__(self) -> None:
+        if self.reward not in REWARDS:
+            raise ValueError(f"CriticConfig: reward={self.reward!r}; expected one of {REWARDS}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"CriticConfig: gamma={self.gamma} must lie in (0, 1]")
+        if not 0 < self.expectile < 1:
+            raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
+        positive("CriticConfig", ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
+                 batch_size=self.batch_size, tau=self.tau, n=self.n)
+        fraction("CriticConfig", online_fraction=self.online_fraction, tau=self.tau)
+        non_negative("CriticConfig", temperature=self.temperature, distill_every=self.distill_every,
+                     checkpoint_every=self.checkpoint_every)
+
+
+@dataclass(frozen=True)
 class FinetuneConfig:
     """Online fine-tuning of a trained checkpoint, in rounds.
 
@@ -135,6 +189,7 @@ class FinetuneConfig:
         budget_from: ``method="demos"``: a finished ``"dagger"`` out dir whose expert env steps, per round and
             task, the fresh demonstrations spend.
         rounds: rounds of roll out (or collect), train, evaluate.
+        critic: ``method="critic"``'s critic, acting and distillation.
         tasks: the tasks (default: the checkpoint's training tasks).
         label_horizon: ``H`` of the expert labels (0: the model's horizon).
         final_rollouts: after the last round, roll the final policy out once more (labelled, not trained
@@ -157,6 +212,7 @@ class FinetuneConfig:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     train: RoundTrainConfig = field(default_factory=RoundTrainConfig)
     eval: RoundEvalConfig = field(default_factory=RoundEvalConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
     threads: int = 1
     progress: bool = True
     device: str = "auto"

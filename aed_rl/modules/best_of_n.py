@@ -77,7 +77,7 @@ class BestOfNPlanner(nn.Module):
         if self.n == 1:
             self.last_scores, self.last_choice = None, None
             return self.sampler.sample(tensordict)
-        candidates = self.sampler.sample_many(tensordict, self.n)  # [B, n, H, d_f]
+        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)  # [B, n, H, d_f], as executed
         values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)  # [B, n, E]
         scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
         if self.temperature > 0 and not deterministic_sampling():

@@ -41,7 +41,8 @@ class ChunkCriticLoss(AEDLossModule):
     Reads (keys: :class:`ChunkCriticLoss._AcceptedKeys`) the observation the critic reads, at ``o`` and under
     ``"next"`` at ``o'``, the executed chunk ``[*B, n, d_f]``, the return ``("next", "reward")`` ``[*B]`` (or
     ``[*B, 1]``) and the bootstrap factor ``CHUNK_DISCOUNT_KEY`` ``[*B]``. Writes ``loss_value``,
-    ``loss_q`` and the metrics ``q_mean``, ``value_mean``, ``td_error``.
+    ``loss_q`` and the metrics ``q_mean`` (``q_min``, ``q_max``: the batch's extremes), ``value_mean``,
+    ``td_error``.
     """
 
     @dataclass
@@ -69,7 +70,7 @@ class ChunkCriticLoss(AEDLossModule):
         self.expectile = float(expectile)
 
     def _default_out_keys(self) -> list[str]:
-        return ["loss_value", "loss_q", "q_mean", "value_mean", "td_error"]
+        return ["loss_value", "loss_q", "q_mean", "q_min", "q_max", "value_mean", "td_error"]
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -107,6 +108,8 @@ class ChunkCriticLoss(AEDLossModule):
             "loss_value": self._reduced(value_loss, valid, tensordict),
             "loss_q": self._reduced(q_loss, valid, tensordict),
             "q_mean": (torch.where(valid[:, None], q, 0.0).sum() / (n * q.shape[-1])).detach(),
+            "q_min": torch.where(valid[:, None], q, torch.inf).min().detach(),
+            "q_max": torch.where(valid[:, None], q, -torch.inf).max().detach(),
             "value_mean": (torch.where(valid, v, 0.0).sum() / n).detach(),
             "td_error": (torch.where(valid[:, None], td_error, 0.0).sum() / (n * q.shape[-1])).detach(),
         }, batch_size=[])

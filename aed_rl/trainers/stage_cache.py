@@ -49,8 +49,9 @@ def dataset_fingerprint(dataset: DemonstrationDataset, memo: str | os.PathLike |
         ValueError: naming the step file whose content changed after collection.
     """
     manifest = dataclasses.asdict(dataset.manifest)
-    if not manifest["label_horizon"]:  # a field added later: datasets without labels keep their fingerprint
-        del manifest["label_horizon"]
+    for name in ("label_horizon", "rewards"):  # fields added later: datasets without them keep their fingerprint
+        if not manifest[name]:
+            del manifest[name]
     return fingerprint(manifest, dataset.content_hashes(memo))
 
 

@@ -47,22 +47,23 @@ def test_bad_settings_are_refused(args, message):
         chunk_transitions(*args, terminal=False)
 
 
-def _dataset(tmp_path, lengths, solved):
+def _dataset(tmp_path, lengths, solved, rewards=False):
     """Episodes of ``lengths`` steps; a solved one succeeds from its second-to-last step on (as the synthetic
-    datasets do), an unsolved one never."""
+    datasets do), an unsolved one never; ``rewards``: row ``r`` earns ``r``."""
     from tensordict import TensorDict
 
     from aed_rl.data import DatasetWriter, DemonstrationDataset
-    from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+    from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
     writer = DatasetWriter(tmp_path / "ds", tasks=["a", "b"], instructions=["Do a.", "Do b."], cameras=["c"],
-                           image_size=4, action_dim=2, state_dim=3, arm_mask=[True, False], capacity=sum(lengths))
+                           image_size=4, action_dim=2, state_dim=3, arm_mask=[True, False], capacity=sum(lengths),
+                           rewards=rewards)
     row = 0
     for e, (T, ok) in enumerate(zip(lengths, solved)):
         rows = torch.arange(row, row + T, dtype=torch.float32)
         writer.add_episode(TensorDict({
             IMAGE_KEY: torch.zeros(T, 3, 4, 4, dtype=torch.uint8), STATE_KEY: rows[:, None].expand(T, 3).clone(),
-            ACTION_KEY: torch.stack([rows / 100, -rows / 100], -1),
+            ACTION_KEY: torch.stack([rows / 100, -rows / 100], -1), REWARD_KEY: rows,
             SUCCESS_KEY: (torch.arange(T) >= T - 2) & ok}, batch_size=[T]), task_id=e % 2)
         row += T
     writer.close()
@@ -99,6 +100,30 @@ def test_a_datasets_transitions_gather_the_critics_batches(tmp_path):
     torch.testing.assert_close(batch[CHUNK_DISCOUNT_KEY], torch.tensor([0.0, 0.0, 0.0625]))
     with pytest.raises(ValueError, match=r"latents: expected \[28, R, c_z\]"):
         ChunkTransitionSampler(ds, latents[:5], instructions, states, chunk_steps=4, gamma=0.5)
+
+
+def test_the_dense_reward_sums_the_stored_rewards_up_to_the_first_success(tmp_path):
+    """Episode 0 (rows 0-11, solved at step 10), episode 1 (12-17, unsolved): row r earns r; 4 actions a chunk,
+    gamma 0.5. The solved episode's steps after its success are not in its return."""
+    from aed_rl.data import MinMaxNormalizer, check_reward, transition_buffer
+    from aed_rl.data.chunk_transitions import ChunkTransitionSampler
+
+    ds = _dataset(tmp_path, (12, 6), (True, False), rewards=True)
+    args = (ds, torch.zeros(len(ds), 2, 3), torch.zeros(2, 1, 2), MinMaxNormalizer(torch.zeros(3), torch.ones(3)))
+    sampler = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, reward="dense")
+    assert sampler.rows.tolist() == [0, 4, 8, 12] and sampler.next_rows.tolist() == [4, 8, 10, 16]
+    expected = [0 + 0.5 + 0.5 + 0.375, 4 + 2.5 + 1.5 + 0.875, 8 + 4.5 + 2.5, 12 + 6.5 + 3.5 + 1.875]
+    torch.testing.assert_close(sampler.reward, torch.tensor(expected))
+    torch.testing.assert_close(sampler.discount, torch.tensor([0.0625, 0.0625, 0.0, 0.0625]))
+    buffer = transition_buffer(sampler, 5)  # a TorchRL buffer of the transitions, batches through the sampler
+    batch = buffer.sample()
+    assert batch.batch_size == (5,) and set(batch["next", "reward"].tolist()) <= set(expected)
+    without = _dataset(tmp_path / "old", (12,), (True,))
+    with pytest.raises(ValueError, match="holds no per-step rewards"):
+        check_reward(without, "dense")
+    check_reward(without, "success")
+    with pytest.raises(ValueError, match="reward='shaped'"):
+        ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, reward="shaped")
 
 
 def test_the_critics_loss_reads_the_samplers_batches(tmp_path):

@@ -59,8 +59,8 @@ def test_best_of_n_executes_the_candidate_the_critic_scores_highest(make_model, 
     planner = BestOfNPlanner(sampler, critic, n=6)
     torch.manual_seed(7)
     chosen = planner.sample(td)
-    torch.manual_seed(7)  # the same noises: the same candidates
-    candidates = sampler.sample_many(td, 6)
+    torch.manual_seed(7)  # the same noises: the same candidates, scored as executed (clamped to [-1, 1])
+    candidates = sampler.sample_many(td, 6).clamp(-1.0, 1.0)
     norms = candidates.flatten(2).norm(dim=-1)
     assert torch.equal(planner.last_choice, norms.argmin(-1))  # the smallest chunk: the highest -||a||
     torch.testing.assert_close(chosen, candidates[torch.arange(3), norms.argmin(-1)])

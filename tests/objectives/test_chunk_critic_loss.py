@@ -54,7 +54,9 @@ def test_the_losses_fit_the_chains_values(expectile):
     torch.testing.assert_close(q[1:], torch.tensor([[1.0, 1.0], [0.0, 0.0]]), atol=0.05, rtol=0)
     assert abs(v[1] - expectile) < 0.05 and abs(v[2] - expectile) < 0.05
     torch.testing.assert_close(q[0], torch.full((2,), 0.5 * expectile), atol=0.05, rtol=0)
-    assert set(out.keys()) == {"loss_value", "loss_q", "q_mean", "value_mean", "td_error"}
+    assert set(out.keys()) == {"loss_value", "loss_q", "q_mean", "q_min", "q_max", "value_mean", "td_error"}
+    final = loss(batch.clone())  # the extremes of the batch's values, over the members
+    torch.testing.assert_close(torch.stack([final["q_min"], final["q_max"]]), torch.stack([q.min(), q.max()]))
 
 
 def test_reduction_none_and_the_loss_mask_keep_the_samples_apart():

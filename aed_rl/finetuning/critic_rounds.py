@@ -1,0 +1,294 @@
+"""Fine-tuning from reward alone (``method="critic"``): a chunk critic judges the flow policy's chunks, the
+rollouts act on the best of ``N``, and the policy is distilled on what they executed (PA-RL, Sobol Mark et
+al. 2024), so that it runs at ``N = 1``; in rounds, resumable. No expert is called.
+
+:func:`critic_rounds` reads top to bottom. Round 0 (``round-0``) evaluates the starting checkpoint
+(``eval``, ``N = 1``), trains the critic on the demonstrations alone (``critic/critic.pt``; or takes
+``critic.checkpoint``), and evaluates the same weights acting on the best of ``N`` (``eval-best-of-n``).
+Round ``r``:
+
+1. **gather** (``round-r/data``): round ``r-1``'s policy and critic roll out, the critic choosing among
+   ``N`` chunks per replan (a softmax at ``critic.temperature``); every episode, solved or not, is kept
+   with its rewards;
+2. **critic** (``round-r/critic``): from round ``r-1``'s critic, ``critic.steps`` steps on chunk transitions
+   (:class:`~aed_rl.data.ChunkTransitionSampler`), ``critic.online_fraction`` of each batch from all the
+   rollouts so far, the rest from the demonstrations (TorchRL's ``ReplayBufferEnsemble``);
+3. **distill** (``round-r/train``, every ``critic.distill_every`` rounds): the policy's own losses on the
+   rollouts' windows (their targets: the chunks the critic chose, as executed) mixed with the demonstrations
+   (``train.demo_fraction``), from round ``r-1``'s weights; otherwise the weights carry over;
+4. **evaluate**: the fixed episodes at ``N = 1`` (``eval``: the deployed policy) and at best of ``N``
+   (``eval-best-of-n``), paired with every other round's.
+
+The run's table (``rounds.md``, ``rounds.json``) and plot (``rounds.png``: success against env steps) are
+rewritten after every round.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from aed_rl.collectors.labelled_rollouts import labelled_rollouts
+from aed_rl.data import ChunkTransitionSampler, DatasetWriter, DemonstrationDataset, transition_buffer
+from aed_rl.devices import resolve_device
+from aed_rl.files import exclusive_directory, write_text_atomic
+from aed_rl.finetuning.config import FinetuneConfig
+from aed_rl.finetuning.critic_training import (
+    CRITIC_NAME,
+    CriticMismatch,
+    critic_layout,
+    critic_loss,
+    load_critic,
+    train_critic,
+)
+from aed_rl.finetuning.extra_data import frozen_stages, mixed_buffer
+from aed_rl.finetuning.round_steps import (
+    GATHER_NAME,
+    FinetuneRefused,
+    check_settings,
+    evaluate_round,
+    finished,
+    gather_into,
+    sha256,
+    train_round,
+    write_round,
+)
+from aed_rl.keys import REWARD_KEY
+from aed_rl.modules import BestOfNPlanner, ChunkCritic
+from aed_rl.trainers import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    PreparedStages,
+    TrainConfig,
+    load_policy,
+    prepare_stages,
+    state_normalizer,
+)
+
+__all__ = ["critic_rounds"]
+
+
+@dataclasses.dataclass
+class _Run:
+    """What every round reads: the settings, the run's stages and the critic's layout."""
+
+    cfg: FinetuneConfig
+    train_cfg: TrainConfig
+    demos: DemonstrationDataset
+    tasks: list[str]
+    out: Path
+    prepared: PreparedStages
+    layout: dict[str, int]
+    demo_transitions: ChunkTransitionSampler
+
+    def critic(self, r: int) -> Path:
+        return self.out / f"round-{r}" / "critic" / CRITIC_NAME
+
+    def policy(self, r: int) -> Path:
+        """Round ``r``'s weights: the last distilled by then, or the starting checkpoint."""
+        every = self.cfg.critic.distill_every
+        last = r - r % every if every else 0
+        return self.out / f"round-{last}" / "train" / CHECKPOINT_NAME if last else Path(self.cfg.checkpoint)
+
+    def acting_critic(self, r: int) -> ChunkCritic:
+        """Round ``r``'s critic, as it acts."""
+        loss = critic_loss(self.layout, self.cfg.critic.expectile)
+        loss.load_state_dict(load_critic(self.critic(r), self.layout)["model"])
+        return loss.critic.eval()
+
+
+def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset, tasks: list[str],
+           out: Path) -> _Run:
+    """The run's stages, critic layout and the demonstrations' transitions; a given critic checked against them."""
+    cc = cfg.critic
+    run_cfg = dataclasses.replace(train_cfg, threads=cfg.threads, progress=cfg.progress, device=cfg.device)
+    prepared = prepare_stages(demos, run_cfg, resolve_device(cfg.device))
+    chunk_steps = load_policy(cfg.checkpoint).execute_steps
+    layout = critic_layout(prepared, demos, chunk_steps, cc)
+    if cc.checkpoint:
+        try:
+            load_critic(cc.checkpoint, layout)
+        except (CheckpointError, CriticMismatch, FileNotFoundError) as err:
+            raise FinetuneRefused(f"critic.checkpoint: {err}") from err
+    transitions = ChunkTransitionSampler(demos, prepared.latents, prepared.instructions, state_normalizer(demos),
+                                         chunk_steps=chunk_steps, gamma=cc.gamma, reward=cc.reward)
+    return _Run(cfg, run_cfg, demos, tasks, out, prepared, layout, transitions)
+
+
+def critic_rounds(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset, tasks: list[str],
+                  out: Path) -> dict:
+    """Run (or resume) ``cfg``'s rounds (``cfg.method == "critic"``) into ``out``; returns ``{"rounds": [row, ...],
+    "final_rollouts": None, "out_dir": ...}``.
+
+    Raises:
+        FinetuneRefused: ``critic.checkpoint`` is not a critic of this run's observation layout, or ``out``
+            holds a run with other settings.
+    """
+    with exclusive_directory(out, "aed-rl finetune"):
+        check_settings(out, cfg)
+        run = _start(cfg, train_cfg, demos, tasks, out)
+        rows = [finished(out / "round-0") or _round_zero(run)]
+        for r in range(1, cfg.rounds + 1):
+            rows.append(finished(out / f"round-{r}") or _round(run, r))
+            _write_table(out, rows)
+        _write_table(out, rows)
+    return {"rounds": rows, "final_rollouts": None, "out_dir": str(out)}
+
+
+def _round_zero(run: _Run) -> dict:
+    cc, directory = run.cfg.critic, run.out / "round-0"
+    critic_path = run.critic(0)
+    trained: dict = {"from": cc.checkpoint}
+    if cc.checkpoint:
+        critic_path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(cc.checkpoint, critic_path)
+    else:
+        trained = _train_critic(run, 0, transition_buffer(run.demo_transitions, cc.batch_size))
+    return write_round(directory, {"round": 0, "critic": trained, **_evaluations(run, 0)})
+
+
+def _round(run: _Run, r: int) -> dict:
+    cfg, directory = run.cfg, run.out / f"round-{r}"
+    data = directory / "data"
+    if not data.exists():
+        gather_into(data, lambda work: _gather(run, r, work))
+    gathered = json.loads((data / GATHER_NAME).read_text())
+    datasets = [run.out / f"round-{i}" / "data" for i in range(1, r + 1)]
+    critic = _train_critic(run, r, _critic_buffer(run, datasets))
+    distilled = None
+    if cfg.critic.distill_every and r % cfg.critic.distill_every == 0:
+        distilled = train_round(cfg, run.train_cfg, run.demos, datasets, run.policy(r - 1), directory / "train")
+    return write_round(directory, {"round": r, "data": gathered, "critic": critic, "train": distilled,
+                                   **_evaluations(run, r)})
+
+
+def _critic_buffer(run: _Run, datasets: list[Path]):
+    """Batches of chunk transitions: ``critic.online_fraction`` from the rollouts ``datasets``, the rest
+    demonstrations; the rollouts read through the run's frozen stages and normalisation."""
+    cc, demos = run.cfg.critic, run.demos
+    offline = transition_buffer(run.demo_transitions, cc.batch_size)
+    if not cc.online_fraction:
+        return offline
+    states = state_normalizer(demos)
+    online = []
+    for path in datasets:
+        dataset = DemonstrationDataset(path)
+        stages = frozen_stages(dataset, demos, run.train_cfg, run.prepared)
+        sampler = ChunkTransitionSampler(dataset, stages.latents, stages.instructions, states,
+                                         chunk_steps=run.layout["chunk_steps"], gamma=cc.gamma, reward=cc.reward,
+                                         normalizer=demos.normalizer)
+        online.append(transition_buffer(sampler, cc.batch_size))
+    return mixed_buffer(offline, online, demo_fraction=1.0 - cc.online_fraction, batch_size=cc.batch_size,
+                        slices=run.cfg.train.slices)
+
+
+def _train_critic(run: _Run, r: int, buffer) -> dict:
+    cc, path = run.cfg.critic, run.critic(r)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    metrics = train_critic(critic_loss(run.layout, cc.expectile), buffer, path, layout=run.layout, cfg=cc,
+                           seed=run.cfg.rollout.seed * 1000 + r, start=run.critic(r - 1) if r else None,
+                           progress=run.cfg.progress,
+                           desc=f"round {r} critic")
+    return {**metrics, "seconds": time.perf_counter() - start}
+
+
+def _best_of_n(run: _Run, r: int, temperature: float):
+    """A :class:`~aed_rl.modules.BestOfNPlanner` factory over a policy's own planner, round ``r``'s critic."""
+    critic = run.acting_critic(r)
+    return lambda policy: BestOfNPlanner(policy.planner, critic, n=run.cfg.critic.n, temperature=temperature)
+
+
+def _evaluations(run: _Run, r: int) -> dict:
+    """Round ``r``'s weights on the fixed episodes, at ``N = 1`` and acting on the best of ``N`` by its critic."""
+    directory, checkpoint = run.out / f"round-{r}", run.policy(r)
+    plain = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval")
+    best = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval-best-of-n", planner=_best_of_n(run, r, 0.0),
+                          planner_settings={"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n})
+    return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": best}
+
+
+def _gather(run: _Run, r: int, path: Path) -> dict:
+    """Round ``r``'s rollouts of round ``r-1``'s policy acting on its critic's best of ``N``, written to ``path``
+    (a dataset with rewards) -> their statistics."""
+    cfg, rc, manifest = run.cfg, run.cfg.rollout, run.demos.manifest
+    start = time.perf_counter()
+    policy = load_policy(run.policy(r - 1))
+    policy.planner = _best_of_n(run, r - 1, cfg.critic.temperature)(policy)
+    writer = DatasetWriter(path, tasks=manifest.tasks, instructions=manifest.instructions, cameras=manifest.cameras,
+                           image_size=manifest.image_size, action_dim=manifest.action_dim,
+                           state_dim=manifest.state_dim, arm_mask=manifest.arm_mask, rewards=True,
+                           capacity=len(run.tasks) * rc.episodes_per_task * rc.max_steps)
+    tasks: dict[str, dict] = defaultdict(lambda: defaultdict(float))
+    failed = []
+    episodes = labelled_rollouts(policy, run.tasks, rc.episodes_per_task, seed=rc.seed * 1000 + r, horizon=0,
+                                 max_steps=rc.max_steps, image_size=manifest.image_size,
+                                 task_set_seed=rc.task_set_seed, labels=False, workers=rc.workers, envs=rc.envs,
+                                 device=cfg.device)
+    for episode in tqdm(episodes, total=len(run.tasks) * rc.episodes_per_task, desc=f"round {r} rollouts", unit="ep",
+                        disable=not cfg.progress):
+        if episode.rollout is None:
+            failed.append({"task": episode.task, "episode": episode.episode, "error": episode.error})
+            continue
+        task = tasks[episode.task]
+        task["episodes"] += 1
+        task["successes"] += episode.success
+        task["env_steps"] += episode.rollout.shape[0]
+        task["return"] += float(episode.rollout.get(REWARD_KEY).sum())
+        writer.add_episode(episode.rollout, manifest.tasks.index(episode.task))
+    if not writer.manifest.episodes:
+        raise RuntimeError(f"round {r}: every rollout failed ({failed[:3]}...)")
+    writer.close()
+    totals = {key: int(sum(t[key] for t in tasks.values())) for key in ("episodes", "successes", "env_steps")}
+    return {**totals, "mean_return": sum(t["return"] for t in tasks.values()) / max(totals["episodes"], 1),
+            "failed": failed, "seconds": time.perf_counter() - start,
+            "tasks": {name: {k: (int(v) if k != "return" else v) for k, v in t.items()} for name, t in tasks.items()}}
+
+
+def _write_table(out: Path, rows: list[dict]) -> None:
+    """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success against env steps)."""
+    lines = ["| round | env steps (all rounds) | rollout success | success, N = 1 | success, best of N "
+             "| critic Q [min, max] | critic TD error | gather s | critic s | distill s | eval s (N = 1 / best of N) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    steps = 0
+    for row in rows:
+        data, critic, trained = row.get("data") or {}, row.get("critic") or {}, row.get("train") or {}
+        steps += data.get("env_steps", 0)
+        rollout = f"{data['successes']}/{data['episodes']}" if data else ""
+        q = f"[{critic['q_min']:.2f}, {critic['q_max']:.2f}]" if "q_min" in critic else "given"
+        cells = [str(row["round"]), str(steps), rollout, f"{100 * row['eval']['success']:.1f} %",
+                 f"{100 * row['eval_best_of_n']['success']:.1f} %", q,
+                 f"{critic['td_error']:.3f}" if "td_error" in critic else "",
+                 f"{data['seconds']:.0f}" if data else "", f"{critic.get('seconds', 0.0):.0f}",
+                 f"{trained['seconds']:.0f}" if trained else "",
+                 f"{row['eval']['seconds']:.0f} / {row['eval_best_of_n']['seconds']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+        row["env_steps"] = steps
+    write_text_atomic(out / "rounds.md", "\n".join(lines) + "\n")
+    write_text_atomic(out / "rounds.json", json.dumps({"rounds": rows, "final_rollouts": None}, indent=1))
+    _plot(out / "rounds.png", rows)
+
+
+def _plot(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axis = plt.subplots(figsize=(5, 3.2))
+    steps = [row["env_steps"] for row in rows]
+    axis.plot(steps, [100 * row["eval"]["success"] for row in rows], marker="o", label="N = 1")
+    axis.plot(steps, [100 * row["eval_best_of_n"]["success"] for row in rows], marker="s", label="best of N")
+    axis.set(xlabel="online env steps", ylabel="evaluation success (%)", title="fine-tuning from reward")
+    axis.legend()
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)

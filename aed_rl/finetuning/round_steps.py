@@ -1,0 +1,196 @@
+"""The steps every fine-tuning method's rounds share: the checks before anything runs, the run's recorded
+settings, a round's training (from the previous weights, on the demonstrations mixed with the data so far),
+its evaluation on the fixed episodes, and its summary file (written last: a round is finished when it exists).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+from torch import nn
+
+from aed_rl.collectors import EXPERT_TASKS, METAWORLD_TASKS, evaluate
+from aed_rl.config import RENAMED_FIELDS
+from aed_rl.data import DemonstrationDataset, check_reward
+from aed_rl.devices import resolve_device
+from aed_rl.files import write_text_atomic
+from aed_rl.finetuning.config import FinetuneConfig
+from aed_rl.finetuning.extra_data import extra_buffer, extra_window_sampler, frozen_stages, mixed_buffer
+from aed_rl.modules import ChunkPolicy
+from aed_rl.trainers import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    TrainConfig,
+    deployed_weights,
+    load_checkpoint,
+    load_policy,
+    make_history_dropout,
+    make_training_buffer,
+    make_window_sampler,
+    prepare_stages,
+    state_normalizer,
+    train,
+)
+from aed_rl.trainers.overrides import config_from_dict, config_to_dict
+from aed_rl.trainers.policy_kinds import build_network, network_dims
+
+__all__ = ["FinetuneRefused", "GATHER_NAME", "ROUND_NAME", "RUNTIME_SETTINGS", "SETTINGS_NAME", "check_settings",
+           "checked_start", "evaluate_round", "finished", "gather_into", "sha256", "train_round", "write_round"]
+
+#: A finished round's summary, written last.
+ROUND_NAME = "round.json"
+SETTINGS_NAME = "finetune.json"
+#: A round's dataset statistics, inside the dataset directory (renamed into place with it).
+GATHER_NAME = "gather.json"
+
+
+class FinetuneRefused(ValueError):
+    """:func:`finetune` will not start: the checkpoint, its data, a task or the out dir does not fit."""
+
+
+def checked_start(cfg: FinetuneConfig) -> tuple[TrainConfig, DemonstrationDataset, list[str]]:
+    """The checkpoint's training config and demonstrations, and the tasks, refused before any
+    rollout when something the method needs is missing."""
+    if cfg.method == "demos" and not cfg.budget_from:
+        raise FinetuneRefused("method='demos' spends a DAgger run's expert budget: set budget_from to its out dir")
+    if not cfg.checkpoint:
+        raise FinetuneRefused("FinetuneConfig.checkpoint is empty: give the trained run's checkpoint.pt")
+    path = Path(cfg.checkpoint)
+    if not path.is_file():
+        raise FinetuneRefused(f"{path}: no such checkpoint")
+    try:
+        state = load_checkpoint(path)
+    except CheckpointError as err:
+        raise FinetuneRefused(str(err)) from err
+    missing = [key for key in ("config", "deployment", "model") if key not in state]
+    if missing:
+        raise FinetuneRefused(f"{path} lacks {missing}: not the checkpoint of an aed-rl training run")
+    saved = state["config"]
+    saved = {**saved, "model": {RENAMED_FIELDS.get(k, k): v for k, v in saved.get("model", {}).items()}}
+    train_cfg = config_from_dict(TrainConfig, saved, str(path))
+    try:
+        demos = DemonstrationDataset(train_cfg.dataset)
+    except ValueError as err:
+        raise FinetuneRefused(f"{path} was trained on {train_cfg.dataset}, which does not load: {err}") from err
+    tasks = list(cfg.tasks or state["deployment"]["tasks"])
+    for task in tasks:
+        if task not in demos.manifest.tasks:
+            raise FinetuneRefused(f"task {task!r} is not among the checkpoint's training tasks {demos.manifest.tasks}")
+        if task not in EXPERT_TASKS and cfg.method != "critic":
+            raise FinetuneRefused(f"task {task!r} has no scripted expert to label or demonstrate it")
+        if cfg.method == "dagger" and task not in METAWORLD_TASKS:
+            raise FinetuneRefused(f"task {task!r}: its env cannot save and restore its simulator state "
+                                  "(only Meta-World's can), so the expert cannot label the learner's states")
+    if cfg.method == "demos" and tasks != list(demos.manifest.tasks):
+        raise FinetuneRefused("method='demos' collects demonstrations of all the checkpoint's training tasks; "
+                              "leave tasks empty")
+    if cfg.method == "critic":
+        try:
+            check_reward(demos, cfg.critic.reward)
+        except ValueError as err:
+            raise FinetuneRefused(f"critic.reward={cfg.critic.reward!r}: {err}") from err
+    horizon = train_cfg.model_config().horizon
+    if cfg.label_horizon not in (0, horizon):
+        raise FinetuneRefused(f"label_horizon={cfg.label_horizon}: the labels are the model's chunk targets, "
+                              f"of model.horizon={horizon} steps (or 0)")
+    return train_cfg, demos, tasks
+
+
+def sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+#: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash).
+RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device")
+
+
+def check_settings(out: Path, cfg: FinetuneConfig) -> None:
+    """Record the run's settings in ``out``, or refuse a rerun under other ones (but
+    :data:`RUNTIME_SETTINGS`)."""
+    settings = {**config_to_dict(cfg), "checkpoint_sha256": sha256(Path(cfg.checkpoint))}
+    settings = json.loads(json.dumps(settings))  # tuples as the file holds them: lists
+    path = out / SETTINGS_NAME
+    if path.exists():
+        earlier = {k: v for k, v in json.loads(path.read_text()).items() if k not in RUNTIME_SETTINGS}
+        settings = {k: v for k, v in settings.items() if k not in RUNTIME_SETTINGS}
+        if earlier != settings:
+            changed = sorted(k for k in set(earlier) | set(settings) if earlier.get(k) != settings.get(k))
+            raise FinetuneRefused(f"{out} holds a fine-tuning run with other settings ({', '.join(changed)}): "
+                                  "rerun it with its own, or choose another out_dir")
+    else:
+        write_text_atomic(path, json.dumps(settings, indent=1))
+
+
+def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset,
+                 datasets: list[Path], start_from: Path, run_dir: Path) -> dict:
+    """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``."""
+    tc = cfg.train
+    round_cfg = dataclasses.replace(
+        train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress, device=cfg.device,
+        checkpoint_every=tc.checkpoint_every,
+        optim=dataclasses.replace(train_cfg.optim, steps=tc.steps, lr=tc.lr, warmup_fraction=tc.warmup_fraction,
+                                  final_lr=tc.final_lr))
+    checkpoint = run_dir / CHECKPOINT_NAME
+    if checkpoint.exists() and load_checkpoint(checkpoint).get("step") == tc.steps:
+        return {"seconds": 0.0, "steps": tc.steps}
+    prepared = prepare_stages(demos, round_cfg, resolve_device(cfg.device))
+    states = state_normalizer(demos)
+    dims = network_dims(round_cfg, demos, prepared)
+    model = build_network(round_cfg.policy, dataclasses.asdict(round_cfg.model_config()), dims,
+                          switches=round_cfg.model_switches(), baseline=dataclasses.asdict(round_cfg.baseline))
+    batch = round_cfg.optim.batch_size
+    demo_buffer = make_training_buffer(demos, make_window_sampler(demos, round_cfg, prepared, states), batch,
+                                       history_dropout=make_history_dropout(round_cfg, model, demos, prepared))
+    extra = []
+    for path in datasets:
+        dataset = DemonstrationDataset(path)
+        stages = frozen_stages(dataset, demos, round_cfg, prepared)
+        extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, round_cfg, stages, states), batch,
+                                  history_dropout=make_history_dropout(round_cfg, model, demos, prepared)))
+    buffer = mixed_buffer(demo_buffer, extra, demo_fraction=tc.demo_fraction, batch_size=batch, slices=tc.slices)
+    weights = deployed_weights(load_checkpoint(start_from))
+    result = train(round_cfg, resume=checkpoint.exists(), buffer=buffer, initial_weights=weights)
+    return {"seconds": result.seconds, "steps": result.steps, "windows": sum(len(b) for b in extra)}
+
+
+def evaluate_round(cfg: FinetuneConfig, checkpoint: Path, tasks: list[str], out: Path,
+                   planner: Callable[[ChunkPolicy], nn.Module] | None = None, planner_settings: dict | None = None) -> dict:
+    """The fixed evaluation episodes of ``checkpoint``'s policy (its chunks chosen by ``planner(policy)``, e.g. a
+    :class:`~aed_rl.modules.BestOfNPlanner`, when given; ``planner_settings`` name it in the results)."""
+    ec = cfg.eval
+    policy = load_policy(checkpoint)
+    if planner is not None:
+        policy.planner = planner(policy)
+    summary = evaluate(policy, tasks, ec.episodes_per_task, out_dir=out, seed=ec.seed, task_set_seed=ec.task_set_seed,
+                       max_steps=ec.max_steps, workers=ec.workers, envs=ec.envs, progress=cfg.progress, resume=True,
+                       policy_settings={"checkpoint_sha256": sha256(checkpoint), **(planner_settings or {})},
+                       env_kwargs={"image_size": policy.image_size}, device=cfg.device)
+    return {"success": summary["mean_success_rate"], "seconds": summary["seconds"],
+            "tasks": {task: value["success_rate"] for task, value in summary["tasks"].items()}}
+
+
+def finished(directory: Path) -> dict | None:
+    path = directory / ROUND_NAME
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def write_round(directory: Path, row: dict) -> dict:
+    directory.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(directory / ROUND_NAME, json.dumps(row, indent=1))
+    return row
+
+
+def gather_into(data: Path, gather: Callable[[Path], dict]) -> None:
+    """A round's dataset at ``data`` with its statistics (``GATHER_NAME``): ``gather(work_dir) -> stats``
+    writes the dataset into a work directory, renamed to ``data`` with the statistics once both are whole."""
+    partial = data.with_name(data.name + ".partial")
+    if partial.exists():  # what a killed gather left
+        shutil.rmtree(partial)
+    stats = gather(partial)
+    write_text_atomic(partial / GATHER_NAME, json.dumps(stats, indent=1))
+    partial.rename(data)

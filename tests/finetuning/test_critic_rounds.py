@@ -1,0 +1,116 @@
+"""aed-rl finetune --config critic end to end at tiny sizes on Meta-World: the critic trained on the
+demonstrations, best-of-N rollouts with their rewards, the critic and the distilled policy trained on them,
+both evaluations; a kill in the middle resumes to the same products; bad input refused before any rollout."""
+import json
+import shutil
+
+import pytest
+import torch
+
+from aed_rl import keys
+from aed_rl.cli import main
+from aed_rl.collectors import collect_demonstrations
+from aed_rl.data import DemonstrationDataset
+from aed_rl.finetuning import (
+    CriticConfig,
+    FinetuneConfig,
+    FinetuneRefused,
+    RolloutConfig,
+    RoundEvalConfig,
+    RoundTrainConfig,
+    finetune,
+)
+from aed_rl.trainers import load_checkpoint, train
+from tests.tiny_runs import make_tiny_config
+
+pytestmark = [pytest.mark.slow, pytest.mark.render]
+
+TASKS = ["reach-v3", "button-press-topdown-v3"]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A tiny AED run on 2 expert episodes (with their rewards) of two Meta-World tasks."""
+    root = tmp_path_factory.mktemp("metaworld")
+    collect_demonstrations(TASKS, 2, root / "ds", image_size=16, max_steps=100, workers=1, progress=False)
+    return train(make_tiny_config(root)).checkpoint
+
+
+def _config(policy, out, rounds=2, **critic):
+    return FinetuneConfig(checkpoint=str(policy), out_dir=str(out), rounds=rounds, method="critic",
+                          progress=False,
+                          critic=CriticConfig(**({"steps": 6, "batch_size": 8, "hidden": 16, "n": 3,
+                                                  "temperature": 1.0, "checkpoint_every": 2} | critic)),
+                          rollout=RolloutConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2),
+                          train=RoundTrainConfig(steps=3, slices=2, checkpoint_every=0),
+                          eval=RoundEvalConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2))
+
+
+@pytest.fixture(scope="module")
+def dense_run(checkpoint, tmp_path_factory):
+    """Two rounds under the dense reward: ``(out_dir, result)``."""
+    out = tmp_path_factory.mktemp("critic") / "dense"
+    return out, finetune(_config(checkpoint, out, reward="dense"))
+
+
+def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate_both_and_resume(checkpoint,
+                                                                                                   dense_run):
+    out, result = dense_run
+    rows = result["rounds"]
+    assert [row["round"] for row in rows] == [0, 1, 2]
+    demos = DemonstrationDataset(DemonstrationDataset(load_checkpoint(checkpoint)["config"]["dataset"]).path)
+    assert demos.manifest.rewards  # collection keeps the env's reward of every step
+    data = DemonstrationDataset(out / "round-1" / "data")
+    assert data.manifest.rewards and data.manifest.label_horizon == 0 and data.num_episodes == 4  # every episode
+    stats = rows[1]["data"]
+    assert stats["env_steps"] == len(data) and stats["episodes"] == 4
+    assert stats["mean_return"] == pytest.approx(float(data.steps.get(keys.REWARD_KEY).sum()) / 4, rel=1e-5)
+    # the critic: trained on in round 0 (demos), then on from the previous round's; its values recorded
+    critics = [load_checkpoint(out / f"round-{r}" / "critic" / "critic.pt") for r in range(3)]
+    assert [c["step"] for c in critics] == [6, 6, 6]
+    name = "critic_params.members.0.0.weight"
+    assert not torch.equal(critics[0]["model"][name], critics[1]["model"][name])
+    for row in rows:
+        assert row["critic"]["q_min"] <= row["critic"]["q_mean"] <= row["critic"]["q_max"]
+        assert set(row["eval"]["tasks"]) == set(row["eval_best_of_n"]["tasks"]) == set(TASKS)
+    # the policy distilled each round from the previous weights; both evaluations on the same episodes
+    w0, w1, w2 = (load_checkpoint(p)["model"] for p in (checkpoint, out / "round-1" / "train" / "checkpoint.pt",
+                                                         out / "round-2" / "train" / "checkpoint.pt"))
+    weight = next(iter(w0))
+    assert not torch.equal(w0[weight], w1[weight]) and not torch.equal(w1[weight], w2[weight])
+    assert rows[2]["policy"].endswith("round-2/train/checkpoint.pt") and rows[0]["policy"] == str(checkpoint)
+    best = json.loads((out / "round-1" / "eval-best-of-n" / "results.json").read_text())
+    assert best["settings"]["policy_settings"]["best_of_n"] == 3
+    assert (out / "rounds.png").stat().st_size > 0 and "| 2 |" in (out / "rounds.md").read_text()
+    recorded = data.manifest.step_hashes
+
+    # a kill in round 2's critic training after its first checkpoint, round 1's gather redone from scratch
+    shutil.rmtree(out / "round-1")
+    shutil.rmtree(out / "round-2")
+    again = finetune(_config(checkpoint, out, reward="dense"))
+    assert DemonstrationDataset(out / "round-1" / "data").manifest.step_hashes == recorded
+    assert [r["critic"]["loss_q"] for r in again["rounds"]] == pytest.approx([r["critic"]["loss_q"] for r in rows])
+    assert [r["eval"]["tasks"] for r in again["rounds"]] == [r["eval"]["tasks"] for r in rows]
+    with pytest.raises(FinetuneRefused, match="other settings"):
+        finetune(_config(checkpoint, out, reward="dense", n=4))
+
+
+def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path, tiny_dataset, tiny_config, capsys):
+    with pytest.raises(ValueError, match="n must be a finite number > 0, got 0"):
+        CriticConfig(n=0)
+    with pytest.raises(ValueError, match="reward='shaped'; expected one of"):
+        CriticConfig(reward="shaped")
+    # a dataset written before rewards were recorded: the dense reward is refused, naming it
+    old = train(tiny_config()).checkpoint
+    assert not DemonstrationDataset(tiny_dataset.path).manifest.rewards
+    with pytest.raises(FinetuneRefused, match="holds no per-step rewards"):
+        finetune(_config(old, tmp_path / "a", reward="dense"))
+    # a critic of another observation layout (the dense run's, of width 16, for a critic of width 8)
+    other = dense_run[0] / "round-0" / "critic" / "critic.pt"
+    with pytest.raises(FinetuneRefused, match=r"another observation layout: hidden 16 \(this run: 8\)"):
+        finetune(_config(checkpoint, tmp_path / "c", checkpoint=str(other), hidden=8))
+    assert not (tmp_path / "c" / "round-0").exists()
+    # the CLI says it in one line
+    assert main(["finetune", "--config", "critic", f"checkpoint={checkpoint}", f"out_dir={tmp_path / 'd'}",
+                 "critic.n=0"]) == 2
+    assert "n must be a finite number > 0" in capsys.readouterr().err
