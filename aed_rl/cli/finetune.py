@@ -1,12 +1,14 @@
-"""Fine-tune a trained checkpoint online: DAgger with the scripted expert, or its control (more demos).
+"""Fine-tune a trained checkpoint online: DAgger with the scripted expert, or its control (more demos), or
+from reward alone (a chunk critic choosing the best of N chunks, distilled into the policy).
 
     aed-rl finetune --config dagger checkpoint=RUN/checkpoint.pt
     aed-rl finetune --config dagger checkpoint=RUN/checkpoint.pt rounds=2 gate.mode=hg gate.threshold=0.3
     aed-rl finetune --config more_demos checkpoint=RUN/checkpoint.pt budget_from=RUN/finetune-dagger
+    aed-rl finetune --config critic checkpoint=RUN/checkpoint.pt critic.n=16 critic.reward=dense
 
 Rerun the same command after a kill: finished rounds are kept, the current one continues.
-Writes OUT/round-N/{data,train,eval,round.json} and OUT/rounds.{md,json,png}
-(OUT: out_dir, default RUN/finetune-<method>).
+Writes OUT/round-N/{data,train,eval,round.json} (the critic's also critic/ and eval-best-of-n/) and
+OUT/rounds.{md,json,png} (OUT: out_dir, default RUN/finetune-<method>).
 """
 from __future__ import annotations
 

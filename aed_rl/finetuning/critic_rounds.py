@@ -208,6 +208,9 @@ def _best_of_n(run: _Run, r: int, temperature: float):
 def _evaluations(run: _Run, r: int) -> dict:
     """Round ``r``'s weights on the fixed episodes, at ``N = 1`` and acting on the best of ``N`` by its critic."""
     directory, checkpoint = run.out / f"round-{r}", run.policy(r)
+    if r and checkpoint == run.policy(r - 1) and not (directory / "eval").exists():
+        # the same weights on the same episodes: round r-1's episodes, read back by the resumed evaluation
+        shutil.copytree(run.out / f"round-{r - 1}" / "eval", directory / "eval")
     plain = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval")
     best = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval-best-of-n", planner=_best_of_n(run, r, 0.0),
                           planner_settings={"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n})

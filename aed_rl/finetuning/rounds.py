@@ -16,6 +16,7 @@ Every product is written complete or not at all: a dataset becomes visible by re
 directory, a round's ``round.json`` is written last, training and evaluation resume from their own files.
 A killed run rerun with the same command continues where it stopped; other settings are refused.
 The run's table (``rounds.md``, ``rounds.json``) and plot (``rounds.png``) are rewritten after every round.
+``method="critic"`` (from reward alone) runs its own rounds: :mod:`~aed_rl.finetuning.critic_rounds`.
 """
 from __future__ import annotations
 

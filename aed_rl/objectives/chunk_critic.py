@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 
 from aed_rl import keys
@@ -59,6 +59,12 @@ class ChunkCriticLoss(AEDLossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    critic: ChunkCritic
+    critic_params: TensorDictParams
+    target_critic_params: TensorDictParams
+    value: ObservationValue
+    value_params: TensorDictParams
+    target_value_params: TensorDictParams
 
     def __init__(self, critic: ChunkCritic, value: ObservationValue, *, expectile: float = 0.7,
                  reduction: str = "mean") -> None:
