@@ -3,6 +3,7 @@ from aed_rl.modules.act_policy import ACTPlanner, make_act_actor
 from aed_rl.modules.action_tokenizer import ActionTokenizerModule
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator, aggregate_history, split_intervals
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
+from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, action_tokenizer_from_state, load_action_tokenizer
 from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.best_of_n import BestOfNPlanner
@@ -47,6 +48,9 @@ __all__ = [
     "aggregate_history",
     "split_intervals",
     "FASTActionTokenizer",
+    "PretrainedFASTTokenizer",
+    "action_tokenizer_from_state",
+    "load_action_tokenizer",
     "ActionTokenizerModule",
     "AEDPolicy",
     "ActionExperienceDictionary",

@@ -13,6 +13,7 @@ from tensordict.utils import NestedKey
 
 from aed_rl.keys import AGGREGATED_ACTION_KEY, TOKEN_IDS_KEY, TOKEN_MASK_KEY
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
+from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer
 
 __all__ = ["ActionTokenizerModule"]
 
@@ -21,7 +22,8 @@ class ActionTokenizerModule(TensorDictModuleBase):
     """``[..., V, d_f]`` endpoints (or ``[..., V, k, d_f]`` chunks) -> ids and mask ``[..., V, M]``.
 
     Args:
-        tokenizer: a fitted :class:`FASTActionTokenizer`.
+        tokenizer: a fitted :class:`FASTActionTokenizer` or a
+            :class:`~aed_rl.modules.PretrainedFASTTokenizer`.
 
     Keyword Args:
         in_key: defaults to ``AGGREGATED_ACTION_KEY``.
@@ -40,14 +42,15 @@ class ActionTokenizerModule(TensorDictModuleBase):
 
     def __init__(
         self,
-        tokenizer: FASTActionTokenizer,
+        tokenizer: FASTActionTokenizer | PretrainedFASTTokenizer,
         *,
         in_key: NestedKey = AGGREGATED_ACTION_KEY,
         out_keys: tuple[NestedKey, NestedKey] = (TOKEN_IDS_KEY, TOKEN_MASK_KEY),
     ) -> None:
         super().__init__()
-        if not isinstance(tokenizer, FASTActionTokenizer):
-            raise TypeError(f"tokenizer must be a FASTActionTokenizer, got {type(tokenizer).__name__}")
+        if not isinstance(tokenizer, (FASTActionTokenizer, PretrainedFASTTokenizer)):
+            raise TypeError(f"tokenizer must be a FASTActionTokenizer or a PretrainedFASTTokenizer, got "
+                            f"{type(tokenizer).__name__}")
         self.tokenizer = tokenizer
         self.in_keys = [in_key]
         self.out_keys = list(out_keys)

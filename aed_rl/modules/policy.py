@@ -12,6 +12,7 @@ from aed_rl.devices import CPU
 from aed_rl.modules.aggregation import AggregationMode, HistoryActionAggregator
 from aed_rl.modules.chunk_policy import ChunkPolicy
 from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
+from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer
 from aed_rl.modules.instruction import InstructionEncoder
 from aed_rl.modules.sampler import FlowMatchingSampler
 from aed_rl.modules.video_vae import ConvVideoVAE
@@ -96,7 +97,7 @@ class AEDPolicy(ChunkPolicy):
         action_low: torch.Tensor,
         action_high: torch.Tensor,
         aggregator: HistoryActionAggregator | None = None,
-        tokenizer: FASTActionTokenizer | None = None,
+        tokenizer: FASTActionTokenizer | PretrainedFASTTokenizer | None = None,
         instruction_encoder: InstructionEncoder | None = None,
         instruction_embedding: torch.Tensor | None = None,
         normalize_state: Callable[[torch.Tensor], torch.Tensor] | None = None,
@@ -197,7 +198,7 @@ class AEDPolicy(ChunkPolicy):
 
 
 def _check_aggregation(model: AEDWorldActionModel, aggregator: HistoryActionAggregator,
-                       tokenizer: FASTActionTokenizer | None, interval: int) -> None:
+                       tokenizer: FASTActionTokenizer | PretrainedFASTTokenizer | None, interval: int) -> None:
     """The aggregator writes what the model (MLP) or the tokenizer (its ``T``) reads (paper App. H.2)."""
     mode = aggregator.mode
     if model.action_encoding == "mlp":

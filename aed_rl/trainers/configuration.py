@@ -136,11 +136,16 @@ class TokenizerConfig:
             endpoint) or ``"tok_agg"`` (tokenize each interval's ``k`` raw actions jointly; the
             dictionary pools their embeddings). The third App. H.2 variant, an MLP on the
             endpoints instead of tokens, is ``model.action_encoding = "mlp"``.
+        pretrained: a directory holding a pretrained FAST tokenizer in the Hugging Face processor layout
+            (FAST+'s ``processor_config.json`` and ``tokenizer.json``), used as it is on the normalised
+            endpoints instead of fitting one (``scale`` and ``min_frequency`` unused; the dictionary gets the
+            tokenizer's vocabulary). Empty: fit FAST on the data.
     """
 
     scale: float = 10.0
     min_frequency: int = 1
     aggregation: str = "agg_tok"
+    pretrained: str = ""
 
     def __post_init__(self) -> None:
         positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)

@@ -20,6 +20,7 @@ truncated file or a NaN in a cache is refused, naming the file.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -44,6 +45,7 @@ from aed_rl.modules import (
     InstructionEncoder,
     SentenceTransformerInstructionEncoder,
 )
+from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, load_action_tokenizer
 from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
 from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
 from aed_rl.trainers.stage_cache import StageCache, fingerprint
@@ -57,7 +59,7 @@ class PreparedStages:
     """What the stages produce for world-model training (``N`` dataset steps).
 
     Attributes:
-        tokenizer: the fitted FAST tokenizer (``None`` for the MLP encoding).
+        tokenizer: the fitted (or pretrained) FAST tokenizer (``None`` for the MLP encoding).
         token_ids, token_mask: ``long / bool [N, V, M]`` ids of each step's history (``None`` for MLP).
         vae: the frozen video VAE.
         latents: ``float [N, R, c_z]`` its posterior means of every frame.
@@ -68,7 +70,7 @@ class PreparedStages:
             ``None`` otherwise).
     """
 
-    tokenizer: FASTActionTokenizer | None
+    tokenizer: FASTActionTokenizer | PretrainedFASTTokenizer | None
     token_ids: torch.Tensor | None
     token_mask: torch.Tensor | None
     vae: ConvVideoVAE
@@ -118,18 +120,21 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
     FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
     """
     mc = cfg.model_config()
-    key = fingerprint("tokenizer", cache.dataset_key(dataset), dataclasses.asdict(cfg.tokenizer),
-                      mc.history, mc.intervals, mc.dictionary_size, mc.max_tokens)
+    settings = dataclasses.asdict(cfg.tokenizer)
+    if settings.pop("pretrained"):  # known by its files' content, not their path (a field added later)
+        settings["pretrained"] = _directory_hash(Path(cfg.tokenizer.pretrained))
+    key = fingerprint("tokenizer", cache.dataset_key(dataset), settings, mc.history, mc.intervals,
+                      mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
         inputs = history_inputs(dataset, cfg)
-        try:
-            tokenizer = FASTActionTokenizer.fit(inputs.flatten(0, 1), scale=cfg.tokenizer.scale,
-                                                vocab_size=mc.dictionary_size, max_tokens=mc.max_tokens,
-                                                min_frequency=cfg.tokenizer.min_frequency)
-        except ValueError as err:  # name the config keys behind fit's arguments
-            raise ValueError(f"tokenizer stage: {err} (vocab_size is model.dictionary_size={mc.dictionary_size}, "
-                             f"scale is tokenizer.scale={cfg.tokenizer.scale})") from err
+        if cfg.tokenizer.pretrained:
+            steps = 1 if cfg.tokenizer.aggregation == "agg_tok" else mc.interval
+            tokenizer = PretrainedFASTTokenizer.from_pretrained(cfg.tokenizer.pretrained, time_steps=steps,
+                                                                action_dim=dataset.manifest.action_dim,
+                                                                max_tokens=mc.max_tokens)
+        else:
+            tokenizer = _fit_tokenizer(inputs, cfg)
         ids, mask = tokenizer.encode(inputs)
         tokenizer.save(directory / "tokenizer")
         TensorDict({"ids": ids, "mask": mask}, batch_size=[len(dataset)]).memmap(directory / "ids")
@@ -137,7 +142,28 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
     path = cache.get_or_build("tokenizer", key, build)
     with _reading_cached(path):
         ids = open_memmap(path / "ids", rows=len(dataset))
-        return FASTActionTokenizer.load(path / "tokenizer"), ids["ids"], ids["mask"], key
+        return load_action_tokenizer(path / "tokenizer"), ids["ids"], ids["mask"], key
+
+
+def _fit_tokenizer(inputs: torch.Tensor, cfg: TrainConfig) -> FASTActionTokenizer:
+    """FAST fitted on the history inputs ``[N, V, ...]``, its arguments' errors naming their config keys."""
+    mc = cfg.model_config()
+    try:
+        return FASTActionTokenizer.fit(inputs.flatten(0, 1), scale=cfg.tokenizer.scale, vocab_size=mc.dictionary_size,
+                                       max_tokens=mc.max_tokens, min_frequency=cfg.tokenizer.min_frequency)
+    except ValueError as err:
+        raise ValueError(f"tokenizer stage: {err} (vocab_size is model.dictionary_size={mc.dictionary_size}, "
+                         f"scale is tokenizer.scale={cfg.tokenizer.scale})") from err
+
+
+def _directory_hash(directory: Path) -> str:
+    """SHA-256 over the names and contents of a directory's files (``FileNotFoundError`` naming a missing one)."""
+    if not directory.is_dir():
+        raise FileNotFoundError(f"tokenizer.pretrained={str(directory)!r}: no such directory")
+    digest = hashlib.sha256()
+    for path in sorted(p for p in directory.iterdir() if p.is_file()):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
 
 
 def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: StageCache

@@ -19,7 +19,7 @@ from torchrl.objectives import LossModule
 
 from aed_rl.data import DemonstrationDataset, WindowFeature
 from aed_rl.keys import FUTURE_LATENT_KEY, HISTORY_LATENT_KEY, TRANSITION_FEATURES_KEY
-from aed_rl.modules import AEDPolicy, AEDWorldActionModel, AggregationMode, FASTActionTokenizer, HistoryActionAggregator
+from aed_rl.modules import AEDPolicy, AEDWorldActionModel, AggregationMode, HistoryActionAggregator, action_tokenizer_from_state
 from aed_rl.objectives import make_aed_loss
 from aed_rl.trainers.deployment import build_world_model, model_dims
 from aed_rl.trainers.policy_kinds.base import PolicyKind, Switches, rebuilding, register_kind
@@ -73,7 +73,7 @@ class AED(PolicyKind):
             aggregation = AggregationMode(deployment.get("aggregation", AggregationMode.AGG_TOK))
             tokenizer = None
             if network.action_encoder is not None and network.action_encoding != "mlp":
-                tokenizer = FASTActionTokenizer.from_state_dict(deployment["tokenizer"], source=str(source))
+                tokenizer = action_tokenizer_from_state(deployment["tokenizer"], source=str(source))
         aggregator = HistoryActionAggregator(deployment["arm_mask"], mc["intervals"], mode=aggregation)
         own = dict(tokenizer=tokenizer, aggregator=aggregator, history=mc["history"], steps=mc["euler_steps"],
                    shift=mc["tau_shift"])
