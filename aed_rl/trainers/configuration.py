@@ -32,6 +32,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -140,12 +141,30 @@ class TokenizerConfig:
             (FAST+'s ``processor_config.json`` and ``tokenizer.json``), used as it is on the normalised
             endpoints instead of fitting one (``scale`` and ``min_frequency`` unused; the dictionary gets the
             tokenizer's vocabulary). Empty: fit FAST on the data.
+        absolute_actions: every action dimension keeps its interval's last command in Eq. 2, none is summed
+            (for suites whose actions are absolute targets, as the reference code's base setting); False:
+            the dataset's ``arm_mask`` dimensions are summed (deltas), the others keep the last command.
     """
 
     scale: float = 10.0
     min_frequency: int = 1
     aggregation: str = "agg_tok"
     pretrained: str = ""
+    absolute_actions: bool = False
+
+    #: Fields added after runs were cached, and the value they had before: left out of the stages'
+    #: fingerprints at that value, so existing caches stay valid.
+    ADDED_FIELDS = {"pretrained": "", "absolute_actions": False}
+
+    def summed_dimensions(self, arm_mask: Sequence[bool]) -> list[bool]:
+        """Per action dimension, whether Eq. 2 sums it over an interval (``arm_mask``, the dataset's) or keeps
+        its last command.
+
+        Examples:
+            >>> TokenizerConfig(absolute_actions=True).summed_dimensions([True, True, False])
+            [False, False, False]
+        """
+        return [False] * len(arm_mask) if self.absolute_actions else [bool(m) for m in arm_mask]
 
     def __post_init__(self) -> None:
         positive("TokenizerConfig", scale=self.scale, min_frequency=self.min_frequency)

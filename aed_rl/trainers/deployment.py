@@ -66,7 +66,7 @@ def deployment_state(cfg: TrainConfig, dataset: DemonstrationDataset, prepared, 
         "vae": prepared.vae.state_dict(),
         "aggregation": cfg.aggregation_mode().value,
         "tokenizer": None if prepared.tokenizer is None else prepared.tokenizer.state_dict(),
-        "arm_mask": list(manifest.arm_mask),
+        "arm_mask": cfg.tokenizer.summed_dimensions(manifest.arm_mask),  # the dimensions Eq. 2 sums
         "action_min": action.minimum.clone(),
         "action_scale": action.scale.clone(),
         "state_min": state_normalizer.minimum.clone(),

@@ -47,7 +47,7 @@ from aed_rl.modules import (
 )
 from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, load_action_tokenizer
 from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
-from aed_rl.trainers.configuration import FeatureConfig, TrainConfig, VAEConfig
+from aed_rl.trainers.configuration import FeatureConfig, TokenizerConfig, TrainConfig, VAEConfig
 from aed_rl.trainers.stage_cache import StageCache, fingerprint
 
 __all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "aggregation_stage", "train_vae_stage",
@@ -107,7 +107,8 @@ def history_inputs(dataset: DemonstrationDataset, cfg: TrainConfig, chunk: int =
     mc = cfg.model_config()
     sampler = WindowSampler(dataset, history=mc.history, intervals=mc.intervals, horizon=mc.horizon,
                             with_images=False, with_instruction=False, normalizer=normalizer)
-    aggregator = HistoryActionAggregator(dataset.manifest.arm_mask, mc.intervals, mode=cfg.aggregation_mode())
+    aggregator = HistoryActionAggregator(cfg.tokenizer.summed_dimensions(dataset.manifest.arm_mask), mc.intervals,
+                                         mode=cfg.aggregation_mode())
     rows = torch.arange(len(dataset))
     out = [aggregator(sampler(rows[i:i + chunk])).get(aggregator.out_keys[0]) for i in range(0, len(dataset), chunk)]
     return torch.cat(out)
@@ -120,10 +121,7 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
     FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
     """
     mc = cfg.model_config()
-    settings = dataclasses.asdict(cfg.tokenizer)
-    if settings.pop("pretrained"):  # known by its files' content, not their path (a field added later)
-        settings["pretrained"] = _directory_hash(Path(cfg.tokenizer.pretrained))
-    key = fingerprint("tokenizer", cache.dataset_key(dataset), settings, mc.history, mc.intervals,
+    key = fingerprint("tokenizer", cache.dataset_key(dataset), _tokenizer_settings(cfg), mc.history, mc.intervals,
                       mc.dictionary_size, mc.max_tokens)
 
     def build(directory: Path) -> None:
@@ -156,6 +154,16 @@ def _fit_tokenizer(inputs: torch.Tensor, cfg: TrainConfig) -> FASTActionTokenize
                          f"scale is tokenizer.scale={cfg.tokenizer.scale})") from err
 
 
+def _tokenizer_settings(cfg: TrainConfig) -> dict:
+    """``cfg.tokenizer`` as its stage's fingerprint reads it: the fields added later left out at the value they
+    had before, a pretrained tokenizer known by its files' content (not their path)."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg.tokenizer).items()
+                if TokenizerConfig.ADDED_FIELDS.get(k, object()) != v}
+    if cfg.tokenizer.pretrained:
+        settings["pretrained"] = _directory_hash(Path(cfg.tokenizer.pretrained))
+    return settings
+
+
 def _directory_hash(directory: Path) -> str:
     """SHA-256 over the names and contents of a directory's files (``FileNotFoundError`` naming a missing one)."""
     if not directory.is_dir():
@@ -170,7 +178,8 @@ def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: St
                       ) -> tuple[torch.Tensor, str]:
     """Stage a (MLP encoding) -> ``(endpoints [N, V, d_f], fingerprint)``; no tokenizer is fitted."""
     mc = cfg.model_config()
-    key = fingerprint("aggregation", cache.dataset_key(dataset), mc.history, mc.intervals)
+    absolute = {"absolute_actions": True} if cfg.tokenizer.absolute_actions else {}  # a field added later
+    key = fingerprint("aggregation", cache.dataset_key(dataset), mc.history, mc.intervals, *absolute.items())
 
     def build(directory: Path) -> None:
         TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")

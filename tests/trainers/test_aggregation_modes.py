@@ -122,3 +122,38 @@ def test_a_checkpoint_whose_aggregation_does_not_rebuild_is_refused(tmp_path, ti
     del state["deployment"]["aggregation"]  # from before the ablation: Agg->Tok
     save_checkpoint(tmp_path / "old.pt", **state)
     assert load_policy(tmp_path / "old.pt").aggregator.mode is AggregationMode.AGG_TOK
+
+
+def test_absolute_actions_keep_every_dimensions_last_command_in_training_and_online(tiny_dataset, tiny_config):
+    """Eq. 2 with ``tokenizer.absolute_actions``: no dimension is summed. By hand on the first window of an
+    episode's later step: each interval's endpoint is its last action, in the arm dimensions too."""
+    from aed_rl.trainers.stages import history_inputs
+
+    relative, absolute = tiny_config(), tiny_config("tokenizer.absolute_actions=true")
+    mc = relative.model_config()
+    k = mc.interval
+    step = mc.history + 2  # a step whose whole history lies in the first episode (30 steps)
+    actions = tiny_dataset.normalizer.normalize(tiny_dataset.steps.get(keys.ACTION_KEY)[step - mc.history:step].float())
+    intervals = actions.reshape(mc.intervals, k, -1)
+    ours = history_inputs(tiny_dataset, absolute)[step]
+    torch.testing.assert_close(ours, intervals[:, -1])
+    summed = history_inputs(tiny_dataset, relative)[step]
+    arm = torch.tensor(tiny_dataset.manifest.arm_mask)
+    torch.testing.assert_close(summed, torch.where(arm, intervals.sum(1), intervals[:, -1]))
+    # the checkpoint records the dimensions it summed (none), so the policy computes online what it cached
+    result = train(absolute.replace(optim=OptimConfig(steps=1, batch_size=4)))
+    assert load_checkpoint(result.checkpoint)["deployment"]["arm_mask"] == [False] * len(arm)
+    policy = load_policy(result.checkpoint)
+    prepared = prepare_stages(tiny_dataset, absolute)
+    batch = make_window_sampler(tiny_dataset, absolute, prepared, state_normalizer(tiny_dataset))(torch.arange(40))
+    online = policy.history_inputs(batch[keys.HISTORY_ACTION_KEY])
+    assert torch.equal(online[keys.TOKEN_IDS_KEY], batch[keys.TOKEN_IDS_KEY])
+    # the default leaves the tokenizer stage's fingerprint as it was before the switch (and tokenizer.pretrained)
+    from aed_rl.trainers.stage_cache import StageCache, fingerprint
+
+    cache = StageCache(tiny_dataset.path / "cache")
+    before = fingerprint("tokenizer", cache.dataset_key(tiny_dataset),
+                         {"scale": 10.0, "min_frequency": 1, "aggregation": "agg_tok"}, mc.history, mc.intervals,
+                         mc.dictionary_size, mc.max_tokens)
+    assert prepare_stages(tiny_dataset, relative).fingerprints["tokenizer"] == before
+    assert prepared.fingerprints["tokenizer"] != before
