@@ -88,6 +88,28 @@ def test_experiment_runs_end_to_end_and_a_second_invocation_runs_nothing(out, ca
     assert again["variants"]["full"]["mean_success_rate"] == results["variants"]["full"]["mean_success_rate"]
 
 
+def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_test(out, tmp_path, capsys):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
+    results = ex.run_experiment(spec, out, progress=False)  # the runs of the test above, read back
+    dest = tmp_path / "docs"
+    assert main(["experiment", str(out / "tiny_e2e.toml"), "--out", str(out), "--export", str(dest)]) == 0
+    exported = sorted((dest / "runs").iterdir())
+    assert [p.name for p in exported] == sorted(Path(v["runs"][0]["run_dir"]).name for v in results["variants"].values())
+    files = {p.relative_to(exported[0]).as_posix() for p in exported[0].rglob("*") if p.is_file()}
+    assert "checkpoint.pt" not in files and not any(f.startswith("train/") for f in files)
+    assert {"run.json", "training.json"} <= files and any(f.endswith("/episodes.jsonl") for f in files)
+    capsys.readouterr()
+    assert main(["experiment", str(out / "tiny_e2e.toml"), "--out", str(dest), "--report", "--no-progress"]) == 0
+    rebuilt = json.loads((dest / "tiny_e2e" / "results.json").read_text())
+    for name, variant in results["variants"].items():
+        (run,), (again,) = variant["runs"], rebuilt["variants"][name]["runs"]
+        assert again["status"] == "evaluated" and again["steps"] == run["steps"] == 2
+        assert again["train_seconds"] == run["train_seconds"]
+        assert rebuilt["variants"][name]["mean_success_rate"] == variant["mean_success_rate"]
+    a, b = (next(p.glob("eval-*")) for p in exported)
+    assert main(["compare", str(a), str(b)]) == 0  # the paired test from the exported logs alone
+
+
 @pytest.mark.render
 def test_a_killed_run_resumes_where_it_stopped(out, calls, monkeypatch):
     spec = ex.load_experiment(_make_experiment(out, "tiny_killed"))

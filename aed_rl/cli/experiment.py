@@ -3,6 +3,8 @@
     aed-rl experiment ablation                   # aed_rl/configs/experiments/ablation.toml
     aed-rl experiment ablation --only Full --seeds 0 --steps 500 eval.episodes_per_task=2
     aed-rl experiment ablation --report          # the table of whatever has finished
+    aed-rl experiment ablation --export docs     # the runs' logs and results to docs/runs/ (to commit)
+    aed-rl experiment ablation --report --out docs   # the report again from them, without the runs
     aed-rl experiment ablation --launcher local --jobs 2        # two runs at once, one core each
     aed-rl experiment ablation --launcher submitit --slurm-partition cpu --slurm-time 240   # SLURM jobs
 """
@@ -45,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=_seed_list, default=None, help="seeds instead of the file's, e.g. 0,1")
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps per run (= optim.steps=N)")
     parser.add_argument("--report", action="store_true", help="aggregate what has finished; run nothing")
+    parser.add_argument("--export", metavar="DEST", default=None,
+                        help="run nothing; copy what the report reads of every evaluated run (settings, per-episode "
+                             "logs, results, fine-tuning rounds; no checkpoint or dataset) to DEST/runs/<run key>/, "
+                             "then report from there (--report --out DEST)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_device_argument(parser)
     parser.add_argument("--launcher", choices=("local", "submitit"), default="local",
@@ -91,14 +97,18 @@ def _launcher(args: argparse.Namespace, name: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from aed_rl.experiments import ExperimentError, load_experiment, report_dir, run_experiment
+    from aed_rl.experiments import ExperimentError, export_runs, load_experiment, report_dir, run_experiment
 
     try:
         spec = load_experiment(args.name)
-        launcher = None if args.report else _launcher(args, spec.name)  # refused before anything runs
+        launcher = None if args.report or args.export else _launcher(args, spec.name)  # refused before anything runs
         if args.seeds:
             spec = dataclasses.replace(spec, seeds=args.seeds)
         overrides = [*args.overrides, *([f"optim.steps={args.steps}"] if args.steps else [])]
+        if args.export:
+            for path in export_runs(spec, args.out, args.export, overrides=overrides):
+                print(path)
+            return 0
         results = run_experiment(spec, args.out, only=args.only, overrides=overrides, report_only=args.report,
                                  progress=not args.no_progress, launcher=launcher, device=args.device)
     except ExperimentError as err:

@@ -46,12 +46,13 @@ package sits above ``trainers``, ``collectors`` and ``analysis``: it drives all 
     aed-rl experiment ablation --launcher local --jobs 2
 """
 from aed_rl.configs import EXPERIMENTS_DIR
+from aed_rl.experiments.export import export_runs
 from aed_rl.experiments.launchers import LocalLauncher, SubmititLauncher
 from aed_rl.experiments.pipeline import checkpoint_step, collect_dataset, evaluate_checkpoint, train_to_budget
 from aed_rl.experiments.planning import PlannedRun, plan_runs, run_key
 from aed_rl.experiments.running import report_dir, run_experiment
 from aed_rl.experiments.spec import DatasetSpec, EvalSpec, ExperimentError, ExperimentSpec, load_experiment
 
-__all__ = ["DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPERIMENTS_DIR", "load_experiment",
+__all__ = ["export_runs", "DatasetSpec", "EvalSpec", "ExperimentSpec", "ExperimentError", "EXPERIMENTS_DIR", "load_experiment",
            "PlannedRun", "plan_runs", "run_key", "run_experiment", "report_dir", "collect_dataset",
            "checkpoint_step", "train_to_budget", "evaluate_checkpoint", "LocalLauncher", "SubmititLauncher"]

@@ -1,6 +1,7 @@
 """The steps of one run, each cached: collect its dataset, train it to its budget, evaluate it, fine-tune it."""
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 from pathlib import Path
@@ -39,9 +40,19 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
     return path
 
 
+#: An exported run's record of its checkpoint (:func:`~aed_rl.experiments.export.export_runs`), read where the
+#: checkpoint itself was left behind.
+TRAINING_NAME = "training.json"
+
+
 def checkpoint_step(checkpoint: Path) -> tuple[int, float | None]:
-    """``(step, train_seconds)`` of a checkpoint; ``(0, None)`` without one."""
+    """``(step, train_seconds)`` of a checkpoint (an exported run's :data:`TRAINING_NAME` beside it, where it
+    was left behind); ``(0, None)`` without either."""
     if not checkpoint.exists():
+        exported = checkpoint.with_name(TRAINING_NAME)
+        if exported.exists():
+            record = json.loads(exported.read_text())
+            return int(record["step"]), record["train_seconds"]
         return 0, None
     state = load_checkpoint(checkpoint)
     return int(state["step"]), state.get("train_seconds")
