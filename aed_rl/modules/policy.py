@@ -115,7 +115,7 @@ class AEDPolicy(ChunkPolicy):
         needs_actions = model.action_encoder is not None
         if needs_actions and aggregator is None:
             raise ValueError("AEDPolicy: the model has an action prefix, so an aggregator is required")
-        if needs_actions and model.action_encoding != "mlp" and tokenizer is None:
+        if model.reads_token_ids and tokenizer is None:
             raise ValueError("AEDPolicy: the model retrieves dictionary rows by FAST ids, so a tokenizer is required")
         if history % model.intervals:
             raise ValueError(f"AEDPolicy: history={history} must be divisible by the model's intervals V={model.intervals}")

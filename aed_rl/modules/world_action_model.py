@@ -326,6 +326,12 @@ class AEDWorldActionModel(TensorDictModuleBase):
         return getattr(self.prefix, "action_encoder", None)
 
     @property
+    def reads_token_ids(self) -> bool:
+        """Whether the prefix looks up dictionary rows by FAST ids (so a policy needs the tokenizer); False for
+        the MLP encoding of the endpoints and for a prefix without past actions."""
+        return self.action_encoder is not None and self.action_encoding != "mlp"
+
+    @property
     def vision_queries(self) -> nn.Parameter | None:
         """The ``vision_only`` prefix's learned queries ``[V, d_a]``."""
         return getattr(self.prefix, "queries", None)

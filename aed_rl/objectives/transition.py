@@ -71,7 +71,9 @@ class MotionAwareTransitionLoss(AEDLossModule):
     Args:
         transition_predictor (nn.Module): ``G(h [N, B_z, d_z], u [N, S, d_a],
             u_valid bool [N, S]) -> [N, B_z, d_z]`` (the model exposes it as
-            ``model.transition_predictor``).
+            ``model.transition_predictor``). A predictor whose attribute
+            ``reads_positions`` is True also gets ``positions: long [N, S]``, each
+            action's step in the chunk (the reference code's learned positions).
 
     Keyword Args:
         weight (float): ``lambda_m`` (paper 0.01); ``loss_transition`` is
@@ -276,8 +278,8 @@ class MotionAwareTransitionLoss(AEDLossModule):
         if rows.numel() == 0:
             return target, target, valid
         with self.transition_predictor_params.to_module(self.transition_predictor, preserve_module_state=False):
-            reads_positions = getattr(self.transition_predictor, "reads_positions", False)
-            prediction = self.transition_predictor(h_start, u, u_valid, *([index] if reads_positions else []))
+            positions = (index,) if getattr(self.transition_predictor, "reads_positions", False) else ()
+            prediction = self.transition_predictor(h_start, u, u_valid, *positions)
         if prediction.shape != target.shape:
             raise ValueError(
                 f"MotionAwareTransitionLoss: the transition predictor returned {tuple(prediction.shape)}, "

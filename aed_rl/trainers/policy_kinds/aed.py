@@ -72,7 +72,7 @@ class AED(PolicyKind):
         with rebuilding(source):
             aggregation = AggregationMode(deployment.get("aggregation", AggregationMode.AGG_TOK))
             tokenizer = None
-            if network.action_encoder is not None and network.action_encoding != "mlp":
+            if network.reads_token_ids:
                 tokenizer = action_tokenizer_from_state(deployment["tokenizer"], source=str(source))
         aggregator = HistoryActionAggregator(deployment["arm_mask"], mc["intervals"], mode=aggregation)
         own = dict(tokenizer=tokenizer, aggregator=aggregator, history=mc["history"], steps=mc["euler_steps"],
