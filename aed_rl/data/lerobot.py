@@ -39,7 +39,7 @@ from tensordict import TensorDict
 
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.files import exclusive_directory, require_free_space, write_text_atomic
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["CODEBASE_VERSION", "MissingExtra", "from_lerobot", "to_lerobot"]
 
@@ -53,6 +53,8 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 #: The per-frame feature holding the task-solved flag, read when present and written on export.
 SUCCESS_FEATURE = "next.success"
+#: LeRobot's reward of each frame's action (a dataset's ``REWARD_KEY``, with ``manifest.rewards``).
+REWARD_FEATURE = "next.reward"
 #: Camera features written by :func:`to_lerobot` are named ``CAMERA_PREFIX + camera``.
 CAMERA_PREFIX = "observation.images."
 #: Columns every data file has, whatever its features (LeRobot's defaults).
@@ -140,9 +142,9 @@ def from_lerobot(
         arm_mask = [i not in set(gripper_dims) for i in range(action_dim)]
     task_text = _read_tasks(src, pq)
     episodes = _read_episodes(src, pq, cameras)
-    with_success = SUCCESS_FEATURE in features
+    with_success, with_reward = SUCCESS_FEATURE in features, REWARD_FEATURE in features
     columns = ["episode_index", "frame_index", "timestamp", "task_index", action, state] + \
-        ([SUCCESS_FEATURE] if with_success else [])
+        ([SUCCESS_FEATURE] if with_success else []) + ([REWARD_FEATURE] if with_reward else [])
     data_path = info.get("data_path", DATA_PATH)
     video_path = info.get("video_path", VIDEO_PATH)
 
@@ -154,7 +156,7 @@ def from_lerobot(
             writer = DatasetWriter(dst, tasks=texts, instructions=texts,
                                    cameras=[cam.removeprefix(CAMERA_PREFIX) for cam in cameras], image_size=image_size,
                                    action_dim=action_dim, state_dim=state_dim, arm_mask=arm_mask,
-                                   capacity=capacity)
+                                   capacity=capacity, rewards=with_reward)
             row_bytes = sum(dtype.itemsize * math.prod(shape) for dtype, shape in step_schema(writer.manifest).values())
             require_free_space(dst, capacity * row_bytes, f"importing {capacity} LeRobot frames")
             tables = _OneFileCache(lambda path: _read_table(path, pq, columns))
@@ -177,6 +179,8 @@ def from_lerobot(
                     STATE_KEY: torch.from_numpy(_vectors(rows, state, state_dim, data_file)),
                     SUCCESS_KEY: torch.from_numpy(success.reshape(T)),
                 }, batch_size=[T])
+                if with_reward:
+                    episode.set(REWARD_KEY, torch.from_numpy(_numbers(rows, REWARD_FEATURE).astype(np.float32)))
                 writer.add_episode(episode, task_id=texts.index(task))
             writer.close()
     except BaseException:
@@ -459,6 +463,7 @@ def _export(dataset: DemonstrationDataset, dst: Path, fps: int, crf: int, pa, pq
         "action": vectors(actions),
         "observation.state": vectors(states),
         SUCCESS_FEATURE: pa.FixedSizeListArray.from_arrays(pa.array(steps.get(SUCCESS_KEY)[:N].numpy()), 1),
+        **({REWARD_FEATURE: vectors(steps.get(REWARD_KEY)[:N].numpy().reshape(N, 1))} if manifest.rewards else {}),
         "timestamp": pa.array((frame_index / fps).astype(np.float32)),
         "frame_index": pa.array(frame_index, pa.int64()),
         "episode_index": pa.array(episode_index, pa.int64()),
@@ -502,6 +507,7 @@ def _export(dataset: DemonstrationDataset, dst: Path, fps: int, crf: int, pa, pq
         "observation.state": {"dtype": "float32", "shape": [manifest.state_dim],
                               "names": [f"state_{i}" for i in range(manifest.state_dim)]},
         SUCCESS_FEATURE: {"dtype": "bool", "shape": [1], "names": None},
+        **({REWARD_FEATURE: {"dtype": "float32", "shape": [1], "names": None}} if manifest.rewards else {}),
         **{key: {"dtype": "video", "shape": [S, S, 3], "names": ["height", "width", "channels"],
                  "info": {"video.height": S, "video.width": S, "video.codec": "h264", "video.pix_fmt": "yuv420p",
                           "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}}

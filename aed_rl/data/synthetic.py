@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["write_synthetic_dataset"]
 
@@ -28,8 +28,10 @@ def write_synthetic_dataset(
     action_dim: int = 4,
     state_dim: int = 7,
     seed: int = 0,
+    rewards: bool = False,
 ) -> DemonstrationDataset:
-    """Writes episodes of the given ``lengths`` (task ``e % num_tasks``) and loads them back.
+    """Writes episodes of the given ``lengths`` (task ``e % num_tasks``) and loads them back; ``rewards``: each
+    step also earns ``t / 10`` (``REWARD_KEY``).
 
     Examples:
         >>> import tempfile
@@ -41,7 +43,7 @@ def write_synthetic_dataset(
     writer = DatasetWriter(
         path, tasks=tasks, instructions=[f"Do task {i}." for i in range(num_tasks)], cameras=["left", "right"],
         image_size=image_size, action_dim=action_dim, state_dim=state_dim,
-        arm_mask=[True] * (action_dim - 1) + [False], capacity=max(sum(lengths), 1),
+        arm_mask=[True] * (action_dim - 1) + [False], capacity=max(sum(lengths), 1), rewards=rewards,
     )
     g = torch.Generator().manual_seed(seed)
     row = 0
@@ -60,6 +62,8 @@ def write_synthetic_dataset(
             },
             batch_size=[T],
         )
+        if rewards:
+            episode.set(REWARD_KEY, torch.arange(T, dtype=torch.float32) / 10)
         writer.add_episode(episode, task_id=e % num_tasks)
         row += T
     writer.close()

@@ -31,7 +31,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import torch
+from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from aed_rl.collectors.labelled_rollouts import labelled_rollouts
@@ -142,15 +142,14 @@ def critic_rounds(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstrat
 
 
 def _round_zero(run: _Run) -> dict:
-    cc, directory = run.cfg.critic, run.out / "round-0"
-    critic_path = run.critic(0)
-    trained: dict = {"from": cc.checkpoint}
+    cc = run.cfg.critic
     if cc.checkpoint:
-        critic_path.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(cc.checkpoint, critic_path)
+        run.critic(0).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(cc.checkpoint, run.critic(0))
+        trained = {"from": cc.checkpoint}
     else:
         trained = _train_critic(run, 0, transition_buffer(run.demo_transitions, cc.batch_size))
-    return write_round(directory, {"round": 0, "critic": trained, **_evaluations(run, 0)})
+    return write_round(run.out / "round-0", {"round": 0, "critic": trained, **_evaluations(run, 0)})
 
 
 def _round(run: _Run, r: int) -> dict:
@@ -168,7 +167,7 @@ def _round(run: _Run, r: int) -> dict:
                                    **_evaluations(run, r)})
 
 
-def _critic_buffer(run: _Run, datasets: list[Path]):
+def _critic_buffer(run: _Run, datasets: list[Path]) -> ReplayBuffer:
     """Batches of chunk transitions: ``critic.online_fraction`` from the rollouts ``datasets``, the rest
     demonstrations; the rollouts read through the run's frozen stages and normalisation."""
     cc, demos = run.cfg.critic, run.demos

@@ -105,8 +105,9 @@ def sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-#: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash).
-RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device")
+#: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash;
+#: more rounds continue a run, fewer report its first ones: round r never reads a later round).
+RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device", "rounds")
 
 
 def check_settings(out: Path, cfg: FinetuneConfig) -> None:

@@ -202,12 +202,12 @@ def finetune(cfg: FinetuneConfig) -> dict:
             _write_table(out, rows)
         final = None
         if cfg.final_rollouts and cfg.method == "dagger":
-            path = out / "final-rollouts.json"
-            if not path.exists():
+            path = out / "final-rollouts.json"  # of the last round's policy: redone when the run grew
+            if not path.exists() or json.loads(path.read_text()).get("after_round") != cfg.rounds:
                 last = out / f"round-{cfg.rounds}" / "train" / CHECKPOINT_NAME
-                write_text_atomic(path, json.dumps(_gather_dagger(
-                    dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, mode="learner")), cfg.rounds + 1,
-                    last, demos, tasks, horizon, None), indent=1))
+                stats = _gather_dagger(dataclasses.replace(cfg, gate=dataclasses.replace(cfg.gate, mode="learner")),
+                                       cfg.rounds + 1, last, demos, tasks, horizon, None)
+                write_text_atomic(path, json.dumps({**stats, "after_round": cfg.rounds}, indent=1))
             final = json.loads(path.read_text())
         _write_table(out, rows, final)
     return {"rounds": rows, "final_rollouts": final, "out_dir": str(out)}

@@ -18,7 +18,7 @@ import torch
 from aed_rl.cli import main
 from aed_rl.data import DemonstrationDataset, from_lerobot, to_lerobot, write_synthetic_dataset
 from aed_rl.data.lerobot import MissingExtra
-from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
+from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
 
 #: Per-pixel tolerance after H.264 (crf 10, yuv420p): the largest error measured on these frames was 2 (3 at fps 20).
 CODEC_TOLERANCE = 4
@@ -119,9 +119,11 @@ def make_v3_dataset(root, lengths=LENGTHS, tasks=(1, 0), placement=(ONE_FILE, ON
 
 
 def test_export_then_import_gives_back_the_steps_episodes_and_instructions_frames_within_the_codec(tmp_path):
-    ds = write_synthetic_dataset(tmp_path / "ds", lengths=(6, 3, 5), image_size=16, action_dim=3, state_dim=2)
+    ds = write_synthetic_dataset(tmp_path / "ds", lengths=(6, 3, 5), image_size=16, action_dim=3, state_dim=2,
+                                 rewards=True)
     to_lerobot(ds, tmp_path / "lr", fps=FPS)
     info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
+    assert info["features"]["next.reward"] == {"dtype": "float32", "shape": [1], "names": None}
     assert info["codebase_version"] == "v3.0" and info["total_frames"] == 14 and info["total_episodes"] == 3
     assert [k for k, f in info["features"].items() if f["dtype"] == "video"] == \
         ["observation.images.left", "observation.images.right"]
@@ -132,7 +134,8 @@ def test_export_then_import_gives_back_the_steps_episodes_and_instructions_frame
         {"task_index": [0, 1], "task": ["Do task 0.", "Do task 1."]}
 
     back = from_lerobot(tmp_path / "lr", tmp_path / "back", image_size=16)
-    for key in (ACTION_KEY, STATE_KEY, EPISODE_ID_KEY, STEP_KEY, TASK_ID_KEY, SUCCESS_KEY):
+    assert back.manifest.rewards
+    for key in (ACTION_KEY, STATE_KEY, EPISODE_ID_KEY, STEP_KEY, TASK_ID_KEY, SUCCESS_KEY, REWARD_KEY):
         assert torch.equal(back.steps.get(key), ds.steps.get(key)), key
     assert back.manifest.episodes == ds.manifest.episodes
     assert back.manifest.instructions == ds.manifest.instructions
@@ -219,6 +222,7 @@ def test_the_commands_export_and_import_and_refuse_in_one_line(tmp_path, capsys)
                  "--cameras", "observation.images.right", "--gripper-dims", "0"]) == 0
     back = DemonstrationDataset(tmp_path / "back")
     assert (back.manifest.cameras, back.manifest.arm_mask, len(back)) == (["right"], [False, True], 7)
+    assert not back.manifest.rewards  # a dataset without rewards exports no next.reward
     capsys.readouterr()
     assert main(["import-lerobot", str(tmp_path / "lr"), str(tmp_path / "other"), "--action", "act"]) == 2
     err = capsys.readouterr().err

@@ -9,7 +9,6 @@ import torch
 
 from aed_rl import keys
 from aed_rl.cli import main
-from aed_rl.collectors import collect_demonstrations
 from aed_rl.data import DemonstrationDataset
 from aed_rl.finetuning import (
     CriticConfig,
@@ -21,22 +20,13 @@ from aed_rl.finetuning import (
     finetune,
 )
 from aed_rl.trainers import load_checkpoint, train
-from tests.tiny_runs import make_tiny_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.render]
 
-TASKS = ["reach-v3", "button-press-topdown-v3"]
+TASKS = ["reach-v3", "button-press-topdown-v3"]  # the start run's (tests/finetuning/conftest.py)
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A tiny AED run on 2 expert episodes (with their rewards) of two Meta-World tasks."""
-    root = tmp_path_factory.mktemp("metaworld")
-    collect_demonstrations(TASKS, 2, root / "ds", image_size=16, max_steps=100, workers=1, progress=False)
-    return train(make_tiny_config(root)).checkpoint
-
-
-def _config(policy, out, rounds=2, **critic):
+def _config(policy, out, rounds=1, **critic):
     return FinetuneConfig(checkpoint=str(policy), out_dir=str(out), rounds=rounds, method="critic",
                           progress=False,
                           critic=CriticConfig(**({"steps": 6, "batch_size": 8, "hidden": 16, "n": 3,
@@ -48,51 +38,56 @@ def _config(policy, out, rounds=2, **critic):
 
 @pytest.fixture(scope="module")
 def dense_run(checkpoint, tmp_path_factory):
-    """Two rounds under the dense reward: ``(out_dir, result)``."""
+    """One round under the dense reward: ``(out_dir, result)``."""
     out = tmp_path_factory.mktemp("critic") / "dense"
-    return out, finetune(_config(checkpoint, out, reward="dense"))
+    return out, finetune(_config(checkpoint, out, rounds=1, reward="dense"))
 
 
 def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate_both_and_resume(checkpoint,
                                                                                                    dense_run):
     out, result = dense_run
     rows = result["rounds"]
-    assert [row["round"] for row in rows] == [0, 1, 2]
-    demos = DemonstrationDataset(DemonstrationDataset(load_checkpoint(checkpoint)["config"]["dataset"]).path)
+    assert [row["round"] for row in rows] == [0, 1]
+    demos = DemonstrationDataset(load_checkpoint(checkpoint)["config"]["dataset"])
     assert demos.manifest.rewards  # collection keeps the env's reward of every step
     data = DemonstrationDataset(out / "round-1" / "data")
     assert data.manifest.rewards and data.manifest.label_horizon == 0 and data.num_episodes == 4  # every episode
     stats = rows[1]["data"]
     assert stats["env_steps"] == len(data) and stats["episodes"] == 4
     assert stats["mean_return"] == pytest.approx(float(data.steps.get(keys.REWARD_KEY).sum()) / 4, rel=1e-5)
-    # the critic: trained on in round 0 (demos), then on from the previous round's; its values recorded
-    critics = [load_checkpoint(out / f"round-{r}" / "critic" / "critic.pt") for r in range(3)]
-    assert [c["step"] for c in critics] == [6, 6, 6]
+    # the critic: trained in round 0 on the demonstrations, then on from the previous round's; its values recorded
+    critics = [load_checkpoint(out / f"round-{r}" / "critic" / "critic.pt") for r in range(2)]
+    assert [c["step"] for c in critics] == [6, 6]
     name = "critic_params.members.0.0.weight"
     assert not torch.equal(critics[0]["model"][name], critics[1]["model"][name])
     for row in rows:
         assert row["critic"]["q_min"] <= row["critic"]["q_mean"] <= row["critic"]["q_max"]
         assert set(row["eval"]["tasks"]) == set(row["eval_best_of_n"]["tasks"]) == set(TASKS)
-    # the policy distilled each round from the previous weights; both evaluations on the same episodes
-    w0, w1, w2 = (load_checkpoint(p)["model"] for p in (checkpoint, out / "round-1" / "train" / "checkpoint.pt",
-                                                         out / "round-2" / "train" / "checkpoint.pt"))
+    # the policy distilled from the starting weights; both evaluations of each round on the same episodes
+    w0, w1 = (load_checkpoint(p)["model"] for p in (checkpoint, out / "round-1" / "train" / "checkpoint.pt"))
     weight = next(iter(w0))
-    assert not torch.equal(w0[weight], w1[weight]) and not torch.equal(w1[weight], w2[weight])
-    assert rows[2]["policy"].endswith("round-2/train/checkpoint.pt") and rows[0]["policy"] == str(checkpoint)
+    assert not torch.equal(w0[weight], w1[weight])
+    assert rows[1]["policy"].endswith("round-1/train/checkpoint.pt") and rows[0]["policy"] == str(checkpoint)
     best = json.loads((out / "round-1" / "eval-best-of-n" / "results.json").read_text())
     assert best["settings"]["policy_settings"]["best_of_n"] == 3
-    assert (out / "rounds.png").stat().st_size > 0 and "| 2 |" in (out / "rounds.md").read_text()
+    assert (out / "rounds.png").stat().st_size > 0 and "| 1 |" in (out / "rounds.md").read_text()
     recorded = data.manifest.step_hashes
 
-    # a kill in round 2's critic training after its first checkpoint, round 1's gather redone from scratch
+    # a kill anywhere in round 1 (its dataset, critic, distillation, evaluations gone): redone to the same products
     shutil.rmtree(out / "round-1")
-    shutil.rmtree(out / "round-2")
-    again = finetune(_config(checkpoint, out, reward="dense"))
+    again = finetune(_config(checkpoint, out, rounds=1, reward="dense"))
     assert DemonstrationDataset(out / "round-1" / "data").manifest.step_hashes == recorded
     assert [r["critic"]["loss_q"] for r in again["rounds"]] == pytest.approx([r["critic"]["loss_q"] for r in rows])
     assert [r["eval"]["tasks"] for r in again["rounds"]] == [r["eval"]["tasks"] for r in rows]
     with pytest.raises(FinetuneRefused, match="other settings"):
-        finetune(_config(checkpoint, out, reward="dense", n=4))
+        finetune(_config(checkpoint, out, rounds=1, reward="dense", n=4))
+    # more rounds continue the run: the finished ones are read back, one more is added from them
+    before = (out / "round-1" / "round.json").stat().st_mtime_ns
+    grown = finetune(_config(checkpoint, out, rounds=2, reward="dense"))
+    assert [r["round"] for r in grown["rounds"]] == [0, 1, 2]
+    assert (out / "round-1" / "round.json").stat().st_mtime_ns == before
+    w2 = load_checkpoint(out / "round-2" / "train" / "checkpoint.pt")["model"]
+    assert not torch.equal(w1[weight], w2[weight]) and "| 2 |" in (out / "rounds.md").read_text()
 
 
 def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path, tiny_dataset, tiny_config, capsys):

@@ -7,7 +7,6 @@ import torch
 
 from aed_rl import keys
 from aed_rl.cli import main
-from aed_rl.collectors import collect_demonstrations
 from aed_rl.data import DemonstrationDataset
 from aed_rl.finetuning import FinetuneConfig, FinetuneRefused, RolloutConfig, RoundEvalConfig, RoundTrainConfig, finetune
 from aed_rl.trainers import load_checkpoint, train
@@ -15,15 +14,7 @@ from tests.tiny_runs import make_tiny_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.render]
 
-TASKS = ["reach-v3", "button-press-topdown-v3"]
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A tiny AED run on 2 expert episodes of two Meta-World tasks."""
-    root = tmp_path_factory.mktemp("metaworld")
-    collect_demonstrations(TASKS, 2, root / "ds", image_size=16, max_steps=100, workers=1, progress=False)
-    return train(make_tiny_config(root)).checkpoint
+TASKS = ["reach-v3", "button-press-topdown-v3"]  # the start run's (tests/finetuning/conftest.py)
 
 
 def _config(checkpoint, out, rounds=2, episodes=2, **changes):
@@ -70,7 +61,7 @@ def test_dagger_rounds_gather_labelled_data_train_evaluate_and_resume_to_the_sam
     finetune(_config(checkpoint, out))
     assert (out / "round-1" / "round.json").stat().st_mtime_ns == before
     with pytest.raises(FinetuneRefused, match="other settings"):
-        finetune(_config(checkpoint, out, rounds=3))
+        finetune(_config(checkpoint, out, episodes=3))
 
 
 def test_what_the_method_needs_is_checked_before_any_rollout(checkpoint, tmp_path, tiny_dataset, tiny_config):
