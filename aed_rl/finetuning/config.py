@@ -143,6 +143,8 @@ class CriticConfig:
             softmax over the critic's scores (0: the best; evaluation always takes the best).
         distill_every: train the policy on its own rollouts (PA-RL) after every this many rounds (0: never;
             the weights then stay the starting checkpoint's).
+        distill_solved_only: distill only the rollouts' solved episodes (filtered behaviour cloning of the
+            chosen chunks); False: every executed chunk, as PA-RL.
         checkpoint: start from this critic (``critic.pt`` of another run over the same observation layout)
             instead of training round 0's.
         checkpoint_every: critic steps between its checkpoints (resume within a round).
@@ -161,6 +163,7 @@ class CriticConfig:
     n: int = 16
     temperature: float = 0.0
     distill_every: int = 1
+    distill_solved_only: bool = False
     checkpoint: str = ""
     checkpoint_every: int = 500
 

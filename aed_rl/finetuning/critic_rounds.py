@@ -162,7 +162,8 @@ def _round(run: _Run, r: int) -> dict:
     critic = _train_critic(run, r, _critic_buffer(run, datasets))
     distilled = None
     if cfg.critic.distill_every and r % cfg.critic.distill_every == 0:
-        distilled = train_round(cfg, run.train_cfg, run.demos, datasets, run.policy(r - 1), directory / "train")
+        distilled = train_round(cfg, run.train_cfg, run.demos, datasets, run.policy(r - 1), directory / "train",
+                                solved_only=cfg.critic.distill_solved_only)
     return write_round(directory, {"round": r, "data": gathered, "critic": critic, "train": distilled,
                                    **_evaluations(run, r)})
 

@@ -40,6 +40,7 @@ from aed_rl.keys import (
     INSTRUCTION_EMBEDDING_KEY,
     STATE_KEY,
     STEP_KEY,
+    SUCCESS_KEY,
 )
 from aed_rl.modules import AggregationMode, ConvTargetEncoder
 from aed_rl.trainers import PreparedStages, TrainConfig
@@ -119,24 +120,34 @@ def extra_window_sampler(dataset: DemonstrationDataset, demos: DemonstrationData
                          with_images=False, with_instruction=False, features=features, normalizer=demos.normalizer)
 
 
-def window_rows(dataset: DemonstrationDataset) -> torch.Tensor:
-    """``long [n]``: the rows that are training windows (a labelled dataset's labelled steps; every step)."""
+def window_rows(dataset: DemonstrationDataset, *, solved_only: bool = False) -> torch.Tensor:
+    """``long [n]``: the rows that are training windows (a labelled dataset's labelled steps; every step);
+    ``solved_only``: only those of the episodes that reached a success."""
     if not dataset.manifest.label_horizon:
-        return torch.arange(len(dataset))
-    return dataset.steps.get(EXPERT_CHUNK_VALID_KEY)[:, 0].nonzero().squeeze(-1)
+        rows = torch.arange(len(dataset))
+    else:
+        rows = dataset.steps.get(EXPERT_CHUNK_VALID_KEY)[:, 0].nonzero().squeeze(-1)
+    if solved_only:
+        episodes = dataset.steps.get(EPISODE_ID_KEY)
+        solved = torch.zeros(dataset.num_episodes, dtype=torch.bool).index_put_(
+            (episodes,), dataset.steps.get(SUCCESS_KEY).clone(), accumulate=True)
+        rows = rows[solved[episodes[rows]]]
+    return rows
 
 
 def extra_buffer(dataset: DemonstrationDataset, sampler: WindowSampler, batch_size: int, *,
-                 history_dropout: HistoryDropout | None = None) -> TensorDictReplayBuffer:
-    """``TensorDictReplayBuffer`` over ``dataset``'s :func:`window_rows` -> training windows (then
-    ``history_dropout``), as :func:`~aed_rl.trainers.make_training_buffer` over the demonstrations.
+                 history_dropout: HistoryDropout | None = None, solved_only: bool = False) -> TensorDictReplayBuffer:
+    """``TensorDictReplayBuffer`` over ``dataset``'s :func:`window_rows` (``solved_only``: of its solved
+    episodes) -> training windows (then ``history_dropout``), as :func:`~aed_rl.trainers.make_training_buffer`
+    over the demonstrations.
 
     Raises:
-        ValueError: ``dataset`` has no training window (no labelled step).
+        ValueError: ``dataset`` has no training window (no labelled step, or no solved episode).
     """
-    rows = window_rows(dataset)
+    rows = window_rows(dataset, solved_only=solved_only)
     if not len(rows):
-        raise ValueError(f"{dataset.path}: no labelled step, so no training window")
+        raise ValueError(f"{dataset.path}: no {'solved episode' if solved_only else 'labelled step'}, so no "
+                         "training window")
     steps = dataset.steps.select(EPISODE_ID_KEY, STEP_KEY)[rows]
     transform = WindowTransform(sampler)
     return TensorDictReplayBuffer(storage=TensorStorage(TensorDict(steps.to_dict(), batch_size=[len(rows)])),

@@ -128,8 +128,9 @@ def check_settings(out: Path, cfg: FinetuneConfig) -> None:
 
 
 def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset,
-                 datasets: list[Path], start_from: Path, run_dir: Path) -> dict:
-    """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``."""
+                 datasets: list[Path], start_from: Path, run_dir: Path, *, solved_only: bool = False) -> dict:
+    """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``
+    (``solved_only``: their solved episodes)."""
     tc = cfg.train
     round_cfg = dataclasses.replace(
         train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress, device=cfg.device,
@@ -152,7 +153,8 @@ def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstratio
         dataset = DemonstrationDataset(path)
         stages = frozen_stages(dataset, demos, round_cfg, prepared)
         extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, round_cfg, stages, states), batch,
-                                  history_dropout=make_history_dropout(round_cfg, model, demos, prepared)))
+                                  history_dropout=make_history_dropout(round_cfg, model, demos, prepared),
+                                  solved_only=solved_only))
     buffer = mixed_buffer(demo_buffer, extra, demo_fraction=tc.demo_fraction, batch_size=batch, slices=tc.slices)
     weights = deployed_weights(load_checkpoint(start_from))
     result = train(round_cfg, resume=checkpoint.exists(), buffer=buffer, initial_weights=weights)

@@ -139,3 +139,14 @@ def test_a_labelled_dataset_round_trips_and_refuses_episodes_without_labels(tmp_
     episode = tiny_dataset.episode(0)[:3].select(*(keys.IMAGE_KEY, keys.STATE_KEY, keys.ACTION_KEY, keys.SUCCESS_KEY))
     with pytest.raises(ValueError, match="expert"):
         writer.add_episode(episode.to_tensordict(), 0)
+
+
+def test_solved_only_keeps_the_windows_of_the_episodes_that_reached_a_success(tmp_path):
+    from tests.data.test_chunk_transitions import _dataset
+
+    ds = _dataset(tmp_path, (4, 3, 2), (True, False, True))  # rows 0-3, 4-6, 7-8
+    assert window_rows(ds).tolist() == list(range(9))
+    assert window_rows(ds, solved_only=True).tolist() == [0, 1, 2, 3, 7, 8]
+    unsolved = _dataset(tmp_path / "b", (3,), (False,))
+    with pytest.raises(ValueError, match="no solved episode, so no training window"):
+        extra_buffer(unsolved, None, 4, solved_only=True)
