@@ -111,6 +111,10 @@ SUCCESS_KEY = "success"
 #: The env's reward for the action taken at this step, ``float [*B]`` (a dataset's row ``t``: TorchRL's
 #: ``("next", "reward")`` of step ``t``; Meta-World's dense shaped reward).
 REWARD_KEY = "reward"
+#: Whether the action taken at this step solved the task: the success of the observation after it,
+#: ``bool [*B]`` (TorchRL's ``("next", "success")``; an episode's last row, whose next observation is not
+#: stored, keeps it).
+NEXT_SUCCESS_KEY = ("next", SUCCESS_KEY)
 #: Precomputed instruction embedding ``float [*B, T_c, d_c]`` (text tokens).
 INSTRUCTION_EMBEDDING_KEY = ("observation", "instruction_embedding")
 #: Frozen video latents of the current frame ``float [*B, R, c_z]`` (what the baselines see of the image).

@@ -35,7 +35,7 @@ from aed_rl.collectors.registry import arm_mask, make_env, make_expert, resolve_
 from aed_rl.collectors.workers import worker_pool
 from aed_rl.data import DatasetManifest, DatasetWriter, step_schema
 from aed_rl.files import exclusive_directory, require_free_space
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, NEXT_SUCCESS_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["collect_demonstrations", "CollectConfig", "CollectionReport", "POST_SUCCESS_STEPS"]
 
@@ -70,7 +70,7 @@ class CollectConfig:
     seed: int = 0
     workers: int | None = None
 
-_ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, REWARD_KEY)
+_ROW_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, REWARD_KEY, NEXT_SUCCESS_KEY)
 #: Below this many episodes in all, ``workers=None`` collects in this process.
 _MIN_EPISODES_FOR_WORKERS = 20
 

@@ -37,6 +37,7 @@ from aed_rl.keys import (
     EXPERT_LABEL_STEPS_KEY,
     IMAGE_KEY,
     LEARNER_ACTION_KEY,
+    NEXT_SUCCESS_KEY,
     REWARD_KEY,
     STATE_KEY,
     SUCCESS_KEY,
@@ -49,7 +50,7 @@ ROLLOUT_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, EXPERT_CHUNK_KEY,
                 EXPERT_ACTED_KEY, LEARNER_ACTION_KEY, DISAGREEMENT_KEY, EXPERT_LABEL_STEPS_KEY,
                 EXPERT_LABEL_SECONDS_KEY, ("next", SUCCESS_KEY))
 #: What is kept of each step of an unlabelled rollout (and ``REWARD_KEY`` ``[T]``, its ``("next", "reward")``).
-REWARD_ROLLOUT_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, ("next", "reward"), ("next", SUCCESS_KEY))
+REWARD_ROLLOUT_KEYS = (IMAGE_KEY, STATE_KEY, ACTION_KEY, SUCCESS_KEY, ("next", "reward"), NEXT_SUCCESS_KEY)
 
 
 def rollout_seed(seed: int, task: str, episode: int) -> int:

@@ -7,9 +7,11 @@ where the episode terminated within the chunk. An episode cut by the step limit 
 chunk bootstraps from the observation after the last step.
 
 Rewards are the env's dense reward (Meta-World's shaped reward, kept per step by datasets with
-``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 at the first step that solves
+``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 for the action that solves
 the task. Under both, the first success ends the episode there (evaluation and rollouts stop at it; the
-demonstrations' steps recorded after it are left out). :class:`ChunkTransitionSampler` gathers a dataset's
+demonstrations' steps recorded after it are left out). Which action solved it is each row's
+``NEXT_SUCCESS_KEY`` where the dataset keeps it; in a dataset written before that, the action before the
+first solved observation (:func:`next_success`). :class:`ChunkTransitionSampler` gathers a dataset's
 transitions as the batches a chunk critic trains on.
 """
 from __future__ import annotations
@@ -29,13 +31,15 @@ from aed_rl.keys import (
     CHUNK_DISCOUNT_KEY,
     CURRENT_LATENT_KEY,
     INSTRUCTION_EMBEDDING_KEY,
+    NEXT_SUCCESS_KEY,
     REWARD_KEY,
     STATE_KEY,
     SUCCESS_KEY,
     TASK_ID_KEY,
 )
 
-__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "check_reward", "chunk_transitions", "success_reward",
+__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "check_reward", "chunk_transitions", "next_success",
+           "success_reward",
            "transition_buffer", "REWARDS", "TRANSITION_INDEX_KEY"]
 
 #: The rewards a critic can learn from: Meta-World's shaped reward, or 1 at the first success.
@@ -63,18 +67,30 @@ class ChunkTransitions:
     next_start: torch.Tensor
 
 
-def success_reward(success: torch.Tensor) -> tuple[torch.Tensor, int, bool]:
-    """The sparse reward of an episode's success flags ``bool [T]``: ``(reward [T], steps, terminal)``, 1 at
-    the first solving step and 0 before it; the episode ends there (``steps`` = that step + 1,
-    ``terminal``), or runs its ``T`` steps unsolved (not terminal).
+def next_success(success: torch.Tensor) -> torch.Tensor:
+    """Whether each action solved the task ``bool [T]``, read from the observations' flags ``success [T]`` of
+    an episode: the next observation's; the last action keeps its own observation's (its next one is not
+    stored: exact for demonstrations recorded past their success, unknown for a rollout cut at it).
+
+    Examples:
+        >>> next_success(torch.tensor([False, False, True, True])).tolist()
+        [False, True, True, True]
+    """
+    return torch.cat([success[1:], success[-1:]])
+
+
+def success_reward(solved_by: torch.Tensor) -> tuple[torch.Tensor, int, bool]:
+    """The sparse reward of an episode whose action ``t`` solved the task where ``solved_by [T]`` is True:
+    ``(reward [T'], steps, terminal)``, 1 for the first solving action and 0 before it; the episode ends
+    there (``steps = T'`` = that step + 1, ``terminal``), or runs its ``T`` steps unsolved (not terminal).
 
     Examples:
         >>> success_reward(torch.tensor([False, False, True, True]))
         (tensor([0., 0., 1.]), 3, True)
     """
-    solved = success.nonzero()
+    solved = solved_by.nonzero()
     if len(solved) == 0:
-        return torch.zeros(len(success)), len(success), False
+        return torch.zeros(len(solved_by)), len(solved_by), False
     steps = int(solved[0]) + 1
     reward = torch.zeros(steps)
     reward[-1] = 1.0
@@ -127,7 +143,7 @@ class ChunkTransitionSampler:
     what :class:`~aed_rl.objectives.ChunkCriticLoss` reads: ``CURRENT_LATENT_KEY`` ``[B, R, c_z]``, the
     normalised ``STATE_KEY`` ``[B, d_s]`` and ``INSTRUCTION_EMBEDDING_KEY`` ``[B, T_c, d_c]`` at the chunk's
     start and under ``"next"`` where it ends, the executed chunk ``ACTION_CHUNK_KEY`` ``[B, n, d_f]``
-    (normalised; a shorter last chunk repeats its last action), the return ``("next", "reward")`` and
+    (normalised; a chunk of fewer than ``n`` executed actions repeats its last one), the return ``("next", "reward")`` and
     ``CHUNK_DISCOUNT_KEY`` ``[B]``.
 
     A chunk that ends after an unsolved episode's last stored step is left out: the observation it ends in
@@ -158,21 +174,24 @@ class ChunkTransitionSampler:
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
         check_reward(dataset, reward)
-        success = dataset.steps.get(SUCCESS_KEY)
+        outcome = dataset.manifest.rewards  # the dataset keeps whether each action solved the task
+        success = dataset.steps.get(NEXT_SUCCESS_KEY if outcome else SUCCESS_KEY)
         dense = dataset.steps.get(REWARD_KEY) if reward == "dense" else None
-        rows, next_rows, rewards, discounts = [], [], [], []
+        rows, next_rows, lengths, rewards, discounts = [], [], [], [], []
         for ep in dataset.manifest.episodes:
             start, length = ep["start"], ep["length"]
-            earned, steps, terminal = success_reward(success[start:start + length])
+            flags = success[start:start + length]
+            earned, steps, terminal = success_reward(flags if outcome else next_success(flags))
             if dense is not None:
                 earned = dense[start:start + steps].float()
             t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal)
             keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
             rows.append(start + t.start[keep])
             next_rows.append(start + t.next_start[keep].clamp(max=steps - 1))
+            lengths.append(t.length[keep])
             rewards.append(t.reward[keep])
             discounts.append(t.discount[keep])
-        self.rows, self.next_rows = torch.cat(rows), torch.cat(next_rows)
+        self.rows, self.next_rows, self.lengths = torch.cat(rows), torch.cat(next_rows), torch.cat(lengths)
         self.reward, self.discount = torch.cat(rewards), torch.cat(discounts)
         if not len(self.rows):
             raise ValueError(f"ChunkTransitionSampler: no episode of {dataset.path} has a chunk of {chunk_steps} "
@@ -180,9 +199,6 @@ class ChunkTransitionSampler:
         self.dataset, self.latents, self.instructions, self.states = dataset, latents, instructions, states
         self.normalizer = dataset.normalizer if normalizer is None else normalizer
         self.chunk_steps = chunk_steps
-        self._episode_end = torch.repeat_interleave(
-            torch.tensor([ep["start"] + ep["length"] for ep in dataset.manifest.episodes]),
-            torch.tensor([ep["length"] for ep in dataset.manifest.episodes]))
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -196,7 +212,8 @@ class ChunkTransitionSampler:
 
     def __call__(self, index: torch.Tensor) -> TensorDict:
         rows, next_rows = self.rows[index], self.next_rows[index]
-        steps = torch.minimum(rows[:, None] + torch.arange(self.chunk_steps), self._episode_end[rows, None] - 1)
+        last = rows + self.lengths[index] - 1  # a shorter chunk repeats its last executed action
+        steps = torch.minimum(rows[:, None] + torch.arange(self.chunk_steps), last[:, None])
         chunk = self.normalizer.normalize(self.dataset.steps.get(ACTION_KEY)[steps.flatten()].float())
         batch = len(index)
         return TensorDict({

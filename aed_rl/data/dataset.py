@@ -27,8 +27,10 @@ A dataset of a learner's rollouts labelled by the scripted expert (``manifest.la
 also holds, per step: ``EXPERT_CHUNK_KEY`` ``float32 (H, d_f)`` (the expert's next ``H`` actions from that
 state, zeros where not valid), ``EXPERT_CHUNK_VALID_KEY`` ``bool (H,)`` (all False on an unlabelled step)
 and ``EXPERT_ACTED_KEY`` ``bool ()`` (the executed ``ACTION_KEY`` came from the expert). ``ACTION_KEY`` is
-always what was executed: the history the policy saw. A dataset with ``manifest.rewards`` holds
-``REWARD_KEY`` ``float32 ()`` too: the env's reward for the action taken at ``t``.
+always what was executed: the history the policy saw. A dataset with ``manifest.rewards`` holds the
+outcome of the action taken at ``t`` too: ``REWARD_KEY`` ``float32 ()``, the env's reward, and
+``NEXT_SUCCESS_KEY`` ``bool ()``, whether it solved the task (a rollout that stops at its first success
+stores no solved observation, so ``SUCCESS_KEY`` alone cannot tell a solved episode from a cut one).
 
 No pickle anywhere: tensordict's memmap format is JSON metadata + raw arrays.
 """
@@ -53,6 +55,7 @@ from aed_rl.keys import (
     EXPERT_CHUNK_KEY,
     EXPERT_CHUNK_VALID_KEY,
     IMAGE_KEY,
+    NEXT_SUCCESS_KEY,
     REWARD_KEY,
     STATE_KEY,
     STEP_KEY,
@@ -85,7 +88,7 @@ def step_schema(manifest: DatasetManifest) -> dict:
             EXPERT_ACTED_KEY: (torch.bool, scalar),
         })
     if manifest.rewards:
-        schema[REWARD_KEY] = (torch.float32, scalar)
+        schema.update({REWARD_KEY: (torch.float32, scalar), NEXT_SUCCESS_KEY: (torch.bool, scalar)})
     return schema
 
 
@@ -107,7 +110,8 @@ class DatasetWriter:
         capacity: the most rows the dataset may get.
         scale_floor: floor on ``max - min`` of the action scaling.
         label_horizon: ``H`` of the expert chunk labels every episode brings; 0: none.
-        rewards: every episode brings ``REWARD_KEY`` ``[T]``, the env's reward of each step's action.
+        rewards: every episode brings ``REWARD_KEY`` and ``NEXT_SUCCESS_KEY`` ``[T]``, each step's action's
+            reward and whether it solved the task.
 
     Examples:
         >>> import tempfile, torch
@@ -172,7 +176,7 @@ class DatasetWriter:
         Args:
             episode: a ``[T]`` TensorDict with ``IMAGE_KEY``, ``STATE_KEY``,
                 ``ACTION_KEY`` and ``SUCCESS_KEY`` (and the expert's labels when ``label_horizon``,
-                ``REWARD_KEY`` with ``rewards``;
+                ``REWARD_KEY`` and ``NEXT_SUCCESS_KEY`` with ``rewards``;
                 shapes and dtypes as in the module docstring; the ids are filled in here).
             task_id: index into ``tasks``.
 
@@ -295,6 +299,13 @@ class DemonstrationDataset:
     @property
     def num_episodes(self) -> int:
         return len(self.manifest.episodes)
+
+    def solved_episodes(self) -> torch.Tensor:
+        """``bool [E]``: whether each episode reached a success (an action that solved the task, where the
+        dataset keeps the actions' outcomes; else a solved observation)."""
+        flags = self.steps.get(NEXT_SUCCESS_KEY if self.manifest.rewards else SUCCESS_KEY)
+        episodes = self.steps.get(EPISODE_ID_KEY)
+        return torch.zeros(self.num_episodes, dtype=torch.bool).index_put_((episodes,), flags.clone(), accumulate=True)
 
     def episode(self, index: int) -> TensorDictBase:
         """The rows ``[T]`` of episode ``index``."""

@@ -39,7 +39,7 @@ from tensordict import TensorDict
 
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset, step_schema
 from aed_rl.files import exclusive_directory, require_free_space, write_text_atomic
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, NEXT_SUCCESS_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["CODEBASE_VERSION", "MissingExtra", "from_lerobot", "to_lerobot"]
 
@@ -179,8 +179,11 @@ def from_lerobot(
                     STATE_KEY: torch.from_numpy(_vectors(rows, state, state_dim, data_file)),
                     SUCCESS_KEY: torch.from_numpy(success.reshape(T)),
                 }, batch_size=[T])
-                if with_reward:
-                    episode.set(REWARD_KEY, torch.from_numpy(_numbers(rows, REWARD_FEATURE).astype(np.float32)))
+                if with_reward:  # next.success is the action's outcome; the observation's is the one before
+                    solved_by = torch.from_numpy(success.reshape(T))
+                    episode.update({REWARD_KEY: torch.from_numpy(_numbers(rows, REWARD_FEATURE).astype(np.float32)),
+                                    NEXT_SUCCESS_KEY: solved_by,
+                                    SUCCESS_KEY: torch.cat([torch.zeros(1, dtype=torch.bool), solved_by[:-1]])})
                 writer.add_episode(episode, task_id=texts.index(task))
             writer.close()
     except BaseException:
@@ -462,7 +465,8 @@ def _export(dataset: DemonstrationDataset, dst: Path, fps: int, crf: int, pa, pq
     data = pa.table({
         "action": vectors(actions),
         "observation.state": vectors(states),
-        SUCCESS_FEATURE: pa.FixedSizeListArray.from_arrays(pa.array(steps.get(SUCCESS_KEY)[:N].numpy()), 1),
+        SUCCESS_FEATURE: pa.FixedSizeListArray.from_arrays(  # LeRobot's: the action's outcome where it is kept
+            pa.array(steps.get(NEXT_SUCCESS_KEY if manifest.rewards else SUCCESS_KEY)[:N].numpy()), 1),
         **({REWARD_FEATURE: vectors(steps.get(REWARD_KEY)[:N].numpy().reshape(N, 1))} if manifest.rewards else {}),
         "timestamp": pa.array((frame_index / fps).astype(np.float32)),
         "frame_index": pa.array(frame_index, pa.int64()),

@@ -48,8 +48,9 @@ class DatasetManifest:
         label_horizon: ``H`` of the expert chunk labels each step stores (``EXPERT_CHUNK_KEY``
             ``(H, d_f)``, ``EXPERT_CHUNK_VALID_KEY`` ``(H,)``, ``EXPERT_ACTED_KEY`` ``()``): a learner's
             rollouts labelled by the scripted expert (interactive imitation); 0: demonstrations, no labels.
-        rewards: each step stores the env's reward for its action (``REWARD_KEY`` ``float32 ()``);
-            False in datasets written before aed_rl recorded it.
+        rewards: each step stores its action's outcome: the env's reward (``REWARD_KEY`` ``float32 ()``) and
+            whether it solved the task (``NEXT_SUCCESS_KEY`` ``bool ()``); False in datasets written before
+            aed_rl recorded them.
         format: always :data:`FORMAT_NAME`.
         format_version: :data:`FORMAT_VERSION`.
     """

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from aed_rl.data.dataset import DatasetWriter, DemonstrationDataset
-from aed_rl.keys import ACTION_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
+from aed_rl.keys import ACTION_KEY, IMAGE_KEY, NEXT_SUCCESS_KEY, REWARD_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["write_synthetic_dataset"]
 
@@ -31,7 +31,7 @@ def write_synthetic_dataset(
     rewards: bool = False,
 ) -> DemonstrationDataset:
     """Writes episodes of the given ``lengths`` (task ``e % num_tasks``) and loads them back; ``rewards``: each
-    step also earns ``t / 10`` (``REWARD_KEY``).
+    step also earns ``t / 10`` (``REWARD_KEY``) and keeps its action's outcome (``NEXT_SUCCESS_KEY``).
 
     Examples:
         >>> import tempfile
@@ -62,8 +62,8 @@ def write_synthetic_dataset(
             },
             batch_size=[T],
         )
-        if rewards:
-            episode.set(REWARD_KEY, torch.arange(T, dtype=torch.float32) / 10)
+        if rewards:  # the action before the first solved observation solves the task
+            episode.update({REWARD_KEY: torch.arange(T, dtype=torch.float32) / 10, NEXT_SUCCESS_KEY: torch.arange(T) >= T - 3})
         writer.add_episode(episode, task_id=e % num_tasks)
         row += T
     writer.close()

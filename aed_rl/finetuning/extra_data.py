@@ -40,7 +40,6 @@ from aed_rl.keys import (
     INSTRUCTION_EMBEDDING_KEY,
     STATE_KEY,
     STEP_KEY,
-    SUCCESS_KEY,
 )
 from aed_rl.modules import AggregationMode, ConvTargetEncoder
 from aed_rl.trainers import PreparedStages, TrainConfig
@@ -128,10 +127,7 @@ def window_rows(dataset: DemonstrationDataset, *, solved_only: bool = False) -> 
     else:
         rows = dataset.steps.get(EXPERT_CHUNK_VALID_KEY)[:, 0].nonzero().squeeze(-1)
     if solved_only:
-        episodes = dataset.steps.get(EPISODE_ID_KEY)
-        solved = torch.zeros(dataset.num_episodes, dtype=torch.bool).index_put_(
-            (episodes,), dataset.steps.get(SUCCESS_KEY).clone(), accumulate=True)
-        rows = rows[solved[episodes[rows]]]
+        rows = rows[dataset.solved_episodes()[dataset.steps.get(EPISODE_ID_KEY)[rows]]]
     return rows
 
 

@@ -18,7 +18,8 @@ import torch
 from aed_rl.cli import main
 from aed_rl.data import DemonstrationDataset, from_lerobot, to_lerobot, write_synthetic_dataset
 from aed_rl.data.lerobot import MissingExtra
-from aed_rl.keys import ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, REWARD_KEY, STATE_KEY, STEP_KEY, SUCCESS_KEY, TASK_ID_KEY
+from aed_rl.keys import (ACTION_KEY, EPISODE_ID_KEY, IMAGE_KEY, NEXT_SUCCESS_KEY, REWARD_KEY, STATE_KEY, STEP_KEY,
+                         SUCCESS_KEY, TASK_ID_KEY)
 
 #: Per-pixel tolerance after H.264 (crf 10, yuv420p): the largest error measured on these frames was 2 (3 at fps 20).
 CODEC_TOLERANCE = 4
@@ -135,7 +136,8 @@ def test_export_then_import_gives_back_the_steps_episodes_and_instructions_frame
 
     back = from_lerobot(tmp_path / "lr", tmp_path / "back", image_size=16)
     assert back.manifest.rewards
-    for key in (ACTION_KEY, STATE_KEY, EPISODE_ID_KEY, STEP_KEY, TASK_ID_KEY, SUCCESS_KEY, REWARD_KEY):
+    for key in (ACTION_KEY, STATE_KEY, EPISODE_ID_KEY, STEP_KEY, TASK_ID_KEY, SUCCESS_KEY, REWARD_KEY,
+                NEXT_SUCCESS_KEY):
         assert torch.equal(back.steps.get(key), ds.steps.get(key)), key
     assert back.manifest.episodes == ds.manifest.episodes
     assert back.manifest.instructions == ds.manifest.instructions
