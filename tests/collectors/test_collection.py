@@ -149,7 +149,8 @@ def test_the_space_checked_up_front_is_the_size_of_the_step_files(tmp_path):
     report = collect_demonstrations("point_mass-easy", 2, tmp_path / "ds", image_size=8, max_steps=150,
                                     post_success_steps=2, workers=1, progress=False)
     written = sum(f.stat().st_size for f in (tmp_path / "ds" / "steps").rglob("*.memmap"))
-    row = 3 * 8 * 16 + 4 * 4 + 2 * 4 + 3 * 8 + 1  # image, state, action, three int64 ids, success
+    row = 3 * 8 * 16 + 4 * 4 + 2 * 4 + 3 * 8 + 1 + 4 + 1  # image, state, action, 3 int64 ids, success, the action's
+    # reward and outcome
     assert report.storage_bytes == written == 2 * (150 + 2) * row
 
 
