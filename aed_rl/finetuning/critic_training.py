@@ -78,7 +78,7 @@ def train_critic(loss: ChunkCriticLoss, buffer: ReplayBuffer, path: Path, *, lay
 
     A checkpoint at ``path`` is resumed (weights, optimiser, step, RNG: the same next batches and losses);
     else the weights start from ``start``'s (the previous round's critic), or fresh, and the batches are
-    drawn from ``seed``. The caller's RNG is left as it was.
+    drawn from ``seed``. The caller's torch RNG is left as it was.
 
     Returns:
         the means over the last :data:`METRIC_WINDOW` steps of ``loss_value``, ``loss_q``, ``q_mean``,
