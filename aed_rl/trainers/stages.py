@@ -118,7 +118,8 @@ def fit_tokenizer_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: 
                         ) -> tuple[FASTActionTokenizer, torch.Tensor, torch.Tensor, str]:
     """Stage a (Agg->Tok, Tok->Agg) -> ``(tokenizer, ids [N, V, M], mask [N, V, M], fingerprint)``.
 
-    FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`.
+    FAST fits on all ``N V`` endpoints (``T = 1``) or interval chunks (``T = k``) of :func:`history_inputs`;
+    with ``tokenizer.pretrained`` the pretrained tokenizer encodes them as it is.
     """
     mc = cfg.model_config()
     key = fingerprint("tokenizer", cache.dataset_key(dataset), _tokenizer_settings(cfg), mc.history, mc.intervals,
