@@ -70,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"aed-rl train: {err}", file=sys.stderr)
         return 2
     result = train(cfg, resume=args.resume)
+    import torch.distributed as dist
+
+    if dist.is_initialized():  # under torchrun: left to the interpreter's exit, a rank can abort
+        dist.destroy_process_group()
     print(f"trained {result.steps} steps: final loss {result.losses[-1] if result.losses else float('nan'):.4f}, "
           f"{result.samples_per_second:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f} %")
     print(f"policy: {cfg.policy}, {result.parameters / 1e6:.2f} M trainable parameters")

@@ -28,6 +28,7 @@ def main(root: str, run: str, *overrides: str) -> None:
     cfg = make_tiny_config(Path(root), f"run_dir={Path(root) / run}", "progress=false", "logger=none",
                            *(o for o in overrides if o != "--resume"))
     train(cfg, resume=resume)
+    dist.destroy_process_group()  # a group left to the interpreter's exit can abort a rank ("terminate called")
 
 
 if __name__ == "__main__":
