@@ -35,7 +35,7 @@ from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from aed_rl.collectors.labelled_rollouts import labelled_rollouts
-from aed_rl.data import ChunkTransitionSampler, DatasetWriter, DemonstrationDataset, transition_buffer
+from aed_rl.data import ChunkTransitionSampler, DemonstrationDataset, transition_buffer
 from aed_rl.devices import resolve_device
 from aed_rl.files import exclusive_directory, write_text_atomic
 from aed_rl.finetuning.config import FinetuneConfig
@@ -55,6 +55,7 @@ from aed_rl.finetuning.round_steps import (
     evaluate_round,
     finished,
     gather_into,
+    rollout_writer,
     sha256,
     train_round,
     write_round,
@@ -86,6 +87,7 @@ class _Run:
     prepared: PreparedStages
     layout: dict[str, int]
     demo_transitions: ChunkTransitionSampler
+    frozen: dict[Path, PreparedStages] = dataclasses.field(default_factory=dict)
 
     def critic(self, r: int) -> Path:
         return self.out / f"round-{r}" / "critic" / CRITIC_NAME
@@ -95,6 +97,13 @@ class _Run:
         every = self.cfg.critic.distill_every
         last = r - r % every if every else 0
         return self.out / f"round-{last}" / "train" / CHECKPOINT_NAME if last else Path(self.cfg.checkpoint)
+
+    def frozen_stages(self, path: Path) -> PreparedStages:
+        """The run's frozen stages applied to the rollouts at ``path``, computed once: the critic and the
+        distillation read them, every later round again."""
+        if path not in self.frozen:
+            self.frozen[path] = frozen_stages(DemonstrationDataset(path), self.demos, self.train_cfg, self.prepared)
+        return self.frozen[path]
 
     def acting_critic(self, r: int) -> ChunkCritic:
         """Round ``r``'s critic, as it acts."""
@@ -109,7 +118,7 @@ def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationData
     cc = cfg.critic
     run_cfg = dataclasses.replace(train_cfg, threads=cfg.threads, progress=cfg.progress, device=cfg.device)
     prepared = prepare_stages(demos, run_cfg, resolve_device(cfg.device))
-    chunk_steps = load_policy(cfg.checkpoint).execute_steps
+    chunk_steps = train_cfg.model_config().execute_steps  # what the policy executes of each chunk
     layout = critic_layout(prepared, demos, chunk_steps, cc)
     if cc.checkpoint:
         try:
@@ -163,7 +172,7 @@ def _round(run: _Run, r: int) -> dict:
     distilled = None
     if cfg.critic.distill_every and r % cfg.critic.distill_every == 0:
         distilled = train_round(cfg, run.train_cfg, run.demos, datasets, run.policy(r - 1), directory / "train",
-                                solved_only=cfg.critic.distill_solved_only)
+                                solved_only=cfg.critic.distill_solved_only, frozen=run.frozen)
     return write_round(directory, {"round": r, "data": gathered, "critic": critic, "train": distilled,
                                    **_evaluations(run, r)})
 
@@ -178,9 +187,8 @@ def _critic_buffer(run: _Run, datasets: list[Path]) -> ReplayBuffer:
     states = state_normalizer(demos)
     online = []
     for path in datasets:
-        dataset = DemonstrationDataset(path)
-        stages = frozen_stages(dataset, demos, run.train_cfg, run.prepared)
-        sampler = ChunkTransitionSampler(dataset, stages.latents, stages.instructions, states,
+        stages = run.frozen_stages(path)
+        sampler = ChunkTransitionSampler(DemonstrationDataset(path), stages.latents, stages.instructions, states,
                                          chunk_steps=run.layout["chunk_steps"], gamma=cc.gamma, reward=cc.reward,
                                          normalizer=demos.normalizer)
         online.append(transition_buffer(sampler, cc.batch_size))
@@ -224,10 +232,7 @@ def _gather(run: _Run, r: int, path: Path) -> dict:
     start = time.perf_counter()
     policy = load_policy(run.policy(r - 1))
     policy.planner = _best_of_n(run, r - 1, cfg.critic.temperature)(policy)
-    writer = DatasetWriter(path, tasks=manifest.tasks, instructions=manifest.instructions, cameras=manifest.cameras,
-                           image_size=manifest.image_size, action_dim=manifest.action_dim,
-                           state_dim=manifest.state_dim, arm_mask=manifest.arm_mask, rewards=True,
-                           capacity=len(run.tasks) * rc.episodes_per_task * rc.max_steps)
+    writer = rollout_writer(path, run.demos, run.tasks, cfg, rewards=True)
     tasks: dict[str, dict] = defaultdict(lambda: defaultdict(float))
     failed = []
     episodes = labelled_rollouts(policy, run.tasks, rc.episodes_per_task, seed=rc.seed * 1000 + r, horizon=0,

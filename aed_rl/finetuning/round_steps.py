@@ -8,14 +8,14 @@ import dataclasses
 import hashlib
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from torch import nn
 
 from aed_rl.collectors import EXPERT_TASKS, METAWORLD_TASKS, evaluate
 from aed_rl.config import RENAMED_FIELDS
-from aed_rl.data import DemonstrationDataset, check_reward
+from aed_rl.data import DatasetWriter, DemonstrationDataset, check_reward
 from aed_rl.devices import resolve_device
 from aed_rl.files import write_text_atomic
 from aed_rl.finetuning.config import FinetuneConfig
@@ -24,6 +24,7 @@ from aed_rl.modules import ChunkPolicy
 from aed_rl.trainers import (
     CHECKPOINT_NAME,
     CheckpointError,
+    PreparedStages,
     TrainConfig,
     deployed_weights,
     load_checkpoint,
@@ -39,7 +40,8 @@ from aed_rl.trainers.overrides import config_from_dict, config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, network_dims
 
 __all__ = ["FinetuneRefused", "GATHER_NAME", "ROUND_NAME", "RUNTIME_SETTINGS", "SETTINGS_NAME", "check_settings",
-           "checked_start", "evaluate_round", "finished", "gather_into", "sha256", "train_round", "write_round"]
+           "checked_start", "evaluate_round", "finished", "gather_into", "rollout_writer", "sha256", "train_round",
+           "write_round"]
 
 #: A finished round's summary, written last.
 ROUND_NAME = "round.json"
@@ -128,9 +130,10 @@ def check_settings(out: Path, cfg: FinetuneConfig) -> None:
 
 
 def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset,
-                 datasets: list[Path], start_from: Path, run_dir: Path, *, solved_only: bool = False) -> dict:
+                 datasets: list[Path], start_from: Path, run_dir: Path, *, solved_only: bool = False,
+                 frozen: Mapping[Path, PreparedStages] | None = None) -> dict:
     """Train round ``run_dir`` from ``start_from``'s deployed weights on the demonstrations and ``datasets``
-    (``solved_only``: their solved episodes)."""
+    (``solved_only``: their solved episodes; ``frozen``: their :func:`frozen_stages` where already computed)."""
     tc = cfg.train
     round_cfg = dataclasses.replace(
         train_cfg, run_dir=str(run_dir), threads=cfg.threads, progress=cfg.progress, device=cfg.device,
@@ -151,7 +154,7 @@ def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstratio
     extra = []
     for path in datasets:
         dataset = DemonstrationDataset(path)
-        stages = frozen_stages(dataset, demos, round_cfg, prepared)
+        stages = frozen[path] if frozen and path in frozen else frozen_stages(dataset, demos, round_cfg, prepared)
         extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, round_cfg, stages, states), batch,
                                   history_dropout=make_history_dropout(round_cfg, model, demos, prepared),
                                   solved_only=solved_only))
@@ -175,6 +178,16 @@ def evaluate_round(cfg: FinetuneConfig, checkpoint: Path, tasks: list[str], out:
                        env_kwargs={"image_size": policy.image_size}, device=cfg.device)
     return {"success": summary["mean_success_rate"], "seconds": summary["seconds"],
             "tasks": {task: value["success_rate"] for task, value in summary["tasks"].items()}}
+
+
+def rollout_writer(path: Path, demos: DemonstrationDataset, tasks: list[str], cfg: FinetuneConfig, **kind
+                   ) -> DatasetWriter:
+    """A new dataset at ``path`` for a round's rollouts of ``tasks``: the demonstrations' tasks, cameras and
+    sizes, room for every episode at its step limit; ``kind``: ``label_horizon`` or ``rewards``."""
+    m, rc = demos.manifest, cfg.rollout
+    return DatasetWriter(path, tasks=m.tasks, instructions=m.instructions, cameras=m.cameras, image_size=m.image_size,
+                         action_dim=m.action_dim, state_dim=m.state_dim, arm_mask=m.arm_mask,
+                         capacity=len(tasks) * rc.episodes_per_task * rc.max_steps, **kind)
 
 
 def finished(directory: Path) -> dict | None:

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from aed_rl.collectors import collect_demonstrations
 from aed_rl.collectors.labelled_rollouts import LabelledEpisode, labelled_rollouts
-from aed_rl.data import DatasetWriter, DemonstrationDataset
+from aed_rl.data import DemonstrationDataset
 from aed_rl.files import exclusive_directory, write_text_atomic
 from aed_rl.finetuning.config import FinetuneConfig
 from aed_rl.finetuning.critic_rounds import critic_rounds
@@ -45,6 +45,7 @@ from aed_rl.finetuning.round_steps import (
     evaluate_round,
     finished,
     gather_into,
+    rollout_writer,
     train_round,
     write_round,
 )
@@ -77,13 +78,7 @@ def _gather_dagger(cfg: FinetuneConfig, round_index: int, policy_path: Path, dem
     start = time.perf_counter()
     policy = load_policy(policy_path)
     rc, manifest = cfg.rollout, demos.manifest
-    writer = None
-    if path is not None:
-        writer = DatasetWriter(path, tasks=manifest.tasks, instructions=manifest.instructions,
-                               cameras=manifest.cameras, image_size=manifest.image_size,
-                               action_dim=manifest.action_dim, state_dim=manifest.state_dim,
-                               arm_mask=manifest.arm_mask, label_horizon=horizon,
-                               capacity=len(tasks) * rc.episodes_per_task * rc.max_steps)
+    writer = None if path is None else rollout_writer(path, demos, tasks, cfg, label_horizon=horizon)
     per_task: dict[str, dict] = defaultdict(lambda: defaultdict(int))
     phases: dict[str, list] = defaultdict(list)
     failed = []

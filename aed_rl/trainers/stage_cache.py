@@ -20,7 +20,10 @@ from typing import Any, Callable
 
 from aed_rl.data import DemonstrationDataset
 
-__all__ = ["StageCache", "fingerprint", "dataset_fingerprint"]
+__all__ = ["StageCache", "fingerprint", "dataset_fingerprint", "without_added_fields"]
+
+#: The manifest fields added after datasets were fingerprinted, and the value they had before.
+ADDED_MANIFEST_FIELDS = {"label_horizon": 0, "rewards": False}
 
 META_NAME = "stage.json"
 #: The sidecar in a cache's root remembering the step files' hashes (:func:`dataset_fingerprint`).
@@ -48,11 +51,19 @@ def dataset_fingerprint(dataset: DemonstrationDataset, memo: str | os.PathLike |
     Raises:
         ValueError: naming the step file whose content changed after collection.
     """
-    manifest = dataclasses.asdict(dataset.manifest)
-    for name in ("label_horizon", "rewards"):  # fields added later: datasets without them keep their fingerprint
-        if not manifest[name]:
-            del manifest[name]
+    manifest = without_added_fields(dataclasses.asdict(dataset.manifest), ADDED_MANIFEST_FIELDS)
     return fingerprint(manifest, dataset.content_hashes(memo))
+
+
+def without_added_fields(values: dict[str, Any], added: dict[str, Any]) -> dict[str, Any]:
+    """``values`` less the fields that were ``added`` later where they still hold the value they had before
+    (``added``: name -> that value), so that what was fingerprinted without them keeps its fingerprint.
+
+    Examples:
+        >>> without_added_fields({"scale": 10, "pretrained": ""}, {"pretrained": ""})
+        {'scale': 10}
+    """
+    return {k: v for k, v in values.items() if k not in added or added[k] != v}
 
 
 class StageCache:

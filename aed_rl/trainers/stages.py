@@ -48,7 +48,7 @@ from aed_rl.modules import (
 from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, load_action_tokenizer
 from aed_rl.trainers.checkpoint import load_checkpoint, save_checkpoint
 from aed_rl.trainers.configuration import FeatureConfig, TokenizerConfig, TrainConfig, VAEConfig
-from aed_rl.trainers.stage_cache import StageCache, fingerprint
+from aed_rl.trainers.stage_cache import StageCache, fingerprint, without_added_fields
 
 __all__ = ["PreparedStages", "prepare_stages", "fit_tokenizer_stage", "aggregation_stage", "train_vae_stage",
            "feature_stage", "make_vae", "make_instruction_encoder", "history_inputs"]
@@ -158,8 +158,7 @@ def _fit_tokenizer(inputs: torch.Tensor, cfg: TrainConfig) -> FASTActionTokenize
 def _tokenizer_settings(cfg: TrainConfig) -> dict:
     """``cfg.tokenizer`` as its stage's fingerprint reads it: the fields added later left out at the value they
     had before, a pretrained tokenizer known by its files' content (not their path)."""
-    settings = {k: v for k, v in dataclasses.asdict(cfg.tokenizer).items()
-                if TokenizerConfig.ADDED_FIELDS.get(k, object()) != v}
+    settings = without_added_fields(dataclasses.asdict(cfg.tokenizer), TokenizerConfig.ADDED_FIELDS)
     if cfg.tokenizer.pretrained:
         settings["pretrained"] = _directory_hash(Path(cfg.tokenizer.pretrained))
     return settings
@@ -179,8 +178,8 @@ def aggregation_stage(dataset: DemonstrationDataset, cfg: TrainConfig, cache: St
                       ) -> tuple[torch.Tensor, str]:
     """Stage a (MLP encoding) -> ``(endpoints [N, V, d_f], fingerprint)``; no tokenizer is fitted."""
     mc = cfg.model_config()
-    absolute = {"absolute_actions": True} if cfg.tokenizer.absolute_actions else {}  # a field added later
-    key = fingerprint("aggregation", cache.dataset_key(dataset), mc.history, mc.intervals, *absolute.items())
+    added = without_added_fields({"absolute_actions": cfg.tokenizer.absolute_actions}, TokenizerConfig.ADDED_FIELDS)
+    key = fingerprint("aggregation", cache.dataset_key(dataset), mc.history, mc.intervals, *added.items())
 
     def build(directory: Path) -> None:
         TensorDict({"endpoints": history_inputs(dataset, cfg)}, batch_size=[len(dataset)]).memmap(directory / "steps")
