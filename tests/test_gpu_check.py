@@ -49,7 +49,8 @@ def test_the_cpu_smoke_run_prints_every_row(gpu_check, capsys):
     for r in training:
         batch, ms, samples = int(r[2]), float(r[3]), float(r[6])
         assert batch == 2  # the largest default batch fits the tiny preset
-        assert samples == pytest.approx(batch / ms * 1e3, rel=0.5 / ms, abs=0.006)  # ms shown to 1, samples/s to 0.01
+        # ms is shown to 1 and samples/s to 0.01: the true ms lies within ms ± 0.5
+        assert batch / (ms + 0.5) * 1e3 - 0.005 <= samples <= batch / (ms - 0.5) * 1e3 + 0.005
 
 
 def test_a_training_batch_that_does_not_fit_falls_back(gpu_check, monkeypatch, capsys):
