@@ -160,6 +160,8 @@ class ChunkTransitionSampler:
         chunk_steps: ``n``, the actions the policy executes per chunk.
         gamma: the per-step discount.
         reward: one of :data:`REWARDS`.
+        reward_scale: multiplies every reward (Meta-World's dense reward, 0 to 10 a step, sums to hundreds
+            an episode; a critic fits values of order 1 far faster).
         normalizer: the actions' statistics (default the dataset's).
 
     Raises:
@@ -169,7 +171,7 @@ class ChunkTransitionSampler:
 
     def __init__(self, dataset: DemonstrationDataset, latents: torch.Tensor, instructions: torch.Tensor,
                  states: MinMaxNormalizer, *, chunk_steps: int, gamma: float, reward: str = "success",
-                 normalizer: MinMaxNormalizer | None = None) -> None:
+                 reward_scale: float = 1.0, normalizer: MinMaxNormalizer | None = None) -> None:
         if latents.ndim != 3 or len(latents) != len(dataset):
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
@@ -192,7 +194,7 @@ class ChunkTransitionSampler:
             rewards.append(t.reward[keep])
             discounts.append(t.discount[keep])
         self.rows, self.next_rows, self.lengths = torch.cat(rows), torch.cat(next_rows), torch.cat(lengths)
-        self.reward, self.discount = torch.cat(rewards), torch.cat(discounts)
+        self.reward, self.discount = torch.cat(rewards) * reward_scale, torch.cat(discounts)
         if not len(self.rows):
             raise ValueError(f"ChunkTransitionSampler: no episode of {dataset.path} has a chunk of {chunk_steps} "
                              "actions with a stored observation after it")

@@ -133,6 +133,11 @@ class CriticConfig:
 
     Attributes:
         reward: one of :data:`~aed_rl.data.REWARDS` (``"dense"`` needs datasets that keep rewards).
+        reward_scale: multiplies the rewards the critic learns from (the dense reward sums to hundreds an
+            episode: 0.01 brings its values to the order of the success reward's).
+        demos: the demonstrations the critic learns from (default: the checkpoint's training data), e.g. the
+            same collection recorded again with its rewards; of the checkpoint's tasks, cameras and sizes.
+            The distillation keeps the checkpoint's.
         gamma: the per-step discount (a chunk of ``n`` actions bootstraps with ``gamma^n``).
         expectile: IQL's value expectile.
         ensemble, hidden: the critic's members and their width.
@@ -151,6 +156,8 @@ class CriticConfig:
     """
 
     reward: str = "success"
+    reward_scale: float = 1.0
+    demos: str = ""
     gamma: float = 0.99
     expectile: float = 0.7
     ensemble: int = 2
@@ -174,7 +181,7 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: gamma={self.gamma} must lie in (0, 1]")
         if not 0 < self.expectile < 1:
             raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
-        positive("CriticConfig", ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
+        positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
                  batch_size=self.batch_size, tau=self.tau, n=self.n)
         fraction("CriticConfig", online_fraction=self.online_fraction, tau=self.tau)
         non_negative("CriticConfig", temperature=self.temperature, distill_every=self.distill_every,

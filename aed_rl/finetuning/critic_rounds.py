@@ -52,6 +52,7 @@ from aed_rl.finetuning.round_steps import (
     GATHER_NAME,
     FinetuneRefused,
     check_settings,
+    critic_demos,
     evaluate_round,
     finished,
     gather_into,
@@ -114,7 +115,8 @@ class _Run:
 
 def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset, tasks: list[str],
            out: Path) -> _Run:
-    """The run's stages, critic layout and the demonstrations' transitions; a given critic checked against them."""
+    """The run's stages, critic layout and the transitions of the critic's demonstrations (``critic.demos``,
+    through the run's frozen stages, or the checkpoint's); a given critic checked against them."""
     cc = cfg.critic
     run_cfg = dataclasses.replace(train_cfg, threads=cfg.threads, progress=cfg.progress, device=cfg.device)
     prepared = prepare_stages(demos, run_cfg, resolve_device(cfg.device))
@@ -125,8 +127,11 @@ def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationData
             load_critic(cc.checkpoint, layout)
         except (CheckpointError, CriticMismatch, FileNotFoundError) as err:
             raise FinetuneRefused(f"critic.checkpoint: {err}") from err
-    transitions = ChunkTransitionSampler(demos, prepared.latents, prepared.instructions, state_normalizer(demos),
-                                         chunk_steps=chunk_steps, gamma=cc.gamma, reward=cc.reward)
+    learnt_from = critic_demos(cfg, demos)
+    stages = prepared if learnt_from is demos else frozen_stages(learnt_from, demos, run_cfg, prepared)
+    transitions = ChunkTransitionSampler(learnt_from, stages.latents, stages.instructions, state_normalizer(demos),
+                                         chunk_steps=chunk_steps, gamma=cc.gamma, reward=cc.reward,
+                                         reward_scale=cc.reward_scale, normalizer=demos.normalizer)
     return _Run(cfg, run_cfg, demos, tasks, out, prepared, layout, transitions)
 
 
@@ -190,7 +195,7 @@ def _critic_buffer(run: _Run, datasets: list[Path]) -> ReplayBuffer:
         stages = run.frozen_stages(path)
         sampler = ChunkTransitionSampler(DemonstrationDataset(path), stages.latents, stages.instructions, states,
                                          chunk_steps=run.layout["chunk_steps"], gamma=cc.gamma, reward=cc.reward,
-                                         normalizer=demos.normalizer)
+                                         reward_scale=cc.reward_scale, normalizer=demos.normalizer)
         online.append(transition_buffer(sampler, cc.batch_size))
     return mixed_buffer(offline, online, demo_fraction=1.0 - cc.online_fraction, batch_size=cc.batch_size,
                         slices=run.cfg.train.slices)
@@ -199,10 +204,9 @@ def _critic_buffer(run: _Run, datasets: list[Path]) -> ReplayBuffer:
 def _train_critic(run: _Run, r: int, buffer) -> dict:
     cc, path = run.cfg.critic, run.critic(r)
     path.parent.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    metrics = train_critic(critic_loss(run.layout, cc.expectile), buffer, path, layout=run.layout, cfg=cc,
-                           seed=run.cfg.rollout.seed * 1000 + r, start=run.critic(r - 1) if r else None,
-                           progress=run.cfg.progress,
+    start, seed = time.perf_counter(), run.cfg.rollout.seed * 1000 + r
+    metrics = train_critic(critic_loss(run.layout, cc.expectile, seed=seed), buffer, path, layout=run.layout, cfg=cc,
+                           seed=seed, start=run.critic(r - 1) if r else None, progress=run.cfg.progress,
                            desc=f"round {r} critic")
     return {**metrics, "seconds": time.perf_counter() - start}
 

@@ -45,11 +45,15 @@ def critic_layout(prepared: PreparedStages, demos: DemonstrationDataset, chunk_s
                 chunk_steps=chunk_steps, hidden=cfg.hidden, ensemble=cfg.ensemble)
 
 
-def critic_loss(layout: dict[str, int], expectile: float) -> ChunkCriticLoss:
-    """A fresh critic, value and their loss for ``layout``; the trained critic is ``loss.critic``."""
-    critic = ChunkCritic(**layout)
-    return ChunkCriticLoss(critic, ObservationValue(critic.observation_dim, hidden=layout["hidden"]),
-                           expectile=expectile)
+def critic_loss(layout: dict[str, int], expectile: float, seed: int | None = None) -> ChunkCriticLoss:
+    """A fresh critic, value and their loss for ``layout``, initialised from ``seed`` (the caller's torch RNG
+    left as it was; ``None``: from the caller's RNG); the trained critic is ``loss.critic``."""
+    with torch.random.fork_rng(devices=[], enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(seed)
+        critic = ChunkCritic(**layout)
+        return ChunkCriticLoss(critic, ObservationValue(critic.observation_dim, hidden=layout["hidden"]),
+                               expectile=expectile)
 
 
 def load_critic(path: str | Path, layout: dict[str, int]) -> dict:

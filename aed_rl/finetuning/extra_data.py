@@ -45,10 +45,12 @@ from aed_rl.modules import AggregationMode, ConvTargetEncoder
 from aed_rl.trainers import PreparedStages, TrainConfig
 from aed_rl.trainers.stages import history_inputs
 
-__all__ = ["frozen_stages", "extra_window_sampler", "window_rows", "extra_buffer", "mixed_buffer"]
+__all__ = ["check_same_layout", "frozen_stages", "extra_window_sampler", "window_rows", "extra_buffer", "mixed_buffer"]
 
 
-def _check_same_tasks(dataset: DemonstrationDataset, demos: DemonstrationDataset) -> None:
+def check_same_layout(dataset: DemonstrationDataset, demos: DemonstrationDataset) -> None:
+    """Raise ``ValueError`` unless ``dataset`` has ``demos``' tasks, instructions, cameras and sizes (what a model
+    trained on ``demos`` can read)."""
     ours, theirs = dataset.manifest, demos.manifest
     for name in ("tasks", "instructions", "cameras", "image_size", "action_dim", "state_dim", "arm_mask"):
         if getattr(ours, name) != getattr(theirs, name):
@@ -67,7 +69,7 @@ def frozen_stages(dataset: DemonstrationDataset, demos: DemonstrationDataset, cf
     Raises:
         ValueError: ``dataset`` is of other tasks, cameras or sizes than ``demos``.
     """
-    _check_same_tasks(dataset, demos)
+    check_same_layout(dataset, demos)
     inputs = history_inputs(dataset, cfg, normalizer=demos.normalizer)
     ids = mask = aggregated = None
     if cfg.aggregation_mode() is AggregationMode.MLP:

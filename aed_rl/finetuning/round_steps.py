@@ -19,7 +19,13 @@ from aed_rl.data import DatasetWriter, DemonstrationDataset, check_reward
 from aed_rl.devices import resolve_device
 from aed_rl.files import write_text_atomic
 from aed_rl.finetuning.config import FinetuneConfig
-from aed_rl.finetuning.extra_data import extra_buffer, extra_window_sampler, frozen_stages, mixed_buffer
+from aed_rl.finetuning.extra_data import (
+    check_same_layout,
+    extra_buffer,
+    extra_window_sampler,
+    frozen_stages,
+    mixed_buffer,
+)
 from aed_rl.modules import ChunkPolicy
 from aed_rl.trainers import (
     CHECKPOINT_NAME,
@@ -40,7 +46,7 @@ from aed_rl.trainers.overrides import config_from_dict, config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, network_dims
 
 __all__ = ["FinetuneRefused", "GATHER_NAME", "ROUND_NAME", "RUNTIME_SETTINGS", "SETTINGS_NAME", "check_settings",
-           "checked_start", "evaluate_round", "finished", "gather_into", "rollout_writer", "sha256", "train_round",
+           "checked_start", "critic_demos", "evaluate_round", "finished", "gather_into", "rollout_writer", "sha256", "train_round",
            "write_round"]
 
 #: A finished round's summary, written last.
@@ -91,15 +97,30 @@ def checked_start(cfg: FinetuneConfig) -> tuple[TrainConfig, DemonstrationDatase
         raise FinetuneRefused("method='demos' collects demonstrations of all the checkpoint's training tasks; "
                               "leave tasks empty")
     if cfg.method == "critic":
-        try:
-            check_reward(demos, cfg.critic.reward)
-        except ValueError as err:
-            raise FinetuneRefused(f"critic.reward={cfg.critic.reward!r}: {err}") from err
+        critic_demos(cfg, demos)
     horizon = train_cfg.model_config().horizon
     if cfg.label_horizon not in (0, horizon):
         raise FinetuneRefused(f"label_horizon={cfg.label_horizon}: the labels are the model's chunk targets, "
                               f"of model.horizon={horizon} steps (or 0)")
     return train_cfg, demos, tasks
+
+
+def critic_demos(cfg: FinetuneConfig, demos: DemonstrationDataset) -> DemonstrationDataset:
+    """The demonstrations ``cfg``'s critic learns from (``critic.demos``, or the checkpoint's ``demos``).
+
+    Raises:
+        FinetuneRefused: they do not load, are of other tasks, cameras or sizes than ``demos``, or lack what
+            ``critic.reward`` reads.
+    """
+    cc = cfg.critic
+    try:
+        dataset = DemonstrationDataset(cc.demos) if cc.demos else demos
+        check_reward(dataset, cc.reward)
+        check_same_layout(dataset, demos)
+    except (ValueError, FileNotFoundError) as err:
+        setting = f"critic.demos={cc.demos!r}" if cc.demos else f"critic.reward={cc.reward!r}"
+        raise FinetuneRefused(f"{setting}: {err}") from err
+    return dataset
 
 
 def sha256(path: Path) -> str:
@@ -114,12 +135,19 @@ RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device", "r
 
 def check_settings(out: Path, cfg: FinetuneConfig) -> None:
     """Record the run's settings in ``out``, or refuse a rerun under other ones (but
-    :data:`RUNTIME_SETTINGS`)."""
-    settings = {**config_to_dict(cfg), "checkpoint_sha256": sha256(Path(cfg.checkpoint))}
-    settings = json.loads(json.dumps(settings))  # tuples as the file holds them: lists
+    :data:`RUNTIME_SETTINGS`). Settings added to :class:`FinetuneConfig` after a run was recorded are its at
+    their defaults (which keep the earlier behaviour)."""
+    def as_recorded(config: FinetuneConfig, checkpoint_sha256: str) -> dict:
+        return json.loads(json.dumps({**config_to_dict(config), "checkpoint_sha256": checkpoint_sha256}))
+
+    settings = as_recorded(cfg, sha256(Path(cfg.checkpoint)))
     path = out / SETTINGS_NAME
     if path.exists():
-        earlier = {k: v for k, v in json.loads(path.read_text()).items() if k not in RUNTIME_SETTINGS}
+        recorded = json.loads(path.read_text())
+        earlier = as_recorded(config_from_dict(FinetuneConfig, {k: v for k, v in recorded.items()
+                                                                if k != "checkpoint_sha256"}, str(path)),
+                              recorded.get("checkpoint_sha256"))
+        earlier = {k: v for k, v in earlier.items() if k not in RUNTIME_SETTINGS}
         settings = {k: v for k, v in settings.items() if k not in RUNTIME_SETTINGS}
         if earlier != settings:
             changed = sorted(k for k in set(earlier) | set(settings) if earlier.get(k) != settings.get(k))

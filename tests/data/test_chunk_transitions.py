@@ -120,6 +120,9 @@ def test_the_dense_reward_sums_the_stored_rewards_up_to_the_first_success(tmp_pa
     expected = [0 + 0.5 + 0.5 + 0.375, 4 + 2.5 + 1.5 + 0.875, 8 + 4.5, 12 + 6.5 + 3.5 + 1.875]
     torch.testing.assert_close(sampler.reward, torch.tensor(expected))
     torch.testing.assert_close(sampler.discount, torch.tensor([0.0625, 0.0625, 0.0, 0.0625]))
+    scaled = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, reward="dense", reward_scale=0.1)
+    torch.testing.assert_close(scaled.reward, 0.1 * torch.tensor(expected))
+    torch.testing.assert_close(scaled.discount, sampler.discount)
     buffer = transition_buffer(sampler, 5)  # a TorchRL buffer of the transitions, batches through the sampler
     batch = buffer.sample()
     assert batch.batch_size == (5,) and set(batch["next", "reward"].tolist()) <= set(expected)

@@ -81,6 +81,13 @@ def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate
     assert [r["eval"]["tasks"] for r in again["rounds"]] == [r["eval"]["tasks"] for r in rows]
     with pytest.raises(FinetuneRefused, match="other settings"):
         finetune(_config(checkpoint, out, rounds=1, reward="dense", n=4))
+    # a run recorded before a setting existed resumes, the setting at its default (the earlier behaviour)
+    recorded = json.loads((out / "finetune.json").read_text())
+    del recorded["critic"]["reward_scale"]
+    (out / "finetune.json").write_text(json.dumps(recorded))
+    assert finetune(_config(checkpoint, out, rounds=1, reward="dense"))["rounds"][1] == again["rounds"][1]
+    with pytest.raises(FinetuneRefused, match=r"other settings \(critic\)"):
+        finetune(_config(checkpoint, out, rounds=1, reward="dense", reward_scale=0.5))
     # more rounds continue the run: the finished ones are read back, one more is added from them
     before = (out / "round-1" / "round.json").stat().st_mtime_ns
     grown = finetune(_config(checkpoint, out, rounds=2, reward="dense"))
@@ -88,6 +95,18 @@ def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate
     assert (out / "round-1" / "round.json").stat().st_mtime_ns == before
     w2 = load_checkpoint(out / "round-2" / "train" / "checkpoint.pt")["model"]
     assert not torch.equal(w1[weight], w2[weight]) and "| 2 |" in (out / "rounds.md").read_text()
+
+
+def test_the_critic_learns_from_the_demonstrations_it_is_given(checkpoint, dense_run, tmp_path):
+    # the checkpoint's own demonstrations, copied elsewhere: read through the run's frozen stages, the same
+    # transitions, so the same round-0 critic as the dense run's (trained on the checkpoint's data directly)
+    copy = shutil.copytree(load_checkpoint(checkpoint)["config"]["dataset"], tmp_path / "copy")
+    finetune(_config(checkpoint, tmp_path / "run", rounds=1, reward="dense", demos=str(copy)))
+    given, own = (load_checkpoint(out / "round-0" / "critic" / "critic.pt")["model"]
+                  for out in (tmp_path / "run", dense_run[0]))
+    assert given.keys() == own.keys()
+    for name in given:
+        torch.testing.assert_close(given[name], own[name], rtol=1e-4, atol=1e-5)
 
 
 def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path, tiny_dataset, tiny_config, capsys):
@@ -100,6 +119,14 @@ def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path
     assert not DemonstrationDataset(tiny_dataset.path).manifest.rewards
     with pytest.raises(FinetuneRefused, match="holds no per-step rewards"):
         finetune(_config(old, tmp_path / "a", reward="dense"))
+    # critic.demos without rewards, or of other tasks than the checkpoint's, refused naming the setting
+    with pytest.raises(FinetuneRefused, match=r"critic.demos='.*': .* holds no per-step rewards"):
+        finetune(_config(checkpoint, tmp_path / "b", reward="dense", demos=str(tiny_dataset.path)))
+    with pytest.raises(FinetuneRefused, match=r"critic.demos='.*': .* its tasks .* differ"):
+        finetune(_config(checkpoint, tmp_path / "b", demos=str(tiny_dataset.path)))
+    with pytest.raises(FinetuneRefused, match=r"critic.demos='.*nowhere'"):
+        finetune(_config(checkpoint, tmp_path / "b", demos=str(tmp_path / "nowhere")))
+    assert not (tmp_path / "b").exists()
     # a critic of another observation layout (the dense run's, of width 16, for a critic of width 8)
     other = dense_run[0] / "round-0" / "critic" / "critic.pt"
     with pytest.raises(FinetuneRefused, match=r"another observation layout: hidden 16 \(this run: 8\)"):

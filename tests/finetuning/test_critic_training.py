@@ -47,6 +47,15 @@ def test_a_killed_training_resumes_with_the_same_next_losses(buffer, tmp_path):
     assert onward["loss_q"] != pytest.approx(first["loss_q"])
 
 
+def test_a_fresh_critic_is_initialised_from_its_seed_alone():
+    before = torch.get_rng_state()
+    a, b, c = (critic_loss(LAYOUT, 0.7, seed=s).state_dict() for s in (3, 3, 4))
+    assert torch.equal(torch.get_rng_state(), before)  # the caller's RNG untouched
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    name = "critic_params.members.0.0.weight"
+    assert not torch.equal(a[name], c[name])
+
+
 def test_a_critic_of_another_layout_or_no_critic_is_refused(buffer, tmp_path):
     _train(buffer, tmp_path / "c.pt", 2)
     assert load_critic(tmp_path / "c.pt", LAYOUT)["step"] == 2
