@@ -12,7 +12,7 @@ from aed_rl.data import REWARDS
 from aed_rl.devices import check_device_name
 from aed_rl.trainers.checks import fraction, non_negative, positive
 
-__all__ = ["CriticConfig", "FinetuneConfig", "GateConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig",
+__all__ = ["CriticConfig", "FinetuneConfig", "GateConfig", "NoiseActorConfig", "RolloutConfig", "RoundTrainConfig", "RoundEvalConfig",
            "METHODS"]
 
 #: ``"dagger"``: roll the learner out, label with the expert, aggregate, retrain. ``"demos"``: the control,
@@ -189,6 +189,40 @@ class CriticConfig:
 
 
 @dataclass(frozen=True)
+class NoiseActorConfig:
+    """``method="critic"``'s DSRL ablation (:mod:`aed_rl.finetuning.noise_space`): on every round's critic, a
+    SAC actor choosing the frozen flow policy's initial noise, evaluated on the fixed episodes.
+
+    Attributes:
+        evaluate: train and evaluate it (it only adds products: it may be turned on over a finished run).
+        passes: tables of transitions drawn (the first from ``N(0, I)``, the others from the actor so far),
+            ``steps`` SAC steps after each.
+        observations: observations of the critic's data per pass, each with ``noises`` noises.
+        bound: the noise's range ``[-bound, bound]`` per value (the actor's tanh squashing).
+        hidden: width of the actor and of each noise-space critic. steps: SAC steps per pass. lr, batch_size,
+        tau: their AdamW, batches and target soft update. alpha_init: SAC's initial entropy temperature.
+    """
+
+    evaluate: bool = False
+    passes: int = 3
+    observations: int = 1024
+    noises: int = 8
+    bound: float = 2.0
+    hidden: int = 256
+    steps: int = 1000
+    lr: float = 3e-4
+    batch_size: int = 256
+    tau: float = 0.005
+    alpha_init: float = 0.1
+
+    def __post_init__(self) -> None:
+        positive("NoiseActorConfig", passes=self.passes, observations=self.observations, noises=self.noises, bound=self.bound,
+                 hidden=self.hidden, steps=self.steps, lr=self.lr, batch_size=self.batch_size, tau=self.tau,
+                 alpha_init=self.alpha_init)
+        fraction("NoiseActorConfig", tau=self.tau)
+
+
+@dataclass(frozen=True)
 class FinetuneConfig:
     """Online fine-tuning of a trained checkpoint, in rounds.
 
@@ -200,6 +234,7 @@ class FinetuneConfig:
             task, the fresh demonstrations spend.
         rounds: rounds of roll out (or collect), train, evaluate.
         critic: ``method="critic"``'s critic, acting and distillation.
+        noise_actor: ``method="critic"``'s DSRL ablation.
         tasks: the tasks (default: the checkpoint's training tasks).
         label_horizon: ``H`` of the expert labels (0: the model's horizon).
         final_rollouts: after the last round, roll the final policy out once more (labelled, not trained
@@ -223,6 +258,7 @@ class FinetuneConfig:
     train: RoundTrainConfig = field(default_factory=RoundTrainConfig)
     eval: RoundEvalConfig = field(default_factory=RoundEvalConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
+    noise_actor: NoiseActorConfig = field(default_factory=NoiseActorConfig)
     threads: int = 1
     progress: bool = True
     device: str = "auto"

@@ -57,12 +57,14 @@ from aed_rl.finetuning.round_steps import (
     finished,
     gather_into,
     rollout_writer,
+    round_windows,
     sha256,
     train_round,
     write_round,
 )
 from aed_rl.keys import REWARD_KEY
-from aed_rl.modules import BestOfNPlanner, ChunkCritic
+from aed_rl.finetuning.noise_space import NOISE_ACTOR_NAME, noise_sac_loss, noise_table, train_noise_actor
+from aed_rl.modules import BestOfNPlanner, ChunkCritic, NoisePlanner
 from aed_rl.trainers import (
     CHECKPOINT_NAME,
     CheckpointError,
@@ -147,11 +149,12 @@ def critic_rounds(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstrat
     with exclusive_directory(out, "aed-rl finetune"):
         check_settings(out, cfg)
         run = _start(cfg, train_cfg, demos, tasks, out)
-        rows = [finished(out / "round-0") or _round_zero(run)]
-        for r in range(1, cfg.rounds + 1):
-            rows.append(finished(out / f"round-{r}") or _round(run, r))
+        rows = []
+        for r in range(cfg.rounds + 1):
+            rows.append(finished(out / f"round-{r}") or (_round(run, r) if r else _round_zero(run)))
+            if cfg.noise_actor.evaluate:
+                rows[-1]["eval_noise_actor"] = _noise_actor(run, r)
             _write_table(out, rows)
-        _write_table(out, rows)
     return {"rounds": rows, "final_rollouts": None, "out_dir": str(out)}
 
 
@@ -229,6 +232,37 @@ def _evaluations(run: _Run, r: int) -> dict:
     return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": best}
 
 
+def _noise_actor(run: _Run, r: int) -> dict:
+    """The DSRL ablation over round ``r``: a noise actor trained on its critic and its policy's chunks
+    (:mod:`~aed_rl.finetuning.noise_space`; the observations of the critic's data, without history dropout),
+    then evaluated on the fixed episodes -> ``{"train": ..., "eval": ...}``."""
+    cfg, nc = run.cfg, run.cfg.noise_actor
+    directory, checkpoint = run.out / f"round-{r}" / "noise-actor", run.policy(r)
+    critic, sampler = run.acting_critic(r), load_policy(checkpoint).planner
+    datasets = [run.out / f"round-{i}" / "data" for i in range(1, r + 1)]
+
+    def table(actor):
+        slices = cfg.train.slices
+        windows = round_windows(run.train_cfg, run.demos, datasets, run.prepared, 4 * slices, slices=slices,
+                                demo_fraction=1.0 - cfg.critic.online_fraction, frozen=run.frozen)
+        return noise_table(sampler, critic, windows, observations=nc.observations, noises=nc.noises, bound=nc.bound,
+                           actor=actor, progress=cfg.progress, desc=f"round {r} noise table")
+
+    directory.mkdir(parents=True, exist_ok=True)
+    seed = cfg.rollout.seed * 1000 + r
+    loss = noise_sac_loss(critic.observation_dim, sampler.horizon * sampler.action_dim, nc, seed)
+    start = time.perf_counter()
+    trained = train_noise_actor(loss, table, directory / NOISE_ACTOR_NAME, cfg=nc, seed=seed, progress=cfg.progress,
+                                desc=f"round {r} noise actor")
+    trained["seconds"] = time.perf_counter() - start
+    actor = loss.actor_network
+    evaluation = evaluate_round(cfg, checkpoint, run.tasks, run.out / f"round-{r}" / "eval-noise-actor",
+                                planner=lambda policy: NoisePlanner(policy.planner, critic, actor),
+                                planner_settings={"critic_sha256": sha256(run.critic(r)),
+                                                  "noise_actor_sha256": sha256(directory / NOISE_ACTOR_NAME)})
+    return {"train": trained, "eval": evaluation}
+
+
 def _gather(run: _Run, r: int, path: Path) -> dict:
     """Round ``r``'s rollouts of round ``r-1``'s policy acting on its critic's best of ``N``, written to ``path``
     (a dataset with rewards) -> their statistics."""
@@ -264,10 +298,13 @@ def _gather(run: _Run, r: int, path: Path) -> dict:
 
 
 def _write_table(out: Path, rows: list[dict]) -> None:
-    """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success against env steps)."""
+    """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success against env steps); the
+    noise actor's success where the DSRL ablation ran."""
+    ablation = any("eval_noise_actor" in row for row in rows)
     lines = ["| round | env steps (all rounds) | rollout success | success, N = 1 | success, best of N "
-             "| critic Q [min, max] | critic TD error | gather s | critic s | distill s | eval s (N = 1 / best of N) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             + ("| success, noise actor " if ablation else "")
+             + "| critic Q [min, max] | critic TD error | gather s | critic s | distill s | eval s (N = 1 / best of N) |",
+             "|---" * (12 if ablation else 11) + "|"]
     steps = 0
     for row in rows:
         data, critic, trained = row.get("data") or {}, row.get("critic") or {}, row.get("train") or {}
@@ -275,7 +312,9 @@ def _write_table(out: Path, rows: list[dict]) -> None:
         rollout = f"{data['successes']}/{data['episodes']}" if data else ""
         q = f"[{critic['q_min']:.2f}, {critic['q_max']:.2f}]" if "q_min" in critic else "given"
         cells = [str(row["round"]), str(steps), rollout, f"{100 * row['eval']['success']:.1f} %",
-                 f"{100 * row['eval_best_of_n']['success']:.1f} %", q,
+                 f"{100 * row['eval_best_of_n']['success']:.1f} %",
+                 *([f"{100 * row['eval_noise_actor']['eval']['success']:.1f} %" if "eval_noise_actor" in row else ""]
+                   if ablation else []), q,
                  f"{critic['td_error']:.3f}" if "td_error" in critic else "",
                  f"{data['seconds']:.0f}" if data else "", f"{critic.get('seconds', 0.0):.0f}",
                  f"{trained['seconds']:.0f}" if trained else "",
@@ -297,6 +336,10 @@ def _plot(path: Path, rows: list[dict]) -> None:
     steps = [row["env_steps"] for row in rows]
     axis.plot(steps, [100 * row["eval"]["success"] for row in rows], marker="o", label="N = 1")
     axis.plot(steps, [100 * row["eval_best_of_n"]["success"] for row in rows], marker="s", label="best of N")
+    if any("eval_noise_actor" in row for row in rows):
+        axis.plot([s for s, row in zip(steps, rows) if "eval_noise_actor" in row],
+                  [100 * row["eval_noise_actor"]["eval"]["success"] for row in rows if "eval_noise_actor" in row],
+                  marker="^", label="noise actor (DSRL)")
     axis.set(xlabel="online env steps", ylabel="evaluation success (%)", title="fine-tuning from reward")
     axis.legend()
     fig.tight_layout()

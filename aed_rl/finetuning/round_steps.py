@@ -25,6 +25,7 @@ from aed_rl.finetuning.extra_data import (
     extra_window_sampler,
     frozen_stages,
     mixed_buffer,
+    window_rows,
 )
 from aed_rl.modules import ChunkPolicy
 from aed_rl.trainers import (
@@ -46,8 +47,8 @@ from aed_rl.trainers.overrides import config_from_dict, config_to_dict
 from aed_rl.trainers.policy_kinds import build_network, network_dims
 
 __all__ = ["FinetuneRefused", "GATHER_NAME", "ROUND_NAME", "RUNTIME_SETTINGS", "SETTINGS_NAME", "check_settings",
-           "checked_start", "critic_demos", "evaluate_round", "finished", "gather_into", "rollout_writer", "sha256", "train_round",
-           "write_round"]
+           "checked_start", "critic_demos", "evaluate_round", "finished", "gather_into", "rollout_writer", "round_windows",
+           "sha256", "train_round", "write_round"]
 
 #: A finished round's summary, written last.
 ROUND_NAME = "round.json"
@@ -129,8 +130,9 @@ def sha256(path: Path) -> str:
 
 
 #: Settings a rerun may change: they change no result (the files may move; the checkpoint is known by its hash;
-#: more rounds continue a run, fewer report its first ones: round r never reads a later round).
-RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device", "rounds")
+#: more rounds continue a run, fewer report its first ones: round r never reads a later round; the noise actor
+#: only adds products of its own, which record its settings).
+RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device", "rounds", "noise_actor")
 
 
 def check_settings(out: Path, cfg: FinetuneConfig) -> None:
@@ -172,24 +174,41 @@ def train_round(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstratio
     if checkpoint.exists() and load_checkpoint(checkpoint).get("step") == tc.steps:
         return {"seconds": 0.0, "steps": tc.steps}
     prepared = prepare_stages(demos, round_cfg, resolve_device(cfg.device))
-    states = state_normalizer(demos)
     dims = network_dims(round_cfg, demos, prepared)
     model = build_network(round_cfg.policy, dataclasses.asdict(round_cfg.model_config()), dims,
                           switches=round_cfg.model_switches(), baseline=dataclasses.asdict(round_cfg.baseline))
-    batch = round_cfg.optim.batch_size
-    demo_buffer = make_training_buffer(demos, make_window_sampler(demos, round_cfg, prepared, states), batch,
-                                       history_dropout=make_history_dropout(round_cfg, model, demos, prepared))
+    buffer = round_windows(round_cfg, demos, datasets, prepared, round_cfg.optim.batch_size,
+                           demo_fraction=tc.demo_fraction, slices=tc.slices, solved_only=solved_only, frozen=frozen,
+                           dropout_for=model)
+    weights = deployed_weights(load_checkpoint(start_from))
+    result = train(round_cfg, resume=checkpoint.exists(), buffer=buffer, initial_weights=weights)
+    windows = sum(len(window_rows(DemonstrationDataset(path), solved_only=solved_only)) for path in datasets)
+    return {"seconds": result.seconds, "steps": result.steps, "windows": windows}
+
+
+def round_windows(train_cfg: TrainConfig, demos: DemonstrationDataset, datasets: list[Path], prepared: PreparedStages,
+                  batch_size: int, *, demo_fraction: float, slices: int, solved_only: bool = False,
+                  frozen: Mapping[Path, PreparedStages] | None = None, dropout_for: nn.Module | None = None):
+    """Batches of the policy's training windows: the demonstrations' (``prepared``: the run's stages), mixed
+    with ``datasets``' (``solved_only``: their solved episodes; ``frozen``: their :func:`frozen_stages` where
+    already computed) at ``demo_fraction``; history dropout as training drops it for the network
+    ``dropout_for``, none without it."""
+    states = state_normalizer(demos)
+
+    def dropout():
+        return None if dropout_for is None else make_history_dropout(train_cfg, dropout_for, demos, prepared)
+
+    demo_buffer = make_training_buffer(demos, make_window_sampler(demos, train_cfg, prepared, states), batch_size,
+                                       history_dropout=dropout())
+    if not datasets:
+        return demo_buffer
     extra = []
     for path in datasets:
         dataset = DemonstrationDataset(path)
-        stages = frozen[path] if frozen and path in frozen else frozen_stages(dataset, demos, round_cfg, prepared)
-        extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, round_cfg, stages, states), batch,
-                                  history_dropout=make_history_dropout(round_cfg, model, demos, prepared),
-                                  solved_only=solved_only))
-    buffer = mixed_buffer(demo_buffer, extra, demo_fraction=tc.demo_fraction, batch_size=batch, slices=tc.slices)
-    weights = deployed_weights(load_checkpoint(start_from))
-    result = train(round_cfg, resume=checkpoint.exists(), buffer=buffer, initial_weights=weights)
-    return {"seconds": result.seconds, "steps": result.steps, "windows": sum(len(b) for b in extra)}
+        stages = frozen[path] if frozen and path in frozen else frozen_stages(dataset, demos, train_cfg, prepared)
+        extra.append(extra_buffer(dataset, extra_window_sampler(dataset, demos, train_cfg, stages, states), batch_size,
+                                  history_dropout=dropout(), solved_only=solved_only))
+    return mixed_buffer(demo_buffer, extra, demo_fraction=demo_fraction, batch_size=batch_size, slices=slices)
 
 
 def evaluate_round(cfg: FinetuneConfig, checkpoint: Path, tasks: list[str], out: Path,

@@ -7,6 +7,7 @@ from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, ac
 from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
 from aed_rl.modules.best_of_n import BestOfNPlanner
+from aed_rl.modules.noise_actor import NoisePlanner, noise_actor, noise_qvalue
 from aed_rl.modules.chunk_critic import ChunkCritic, ObservationValue
 from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
 from aed_rl.modules.diffusion_policy import ChunkDenoiser, DiffusionPlanner, make_diffusion_actor
@@ -32,6 +33,9 @@ from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCach
 __all__ = [
     "ACTPlanner",
     "BestOfNPlanner",
+    "NoisePlanner",
+    "noise_actor",
+    "noise_qvalue",
     "ChunkCritic",
     "ObservationValue",
     "ActionTransformer",

@@ -1,6 +1,7 @@
 """aed-rl finetune --config critic end to end at tiny sizes on Meta-World: the critic trained on the
 demonstrations, best-of-N rollouts with their rewards, the critic and the distilled policy trained on them,
 both evaluations; a kill in the middle resumes to the same products; bad input refused before any rollout."""
+import dataclasses
 import json
 import shutil
 
@@ -14,11 +15,13 @@ from aed_rl.finetuning import (
     CriticConfig,
     FinetuneConfig,
     FinetuneRefused,
+    NoiseActorConfig,
     RolloutConfig,
     RoundEvalConfig,
     RoundTrainConfig,
     finetune,
 )
+from aed_rl.finetuning.round_steps import sha256
 from aed_rl.trainers import load_checkpoint, train
 
 pytestmark = [pytest.mark.slow, pytest.mark.render]
@@ -107,6 +110,24 @@ def test_the_critic_learns_from_the_demonstrations_it_is_given(checkpoint, dense
     assert given.keys() == own.keys()
     for name in given:
         torch.testing.assert_close(given[name], own[name], rtol=1e-4, atol=1e-5)
+
+
+def test_the_noise_actor_ablation_is_added_to_a_finished_run(checkpoint, dense_run):
+    out = dense_run[0]
+    noise = NoiseActorConfig(evaluate=True, passes=2, observations=4, noises=2, steps=3, batch_size=4, hidden=8)
+    rows = finetune(dataclasses.replace(_config(checkpoint, out, rounds=1, reward="dense"), noise_actor=noise))["rounds"]
+    for r, row in enumerate(rows):
+        ablation = row["eval_noise_actor"]
+        assert [p["steps"] for p in ablation["train"]["passes"]] == [3, 3]
+        assert set(ablation["eval"]["tasks"]) == set(TASKS)
+        results = json.loads((out / f"round-{r}" / "eval-noise-actor" / "results.json").read_text())
+        actor = out / f"round-{r}" / "noise-actor" / "noise_actor.pt"
+        assert results["settings"]["policy_settings"]["noise_actor_sha256"] == sha256(actor)
+    assert "| success, noise actor |" in (out / "rounds.md").read_text()
+    # read back, not trained again
+    before = actor.stat().st_mtime_ns
+    finetune(dataclasses.replace(_config(checkpoint, out, rounds=1, reward="dense"), noise_actor=noise))
+    assert actor.stat().st_mtime_ns == before
 
 
 def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path, tiny_dataset, tiny_config, capsys):
