@@ -4,10 +4,15 @@
 abort, ``os._exit``, the OOM killer's SIGKILL) and waits forever for the job it
 took along; ``concurrent.futures.ProcessPoolExecutor`` marks itself broken and
 fails every pending job at once. Collection and evaluation both run their
-workers through :func:`worker_pool`.
+workers through :func:`worker_pool`. Its workers also end when the process that
+started them dies (:func:`exit_with_parent`): a killed run leaves no worker
+computing on.
 """
 from __future__ import annotations
 
+import os
+import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -15,7 +20,26 @@ from contextlib import contextmanager
 
 import torch
 
-__all__ = ["WorkerDied", "worker_pool"]
+__all__ = ["WorkerDied", "exit_with_parent", "worker_pool"]
+
+
+def exit_with_parent(poll_seconds: float = 1.0) -> None:
+    """End this process (exit code 1) within ``poll_seconds`` of its parent's death, whatever killed the
+    parent (a SIGKILL or SIGTERM runs none of its clean-up). A daemon thread watches for this process being
+    handed to another parent."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _start_worker(initializer: Callable[..., None], *initargs) -> None:
+    exit_with_parent()
+    initializer(*initargs)
 
 
 class WorkerDied(RuntimeError):
@@ -27,7 +51,8 @@ def worker_pool(workers: int, what: str, initializer: Callable[..., None],
                 initargs: tuple = ()) -> Iterator[ProcessPoolExecutor]:
     """A ``spawn`` :class:`~concurrent.futures.ProcessPoolExecutor` of ``workers`` processes for the block.
 
-    Each worker runs ``initializer(*initargs)`` first. Pending jobs are cancelled when the block ends.
+    Each worker runs ``initializer(*initargs)`` first, and ends when this process dies. Pending jobs are
+    cancelled when the block ends.
 
     Args:
         workers: processes.
@@ -37,7 +62,7 @@ def worker_pool(workers: int, what: str, initializer: Callable[..., None],
         WorkerDied: a worker died during the block (its jobs' results are lost); the message names ``what``.
     """
     pool = ProcessPoolExecutor(workers, mp_context=torch.multiprocessing.get_context("spawn"),
-                               initializer=initializer, initargs=initargs)
+                               initializer=_start_worker, initargs=(initializer, *initargs))
     try:
         yield pool
     except (BrokenProcessPool, OSError) as err:

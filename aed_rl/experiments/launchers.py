@@ -17,6 +17,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Protocol
 
+from aed_rl.collectors.workers import exit_with_parent
 from aed_rl.experiments.spec import ExperimentError
 
 __all__ = ["Task", "LocalLauncher", "SubmititLauncher", "SUBMITIT_CLUSTERS", "visible_gpus"]
@@ -135,7 +136,9 @@ class LocalLauncher:
 
 def _work(task: Task, log_path: Path, answer: Connection, gpu: str | None = None) -> None:
     """A worker process of :class:`LocalLauncher`: its output into ``log_path``, one torch thread, only ``gpu``
-    visible (when given; before anything initialises CUDA), the task's errors sent back through ``answer``."""
+    visible (when given; before anything initialises CUDA), the task's errors sent back through ``answer``; it
+    ends when the launcher dies."""
+    exit_with_parent()
     if gpu is not None:
         os.environ["CUDA_VISIBLE_DEVICES"] = gpu
     with open(log_path, "a") as stream:

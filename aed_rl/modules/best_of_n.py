@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
 
 from aed_rl.modules._checks import check_positive_int
 from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
+from aed_rl.modules.sampler_planner import SamplerPlanner
 
 __all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS"]
 
@@ -22,7 +22,7 @@ __all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS"]
 ENSEMBLE_REDUCTIONS = ("min", "mean")
 
 
-class BestOfNPlanner(nn.Module):
+class BestOfNPlanner(SamplerPlanner):
     """A chunk planner (what :class:`~aed_rl.modules.ChunkPolicy` calls ``planner.sample`` on): the best of
     ``n`` sampled chunks by ``critic``.
 
@@ -44,7 +44,7 @@ class BestOfNPlanner(nn.Module):
 
     def __init__(self, sampler: FlowMatchingSampler, critic: ChunkCritic, *, n: int = 16, temperature: float = 0.0,
                  reduction: str = "min") -> None:
-        super().__init__()
+        super().__init__(sampler)
         check_positive_int("BestOfNPlanner", "n", n)
         if not temperature >= 0:
             raise ValueError(f"BestOfNPlanner: temperature must be >= 0, got {temperature!r}")
@@ -53,23 +53,10 @@ class BestOfNPlanner(nn.Module):
         if critic.action_dim != sampler.action_dim or critic.chunk_steps > sampler.horizon:
             raise ValueError(f"BestOfNPlanner: the critic scores {critic.chunk_steps} actions of {critic.action_dim} "
                              f"dimensions, the sampler's chunks are {sampler.horizon} x {sampler.action_dim}")
-        self.sampler, self.critic = sampler, critic
+        self.critic = critic
         self.n, self.temperature, self.reduction = n, float(temperature), reduction
         self.last_scores: torch.Tensor | None = None
         self.last_choice: torch.Tensor | None = None
-
-    @property
-    def model(self) -> nn.Module:
-        """The sampler's model (what :class:`~aed_rl.modules.AEDPolicy` builds its inputs for)."""
-        return self.sampler.model
-
-    @property
-    def horizon(self) -> int:
-        return self.sampler.horizon
-
-    @property
-    def action_dim(self) -> int:
-        return self.sampler.action_dim
 
     @torch.inference_mode()
     def sample(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -17,6 +17,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
+from aed_rl.modules.sampler_planner import SamplerPlanner
 
 __all__ = ["NOISE_OBSERVATION_KEY", "NOISE_KEY", "NoisePlanner", "noise_actor", "noise_qvalue"]
 
@@ -47,7 +48,7 @@ def noise_qvalue(observation_dim: int, noise_dim: int, *, hidden: int = 256) -> 
     return ValueOperator(_mlp(observation_dim + noise_dim, 1, hidden), in_keys=[NOISE_OBSERVATION_KEY, NOISE_KEY])
 
 
-class NoisePlanner(nn.Module):
+class NoisePlanner(SamplerPlanner):
     """A chunk planner acting with a noise actor: the flow policy's chunk integrated from the noise the actor
     chooses for the observation (its mean, or a sample with ``greedy=False``; always the mean under a
     deterministic exploration type).
@@ -64,7 +65,7 @@ class NoisePlanner(nn.Module):
 
     def __init__(self, sampler: FlowMatchingSampler, critic: ChunkCritic, actor: ProbabilisticActor, *,
                  greedy: bool = True) -> None:
-        super().__init__()
+        super().__init__(sampler)
         expected = sampler.horizon * sampler.action_dim
         probe = TensorDict({NOISE_OBSERVATION_KEY: torch.zeros(1, critic.observation_dim)}, batch_size=[1])
         with torch.no_grad():
@@ -72,19 +73,7 @@ class NoisePlanner(nn.Module):
         if found != expected:
             raise ValueError(f"NoisePlanner: the actor chooses {found} noise values, the sampler's chunks start "
                              f"from {sampler.horizon} x {sampler.action_dim} = {expected}")
-        self.sampler, self.critic, self.actor, self.greedy = sampler, critic, actor, greedy
-
-    @property
-    def model(self) -> nn.Module:
-        return self.sampler.model
-
-    @property
-    def horizon(self) -> int:
-        return self.sampler.horizon
-
-    @property
-    def action_dim(self) -> int:
-        return self.sampler.action_dim
+        self.critic, self.actor, self.greedy = critic, actor, greedy
 
     @torch.inference_mode()
     def sample(self, tensordict: TensorDictBase) -> torch.Tensor:
