@@ -19,8 +19,10 @@ Round ``r``:
 4. **evaluate**: the fixed episodes at ``N = 1`` (``eval``: the deployed policy) and at best of ``N``
    (``eval-best-of-n``), paired with every other round's.
 
-The run's table (``rounds.md``, ``rounds.json``) and plot (``rounds.png``: success against env steps) are
-rewritten after every round.
+With ``noise_actor.evaluate``, every round also trains the DSRL ablation on its critic, a SAC actor over the
+frozen policy's initial noise (``noise-actor``, :mod:`~aed_rl.finetuning.noise_space`), and evaluates it on
+the same episodes (``eval-noise-actor``). The run's table (``rounds.md``, ``rounds.json``) and plot
+(``rounds.png``: success against env steps) are rewritten after every round.
 """
 from __future__ import annotations
 
@@ -48,6 +50,7 @@ from aed_rl.finetuning.critic_training import (
     train_critic,
 )
 from aed_rl.finetuning.extra_data import frozen_stages, mixed_buffer
+from aed_rl.finetuning.noise_space import NOISE_ACTOR_NAME, noise_sac_loss, noise_table, train_noise_actor
 from aed_rl.finetuning.round_steps import (
     GATHER_NAME,
     FinetuneRefused,
@@ -63,7 +66,6 @@ from aed_rl.finetuning.round_steps import (
     write_round,
 )
 from aed_rl.keys import REWARD_KEY
-from aed_rl.finetuning.noise_space import NOISE_ACTOR_NAME, noise_sac_loss, noise_table, train_noise_actor
 from aed_rl.modules import BestOfNPlanner, ChunkCritic, NoisePlanner
 from aed_rl.trainers import (
     CHECKPOINT_NAME,
