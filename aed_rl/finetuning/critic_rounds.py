@@ -253,10 +253,8 @@ def _noise_actor(run: _Run, r: int) -> dict:
     directory.mkdir(parents=True, exist_ok=True)
     seed = cfg.rollout.seed * 1000 + r
     loss = noise_sac_loss(critic.observation_dim, sampler.horizon * sampler.action_dim, nc, seed)
-    start = time.perf_counter()
     trained = train_noise_actor(loss, table, directory / NOISE_ACTOR_NAME, cfg=nc, seed=seed, progress=cfg.progress,
                                 desc=f"round {r} noise actor")
-    trained["seconds"] = time.perf_counter() - start
     actor = loss.actor_network
     evaluation = evaluate_round(cfg, checkpoint, run.tasks, run.out / f"round-{r}" / "eval-noise-actor",
                                 planner=lambda policy: NoisePlanner(policy.planner, critic, actor),

@@ -13,6 +13,7 @@ extrapolates too high; the next pass's true values correct it there).
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import torch
@@ -103,7 +104,8 @@ def train_noise_actor(loss: SACLoss, make_table, path: Path, *, cfg: NoiseActorC
 
     Returns:
         per pass, the means over its last :data:`METRIC_WINDOW` steps of ``loss_actor``, ``loss_qvalue``,
-        ``alpha``, ``entropy``, and its table's ``value_mean`` / ``value_max``.
+        ``alpha``, ``entropy``, its table's ``value_mean`` / ``value_max``, and its ``seconds`` (table and
+        steps; kept by the checkpoint, so a finished training read back reports them too).
     """
     settings = dataclasses.asdict(cfg)
     with torch.random.fork_rng(devices=[]):
@@ -126,6 +128,7 @@ def train_noise_actor(loss: SACLoss, make_table, path: Path, *, cfg: NoiseActorC
         for table in tables:
             buffer.extend(transitions(table))
         for p in range(len(done), cfg.passes):
+            start = time.perf_counter()
             table = make_table(loss.actor_network if p else None)
             tables.append(table)
             buffer.extend(transitions(table))
@@ -141,7 +144,8 @@ def train_noise_actor(loss: SACLoss, make_table, path: Path, *, cfg: NoiseActorC
                            ][-METRIC_WINDOW:]
             value = table["value"]
             done.append({**{k: sum(h[k] for h in history) / len(history) for k in history[0]},
-                         "value_mean": float(value.mean()), "value_max": float(value.max()), "steps": cfg.steps})
+                         "value_mean": float(value.mean()), "value_max": float(value.max()), "steps": cfg.steps,
+                         "seconds": time.perf_counter() - start})
             save_checkpoint(path, step=(p + 1) * cfg.steps, model=loss.state_dict(), optimizer=optimizer.state_dict(),
                             rng=get_rng_state(), passes=done, settings=settings,
                             tables=[t.to_dict() for t in tables])

@@ -11,6 +11,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from aed_rl.finetuning.config import NoiseActorConfig
 from aed_rl.finetuning.noise_space import noise_sac_loss, noise_table, train_noise_actor, transitions
 from aed_rl.modules import FlowMatchingSampler, NoisePlanner
+from aed_rl.trainers import load_checkpoint
 from tests.modules.conftest import _make_batch, _make_model
 from tests.modules.test_best_of_n import CRITIC, _NegativeNorm
 
@@ -93,10 +94,13 @@ def test_sac_finds_noises_whose_chunks_the_critic_prefers_and_a_killed_run_resum
 
     with pytest.raises(KeyboardInterrupt):
         train_noise_actor(fresh(), killed_after_first, tmp_path / "killed.pt", cfg=cfg, seed=1)
+    first_pass = load_checkpoint(tmp_path / "killed.pt")["passes"][0]
     torch.manual_seed(123)  # another process's RNG: the checkpoint's is restored
     resumed = fresh()
     again = train_noise_actor(resumed, table, tmp_path / "killed.pt", cfg=cfg, seed=1)
-    assert again == result
+    assert [{k: v for k, v in p.items() if k != "seconds"} for p in again["passes"]] == [
+        {k: v for k, v in p.items() if k != "seconds"} for p in result["passes"]]
+    assert again["passes"][0]["seconds"] == first_pass["seconds"] > 0  # as the killed run measured it
     a, b = whole.state_dict(), resumed.state_dict()
     assert a.keys() == b.keys() and [k for k in a if not torch.equal(a[k], b[k])] == []
     with pytest.raises(ValueError, match="trained under other settings"):
