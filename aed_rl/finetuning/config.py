@@ -145,7 +145,9 @@ class CriticConfig:
             round's critic. lr, batch_size: its AdamW and batches. tau: the target critic's soft update.
         online_fraction: share of each critic batch drawn from the rollouts (rounds >= 1).
         n: chunks sampled per replan by the best-of-N rollouts and evaluations. temperature: the rollouts'
-            softmax over the critic's scores (0: the best; evaluation always takes the best).
+            softmax over the critic's scores (0: the best; evaluation always takes the best). margin: above 0,
+            the chosen chunk runs only where the critic scores it more than ``margin`` above the policy's own
+            chunk (:class:`~aed_rl.modules.BestOfNPlanner`), in the rollouts and the evaluations.
         distill_every: train the policy on its own rollouts (PA-RL) after every this many rounds (0: never;
             the weights then stay the starting checkpoint's).
         distill_solved_only: distill only the rollouts' solved episodes (filtered behaviour cloning of the
@@ -169,6 +171,7 @@ class CriticConfig:
     online_fraction: float = 0.5
     n: int = 16
     temperature: float = 0.0
+    margin: float = 0.0
     distill_every: int = 1
     distill_solved_only: bool = False
     checkpoint: str = ""
@@ -184,7 +187,7 @@ class CriticConfig:
         positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
                  batch_size=self.batch_size, tau=self.tau, n=self.n)
         fraction("CriticConfig", online_fraction=self.online_fraction, tau=self.tau)
-        non_negative("CriticConfig", temperature=self.temperature, distill_every=self.distill_every,
+        non_negative("CriticConfig", temperature=self.temperature, margin=self.margin, distill_every=self.distill_every,
                      checkpoint_every=self.checkpoint_every)
 
 

@@ -218,8 +218,8 @@ def _train_critic(run: _Run, r: int, buffer) -> dict:
 
 def _best_of_n(run: _Run, r: int, temperature: float):
     """A :class:`~aed_rl.modules.BestOfNPlanner` factory over a policy's own planner, round ``r``'s critic."""
-    critic = run.acting_critic(r)
-    return lambda policy: BestOfNPlanner(policy.planner, critic, n=run.cfg.critic.n, temperature=temperature)
+    critic, cc = run.acting_critic(r), run.cfg.critic
+    return lambda policy: BestOfNPlanner(policy.planner, critic, n=cc.n, temperature=temperature, margin=cc.margin)
 
 
 def _evaluations(run: _Run, r: int) -> dict:
@@ -229,8 +229,11 @@ def _evaluations(run: _Run, r: int) -> dict:
         # the same weights on the same episodes: round r-1's episodes, read back by the resumed evaluation
         shutil.copytree(run.out / f"round-{r - 1}" / "eval", directory / "eval")
     plain = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval")
+    settings = {"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n}
+    if run.cfg.critic.margin:
+        settings["margin"] = run.cfg.critic.margin
     best = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval-best-of-n", planner=_best_of_n(run, r, 0.0),
-                          planner_settings={"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n})
+                          planner_settings=settings)
     return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": best}
 
 

@@ -36,6 +36,9 @@ class BestOfNPlanner(SamplerPlanner):
         temperature: 0 executes the best chunk; above 0, one drawn with probabilities
             ``softmax(score / temperature)`` (and the best under a deterministic exploration type).
         reduction: one of :data:`ENSEMBLE_REDUCTIONS`.
+        margin: above 0, an anchor on the policy's own chunk: the chosen candidate runs only where its score
+            beats candidate 0's (the sampler's chunk from the first noise, what ``n = 1`` would run) by more
+            than ``margin``, else candidate 0 runs. A critic's errors then cost a chunk only where it is sure.
 
     Attributes:
         last_scores: ``[B, n]``, the scores of the last call's candidates (``None`` before a call or at
@@ -43,18 +46,20 @@ class BestOfNPlanner(SamplerPlanner):
     """
 
     def __init__(self, sampler: FlowMatchingSampler, critic: ChunkCritic, *, n: int = 16, temperature: float = 0.0,
-                 reduction: str = "min") -> None:
+                 reduction: str = "min", margin: float = 0.0) -> None:
         super().__init__(sampler)
         check_positive_int("BestOfNPlanner", "n", n)
         if not temperature >= 0:
             raise ValueError(f"BestOfNPlanner: temperature must be >= 0, got {temperature!r}")
+        if not margin >= 0:
+            raise ValueError(f"BestOfNPlanner: margin must be >= 0, got {margin!r}")
         if reduction not in ENSEMBLE_REDUCTIONS:
             raise ValueError(f"BestOfNPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
         if critic.action_dim != sampler.action_dim or critic.chunk_steps > sampler.horizon:
             raise ValueError(f"BestOfNPlanner: the critic scores {critic.chunk_steps} actions of {critic.action_dim} "
                              f"dimensions, the sampler's chunks are {sampler.horizon} x {sampler.action_dim}")
         self.critic = critic
-        self.n, self.temperature, self.reduction = n, float(temperature), reduction
+        self.n, self.temperature, self.reduction, self.margin = n, float(temperature), reduction, float(margin)
         self.last_scores: torch.Tensor | None = None
         self.last_choice: torch.Tensor | None = None
 
@@ -71,5 +76,8 @@ class BestOfNPlanner(SamplerPlanner):
             choice = torch.multinomial(torch.softmax(scores / self.temperature, dim=-1), 1)[:, 0]
         else:
             choice = scores.argmax(-1)
+        if self.margin > 0:
+            sure = scores.gather(-1, choice[:, None])[:, 0] > scores[:, 0] + self.margin
+            choice = torch.where(sure, choice, torch.zeros_like(choice))
         self.last_scores, self.last_choice = scores, choice
         return candidates[torch.arange(len(choice), device=choice.device), choice]

@@ -71,6 +71,23 @@ def test_best_of_n_executes_the_candidate_the_critic_scores_highest(make_model, 
     torch.testing.assert_close(mean.last_scores, -norms + 0.5)
 
 
+def test_a_margin_runs_the_best_only_where_it_beats_the_policys_own_chunk_by_more(make_model, make_batch):
+    model, td = make_model(), make_batch(batch=4)
+    sampler = FlowMatchingSampler(model, steps=3)
+    critic = _NegativeNorm(**CRITIC, chunk_steps=8, hidden=4, ensemble=2)
+    torch.manual_seed(7)
+    norms = sampler.sample_many(td, 6).clamp(-1.0, 1.0).flatten(2).norm(dim=-1)  # scores: -norms
+    gain = norms[:, 0] - norms.min(-1).values  # the best's score over candidate 0's
+    margin = float(gain.median())  # some observations above it, some not
+    anchored = BestOfNPlanner(sampler, critic, n=6, margin=margin)
+    torch.manual_seed(7)
+    anchored.sample(td)
+    expected = torch.where(gain > margin, norms.argmin(-1), torch.zeros_like(gain, dtype=torch.long))
+    assert torch.equal(anchored.last_choice, expected) and 0 < int((expected == 0).sum()) < 4
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        BestOfNPlanner(sampler, critic, margin=-0.1)
+
+
 def test_a_temperature_draws_by_score_and_a_deterministic_exploration_takes_the_best(make_model, make_batch):
     model, td = make_model(), make_batch(batch=2)
     critic = _NegativeNorm(**CRITIC, chunk_steps=8, hidden=4, ensemble=1)
