@@ -203,7 +203,10 @@ class NoiseActorConfig:
         observations: observations of the critic's data per pass, each with ``noises`` noises.
         bound: the noise's range ``[-bound, bound]`` per value (the actor's tanh squashing).
         hidden: width of the actor and of each noise-space critic. steps: SAC steps per pass. lr, batch_size,
-        tau: their AdamW, batches and target soft update. alpha_init: SAC's initial entropy temperature.
+        tau: their AdamW, batches and target soft update. alpha_init: SAC's initial entropy temperature
+            (tuned from there towards the entropy ``-H d_f``). The entropy of ``H d_f = 64`` noise values is
+            near 88 nats at the start, the critic's values of one observation's chunks differ by about 0.1:
+            at 0.1 the entropy term outweighs them and 3000 steps leave the actor uniform.
     """
 
     evaluate: bool = False
@@ -216,7 +219,7 @@ class NoiseActorConfig:
     lr: float = 3e-4
     batch_size: int = 256
     tau: float = 0.005
-    alpha_init: float = 0.1
+    alpha_init: float = 0.001
 
     def __post_init__(self) -> None:
         positive("NoiseActorConfig", passes=self.passes, observations=self.observations, noises=self.noises, bound=self.bound,
