@@ -204,9 +204,9 @@ class NoiseActorConfig:
         bound: the noise's range ``[-bound, bound]`` per value (the actor's tanh squashing).
         hidden: width of the actor and of each noise-space critic. steps: SAC steps per pass. lr, batch_size,
         tau: their AdamW, batches and target soft update. alpha_init: SAC's initial entropy temperature
-            (tuned from there towards the entropy ``-H d_f``). The entropy of ``H d_f = 64`` noise values is
-            near 88 nats at the start, the critic's values of one observation's chunks differ by about 0.1:
-            at 0.1 the entropy term outweighs them and 3000 steps leave the actor uniform.
+            (tuned from there towards the entropy ``-H d_f``). At 0.1 the entropy term (88 nats for
+            ``H d_f = 64`` noise values at the start, so about 9) outweighs the critic's values (of order 1
+            on MT10), and 3000 steps left the actor near uniform.
     """
 
     evaluate: bool = False
