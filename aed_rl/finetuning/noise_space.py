@@ -8,7 +8,7 @@ terminal transitions (reward ``min_e Q_e(o, pi(o, w))``, done), so TorchRL's ``S
 are the observations of the critic's data, each with ``noises`` noises. The first pass draws them from
 ``N(0, I)`` clamped to the actor's bound, every later pass from the actor trained so far, where it acts, and
 adds them to the earlier passes' (an actor left alone with a noise-space critic finds where that critic
-extrapolates too high; the next pass's true values correct it there).
+extrapolates too high; the next pass adds the true values where the actor acts).
 """
 from __future__ import annotations
 
