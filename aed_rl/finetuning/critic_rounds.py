@@ -27,6 +27,7 @@ the same episodes (``eval-noise-actor``). The run's table (``rounds.md``, ``roun
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 import time
@@ -246,11 +247,16 @@ def _noise_actor(run: _Run, r: int) -> dict:
     critic, sampler = run.acting_critic(r), load_policy(checkpoint).planner
     datasets = [run.out / f"round-{i}" / "data" for i in range(1, r + 1)]
 
-    def table(actor):
+    @functools.cache
+    def windows():
+        """Built on the first table a pass needs (none when the training is read back), once for every pass."""
         slices = cfg.train.slices
-        windows = round_windows(run.train_cfg, run.demos, datasets, run.prepared, 4 * slices, slices=slices,
-                                demo_fraction=1.0 - cfg.critic.online_fraction, frozen=run.frozen)
-        return noise_table(sampler, critic, windows, observations=nc.observations, noises=nc.noises, bound=nc.bound,
+        frozen = {path: run.frozen_stages(path) for path in datasets}  # kept by the run for later rounds
+        return round_windows(run.train_cfg, run.demos, datasets, run.prepared, 4 * slices, slices=slices,
+                             demo_fraction=1.0 - cfg.critic.online_fraction, frozen=frozen)
+
+    def table(actor):
+        return noise_table(sampler, critic, windows(), observations=nc.observations, noises=nc.noises, bound=nc.bound,
                            actor=actor, progress=cfg.progress, desc=f"round {r} noise table")
 
     directory.mkdir(parents=True, exist_ok=True)
