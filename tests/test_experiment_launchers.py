@@ -2,8 +2,10 @@
 worker processes and submitit jobs, a failed run reported while the others go on, refusals before any work."""
 import json
 import os
+import re
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -133,3 +135,39 @@ def test_each_local_worker_slot_sees_one_gpu_of_the_machines(tmp_path, monkeypat
     assert launchers.LocalLauncher(2, tmp_path / "logs").launch(tasks) == [[None]] * 3
     seen = [(tmp_path / f"task{i}").read_text() for i in range(3)]
     assert sorted(seen[:2]) == ["3", "5"] and seen[2] in ("3", "5")  # the third takes the slot freed first
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_a_preempted_submitit_job_is_requeued_and_resumes_its_run_from_its_checkpoint(out):
+    submitit = pytest.importorskip("submitit")
+    from aed_rl.experiments.launchers import SubmititLauncher
+    from aed_rl.experiments.running import _RunGroup
+
+    path = _make_experiment(out, "preempted", 'full = ["optim.steps=100", "checkpoint_every=5"]')
+    (run,) = ex.plan_runs(ex.load_experiment(path), out)
+    ex.collect_dataset(run.data, out, progress=False)
+    task = _RunGroup((run,), out, ())
+    delayed = task.checkpoint(1)  # what submitit pickles again for the requeued job: this task, same threads
+    assert isinstance(delayed, submitit.helpers.DelayedSubmission) and delayed.function == task
+    assert delayed.args == (1,)
+
+    launcher = SubmititLauncher(out / "preempted-logs", cluster="local", cpus_per_task=1, time_minutes=10)
+    job = launcher.executor.submit(task, 1)
+    checkpoint, step = Path(run.checkpoint), 0
+    for _ in range(6000):  # until the job has saved its first checkpoint (polled every 0.05 s, at most 5 min)
+        if checkpoint.exists():
+            step = load_checkpoint(checkpoint)["step"]
+            if 0 < step < 100:
+                break
+        assert job.state not in ("FINISHED", "INTERRUPTED"), "the job ended before it could be preempted"
+        time.sleep(0.05)
+    # SLURM's preemption signal (submitit's SIGUSR2) to the job's process: the child of submitit's local controller
+    controller = job._process.pid
+    (worker,) = Path(f"/proc/{controller}/task/{controller}/children").read_text().split()
+    os.kill(int(worker), submitit.JobEnvironment._usr_sig())
+    assert job.result() == [None]
+    assert load_checkpoint(checkpoint)["step"] == 100 and (run.eval_dir / "results.json").exists()
+    log = Path(job.paths.stderr).read_text()
+    resumed = re.search(r"resuming \S+ at step (\d+)/100", log)
+    assert "Caught signal SIGUSR2" in log and resumed and int(resumed.group(1)) >= step

@@ -153,7 +153,9 @@ class SubmititLauncher:
     """Every task a job of one SLURM job array, submitted through ``submitit`` (the ``cluster`` extra:
     ``pip install 'aed-rl[cluster]'``); each job's task runs with ``cpus_per_task`` torch threads.
 
-    :meth:`launch` waits for every job; an interruption (Ctrl-C) cancels the jobs not yet ended.
+    :meth:`launch` waits for every job; an interruption (Ctrl-C) cancels the jobs not yet ended. A job that
+    SLURM preempts or that reaches its time limit is requeued through the task's ``checkpoint`` method, when
+    it has one (submitit's checkpointing protocol; a time limit at most 3 times).
 
     Args:
         log_dir: submitit's folder: each job's pickles and ``<job id>_<task>_log.{out,err}``.

@@ -116,6 +116,15 @@ class _RunGroup:
                 errors.append(_one_line(err))
         return errors
 
+    def checkpoint(self, threads: int):
+        """submitit's hook on a job that is preempted or reaches its time limit: the same task, requeued
+        (up to submitit's ``max_num_timeout`` times for time limits). It resumes each run from its own files:
+        training from its last checkpoint (at most ``checkpoint_every`` steps are trained again), the
+        evaluation from its episode log, fine-tuning from its last round step."""
+        from submitit.helpers import DelayedSubmission
+
+        return DelayedSubmission(self, threads)
+
 
 def _launch(runs: Sequence[PlannedRun], out: Path, spec: ExperimentSpec, launcher: LocalLauncher | SubmititLauncher,
             progress: bool) -> dict[tuple[str, int], str]:
