@@ -9,7 +9,9 @@
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
 - :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``;
 - :mod:`~aed_rl.analysis.significance`: two evaluations compared, episode by episode where they
-  ran the same episodes (``aed-rl compare``).
+  ran the same episodes (``aed-rl compare``);
+- :mod:`~aed_rl.analysis.bootstrap`: two variants' difference with an interval over their training
+  seeds and the episodes.
 """
 from aed_rl.collectors.success import TaskResult, summarize, wilson_interval, write_results  # re-exported
 from aed_rl.analysis.composition import CompositionErrors, composition_analysis, composition_errors
@@ -24,7 +26,8 @@ from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_mar
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
          "history_reliance": "history_reliance", "input_reliance": "history_reliance", "run_analyses": "report",
          "compare_evaluations": "significance", "mcnemar_exact_p": "significance",
-         "two_proportion_z_test": "significance"}
+         "two_proportion_z_test": "significance", "seed_bootstrap": "bootstrap",
+         "SeedBootstrap": "bootstrap"}
 
 
 def __getattr__(name: str):
@@ -45,5 +48,5 @@ __all__ = [
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
     "history_reliance", "input_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
-    "compare_evaluations", "mcnemar_exact_p", "two_proportion_z_test",
+    "compare_evaluations", "mcnemar_exact_p", "two_proportion_z_test", "SeedBootstrap", "seed_bootstrap",
 ]

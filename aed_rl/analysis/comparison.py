@@ -8,7 +8,9 @@ counts episodes, not seeds: it says how well the episodes pin the rate down
 and leaves out the spread between training seeds, which the per-seed means
 show beside it. Every variant is also tested against the first one that has
 been evaluated, on the seeds both have evaluated (:mod:`aed_rl.analysis.significance`): the
-z-test, and the exact McNemar test where the two ran the same episodes.
+z-test, and the exact McNemar test where the two ran the same episodes; and there, the difference of
+the means with an interval that resamples the seeds as well as the episodes
+(:mod:`aed_rl.analysis.bootstrap`), which the other two leave out.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from aed_rl.analysis.bootstrap import seed_bootstrap
 from aed_rl.analysis.significance import compare_evaluations, format_p
 from aed_rl.collectors.success import TaskResult, summarize
 
@@ -111,9 +114,16 @@ def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome], name: 
     if not seeds:
         return None
     c = compare_evaluations(*[[dict(r, run=s) for s in seeds for r in records[s]] for records in (own, ref)])
+    bootstrap = None
+    if c.paired:
+        try:
+            b = seed_bootstrap([own[s] for s in seeds], [ref[s] for s in seeds])
+            bootstrap = {"difference": b.difference, "ci95": list(b.ci95), "draws": b.draws}
+        except ValueError:  # the seeds evaluated other episodes from one another: no joint episode draw
+            pass
     return {"reference": name, "seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
             "p_unpaired": c.p_unpaired, "paired": c.paired, "only_variant": c.only_a, "only_reference": c.only_b,
-            "p_paired": c.p_paired}
+            "p_paired": c.p_paired, "bootstrap": bootstrap}
 
 
 def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) -> dict:
@@ -179,13 +189,17 @@ def _markdown(results: Mapping) -> str:
         reference = next(iter(tested.values()))["reference"]
         lines += ["", f"## Against {reference} (same seeds; paired: the same episodes)", "",
                   f"| variant | seeds | success vs {reference} | z-test p | solved by it alone / by {reference} alone "
-                  "| exact McNemar p |", "|---|---|---|---|---|---|"]
+                  "| exact McNemar p | difference, 95 % CI over seeds and episodes (points) |",
+                  "|---|---|---|---|---|---|---|"]
         for name, t in tested.items():
             rates = [_percent(s / n) for s, n in zip(t["successes"], t["episodes"])]
             paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
                       else "not paired | -")
+            b = t.get("bootstrap")  # results.json written before the bootstrap have none
+            spread = "-" if b is None else (f"{100 * b['difference']:+.1f} [{100 * b['ci95'][0]:+.1f}, "
+                                            f"{100 * b['ci95'][1]:+.1f}]")
             lines.append(f"| {name} | {', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | "
-                         f"{format_p(t['p_unpaired'])} | {paired} |")
+                         f"{format_p(t['p_unpaired'])} | {paired} | {spread} |")
     lines += ["", "## Runs", "", "| variant | seed | status | steps | train time | eval time | success | run |",
               "|---|---|---|---|---|---|---|---|"]
     for v in variants.values():

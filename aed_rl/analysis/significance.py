@@ -21,7 +21,7 @@ from typing import Mapping, Sequence
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "load_episode_records", "pooled_records", "format_p"]
+           "load_episode_records", "format_p"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -131,9 +131,3 @@ def load_episode_records(path: str | os.PathLike) -> list[dict]:
     except (json.JSONDecodeError, KeyError, TypeError):
         raise ValueError(f"{results}: not an evaluation's results.json (no 'records' list)") from None
     return records
-
-
-def pooled_records(paths: Sequence[str | os.PathLike]) -> list[dict]:
-    """The episode records of several evaluations (e.g. one per training seed), each tagged ``run=i`` by its
-    place in ``paths``: evaluations pooled in the same order on both sides still pair episode by episode."""
-    return [dict(record, run=i) for i, path in enumerate(paths) for record in load_episode_records(path)]

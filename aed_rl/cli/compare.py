@@ -1,4 +1,5 @@
-"""Compare two evaluations' success rates: exact McNemar on paired episodes, a two-proportion z-test."""
+"""Compare two evaluations' success rates: exact McNemar on paired episodes, a two-proportion z-test, and the
+difference with an interval that resamples the evaluations (training seeds) as well as the episodes."""
 from __future__ import annotations
 
 import argparse
@@ -14,12 +15,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from aed_rl.analysis.significance import compare_evaluations, pooled_records
+    from aed_rl.analysis.bootstrap import seed_bootstrap
+    from aed_rl.analysis.significance import compare_evaluations, load_episode_records
 
     try:
-        comparison = compare_evaluations(pooled_records(args.a.split(",")), pooled_records(args.b.split(",")))
+        runs_a, runs_b = ([load_episode_records(path) for path in side.split(",")] for side in (args.a, args.b))
+        comparison = compare_evaluations(*([dict(r, run=i) for i, records in enumerate(runs) for r in records]
+                                           for runs in (runs_a, runs_b)))
     except (FileNotFoundError, ValueError) as err:
         print(f"aed-rl compare: {err}", file=sys.stderr)
         return 2
     print(comparison.markdown((args.a, args.b)), end="")
+    try:
+        print(f"difference a - b: {seed_bootstrap(runs_a, runs_b).line()}")
+    except ValueError as err:  # runs on other episodes: the rates and the z-test above still hold
+        print(f"no bootstrap over seeds and episodes: {err}")
     return 0

@@ -66,9 +66,10 @@ def test_every_variant_is_tested_against_the_first_on_the_seeds_both_evaluated(t
     assert variants["other"]["vs_reference"]["paired"] is False  # other episode seeds
     md = write_comparison({"experiment": "x", "variants": variants}, tmp_path)[1].read_text()
     assert "## Against full (same seeds; paired: the same episodes)" in md
-    assert "| aed | 0 | 100.0 % vs 0.0 % | 5.3e-04 | 6 / 0 | 0.031 |" in md
+    assert aed["bootstrap"] == {"difference": 1.0, "ci95": [1.0, 1.0], "draws": 10_000}  # no draw can differ
+    assert "| aed | 0 | 100.0 % vs 0.0 % | 5.3e-04 | 6 / 0 | 0.031 | +100.0 [+100.0, +100.0] |" in md
     against = md.split("## Against")[1].split("## Runs")[0]
-    assert "| other | 0 | 100.0 % vs 0.0 % | 5.3e-04 | not paired | - |" in against and "| late |" not in against
+    assert "| other | 0 | 100.0 % vs 0.0 % | 5.3e-04 | not paired | - | - |" in against and "| late |" not in against
     # a first variant that has not been evaluated yet leaves the reference to the next one
     variants = compare_variants([RunOutcome("todo", 0, "not started"), *outcomes[:2]], ["todo", "full", "aed"])
     assert "vs_reference" not in variants["full"] and variants["aed"]["vs_reference"]["reference"] == "full"

@@ -54,6 +54,8 @@ def test_compare_command_reads_two_evaluations(tmp_path, capsys):
     assert f"McNemar p = {2 * 0.5 ** 4:.3f}" in out
     # two runs a side (e.g. two training seeds), pooled; run i of a pairs with run i of b
     assert main(["compare", f"{tmp_path / 'a'},{tmp_path / 'a'}", f"{tmp_path / 'b'},{tmp_path / 'b'}"]) == 0
-    assert "8 solved by a alone, 0 by b alone" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "8 solved by a alone, 0 by b alone" in out
+    assert "difference a - b: +66.7 points" in out and "2 vs 2 runs, 6 episodes each" in out
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     assert "missing not found: not a finished evaluation" in capsys.readouterr().err
