@@ -144,7 +144,9 @@ class CriticConfig:
         steps: critic optimiser steps per round (round 0: on the demonstrations alone), from the previous
             round's critic. lr, batch_size: its AdamW and batches. tau: the target critic's soft update.
         online_fraction: share of each critic batch drawn from the rollouts (rounds >= 1).
-        n: chunks sampled per replan by the best-of-N rollouts and evaluations. temperature: the rollouts'
+        n: chunks sampled per replan by the best-of-N rollouts and evaluations (1: the policy's own chunk, so
+            with ``distill_solved_only`` the rounds are filtered behaviour cloning, the critic's control; the
+            best-of-N evaluation is then the ``N = 1`` one). temperature: the rollouts'
             softmax over the critic's scores (0: the best; evaluation always takes the best). margin: above 0,
             the chosen chunk runs only where the critic scores it more than ``margin`` above the policy's own
             chunk (:class:`~aed_rl.modules.BestOfNPlanner`), in the rollouts and the evaluations.

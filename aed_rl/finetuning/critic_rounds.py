@@ -224,12 +224,15 @@ def _best_of_n(run: _Run, r: int, temperature: float):
 
 
 def _evaluations(run: _Run, r: int) -> dict:
-    """Round ``r``'s weights on the fixed episodes, at ``N = 1`` and acting on the best of ``N`` by its critic."""
+    """Round ``r``'s weights on the fixed episodes, at ``N = 1`` and acting on the best of ``N`` by its critic
+    (``critic.n = 1``: the same evaluation, run once)."""
     directory, checkpoint = run.out / f"round-{r}", run.policy(r)
     if r and checkpoint == run.policy(r - 1) and not (directory / "eval").exists():
         # the same weights on the same episodes: round r-1's episodes, read back by the resumed evaluation
         shutil.copytree(run.out / f"round-{r - 1}" / "eval", directory / "eval")
     plain = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval")
+    if run.cfg.critic.n == 1:
+        return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": plain}
     settings = {"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n}
     if run.cfg.critic.margin:
         settings["margin"] = run.cfg.critic.margin

@@ -112,6 +112,16 @@ def test_the_critic_learns_from_the_demonstrations_it_is_given(checkpoint, dense
         torch.testing.assert_close(given[name], own[name], rtol=1e-4, atol=1e-5)
 
 
+def test_at_n_1_the_best_of_n_evaluation_is_the_policys_own_run_once(checkpoint, dense_run, tmp_path):
+    # the filtered behaviour-cloning control: the policy's own chunks; its round 0 evaluated once, and the same
+    # episodes as the dense run's N = 1 evaluation of the same weights
+    rows = finetune(_config(checkpoint, tmp_path / "n1", rounds=1, reward="dense", n=1))["rounds"]
+    for r, row in enumerate(rows):
+        assert row["eval_best_of_n"] == row["eval"] and not (tmp_path / "n1" / f"round-{r}" / "eval-best-of-n").exists()
+    own = json.loads((dense_run[0] / "round-0" / "eval" / "results.json").read_text())["records"]
+    assert json.loads((tmp_path / "n1" / "round-0" / "eval" / "results.json").read_text())["records"] == own
+
+
 def test_the_noise_actor_ablation_is_added_to_a_finished_run(checkpoint, dense_run):
     out = dense_run[0]
     noise = NoiseActorConfig(evaluate=True, passes=2, observations=4, noises=2, steps=3, batch_size=4, hidden=8)
