@@ -155,8 +155,8 @@ def critic_rounds(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstrat
         rows = []
         for r in range(cfg.rounds + 1):
             rows.append(finished(out / f"round-{r}") or (_round(run, r) if r else _round_zero(run)))
-            if cfg.noise_actor.evaluate:
-                rows[-1]["eval_noise_actor"] = _noise_actor(run, r)
+            if cfg.noise_actor.evaluate:  # kept in round.json too, with the round's other results
+                rows[-1] = write_round(out / f"round-{r}", {**rows[-1], "eval_noise_actor": _noise_actor(run, r)})
             _write_table(out, rows)
     return {"rounds": rows, "final_rollouts": None, "out_dir": str(out)}
 

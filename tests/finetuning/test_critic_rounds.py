@@ -133,6 +133,7 @@ def test_the_noise_actor_ablation_is_added_to_a_finished_run(checkpoint, dense_r
         results = json.loads((out / f"round-{r}" / "eval-noise-actor" / "results.json").read_text())
         actor = out / f"round-{r}" / "noise-actor" / "noise_actor.pt"
         assert results["settings"]["policy_settings"]["noise_actor_sha256"] == sha256(actor)
+        assert json.loads((out / f"round-{r}" / "round.json").read_text())["eval_noise_actor"] == ablation
     assert "| success, noise actor |" in (out / "rounds.md").read_text()
     # read back, not trained again
     before = actor.stat().st_mtime_ns
