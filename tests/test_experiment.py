@@ -238,6 +238,12 @@ def test_shipped_experiments_resolve_and_share_runs(tmp_path):
         for variant, ablation in (("-MT, state on actions", "-MT"), ("-MT-VC-AED, state on actions", "-AED")):
             ladder = plans["state_conditioning"][(variant, seed)].cfg
             assert ladder.ablation == ablation and ladder.model_switches()["state_conditioning"] == "token+actions"
+        # data_scale's and powered's runs at 10 demonstrations a task are state_conditioning's
+        for variant, name in (("Full", "state on actions"), ("-MT-VC-AED", "-MT-VC-AED, state on actions")):
+            shared = plans["state_conditioning"][(name, seed)].cfg.run_dir
+            assert plans["data_scale"][(f"{variant}, 10 demos", seed)].cfg.run_dir == plans["powered"][(variant, seed)].cfg.run_dir == shared
+            assert plans["data_scale"][(f"{variant}, 50 demos", seed)].data.episodes_per_task == 50
+        assert plans["powered"][("Full", seed)].eval.episodes_per_task == 50
         # DAgger fine-tunes state_conditioning's "state on actions" run: trained once for both
         assert plans["dagger"][("Full, state on actions", seed)].cfg.run_dir == actions.cfg.run_dir
     assert design[("action-only (-MT-VC)", 0)] == dropout[("-MT-VC+drop0.5", 0)]
