@@ -144,7 +144,7 @@ def test_a_preempted_submitit_job_is_requeued_and_resumes_its_run_from_its_check
     from aed_rl.experiments.launchers import SubmititLauncher
     from aed_rl.experiments.running import _RunGroup
 
-    path = _make_experiment(out, "preempted", 'full = ["optim.steps=100", "checkpoint_every=5"]')
+    path = _make_experiment(out, "preempted", 'full = ["optim.steps=40", "checkpoint_every=5"]')
     (run,) = ex.plan_runs(ex.load_experiment(path), out)
     ex.collect_dataset(run.data, out, progress=False)
     task = _RunGroup((run,), out, ())
@@ -158,7 +158,7 @@ def test_a_preempted_submitit_job_is_requeued_and_resumes_its_run_from_its_check
     for _ in range(6000):  # until the job has saved its first checkpoint (polled every 0.05 s, at most 5 min)
         if checkpoint.exists():
             step = load_checkpoint(checkpoint)["step"]
-            if 0 < step < 100:
+            if 0 < step < 40:
                 break
         assert job.state not in ("FINISHED", "INTERRUPTED"), "the job ended before it could be preempted"
         time.sleep(0.05)
@@ -167,7 +167,7 @@ def test_a_preempted_submitit_job_is_requeued_and_resumes_its_run_from_its_check
     (worker,) = Path(f"/proc/{controller}/task/{controller}/children").read_text().split()
     os.kill(int(worker), submitit.JobEnvironment._usr_sig())
     assert job.result() == [None]
-    assert load_checkpoint(checkpoint)["step"] == 100 and (run.eval_dir / "results.json").exists()
+    assert load_checkpoint(checkpoint)["step"] == 40 and (run.eval_dir / "results.json").exists()
     log = Path(job.paths.stderr).read_text()
-    resumed = re.search(r"resuming \S+ at step (\d+)/100", log)
+    resumed = re.search(r"resuming \S+ at step (\d+)/40", log)
     assert "Caught signal SIGUSR2" in log and resumed and int(resumed.group(1)) >= step

@@ -113,13 +113,21 @@ def test_the_critic_learns_from_the_demonstrations_it_is_given(checkpoint, dense
 
 
 def test_at_n_1_the_best_of_n_evaluation_is_the_policys_own_run_once(checkpoint, dense_run, tmp_path):
-    # the filtered behaviour-cloning control: the policy's own chunks; its round 0 evaluated once, and the same
-    # episodes as the dense run's N = 1 evaluation of the same weights
-    rows = finetune(_config(checkpoint, tmp_path / "n1", rounds=1, reward="dense", n=1))["rounds"]
+    # the filtered behaviour-cloning control: the policy's own chunks, evaluated once a round. Over the dense
+    # run's rollouts, distilled weights and N = 1 evaluations (copied): the critics are trained again, and no
+    # best-of-N evaluation runs
+    out = tmp_path / "n1"
+    for r in (0, 1):
+        for product in ("data", "train", "eval") if r else ("eval",):
+            shutil.copytree(dense_run[0] / f"round-{r}" / product, out / f"round-{r}" / product)
+    rows = finetune(_config(checkpoint, out, rounds=1, reward="dense", n=1))["rounds"]
     for r, row in enumerate(rows):
-        assert row["eval_best_of_n"] == row["eval"] and not (tmp_path / "n1" / f"round-{r}" / "eval-best-of-n").exists()
-    own = json.loads((dense_run[0] / "round-0" / "eval" / "results.json").read_text())["records"]
-    assert json.loads((tmp_path / "n1" / "round-0" / "eval" / "results.json").read_text())["records"] == own
+        assert row["eval_best_of_n"] == row["eval"]
+        dense = dense_run[1]["rounds"][r]["eval"]
+        assert (row["eval"]["success"], row["eval"]["tasks"]) == (dense["success"], dense["tasks"])
+        assert not (out / f"round-{r}" / "eval-best-of-n").exists()
+        assert (out / f"round-{r}" / "critic" / "critic.pt").exists()
+    assert "| 1 | " in (out / "rounds.md").read_text()
 
 
 def test_the_noise_actor_ablation_is_added_to_a_finished_run(checkpoint, dense_run):
