@@ -9,7 +9,11 @@ chunk bootstraps from the observation after the last step.
 Rewards are the env's dense reward (Meta-World's shaped reward, kept per step by datasets with
 ``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 for the action that solves
 the task. Under both, the first success ends the episode there (evaluation and rollouts stop at it; the
-demonstrations' steps recorded after it are left out). Which action solved it is each row's
+demonstrations' steps recorded after it are left out). Under the dense reward that ending would cost the
+rewards a shaped reward keeps paying for progress short of success (Meta-World pays a grasped object
+carried near its goal about 6 a step, forever), so a critic would learn that finishing is worth less than
+hovering. With ``absorbing_success`` the success is an absorbing state instead: it keeps paying what the
+solving action earned (Meta-World: 10, its most), worth ``r / (1 - gamma)``. Which action solved it is each row's
 ``NEXT_SUCCESS_KEY`` where the dataset keeps it; in a dataset written before that, the action before the
 first solved observation (:func:`next_success`). :class:`ChunkTransitionSampler` gathers a dataset's
 transitions as the batches a chunk critic trains on.
@@ -97,15 +101,21 @@ def success_reward(solved_by: torch.Tensor) -> tuple[torch.Tensor, int, bool]:
     return reward, steps, True
 
 
-def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, terminal: bool) -> ChunkTransitions:
+def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, terminal: bool,
+                      terminal_value: float = 0.0) -> ChunkTransitions:
     """The chunk transitions of one episode of ``T = len(reward)`` steps (``reward [T]``, ``r_t`` earned by
     action ``t``), executing ``chunk_steps`` actions per chunk; ``terminal``: whether the episode ended by
-    termination (success under the sparse reward) rather than by the step limit.
+    termination (success) rather than by the step limit. ``terminal_value``: the value of the state a
+    terminal episode ends in, added to its last chunk's return discounted by ``gamma^L`` (0: the return
+    ends there).
 
     Examples:
         >>> t = chunk_transitions(torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0]), 2, 0.5, terminal=True)
         >>> t.start.tolist(), t.reward.tolist(), t.discount.tolist(), t.next_start.tolist()
         ([0, 2, 4], [1.5, 1.5, 1.0], [0.25, 0.25, 0.0], [2, 4, 5])
+        >>> chunk_transitions(torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0]), 2, 0.5, terminal=True,
+        ...                   terminal_value=4.0).reward.tolist()  # the last chunk: 1 + 0.5 * 4
+        [1.5, 1.5, 3.0]
     """
     if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
         raise ValueError(f"chunk_transitions: chunk_steps must be a positive int, got {chunk_steps!r}")
@@ -122,6 +132,7 @@ def chunk_transitions(reward: torch.Tensor, chunk_steps: int, gamma: float, *, t
     returns = (padded.view(-1, chunk_steps) * powers).sum(-1)
     discount = gamma ** length.double()
     if terminal:
+        returns[-1] += discount[-1] * terminal_value
         discount[-1] = 0.0
     return ChunkTransitions(start=start, length=length, reward=returns.to(reward.dtype),
                             discount=discount.to(reward.dtype), next_start=start + length)
@@ -162,19 +173,27 @@ class ChunkTransitionSampler:
         reward: one of :data:`REWARDS`.
         reward_scale: multiplies every reward (Meta-World's dense reward, 0 to 10 a step, sums to hundreds
             an episode; a critic fits values of order 1 far faster).
+        absorbing_success: under ``reward="dense"``, the chunk that reaches the success bootstraps with the
+            absorbing success state's value ``r_T / (1 - gamma)`` (``r_T``: the solving action's reward);
+            False: its return ends there (module docstring). The success reward's 1 is its whole return.
         normalizer: the actions' statistics (default the dataset's).
 
     Raises:
         ValueError: ``latents`` not one per row; ``reward="dense"`` on a dataset without rewards; no
-            transition (every episode too short to bootstrap).
+            transition (every episode too short to bootstrap); an absorbing success at ``gamma = 1``.
     """
 
     def __init__(self, dataset: DemonstrationDataset, latents: torch.Tensor, instructions: torch.Tensor,
                  states: MinMaxNormalizer, *, chunk_steps: int, gamma: float, reward: str = "success",
-                 reward_scale: float = 1.0, normalizer: MinMaxNormalizer | None = None) -> None:
+                 reward_scale: float = 1.0, absorbing_success: bool = False,
+                 normalizer: MinMaxNormalizer | None = None) -> None:
         if latents.ndim != 3 or len(latents) != len(dataset):
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
+        absorbing = absorbing_success and reward == "dense"
+        if absorbing and gamma >= 1:
+            raise ValueError("ChunkTransitionSampler: an absorbing success needs gamma < 1 (its value r / (1 - gamma) "
+                             "is infinite at gamma = 1)")
         check_reward(dataset, reward)
         outcome = dataset.manifest.rewards  # the dataset keeps whether each action solved the task
         success = dataset.steps.get(NEXT_SUCCESS_KEY if outcome else SUCCESS_KEY)
@@ -186,7 +205,8 @@ class ChunkTransitionSampler:
             earned, steps, terminal = success_reward(flags if outcome else next_success(flags))
             if dense is not None:
                 earned = dense[start:start + steps].float()
-            t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal)
+            after = float(earned[-1]) / (1.0 - gamma) if absorbing and terminal else 0.0  # the absorbing state's value
+            t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal, terminal_value=after)
             keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
             rows.append(start + t.start[keep])
             next_rows.append(start + t.next_start[keep].clamp(max=steps - 1))

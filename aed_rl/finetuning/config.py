@@ -135,6 +135,11 @@ class CriticConfig:
         reward: one of :data:`~aed_rl.data.REWARDS` (``"dense"`` needs datasets that keep rewards).
         reward_scale: multiplies the rewards the critic learns from (the dense reward sums to hundreds an
             episode: 0.01 brings its values to the order of the success reward's).
+        absorbing_success: under the dense reward, the success is an absorbing state that keeps paying what
+            the solving action earned (Meta-World: 10 a step, its most), so the chunk reaching it bootstraps
+            with ``r / (1 - gamma)``. False: the return ends at the success, and a shaped reward that pays
+            progress short of it (a grasped object carried near its goal) is worth more than finishing.
+            Runs recorded before this setting have it False.
         demos: the demonstrations the critic learns from (default: the checkpoint's training data), e.g. the
             same collection recorded again with its rewards; of the checkpoint's tasks, cameras and sizes.
             The distillation keeps the checkpoint's.
@@ -161,6 +166,7 @@ class CriticConfig:
 
     reward: str = "success"
     reward_scale: float = 1.0
+    absorbing_success: bool = True
     demos: str = ""
     gamma: float = 0.99
     expectile: float = 0.7
@@ -184,6 +190,9 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: reward={self.reward!r}; expected one of {REWARDS}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"CriticConfig: gamma={self.gamma} must lie in (0, 1]")
+        if self.reward == "dense" and self.absorbing_success and self.gamma == 1:
+            raise ValueError("CriticConfig: an absorbing success (absorbing_success=True under the dense reward) "
+                             "needs gamma < 1: its value r / (1 - gamma) is infinite at gamma = 1")
         if not 0 < self.expectile < 1:
             raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
         positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,

@@ -136,7 +136,8 @@ def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationData
     stages = prepared if learnt_from is demos else frozen_stages(learnt_from, demos, run_cfg, prepared)
     transitions = ChunkTransitionSampler(learnt_from, stages.latents, stages.instructions, state_normalizer(demos),
                                          chunk_steps=chunk_steps, gamma=cc.gamma, reward=cc.reward,
-                                         reward_scale=cc.reward_scale, normalizer=demos.normalizer)
+                                         reward_scale=cc.reward_scale, absorbing_success=cc.absorbing_success,
+                                         normalizer=demos.normalizer)
     return _Run(cfg, run_cfg, demos, tasks, out, prepared, layout, transitions)
 
 
@@ -201,7 +202,8 @@ def _critic_buffer(run: _Run, datasets: list[Path]) -> ReplayBuffer:
         stages = run.frozen_stages(path)
         sampler = ChunkTransitionSampler(DemonstrationDataset(path), stages.latents, stages.instructions, states,
                                          chunk_steps=run.layout["chunk_steps"], gamma=cc.gamma, reward=cc.reward,
-                                         reward_scale=cc.reward_scale, normalizer=demos.normalizer)
+                                         reward_scale=cc.reward_scale, absorbing_success=cc.absorbing_success,
+                                         normalizer=demos.normalizer)
         online.append(transition_buffer(sampler, cc.batch_size))
     return mixed_buffer(offline, online, demo_fraction=1.0 - cc.online_fraction, batch_size=cc.batch_size,
                         slices=run.cfg.train.slices)

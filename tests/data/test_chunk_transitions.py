@@ -123,6 +123,16 @@ def test_the_dense_reward_sums_the_stored_rewards_up_to_the_first_success(tmp_pa
     scaled = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, reward="dense", reward_scale=0.1)
     torch.testing.assert_close(scaled.reward, 0.1 * torch.tensor(expected))
     torch.testing.assert_close(scaled.discount, sampler.discount)
+    # the success absorbing: the terminal chunk (rows 8-9, reaching the success by the action of row 9, which
+    # earned 9) adds gamma^2 * 9 / (1 - gamma) = 4.5; the bootstrapped chunks are as they were
+    absorbing = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, reward="dense", reward_scale=0.1,
+                                       absorbing_success=True)
+    torch.testing.assert_close(absorbing.reward, 0.1 * torch.tensor([*expected[:2], 8 + 4.5 + 4.5, expected[3]]))
+    torch.testing.assert_close(absorbing.discount, sampler.discount)
+    sparse = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, absorbing_success=True)  # the success's 1 is all
+    torch.testing.assert_close(sparse.reward, ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5).reward)
+    with pytest.raises(ValueError, match="an absorbing success needs gamma < 1"):
+        ChunkTransitionSampler(*args, chunk_steps=4, gamma=1.0, reward="dense", absorbing_success=True)
     buffer = transition_buffer(sampler, 5)  # a TorchRL buffer of the transitions, batches through the sampler
     batch = buffer.sample()
     assert batch.batch_size == (5,) and set(batch["next", "reward"].tolist()) <= set(expected)
