@@ -7,14 +7,14 @@ where the episode terminated within the chunk. An episode cut by the step limit 
 chunk bootstraps from the observation after the last step.
 
 Rewards are the env's dense reward (Meta-World's shaped reward, kept per step by datasets with
-``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 for the action that solves
-the task. Under both, the first success ends the episode there (evaluation and rollouts stop at it; the
+``manifest.rewards``), or the sparse success reward (:func:`success_reward`): 1 for the action that solves the
+task. Under both, the first success ends the episode there (evaluation and rollouts stop at it; the
 demonstrations' steps recorded after it are left out). Under the dense reward that ending would cost the
-rewards a shaped reward keeps paying for progress short of success (Meta-World pays an object
-grasped and carried near its goal 7 to 10 a step, forever), so a critic would learn that finishing is worth less than
+rewards a shaped reward keeps paying for progress short of success (Meta-World pays an object grasped and
+carried near its goal 7 to 10 a step, forever), so a critic would learn that finishing is worth less than
 hovering. With ``absorbing_success`` the success is an absorbing state instead: it keeps paying what the
-solving action earned (Meta-World: 10, its most), worth ``r / (1 - gamma)``. Which action solved it is each row's
-``NEXT_SUCCESS_KEY`` where the dataset keeps it; in a dataset written before that, the action before the
+solving action earned (Meta-World: 10, its most), worth ``r / (1 - gamma)``. Which action solved it is each
+row's ``NEXT_SUCCESS_KEY`` where the dataset keeps it; in a dataset written before that, the action before the
 first solved observation (:func:`next_success`). :class:`ChunkTransitionSampler` gathers a dataset's
 transitions as the batches a chunk critic trains on.
 """
