@@ -137,9 +137,10 @@ class CriticConfig:
             episode: 0.01 brings its values to the order of the success reward's).
         absorbing_success: under the dense reward, the success is an absorbing state that keeps paying what
             the solving action earned (Meta-World: 10 a step, its most), so the chunk reaching it bootstraps
-            with ``r / (1 - gamma)``. False: the return ends at the success, and a shaped reward that pays
-            progress short of it (a grasped object carried near its goal) is worth more than finishing.
-            Runs recorded before this setting have it False.
+            with ``r / (1 - gamma)``. False (the default): the return ends at the success, and a shaped reward
+            that pays progress short of it (a grasped object carried near its goal) is worth more than
+            finishing. Off by default because it measured worse: best of 16 on MT10 fell from 74.5 to 69.0 %
+            (reach from 19 to 8 of 20) for 3 more grasp-task successes in 60 (docs/results.md 13.5).
         demos: the demonstrations the critic learns from (default: the checkpoint's training data), e.g. the
             same collection recorded again with its rewards; of the checkpoint's tasks, cameras and sizes.
             The distillation keeps the checkpoint's.
@@ -166,7 +167,7 @@ class CriticConfig:
 
     reward: str = "success"
     reward_scale: float = 1.0
-    absorbing_success: bool = True
+    absorbing_success: bool = False
     demos: str = ""
     gamma: float = 0.99
     expectile: float = 0.7

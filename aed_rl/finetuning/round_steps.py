@@ -133,15 +133,12 @@ def sha256(path: Path) -> str:
 #: more rounds continue a run, fewer report its first ones: round r never reads a later round; the noise actor
 #: only adds products of its own, which record its settings).
 RUNTIME_SETTINGS = ("progress", "out_dir", "threads", "checkpoint", "device", "rounds", "noise_actor")
-#: Settings added with a default that changes what a run learns: method -> section -> the value that a run
-#: recorded before the setting ran with.
-EARLIER_SETTINGS = {"critic": {"critic": {"absorbing_success": False}}}
 
 
 def check_settings(out: Path, cfg: FinetuneConfig) -> None:
     """Record the run's settings in ``out``, or refuse a rerun under other ones (but
     :data:`RUNTIME_SETTINGS`). Settings added to :class:`FinetuneConfig` after a run was recorded are its at
-    their defaults (which keep the earlier behaviour), or at :data:`EARLIER_SETTINGS`' values."""
+    their defaults (which keep the earlier behaviour)."""
     def as_recorded(config: FinetuneConfig, checkpoint_sha256: str) -> dict:
         return json.loads(json.dumps({**config_to_dict(config), "checkpoint_sha256": checkpoint_sha256}))
 
@@ -149,8 +146,6 @@ def check_settings(out: Path, cfg: FinetuneConfig) -> None:
     path = out / SETTINGS_NAME
     if path.exists():
         recorded = json.loads(path.read_text())
-        for section, values in EARLIER_SETTINGS.get(recorded.get("method"), {}).items():
-            recorded[section] = {**values, **recorded.get(section, {})}
         earlier = as_recorded(config_from_dict(FinetuneConfig, {k: v for k, v in recorded.items()
                                                                 if k != "checkpoint_sha256"}, str(path)),
                               recorded.get("checkpoint_sha256"))

@@ -91,13 +91,6 @@ def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate
     assert finetune(_config(checkpoint, out, rounds=1, reward="dense"))["rounds"][1] == again["rounds"][1]
     with pytest.raises(FinetuneRefused, match=r"other settings \(critic\)"):
         finetune(_config(checkpoint, out, rounds=1, reward="dense", reward_scale=0.5))
-    # but a critic run recorded before the absorbing success ran without it: read so, not at today's default
-    del recorded["critic"]["absorbing_success"]
-    (out / "finetune.json").write_text(json.dumps(recorded))
-    with pytest.raises(FinetuneRefused, match=r"other settings \(critic\)"):
-        finetune(_config(checkpoint, out, rounds=1, reward="dense"))
-    (out / "finetune.json").write_text(json.dumps({**recorded, "critic": {**recorded["critic"],
-                                                                          "absorbing_success": True}}))
     # more rounds continue the run: the finished ones are read back, one more is added from them
     before = (out / "round-1" / "round.json").stat().st_mtime_ns
     grown = finetune(_config(checkpoint, out, rounds=2, reward="dense"))
@@ -162,8 +155,8 @@ def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path
     with pytest.raises(ValueError, match="reward='shaped'; expected one of"):
         CriticConfig(reward="shaped")
     with pytest.raises(ValueError, match="an absorbing success .* needs gamma < 1"):
-        CriticConfig(reward="dense", gamma=1.0)
-    CriticConfig(reward="dense", gamma=1.0, absorbing_success=False)
+        CriticConfig(reward="dense", gamma=1.0, absorbing_success=True)
+    CriticConfig(reward="dense", gamma=1.0)
     # a dataset written before rewards were recorded: the dense reward is refused, naming it
     old = train(tiny_config()).checkpoint
     assert not DemonstrationDataset(tiny_dataset.path).manifest.rewards
