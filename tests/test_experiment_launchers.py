@@ -171,3 +171,26 @@ def test_a_preempted_submitit_job_is_requeued_and_resumes_its_run_from_its_check
     log = Path(job.paths.stderr).read_text()
     resumed = re.search(r"resuming \S+ at step (\d+)/40", log)
     assert "Caught signal SIGUSR2" in log and resumed and int(resumed.group(1)) >= step
+
+
+def test_an_exit_that_cleanup_code_turns_into_an_error_still_exits_the_job(out, monkeypatch):
+    # submitit's requeue exits from its signal handler wherever the job is; a `finally` on the way out that
+    # fails in turn must not turn the requeue into a failed run
+    from aed_rl.experiments import running
+
+    def preempted(*args):
+        try:
+            raise SystemExit(3)  # what submitit's local requeue raises
+        finally:
+            raise RuntimeError("cleanup failed while exiting")
+
+    def failing(*args):
+        raise RuntimeError("a real error")
+
+    (run,) = ex.plan_runs(ex.load_experiment(_make_experiment(out, "exiting", "full = []")), out)
+    monkeypatch.setattr(running, "_execute", preempted)
+    with pytest.raises(SystemExit) as exited:
+        running._RunGroup((run,), out, ())(1)
+    assert exited.value.code == 3
+    monkeypatch.setattr(running, "_execute", failing)
+    assert running._RunGroup((run,), out, ())(1) == ["RuntimeError: a real error"]

@@ -70,6 +70,16 @@ def _execute(run: PlannedRun, out: Path, progress: bool, finetune: Sequence[str]
         log.info("%s: round %d, mean success %.1f %%", name, last["round"], 100 * last["eval"]["success"])
 
 
+def _exit_behind(err: BaseException) -> SystemExit | None:
+    """The ``SystemExit`` that ``err`` was raised while unwinding, if any: submitit exits a preempted job from
+    its signal handler, wherever the job is, and cleanup code on the way out may fail in turn. The exit (and
+    the requeue it carries) must win over that error."""
+    while (err := err.__context__) is not None:
+        if isinstance(err, SystemExit):
+            return err
+    return None
+
+
 def _one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {' '.join(str(err).split())}"
 
@@ -112,6 +122,8 @@ class _RunGroup:
                 _execute(run, self.out, False, self.finetune)
                 errors.append(None)
             except Exception as err:  # noqa: BLE001 — reported by the parent; the group's other runs go on
+                if (exiting := _exit_behind(err)) is not None:
+                    raise exiting from None
                 traceback.print_exc()
                 errors.append(_one_line(err))
         return errors
