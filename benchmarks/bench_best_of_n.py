@@ -13,7 +13,6 @@ instruction token) and the executed ``n`` actions. Prints a Markdown table:
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch

@@ -16,7 +16,7 @@ machine, CPU time leaves out the time the process waits for a core, which is
 the other jobs' doing, not the model's. Memory: each configuration once more in
 a fresh subprocess, so its peak RSS (``ru_maxrss``) is its own, reported as
 the peak above the process's RSS after building the model. FLOPs come from
-``torch.utils.flop_counter``, also at the ``paper`` preset on the ``meta``
+``flop_counting.flop_counter`` (attention counted), also at the ``paper`` preset on the ``meta``
 device. Also times the AED's CPU-side preprocessing (Eq. 2 aggregation +
 FAST tokenization of one history). Prints Markdown tables:
 
@@ -35,11 +35,11 @@ import time
 
 import torch
 from tensordict import TensorDict
-from torch.utils.flop_counter import FlopCounterMode
 
 from aed_rl import keys as K
 from aed_rl.config import get_preset
 from aed_rl.modules import AEDWorldActionModel, FASTActionTokenizer, FlowMatchingSampler, aggregate_history
+from flop_counting import flop_counter  # a sibling: benchmarks/ is the script's directory
 
 D_F, D_S, C_Z, TEXT = 4, 39, 16, 384  # Meta-World actions/state, VAE channels, MiniLM width
 PREFIXES = ("aed", "none")
@@ -116,7 +116,7 @@ def _memory_worker(config: dict, queue) -> None:
     before = _rss_mib()
     for _ in range(3):
         sampler.sample(td)
-    with FlopCounterMode(display=False) as flops:
+    with flop_counter() as flops:
         sampler.sample(td)
     queue.put((max(_rss_mib() - before, 0.0), before, flops.get_total_flops() / 1e9))
 
@@ -142,7 +142,7 @@ def paper_flops(steps: int = 10) -> dict[str, float]:
                                                     text_dim=TEXT, prefix=prefix).eval().requires_grad_(False)
             sampler = FlowMatchingSampler(model, steps=steps, shift=cfg.tau_shift)
         td = _inputs(cfg, 392, cfg.dictionary_size, c_z=48, d_f=7, d_s=8).to("meta")
-        with FlopCounterMode(display=False) as flops:
+        with flop_counter() as flops:
             sampler.sample(td)
         out[prefix] = flops.get_total_flops() / 1e9
     return out

@@ -4,7 +4,7 @@ For a config (default: the ``cpu`` preset, V=8, H=32, R=32 latent tokens per
 frame; ``--demo``: the demo's model) on a synthetic dataset in the real
 on-disk format, after the (cached) stages: samples/s of full training steps
 (``buffer.sample()`` + forward + backward + AdamW), the share of a step spent
-waiting on data, the achieved FLOP/s of a step (``FlopCounterMode``) as a
+waiting on data, the achieved FLOP/s of a step (``flop_counting.flop_counter``: attention counted) as a
 share of the fp32 matmul peak measured in the same run, MT on vs off, and
 bf16 autocast vs fp32. Prints a Markdown table:
 
@@ -23,15 +23,15 @@ import time
 from pathlib import Path
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from aed_rl.data import write_synthetic_dataset
 from aed_rl.demo import demo_config
-from aed_rl.objectives import make_aed_loss, total_loss
+from aed_rl.objectives import make_aed_loss
 from aed_rl.trainers import FeatureConfig, TrainConfig, VAEConfig, make_training_buffer, make_window_sampler
 from aed_rl.trainers import make_optimizer, prepare_stages, train_step
 from aed_rl.trainers.deployment import build_world_model, model_dims
 from aed_rl.trainers.training_buffer import state_normalizer
+from flop_counting import flop_counter  # a sibling: benchmarks/ is the script's directory
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 1024, repeats: int = 10) -> float:
@@ -44,19 +44,6 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, repeats: int = 10) -> float:
         a @ b
         best = min(best, time.perf_counter() - start)
     return 2 * n**3 / best
-
-
-class _NoModuleTracking:
-    """Stands in for ``FlopCounterMode``'s module tracker, which compares modules with ``==`` and so
-    fails on the ``TensorDictParams`` of TorchRL losses; the total FLOP count does not need it."""
-
-    parents = {"Global"}
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
 
 
 def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> dict:
@@ -73,9 +60,7 @@ def measure(cfg: TrainConfig, dataset, prepared, *, steps: int, bf16: bool) -> d
     optimizer = make_optimizer(params, lr=1e-4)  # fused, as training uses
     for _ in range(2):
         train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
-    counter = FlopCounterMode(display=False)
-    counter.mod_tracker = _NoModuleTracking()
-    with counter:
+    with flop_counter() as counter:
         train_step(loss, buffer.sample(), optimizer, params, bf16=bf16)
     wait = compute = 0.0
     for _ in range(steps):

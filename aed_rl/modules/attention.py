@@ -151,8 +151,15 @@ class QueryBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, context: torch.Tensor, *, key_valid: torch.Tensor | None = None) -> torch.Tensor:
         """``x: [B, T_q, dim]``, ``context: [B, T_k, kv_dim]`` -> ``[B, T_q, dim]``."""
-        if self.self_attn is not None:
-            x = x + self.self_attn(self.self_norm(x))
+        return self.attend_context(self.attend_self(x), context, key_valid=key_valid)
+
+    def attend_self(self, x: torch.Tensor) -> torch.Tensor:
+        """The queries' residual self-attention (the identity without one): ``[B, T_q, dim]``."""
+        return x if self.self_attn is None else x + self.self_attn(self.self_norm(x))
+
+    def attend_context(self, x: torch.Tensor, context: torch.Tensor, *,
+                       key_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """The residual cross-attention to ``context [B, T_k, kv_dim]``, then the FFN: ``[B, T_q, dim]``."""
         if key_valid is None and self.absorb and torch.is_inference_mode_enabled():
             # inference only (training keeps the plain path's numerics): same maths, fewer FLOPs
             x = x + self.cross_attn.absorbed(self.cross_norm(x), self.context_norm(context))

@@ -33,6 +33,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from aed_rl.modules._init import modulation_table, redraw_
+from aed_rl.modules._weight_cache import WeightCache
 from aed_rl.modules.attention import Attention, FeedForward
 
 __all__ = [
@@ -132,6 +133,16 @@ class TimeEmbedding(nn.Module):
         self.frequencies = frequencies
         self.mlp = nn.Sequential(nn.Linear(frequencies, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.to_mod = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+        self._clean = WeightCache()
+
+    def clean(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` at ``tau = 0`` for ``batch`` samples (clean tokens: the first frame, the prefix):
+        ``([B, d], [B, 6, d])``; under inference mode computed once per weights, then expanded."""
+        device = self.mlp[0].weight.device
+        if not torch.is_inference_mode_enabled():
+            return self(torch.zeros(batch, device=device))
+        emb, mod = self._clean.get(self.parameters(), lambda: self(torch.zeros(1, device=device)))
+        return emb.expand(batch, -1), mod.expand(batch, -1, -1)
 
     def forward(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``tau: [B]`` in ``[0, 1]`` -> ``([B, d], [B, 6, d])`` of the parameters' dtype.

@@ -35,7 +35,7 @@ class PrefixInjection(Injection):
     def inputs(self, prefix: torch.Tensor | None, mot: MixtureOfTransformers) -> tuple[Stream | None, None]:
         if prefix is None:
             return None, None
-        clean = mot.action_time(torch.zeros(prefix.shape[0], device=prefix.device))[1]
+        clean = mot.action_time.clean(prefix.shape[0])[1]
         return Stream(prefix, [(PREFIX, prefix.shape[1])], [clean]), None
 
 

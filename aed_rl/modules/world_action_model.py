@@ -406,7 +406,7 @@ class AEDWorldActionModel(TensorDictModuleBase):
         text = get_input(td, k.instruction_embedding, (B, "T_c", self.text_dim), dtype)
         context = torch.cat([text, self.state_embed(state)[:, None]], dim=1)
         # only the current frame enters the video expert; the history feeds the prefix's memory
-        clean = self.mot.video_time(torch.zeros(B, device=history.device))[1]
+        clean = self.mot.video_time.clean(B)[1]
         first = Stream(self._embed_video(history[:, V:], self._current)[:, 0], [(FIRST_FRAME, R)], [clean])
         prefix = self._prefix_stages(td, history).get(self.prefix.output)
         lead, injected = self.injector.inputs(prefix, self.mot)
