@@ -175,12 +175,14 @@ class ChunkTransitionSampler:
             an episode; a critic fits values of order 1 far faster).
         absorbing_success: under ``reward="dense"``, the chunk that reaches the success bootstraps with the
             absorbing success state's value ``r_T / (1 - gamma)`` (``r_T``: the solving action's reward);
-            False: its return ends there (module docstring). The success reward's 1 is its whole return.
+            False: its return ends there (module docstring). Refused under the success reward, whose 1 is its
+            whole return.
         normalizer: the actions' statistics (default the dataset's).
 
     Raises:
         ValueError: ``latents`` not one per row; ``reward="dense"`` on a dataset without rewards; no
-            transition (every episode too short to bootstrap); an absorbing success at ``gamma = 1``.
+            transition (every episode too short to bootstrap); an absorbing success at ``gamma = 1`` or under
+            the success reward.
     """
 
     def __init__(self, dataset: DemonstrationDataset, latents: torch.Tensor, instructions: torch.Tensor,
@@ -190,8 +192,10 @@ class ChunkTransitionSampler:
         if latents.ndim != 3 or len(latents) != len(dataset):
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
-        absorbing = absorbing_success and reward == "dense"
-        if absorbing and gamma >= 1:
+        if absorbing_success and reward != "dense":
+            raise ValueError(f"ChunkTransitionSampler: absorbing_success=True applies to reward='dense' only (reward="
+                             f"{reward!r}: the success pays 1 once, which is its whole return)")
+        if absorbing_success and gamma >= 1:
             raise ValueError("ChunkTransitionSampler: an absorbing success needs gamma < 1 (its value r / (1 - gamma) "
                              "is infinite at gamma = 1)")
         check_reward(dataset, reward)
@@ -205,7 +209,7 @@ class ChunkTransitionSampler:
             earned, steps, terminal = success_reward(flags if outcome else next_success(flags))
             if dense is not None:
                 earned = dense[start:start + steps].float()
-            after = float(earned[-1]) / (1.0 - gamma) if absorbing and terminal else 0.0  # the absorbing state's value
+            after = float(earned[-1]) / (1.0 - gamma) if absorbing_success and terminal else 0.0  # the absorbing state's value
             t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal, terminal_value=after)
             keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
             rows.append(start + t.start[keep])

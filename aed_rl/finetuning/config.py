@@ -191,9 +191,12 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: reward={self.reward!r}; expected one of {REWARDS}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"CriticConfig: gamma={self.gamma} must lie in (0, 1]")
-        if self.reward == "dense" and self.absorbing_success and self.gamma == 1:
-            raise ValueError("CriticConfig: an absorbing success (absorbing_success=True under the dense reward) "
-                             "needs gamma < 1: its value r / (1 - gamma) is infinite at gamma = 1")
+        if self.absorbing_success and self.reward != "dense":
+            raise ValueError(f"CriticConfig: absorbing_success=True applies to reward='dense' only (reward="
+                             f"{self.reward!r}: the success pays 1 once, which is its whole return)")
+        if self.absorbing_success and self.gamma == 1:
+            raise ValueError("CriticConfig: an absorbing success needs gamma < 1: its value r / (1 - gamma) is "
+                             "infinite at gamma = 1")
         if not 0 < self.expectile < 1:
             raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
         positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,

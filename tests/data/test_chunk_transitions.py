@@ -129,8 +129,8 @@ def test_the_dense_reward_sums_the_stored_rewards_up_to_the_first_success(tmp_pa
                                        absorbing_success=True)
     torch.testing.assert_close(absorbing.reward, 0.1 * torch.tensor([*expected[:2], 8 + 4.5 + 4.5, expected[3]]))
     torch.testing.assert_close(absorbing.discount, sampler.discount)
-    sparse = ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, absorbing_success=True)  # the success's 1 is all
-    torch.testing.assert_close(sparse.reward, ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5).reward)
+    with pytest.raises(ValueError, match="applies to reward='dense' only"):  # the success's 1 is its whole return
+        ChunkTransitionSampler(*args, chunk_steps=4, gamma=0.5, absorbing_success=True)
     with pytest.raises(ValueError, match="an absorbing success needs gamma < 1"):
         ChunkTransitionSampler(*args, chunk_steps=4, gamma=1.0, reward="dense", absorbing_success=True)
     buffer = transition_buffer(sampler, 5)  # a TorchRL buffer of the transitions, batches through the sampler

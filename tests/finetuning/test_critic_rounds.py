@@ -154,8 +154,10 @@ def test_bad_input_is_refused_before_any_rollout(checkpoint, dense_run, tmp_path
         CriticConfig(n=0)
     with pytest.raises(ValueError, match="reward='shaped'; expected one of"):
         CriticConfig(reward="shaped")
-    with pytest.raises(ValueError, match="an absorbing success .* needs gamma < 1"):
+    with pytest.raises(ValueError, match="an absorbing success needs gamma < 1"):
         CriticConfig(reward="dense", gamma=1.0, absorbing_success=True)
+    with pytest.raises(ValueError, match="absorbing_success=True applies to reward='dense' only"):
+        CriticConfig(absorbing_success=True)
     CriticConfig(reward="dense", gamma=1.0)
     # a dataset written before rewards were recorded: the dense reward is refused, naming it
     old = train(tiny_config()).checkpoint
