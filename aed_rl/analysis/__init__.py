@@ -25,7 +25,7 @@ from aed_rl.analysis.window_sampling import plot_window_sampling, start_span_mar
 #: (checkpoint loading) or scipy.stats.
 _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "checkpoint_windows",
          "history_reliance": "history_reliance", "input_reliance": "history_reliance", "run_analyses": "report",
-         "compare_evaluations": "significance", "mcnemar_exact_p": "significance",
+         "compare_evaluations": "significance", "compare_runs": "significance", "mcnemar_exact_p": "significance",
          "two_proportion_z_test": "significance", "seed_bootstrap": "bootstrap",
          "SeedBootstrap": "bootstrap"}
 
@@ -48,5 +48,5 @@ __all__ = [
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
     "history_reliance", "input_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
-    "compare_evaluations", "mcnemar_exact_p", "two_proportion_z_test", "SeedBootstrap", "seed_bootstrap",
+    "compare_evaluations", "compare_runs", "mcnemar_exact_p", "two_proportion_z_test", "SeedBootstrap", "seed_bootstrap",
 ]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aed_rl.analysis.bootstrap import seed_bootstrap
-from aed_rl.analysis.significance import compare_evaluations, format_p
+from aed_rl.analysis.significance import compare_runs, format_p
 from aed_rl.collectors.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
@@ -113,11 +113,12 @@ def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome], name: 
     seeds = sorted(own.keys() & ref.keys())
     if not seeds:
         return None
-    c = compare_evaluations(*[[dict(r, run=s) for s in seeds for r in records[s]] for records in (own, ref)])
+    runs, reference_runs = [own[s] for s in seeds], [ref[s] for s in seeds]
+    c = compare_runs(runs, reference_runs)
     bootstrap = None
     if c.paired:
         try:
-            b = seed_bootstrap([own[s] for s in seeds], [ref[s] for s in seeds])
+            b = seed_bootstrap(runs, reference_runs)
             bootstrap = {"difference": b.difference, "ci95": list(b.ci95), "draws": b.draws}
         except ValueError:  # the seeds evaluated other episodes from one another: no joint episode draw
             pass

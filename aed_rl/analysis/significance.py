@@ -21,7 +21,7 @@ from typing import Mapping, Sequence
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "load_episode_records", "format_p"]
+           "compare_runs", "load_episode_records", "format_p"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -117,6 +117,13 @@ def compare_evaluations(records_a: Sequence[Mapping], records_b: Sequence[Mappin
     only_b = sum(b[k] and not a[k] for k in a)
     return EvaluationComparison(successes, episodes, z, p, paired=True, only_a=only_a, only_b=only_b,
                                 p_paired=mcnemar_exact_p(only_a, only_b))
+
+
+def compare_runs(runs_a: Sequence[Sequence[Mapping]], runs_b: Sequence[Sequence[Mapping]]) -> EvaluationComparison:
+    """:func:`compare_evaluations` of several evaluations pooled on each side (one per training seed, say):
+    ``runs_a[i]`` and ``runs_b[i]`` are episode-record lists, and run ``i`` of a pairs with run ``i`` of b."""
+    return compare_evaluations(*([dict(r, run=i) for i, records in enumerate(runs) for r in records]
+                                 for runs in (runs_a, runs_b)))
 
 
 def load_episode_records(path: str | os.PathLike) -> list[dict]:

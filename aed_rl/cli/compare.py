@@ -16,12 +16,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from aed_rl.analysis.bootstrap import seed_bootstrap
-    from aed_rl.analysis.significance import compare_evaluations, load_episode_records
+    from aed_rl.analysis.significance import compare_runs, load_episode_records
 
     try:
         runs_a, runs_b = ([load_episode_records(path) for path in side.split(",")] for side in (args.a, args.b))
-        comparison = compare_evaluations(*([dict(r, run=i) for i, records in enumerate(runs) for r in records]
-                                           for runs in (runs_a, runs_b)))
+        comparison = compare_runs(runs_a, runs_b)
     except (FileNotFoundError, ValueError) as err:
         print(f"aed-rl compare: {err}", file=sys.stderr)
         return 2

@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from aed_rl.analysis import compare_evaluations, mcnemar_exact_p, two_proportion_z_test
+from aed_rl.analysis import compare_evaluations, compare_runs, mcnemar_exact_p, two_proportion_z_test
 from aed_rl.cli import main
 
 
@@ -42,6 +42,16 @@ def test_same_episodes_pair_up_and_different_ones_do_not():
     assert other_seeds.p_unpaired == pytest.approx(paired.p_unpaired)
     with pytest.raises(ValueError, match="evaluation b lacks 'seed'"):
         compare_evaluations(a, [{"task": "reach-v3", "episode": 0, "success": True}])
+
+
+def test_pooled_runs_pair_run_by_run():
+    # the same episodes in both runs: run 0 of a pairs with run 0 of b, never with run 1
+    a0, a1 = _records([1, 0, 0, 0]), _records([1, 1, 1, 1])
+    b0, b1 = _records([0, 1, 0, 0]), _records([1, 1, 1, 1])
+    c = compare_runs([a0, a1], [b0, b1])
+    assert c.paired and c.episodes == (8, 8) and c.successes == (5, 5)
+    assert (c.only_a, c.only_b) == (1, 1)  # crossed (a0 with b1, a1 with b0) it would be (3, 3)
+    assert not compare_runs([a0], [b0, b1]).paired  # a run missing on one side: the episodes differ
 
 
 def test_compare_command_reads_two_evaluations(tmp_path, capsys):
