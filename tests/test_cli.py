@@ -109,10 +109,17 @@ def checkpoint(tmp_path_factory):
                                   "optim.batch_size=2")).checkpoint
 
 
-def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, capsys):
+def test_eval_of_a_trained_checkpoint_prints_the_table(checkpoint, tmp_path, capsys, monkeypatch):
+    import torch
+
+    reads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda f, *a, **kw: reads.append(f) or real_load(f, *a, **kw))
     code = main(["eval", str(checkpoint), "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "5",
                  "--videos", "1", "--no-progress"])
     assert code == 0
+    assert reads.count(checkpoint) == 1  # the policy, its settings and the tracker's step from one read
+    monkeypatch.undo()
     out = capsys.readouterr().out
     assert "| reach-v3 | 0 % |" in out and "**mean**" in out
     results = checkpoint.parent / "eval"

@@ -1,7 +1,6 @@
 import dataclasses
 
 import pytest
-import torch
 
 from aed_rl.config import PRESETS, ModelConfig, get_preset
 from aed_rl.keys import ACTION_CHUNK_KEY, IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY

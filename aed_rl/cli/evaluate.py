@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.threads)
     policy_settings = {name: value for name, value in (("execute_steps", cfg.execute_steps),
                                                        ("steps", cfg.euler_steps)) if value is not None}
-    policy = load_policy(args.checkpoint, **policy_settings)  # a foreign checkpoint, settings it does not take
+    # a foreign checkpoint, or settings it does not take, are refused here
+    policy = load_policy(args.checkpoint, state=state, **policy_settings)
     tasks = list(cfg.tasks) if cfg.tasks or flags["tasks"] is not None else None
     if tasks is None:
         tasks = list(getattr(policy, "tasks", None) or [])

@@ -92,15 +92,16 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     fresh = not (Path(out_dir) / "results.json").exists()  # a finished evaluation is logged once
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small batches of inference gain little from a second thread; workers take the cores
+    state = load_checkpoint(checkpoint)  # read once: the policy and the tracker's step
     try:
-        policy = load_policy(checkpoint)
+        policy = load_policy(checkpoint, state=state)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
                            max_steps=spec.max_steps, workers=spec.workers, envs=spec.envs, progress=progress,
                            resume=True, env_kwargs={"image_size": policy.image_size}, device=device)
     finally:
         torch.set_num_threads(threads)
     if fresh:
-        log_evaluation(checkpoint, summary)
+        log_evaluation(checkpoint, summary, state)
     summary["checkpoint"] = str(checkpoint)
     return summary
 

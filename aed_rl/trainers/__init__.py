@@ -27,7 +27,7 @@ __all__ = [
     "CheckpointError",
     "EvalConfig",
     "FeatureConfig",
-    "NonFiniteLoss",
+    "NonFiniteLoss", "RunRefused",
     "OptimConfig",
     "PolicyKind",
     "PreparedStages",

@@ -61,7 +61,7 @@ def deployed_weights(state: dict) -> dict:
     return {name[len("module."):]: value for name, value in state["ema"].items() if name.startswith("module.")}
 
 
-def load_policy(checkpoint_path: str | os.PathLike, *, device: str | torch.device = "cpu",
+def load_policy(checkpoint_path: str | os.PathLike, *, device: str | torch.device = "cpu", state: dict | None = None,
                 **policy_kwargs) -> ChunkPolicy:
     """Rebuild the trained policy: its network, the frozen VAE, normalisation, instructions (and AED's
     history aggregation and tokenizer).
@@ -80,6 +80,8 @@ def load_policy(checkpoint_path: str | os.PathLike, *, device: str | torch.devic
         device: where the policy runs (:func:`~aed_rl.devices.resolve_device`; the checkpoint may come from any
             device). Its inputs may live on the CPU (an env's): it moves them, and writes its outputs on the
             input tensordict's device.
+        state: the checkpoint as the caller already loaded it (:func:`~aed_rl.trainers.load_checkpoint` of
+            ``checkpoint_path``), so that a large one is read once; default: loaded here.
         **policy_kwargs: override :class:`~aed_rl.modules.AEDPolicy` arguments (``execute_steps``,
             ``steps``, ``cached``, keys...) or, for a baseline, :class:`~aed_rl.modules.ChunkPolicy`
             ones (and ``steps``/``shift`` for flow matching); defaults come from the training config.
@@ -99,7 +101,7 @@ def load_policy(checkpoint_path: str | os.PathLike, *, device: str | torch.devic
         FileNotFoundError: checkpoint /nonexistent/checkpoint.pt not found
     """
     path = Path(checkpoint_path)
-    state = load_checkpoint(path)
+    state = load_checkpoint(path) if state is None else state
     deploy = state.get("deployment")
     missing = [k for k in DEPLOYMENT_KEYS if not isinstance(deploy, dict) or k not in deploy]
     if missing:

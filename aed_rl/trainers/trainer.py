@@ -72,7 +72,7 @@ from aed_rl.trainers.run_logging import (
     write_config,
 )
 from aed_rl.trainers.schedule import warmup_cosine_schedule
-from aed_rl.trainers.stages import PreparedStages, prepare_stages
+from aed_rl.trainers.stages import prepare_stages
 from aed_rl.trainers.training_buffer import (
     make_history_dropout,
     make_training_buffer,
