@@ -48,5 +48,6 @@ __all__ = [
     "plot_window_sampling", "start_span_marginal", "window_sampling_table",
     "history_reliance", "input_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
-    "compare_evaluations", "compare_runs", "mcnemar_exact_p", "two_proportion_z_test", "SeedBootstrap", "seed_bootstrap",
+    "compare_evaluations", "compare_runs", "mcnemar_exact_p", "two_proportion_z_test",
+    "SeedBootstrap", "seed_bootstrap",
 ]

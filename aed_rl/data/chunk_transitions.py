@@ -209,7 +209,8 @@ class ChunkTransitionSampler:
             earned, steps, terminal = success_reward(flags if outcome else next_success(flags))
             if dense is not None:
                 earned = dense[start:start + steps].float()
-            after = float(earned[-1]) / (1.0 - gamma) if absorbing_success and terminal else 0.0  # the absorbing state's value
+            # the absorbing state's value
+            after = float(earned[-1]) / (1.0 - gamma) if absorbing_success and terminal else 0.0
             t = chunk_transitions(earned, chunk_steps, gamma, terminal=terminal, terminal_value=after)
             keep = (t.next_start < length) | (t.discount == 0)  # the observation it ends in is stored
             rows.append(start + t.start[keep])
