@@ -20,7 +20,8 @@ class WeightCache:
 
     The key is each weight's storage address and version counter (plus device and dtype): an optimiser step
     and ``load_state_dict`` write in place and bump the version; ``.to()`` and ``.half()`` move the data.
-    Outside ``torch.inference_mode`` :meth:`get` calls ``compute`` every time and keeps nothing.
+    Outside ``torch.inference_mode``, and for weights created under it (inference tensors keep no version
+    counter), :meth:`get` calls ``compute`` every time and keeps nothing.
 
     Examples:
         >>> import torch
@@ -41,8 +42,9 @@ class WeightCache:
         self._value = None
 
     def get(self, weights: Iterable[torch.Tensor], compute: Callable[[], object]):
-        if not torch.is_inference_mode_enabled():
-            return compute()
+        weights = list(weights)
+        if not torch.is_inference_mode_enabled() or any(w.is_inference() for w in weights):
+            return compute()  # weights made under inference mode have no version counter to watch
         key = tuple((w.device, w.dtype, w.data_ptr(), w._version) for w in weights)
         if key != self._key:
             self._value, self._key = compute(), key

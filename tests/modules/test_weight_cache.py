@@ -92,3 +92,16 @@ def test_the_clean_time_embedding_is_forward_at_tau_zero():
         embedding.to_mod[1].bias.add_(1.0)
     with torch.inference_mode():
         torch.testing.assert_close(embedding.clean(2)[1], mod.detach()[:2] + 1.0)
+
+
+def test_weights_made_under_inference_mode_are_never_cached():
+    # inference tensors keep no version counter: an in-place change could not be seen, so nothing is kept
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        memory = VisualMemoryCompressor(dim=32, token_dim=8, queries=4, heads=2, blocks=2)
+        tokens = torch.randn(2, 10, 8)
+        before = memory(tokens)
+        memory.queries.add_(1.0)
+        after = memory(tokens)
+        assert memory.queries.is_inference() and not torch.allclose(after, before)
+        torch.testing.assert_close(after, _reference(memory, tokens), rtol=1e-5, atol=1e-6)
