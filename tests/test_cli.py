@@ -176,7 +176,7 @@ def test_eval_without_tasks_uses_the_checkpoints_and_refuses_unknown_ones(tmp_pa
     class Policy:
         tasks, image_size = ["task-0"], 16  # a synthetic dataset's task: no env of that name
 
-    monkeypatch.setattr(aed_rl.trainers, "load_policy", lambda path: Policy())
+    monkeypatch.setattr(aed_rl.trainers, "load_policy", lambda path, state=None: Policy())
     monkeypatch.setattr(aed_rl.trainers, "load_checkpoint", lambda path: {"config": {}})  # no [eval] table
     (tmp_path / "ckpt.pt").write_bytes(b"")  # hashed to tell checkpoints apart
     assert main(["eval", str(tmp_path / "ckpt.pt"), "--no-progress"]) == 2
