@@ -2,6 +2,7 @@
 from aed_rl.data.chunk_transitions import (
     REWARDS,
     ChunkTransitionSampler,
+    check_absorbing_success,
     check_reward,
     chunk_transitions,
     success_reward,
@@ -30,6 +31,7 @@ __all__ = [
     "WindowSampler",
     "WindowTransform",
     "REWARDS",
+    "check_absorbing_success",
     "check_reward",
     "chunk_transitions",
     "from_lerobot",

@@ -42,9 +42,9 @@ from aed_rl.keys import (
     TASK_ID_KEY,
 )
 
-__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "check_reward", "chunk_transitions", "next_success",
-           "success_reward",
-           "transition_buffer", "REWARDS", "TRANSITION_INDEX_KEY"]
+__all__ = ["ChunkTransitions", "ChunkTransitionSampler", "check_absorbing_success", "check_reward",
+           "chunk_transitions", "next_success", "success_reward", "transition_buffer", "REWARDS",
+           "TRANSITION_INDEX_KEY"]
 
 #: The rewards a critic can learn from: Meta-World's shaped reward, or 1 at the first success.
 REWARDS = ("dense", "success")
@@ -147,6 +147,18 @@ def check_reward(dataset: DemonstrationDataset, reward: str) -> None:
                          "them): use reward='success', or collect the data again")
 
 
+def check_absorbing_success(owner: str, absorbing_success: bool, reward: str, gamma: float) -> None:
+    """Raise ``ValueError`` (prefixed ``owner``) where an absorbing success cannot apply: under the success
+    reward (its 1 is the whole return) or at ``gamma >= 1`` (the absorbing state's ``r / (1 - gamma)`` is
+    infinite)."""
+    if absorbing_success and reward != "dense":
+        raise ValueError(f"{owner}: absorbing_success=True applies to reward='dense' only (reward={reward!r}: the "
+                         "success pays 1 once, which is its whole return)")
+    if absorbing_success and gamma >= 1:
+        raise ValueError(f"{owner}: an absorbing success needs gamma < 1 (its value r / (1 - gamma) is infinite at "
+                         "gamma = 1)")
+
+
 class ChunkTransitionSampler:
     """Every chunk transition of ``dataset``'s episodes under ``reward``, gathered into batches.
 
@@ -192,12 +204,7 @@ class ChunkTransitionSampler:
         if latents.ndim != 3 or len(latents) != len(dataset):
             raise ValueError(f"ChunkTransitionSampler: latents: expected [{len(dataset)}, R, c_z] (one per row of "
                              f"{dataset.path}), got {list(latents.shape)}")
-        if absorbing_success and reward != "dense":
-            raise ValueError(f"ChunkTransitionSampler: absorbing_success=True applies to reward='dense' only (reward="
-                             f"{reward!r}: the success pays 1 once, which is its whole return)")
-        if absorbing_success and gamma >= 1:
-            raise ValueError("ChunkTransitionSampler: an absorbing success needs gamma < 1 (its value r / (1 - gamma) "
-                             "is infinite at gamma = 1)")
+        check_absorbing_success("ChunkTransitionSampler", absorbing_success, reward, gamma)
         check_reward(dataset, reward)
         outcome = dataset.manifest.rewards  # the dataset keeps whether each action solved the task
         success = dataset.steps.get(NEXT_SUCCESS_KEY if outcome else SUCCESS_KEY)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED
 from aed_rl.collectors.expert_gate import GATE_MODES
-from aed_rl.data import REWARDS
+from aed_rl.data import REWARDS, check_absorbing_success
 from aed_rl.devices import check_device_name
 from aed_rl.trainers.checks import fraction, non_negative, positive
 
@@ -191,12 +191,7 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: reward={self.reward!r}; expected one of {REWARDS}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"CriticConfig: gamma={self.gamma} must lie in (0, 1]")
-        if self.absorbing_success and self.reward != "dense":
-            raise ValueError(f"CriticConfig: absorbing_success=True applies to reward='dense' only (reward="
-                             f"{self.reward!r}: the success pays 1 once, which is its whole return)")
-        if self.absorbing_success and self.gamma == 1:
-            raise ValueError("CriticConfig: an absorbing success needs gamma < 1: its value r / (1 - gamma) is "
-                             "infinite at gamma = 1")
+        check_absorbing_success("CriticConfig", self.absorbing_success, self.reward, self.gamma)
         if not 0 < self.expectile < 1:
             raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
         positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
