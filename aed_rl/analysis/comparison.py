@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aed_rl.analysis.bootstrap import seed_bootstrap
-from aed_rl.analysis.significance import compare_runs, format_p
+from aed_rl.analysis.significance import compare_runs, format_p, format_percent
 from aed_rl.collectors.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
@@ -145,7 +145,7 @@ def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) ->
 
 
 def _percent(rate: float | None, digits: int = 1) -> str:
-    return "-" if rate is None else f"{100 * rate:.{digits}f} %"
+    return "-" if rate is None else format_percent(rate, digits)
 
 
 def _interval(ci: Sequence[float] | None) -> str:

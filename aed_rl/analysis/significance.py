@@ -15,13 +15,14 @@ import json
 import math
 import os
 from dataclasses import dataclass
+from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
 from typing import Mapping, Sequence
 
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "compare_runs", "load_episode_records", "format_p"]
+           "compare_runs", "load_episode_records", "format_p", "format_percent"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -79,7 +80,7 @@ class EvaluationComparison:
     def markdown(self, names: Sequence[str] = ("a", "b")) -> str:
         """A table of the two (labelled a and b, then ``names``) and the tests' lines."""
         lines = ["| | evaluation | success | episodes |", "|---|---|---|---|"]
-        lines += [f"| {label} | {name} | {100 * s / n:.1f} % ({s}) | {n} |"
+        lines += [f"| {label} | {name} | {format_percent(s / n)} ({s}) | {n} |"
                   for label, name, s, n in zip("ab", names, self.successes, self.episodes)]
         lines.append(f"\ntwo-proportion z-test: z = {self.z:.2f}, p = {format_p(self.p_unpaired)}")
         if self.paired:
@@ -88,6 +89,13 @@ class EvaluationComparison:
         else:
             lines.append("not paired: the two evaluations ran different episodes (tasks, counts or seeds)")
         return "\n".join(lines) + "\n"
+
+
+def format_percent(rate: float, digits: int = 1) -> str:
+    """``rate`` in per cent, rounded half up: 251 / 400 is "62.8 %" whether it comes as ``0.6275`` or as a
+    mean of per-task rates that sums to ``0.62749999...`` (binary floats otherwise round the two apart)."""
+    exact = Decimal(repr(round(100 * rate, 9)))
+    return f"{exact.quantize(Decimal(1).scaleb(-digits), rounding=ROUND_HALF_UP)} %"
 
 
 def format_p(value: float) -> str:

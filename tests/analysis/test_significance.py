@@ -4,6 +4,7 @@ import math
 import pytest
 
 from aed_rl.analysis import compare_evaluations, compare_runs, mcnemar_exact_p, two_proportion_z_test
+from aed_rl.analysis.significance import format_percent
 from aed_rl.cli import main
 
 
@@ -22,6 +23,14 @@ def test_z_test_by_hand():
     assert two_proportion_z_test(10, 10, 5, 5) == (0.0, 1.0)
     with pytest.raises(ValueError, match="evaluation b has 6 successes in 5 episodes"):
         two_proportion_z_test(1, 2, 6, 5)
+
+
+def test_percent_rounds_half_up_as_the_counts_do():
+    # 251 / 400 is 62.75 %, but 100 * 0.6275 is 62.74999... in binary floats, which plain formatting rounds down
+    assert f"{100 * (251 / 400):.1f}" == "62.7"
+    assert format_percent(251 / 400) == "62.8 %"
+    assert format_percent(0.125, 0) == "13 %" and format_percent(0.0) == "0.0 %" and format_percent(1.0) == "100.0 %"
+    assert format_percent(1 / 3, 2) == "33.33 %"
 
 
 def test_mcnemar_counts_only_the_disagreements():
