@@ -163,6 +163,10 @@ class CriticConfig:
         checkpoint: start from this critic (``critic.pt`` of another run over the same observation layout)
             instead of training round 0's.
         checkpoint_every: critic steps between its checkpoints (resume within a round).
+        selection_observations: observations of the critic's data (demonstrations and rollouts, as its batches
+            mix them) on which each round's best-of-``N`` choice is inspected
+            (:func:`~aed_rl.modules.best_of_n.selection_statistics`: what the critic expects to gain against
+            how much its members disagree), kept in the round's record; 0: none.
     """
 
     reward: str = "success"
@@ -185,6 +189,7 @@ class CriticConfig:
     distill_solved_only: bool = False
     checkpoint: str = ""
     checkpoint_every: int = 500
+    selection_observations: int = 512
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
@@ -198,7 +203,7 @@ class CriticConfig:
                  batch_size=self.batch_size, tau=self.tau, n=self.n)
         fraction("CriticConfig", online_fraction=self.online_fraction, tau=self.tau)
         non_negative("CriticConfig", temperature=self.temperature, margin=self.margin, distill_every=self.distill_every,
-                     checkpoint_every=self.checkpoint_every)
+                     checkpoint_every=self.checkpoint_every, selection_observations=self.selection_observations)
 
 
 @dataclass(frozen=True)

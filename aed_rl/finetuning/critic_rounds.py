@@ -34,6 +34,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import torch
 from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
@@ -67,7 +68,7 @@ from aed_rl.finetuning.round_steps import (
     write_round,
 )
 from aed_rl.keys import REWARD_KEY
-from aed_rl.modules import BestOfNPlanner, ChunkCritic, NoisePlanner
+from aed_rl.modules import BestOfNPlanner, ChunkCritic, NoisePlanner, selection_statistics
 from aed_rl.trainers import (
     CHECKPOINT_NAME,
     CheckpointError,
@@ -156,6 +157,8 @@ def critic_rounds(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: Demonstrat
         rows = []
         for r in range(cfg.rounds + 1):
             rows.append(finished(out / f"round-{r}") or (_round(run, r) if r else _round_zero(run)))
+            if cfg.critic.selection_observations and cfg.critic.n > 1 and "selection" not in rows[-1]:
+                rows[-1] = write_round(out / f"round-{r}", {**rows[-1], "selection": _selection(run, r)})
             if cfg.noise_actor.evaluate:  # kept in round.json too, with the round's other results
                 rows[-1] = write_round(out / f"round-{r}", {**rows[-1], "eval_noise_actor": _noise_actor(run, r)})
             _write_table(out, rows)
@@ -250,15 +253,8 @@ def _noise_actor(run: _Run, r: int) -> dict:
     cfg, nc = run.cfg, run.cfg.noise_actor
     directory, checkpoint = run.out / f"round-{r}" / "noise-actor", run.policy(r)
     critic, sampler = run.acting_critic(r), load_policy(checkpoint).planner
-    datasets = [run.out / f"round-{i}" / "data" for i in range(1, r + 1)]
 
-    @functools.cache
-    def windows():
-        """Built on the first table a pass needs (none when the training is read back), once for every pass."""
-        slices = cfg.train.slices
-        frozen = {path: run.frozen_stages(path) for path in datasets}  # kept by the run for later rounds
-        return round_windows(run.train_cfg, run.demos, datasets, run.prepared, 4 * slices, slices=slices,
-                             demo_fraction=1.0 - cfg.critic.online_fraction, frozen=frozen)
+    windows = functools.cache(lambda: _windows(run, r))  # on the first table a pass needs: none when read back
 
     def table(actor):
         return noise_table(sampler, critic, windows(), observations=nc.observations, noises=nc.noises, bound=nc.bound,
@@ -275,6 +271,27 @@ def _noise_actor(run: _Run, r: int) -> dict:
                                 planner_settings={"critic_sha256": sha256(run.critic(r)),
                                                   "noise_actor_sha256": sha256(directory / NOISE_ACTOR_NAME)})
     return {"train": trained, "eval": evaluation}
+
+
+def _windows(run: _Run, r: int) -> ReplayBuffer:
+    """Batches of the policy's windows from round ``r``'s critic data: the demonstrations and the rollouts of
+    rounds ``1 … r``, mixed as the critic's batches are (without history dropout)."""
+    cfg, datasets = run.cfg, [run.out / f"round-{i}" / "data" for i in range(1, r + 1)]
+    frozen = {path: run.frozen_stages(path) for path in datasets}  # kept by the run for later rounds
+    return round_windows(run.train_cfg, run.demos, datasets, run.prepared, 4 * cfg.train.slices,
+                         slices=cfg.train.slices, demo_fraction=1.0 - cfg.critic.online_fraction, frozen=frozen)
+
+
+def _selection(run: _Run, r: int) -> dict:
+    """:func:`~aed_rl.modules.best_of_n.selection_statistics` of round ``r``'s weights and critic on
+    ``critic.selection_observations`` observations of :func:`_windows` (seeded: the same figures on a rerun)."""
+    planner = _best_of_n(run, r, 0.0)(load_policy(run.policy(r)))
+    windows, wanted, values = _windows(run, r), run.cfg.critic.selection_observations, []
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(run.cfg.rollout.seed * 1000 + r)
+        while (seen := sum(len(v) for v in values)) < wanted:
+            values.append(planner.candidates(windows.sample().reshape(-1)[: wanted - seen])[1])
+    return selection_statistics(planner, torch.cat(values))
 
 
 def _gather(run: _Run, r: int, path: Path) -> dict:
@@ -313,12 +330,14 @@ def _gather(run: _Run, r: int, path: Path) -> dict:
 
 def _write_table(out: Path, rows: list[dict]) -> None:
     """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success against env steps); the
-    noise actor's success where the DSRL ablation ran."""
+    noise actor's success where the DSRL ablation ran, and the best of N's expected gain against its members'
+    spread and agreement where the choice was inspected (:func:`_selection`)."""
     ablation = any("eval_noise_actor" in row for row in rows)
     lines = ["| round | env steps (all rounds) | rollout success | success, N = 1 | success, best of N "
              + ("| success, noise actor " if ablation else "")
-             + "| critic Q [min, max] | critic TD error | gather s | critic s | distill s | eval s (N = 1 / best of N) |",
-             "|---" * (12 if ablation else 11) + "|"]
+             + "| critic Q [min, max] | critic TD error | best of N: expected gain / member spread / agreement "
+             + "| gather s | critic s | distill s | eval s (N = 1 / best of N) |",
+             "|---" * (13 if ablation else 12) + "|"]
     steps = 0
     for row in rows:
         data, critic, trained = row.get("data") or {}, row.get("critic") or {}, row.get("train") or {}
@@ -329,7 +348,7 @@ def _write_table(out: Path, rows: list[dict]) -> None:
                  f"{100 * row['eval_best_of_n']['success']:.1f} %",
                  *([f"{100 * row['eval_noise_actor']['eval']['success']:.1f} %" if "eval_noise_actor" in row else ""]
                    if ablation else []), q,
-                 f"{critic['td_error']:.3f}" if "td_error" in critic else "",
+                 f"{critic['td_error']:.3f}" if "td_error" in critic else "", _selection_cell(row.get("selection")),
                  f"{data['seconds']:.0f}" if data else "", f"{critic.get('seconds', 0.0):.0f}",
                  f"{trained['seconds']:.0f}" if trained else "",
                  f"{row['eval']['seconds']:.0f} / {row['eval_best_of_n']['seconds']:.0f}"]
@@ -338,6 +357,13 @@ def _write_table(out: Path, rows: list[dict]) -> None:
     write_text_atomic(out / "rounds.md", "\n".join(lines) + "\n")
     write_text_atomic(out / "rounds.json", json.dumps({"rounds": rows, "final_rollouts": None}, indent=1))
     _plot(out / "rounds.png", rows)
+
+
+def _selection_cell(selection: dict | None) -> str:
+    if not selection:
+        return ""
+    return (f"{selection['gain']:.3f} / {selection['member_spread']:.3f} / "
+            f"{100 * selection['member_agreement']:.0f} % (chance {100 / selection['candidates']:.0f} %)")
 
 
 def _plot(path: Path, rows: list[dict]) -> None:

@@ -6,7 +6,7 @@ from aed_rl.modules.fast_tokenizer import FASTActionTokenizer
 from aed_rl.modules.pretrained_fast_tokenizer import PretrainedFASTTokenizer, action_tokenizer_from_state, load_action_tokenizer
 from aed_rl.modules._init import reinitialize
 from aed_rl.modules.attention import Attention, FeedForward, QueryBlock
-from aed_rl.modules.best_of_n import BestOfNPlanner
+from aed_rl.modules.best_of_n import BestOfNPlanner, selection_statistics
 from aed_rl.modules.noise_actor import NoisePlanner, noise_actor, noise_qvalue
 from aed_rl.modules.chunk_critic import ChunkCritic, ObservationValue
 from aed_rl.modules.chunk_policy import ChunkPlanner, ChunkPolicy
@@ -33,6 +33,7 @@ from aed_rl.modules.world_action_model import AEDWorldActionModel, InferenceCach
 __all__ = [
     "ACTPlanner",
     "BestOfNPlanner",
+    "selection_statistics",
     "NoisePlanner",
     "noise_actor",
     "noise_qvalue",

@@ -10,12 +10,12 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from aed_rl.modules._checks import check_positive_int
+from aed_rl.modules._checks import check_positive_int, check_shape
 from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
-__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS"]
+__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "selection_statistics"]
 
 #: How the critic's ensemble values of one chunk become its score: the pessimistic minimum (clipped
 #: double-Q) or the mean.
@@ -63,21 +63,66 @@ class BestOfNPlanner(SamplerPlanner):
         self.last_scores: torch.Tensor | None = None
         self.last_choice: torch.Tensor | None = None
 
-    @torch.inference_mode()
-    def sample(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The executed chunk of each observation ``[B, H, d_f]`` (normalised actions)."""
-        if self.n == 1:
-            self.last_scores, self.last_choice = None, None
-            return self.sampler.sample(tensordict)
-        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)  # [B, n, H, d_f], as executed
-        values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)  # [B, n, E]
-        scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
-        if self.temperature > 0 and not deterministic_sampling():
+    def score(self, values: torch.Tensor) -> torch.Tensor:
+        """``[*B, n]``: the candidates' scores from the critic's ensemble ``values [*B, n, E]``."""
+        return values.amin(-1) if self.reduction == "min" else values.mean(-1)
+
+    def choose(self, scores: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
+        """``long [B]``: the candidate each observation executes, from ``scores [B, n]`` (the softmax draw
+        only with ``explore`` and a temperature; the margin's anchor on candidate 0 either way)."""
+        if explore and self.temperature > 0:
             choice = torch.multinomial(torch.softmax(scores / self.temperature, dim=-1), 1)[:, 0]
         else:
             choice = scores.argmax(-1)
         if self.margin > 0:
             sure = scores.gather(-1, choice[:, None])[:, 0] > scores[:, 0] + self.margin
             choice = torch.where(sure, choice, torch.zeros_like(choice))
+        return choice
+
+    @torch.inference_mode()
+    def candidates(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` chunks of each observation, as executed (clamped) ``[B, n, H, d_f]``, and the critic's
+        ensemble values of each ``[B, n, E]``."""
+        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)
+        return candidates, self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)
+
+    @torch.inference_mode()
+    def sample(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The executed chunk of each observation ``[B, H, d_f]`` (normalised actions)."""
+        if self.n == 1:
+            self.last_scores, self.last_choice = None, None
+            return self.sampler.sample(tensordict)
+        candidates, values = self.candidates(tensordict)
+        scores = self.score(values)
+        choice = self.choose(scores, explore=not deterministic_sampling())
         self.last_scores, self.last_choice = scores, choice
         return candidates[torch.arange(len(choice), device=choice.device), choice]
+
+
+def selection_statistics(planner: BestOfNPlanner, values: torch.Tensor) -> dict[str, float]:
+    """How far to trust ``planner``'s choice among its candidates, from the critic's ensemble values
+    ``values [M, n, E]`` of ``n`` candidates on ``M`` observations (:meth:`BestOfNPlanner.candidates`; the
+    choice as evaluations make it, without exploration). Means over the observations of:
+
+    - ``changed``: the share where the choice is not candidate 0 (the policy's own chunk, what ``N = 1`` runs);
+    - ``gain``: the chosen candidate's score minus candidate 0's, what the critic expects to win;
+    - ``candidate_range``: the best candidate's score minus the worst's;
+    - ``member_spread``: the ensemble's highest value of a candidate minus its lowest, over the candidates:
+      how much the members disagree on one chunk;
+    - ``member_agreement``: the share of members whose own best candidate is the chosen one (``1 / n`` by
+      chance; 1 when every member ranks the same chunk first).
+
+    A ``gain`` below the ``member_spread`` is a choice within the critic's own disagreement.
+    """
+    check_shape("selection_statistics values", values, ("M", planner.n, "E"))
+    values = values.float()
+    scores = planner.score(values)
+    choice = planner.choose(scores)
+    chosen = scores.gather(-1, choice[:, None])[:, 0]
+    members_best = values.argmax(-2)  # [M, E]
+    return {"observations": values.shape[0], "candidates": values.shape[1], "members": values.shape[2],
+            "changed": (choice != 0).float().mean().item(),
+            "gain": (chosen - scores[:, 0]).mean().item(),
+            "candidate_range": (scores.amax(-1) - scores.amin(-1)).mean().item(),
+            "member_spread": (values.amax(-1) - values.amin(-1)).mean().item(),
+            "member_agreement": (members_best == choice[:, None]).float().mean().item()}

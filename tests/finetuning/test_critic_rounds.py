@@ -33,7 +33,8 @@ def _config(policy, out, rounds=1, **critic):
     return FinetuneConfig(checkpoint=str(policy), out_dir=str(out), rounds=rounds, method="critic",
                           progress=False,
                           critic=CriticConfig(**({"steps": 6, "batch_size": 8, "hidden": 16, "n": 3,
-                                                  "temperature": 1.0, "checkpoint_every": 2} | critic)),
+                                                  "temperature": 1.0, "checkpoint_every": 2,
+                                                  "selection_observations": 6} | critic)),
                           rollout=RolloutConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2),
                           train=RoundTrainConfig(steps=3, slices=2, checkpoint_every=0),
                           eval=RoundEvalConfig(episodes_per_task=2, max_steps=24, workers=1, envs=2))
@@ -74,6 +75,13 @@ def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate
     best = json.loads((out / "round-1" / "eval-best-of-n" / "results.json").read_text())
     assert best["settings"]["policy_settings"]["best_of_n"] == 3
     assert (out / "rounds.png").stat().st_size > 0 and "| 1 |" in (out / "rounds.md").read_text()
+    # each round's choice inspected on 6 observations of its critic's data: 3 candidates, 2 members
+    for row in rows:
+        selection = row["selection"]
+        assert (selection["observations"], selection["candidates"], selection["members"]) == (6, 3, 2)
+        assert 0 <= selection["changed"] <= 1 and 0 <= selection["member_agreement"] <= 1
+        assert selection["candidate_range"] >= selection["gain"] >= 0  # the best over the policy's own chunk
+    assert "(chance 33 %)" in (out / "rounds.md").read_text()
     recorded = data.manifest.step_hashes
 
     # a kill anywhere in round 1 (its dataset, critic, distillation, evaluations gone): redone to the same products
@@ -82,6 +90,7 @@ def test_critic_rounds_gather_rewarded_rollouts_train_critic_and_policy_evaluate
     assert DemonstrationDataset(out / "round-1" / "data").manifest.step_hashes == recorded
     assert [r["critic"]["loss_q"] for r in again["rounds"]] == pytest.approx([r["critic"]["loss_q"] for r in rows])
     assert [r["eval"]["tasks"] for r in again["rounds"]] == [r["eval"]["tasks"] for r in rows]
+    assert again["rounds"][1]["selection"] == rows[1]["selection"]  # seeded
     with pytest.raises(FinetuneRefused, match="other settings"):
         finetune(_config(checkpoint, out, rounds=1, reward="dense", n=4))
     # a run recorded before a setting existed resumes, the setting at its default (the earlier behaviour)
@@ -125,7 +134,7 @@ def test_at_n_1_the_best_of_n_evaluation_is_the_policys_own_run_once(checkpoint,
         assert row["eval_best_of_n"] == row["eval"]
         dense = dense_run[1]["rounds"][r]["eval"]
         assert (row["eval"]["success"], row["eval"]["tasks"]) == (dense["success"], dense["tasks"])
-        assert not (out / f"round-{r}" / "eval-best-of-n").exists()
+        assert not (out / f"round-{r}" / "eval-best-of-n").exists() and "selection" not in row
         assert (out / f"round-{r}" / "critic" / "critic.pt").exists()
     assert "| 1 | " in (out / "rounds.md").read_text()
 

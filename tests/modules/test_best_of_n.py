@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from aed_rl import keys as K
-from aed_rl.modules import BestOfNPlanner, ChunkCritic, FlowMatchingSampler
+from aed_rl.modules import BestOfNPlanner, ChunkCritic, FlowMatchingSampler, selection_statistics
 
 # the tiny model of tests/modules/conftest.py: 4-D actions, H = 8, R = 6 latent tokens of 8 channels, 5-D state
 CRITIC = dict(latent_tokens=6, latent_channels=8, state_dim=5, text_tokens=3, text_dim=12, action_dim=4)
@@ -118,3 +118,21 @@ def test_one_candidate_is_the_samplers_own_chunk_and_bad_settings_are_refused(ma
             BestOfNPlanner(sampler, critic, **changes)
     with pytest.raises(ValueError, match="the critic scores 9 actions of 4 dimensions, the sampler's chunks are 8 x 4"):
         BestOfNPlanner(sampler, _critic(chunk_steps=9))
+
+
+def test_selection_statistics_by_hand(make_model):
+    planner = BestOfNPlanner(FlowMatchingSampler(make_model(), steps=2), _critic(), n=3)
+    # 2 observations, 3 candidates, 2 members. Scores (the minimum): [1, 2, 0] and [3, 1, 2]
+    values = torch.tensor([[[1.0, 1.5], [2.0, 4.0], [0.0, 5.0]],    # member 0 ranks candidate 1 first, member 1 candidate 2
+                           [[3.0, 3.0], [1.0, 1.0], [2.0, 2.5]]])   # both members rank candidate 0 first
+    stats = selection_statistics(planner, values)
+    assert stats == pytest.approx({"observations": 2, "candidates": 3, "members": 2,
+                                   "changed": 0.5,                      # candidate 1, then candidate 0
+                                   "gain": (1.0 + 0.0) / 2,             # 2 - 1, then 3 - 3
+                                   "candidate_range": (2.0 + 2.0) / 2,  # 2 - 0, 3 - 1
+                                   "member_spread": ((0.5 + 2 + 5) / 3 + (0 + 0 + 0.5) / 3) / 2,
+                                   "member_agreement": (1 / 2 + 2 / 2) / 2})
+    anchored = BestOfNPlanner(planner.sampler, planner.critic, n=3, margin=1.5)  # 2 - 1 is not above 1.5
+    assert selection_statistics(anchored, values)["changed"] == 0.0
+    with pytest.raises(ValueError, match="selection_statistics values"):
+        selection_statistics(planner, values[:, :2])
