@@ -253,7 +253,8 @@ class FinetuneConfig:
         method: one of :data:`METHODS`.
         budget_from: ``method="demos"``: a finished ``"dagger"`` out dir whose expert env steps, per round and
             task, the fresh demonstrations spend.
-        rounds: rounds of roll out (or collect), train, evaluate.
+        rounds: rounds of roll out (or collect), train, evaluate. ``method="critic"`` also takes 0: round 0
+            alone (the start evaluated, the critic trained on the demonstrations, the best of ``N`` by it).
         critic: ``method="critic"``'s critic, acting and distillation.
         noise_actor: ``method="critic"``'s DSRL ablation.
         tasks: the tasks (default: the checkpoint's training tasks).
@@ -288,5 +289,6 @@ class FinetuneConfig:
         check_device_name(self.device)
         if self.method not in METHODS:
             raise ValueError(f"FinetuneConfig: method={self.method!r}; expected one of {METHODS}")
-        positive("FinetuneConfig", rounds=self.rounds, threads=self.threads)
+        positive("FinetuneConfig", threads=self.threads)
+        (non_negative if self.method == "critic" else positive)("FinetuneConfig", rounds=self.rounds)
         non_negative("FinetuneConfig", label_horizon=self.label_horizon)

@@ -139,6 +139,21 @@ def test_at_n_1_the_best_of_n_evaluation_is_the_policys_own_run_once(checkpoint,
     assert "| 1 | " in (out / "rounds.md").read_text()
 
 
+def test_zero_rounds_is_round_0_alone_the_same_as_a_longer_runs(checkpoint, dense_run, tmp_path):
+    # round 0 is reproducible: the same critic bit for bit, so the dense run's evaluations (copied) are read back
+    out = tmp_path / "zero"
+    for product in ("eval", "eval-best-of-n"):
+        shutil.copytree(dense_run[0] / "round-0" / product, out / "round-0" / product)
+    rows, dense = finetune(_config(checkpoint, out, rounds=0, reward="dense"))["rounds"], dense_run[1]["rounds"][0]
+    assert len(rows) == 1 and not (out / "round-1").exists()
+    assert {**rows[0]["critic"], "seconds": 0} == {**dense["critic"], "seconds": 0}
+    for key in ("eval", "eval_best_of_n"):
+        assert {**rows[0][key], "seconds": 0} == {**dense[key], "seconds": 0}
+    assert rows[0]["selection"] == dense["selection"]
+    with pytest.raises(ValueError, match="rounds"):
+        FinetuneConfig(checkpoint=str(checkpoint), method="dagger", rounds=0)
+
+
 def test_the_noise_actor_ablation_is_added_to_a_finished_run(checkpoint, dense_run):
     out = dense_run[0]
     noise = NoiseActorConfig(evaluate=True, passes=2, observations=4, noises=2, steps=3, batch_size=4, hidden=8)
