@@ -330,12 +330,12 @@ def _gather(run: _Run, r: int, path: Path) -> dict:
 
 def _write_table(out: Path, rows: list[dict]) -> None:
     """``rounds.md`` / ``rounds.json`` (one row per round) and ``rounds.png`` (success against env steps); the
-    noise actor's success where the DSRL ablation ran, and the best of N's expected gain against its members'
-    spread and agreement where the choice was inspected (:func:`_selection`)."""
+    noise actor's success where the DSRL ablation ran, and the best of N's expected gain, the members' spread
+    of it and their agreement where the choice was inspected (:func:`_selection`)."""
     ablation = any("eval_noise_actor" in row for row in rows)
     lines = ["| round | env steps (all rounds) | rollout success | success, N = 1 | success, best of N "
              + ("| success, noise actor " if ablation else "")
-             + "| critic Q [min, max] | critic TD error | best of N: expected gain / member spread / agreement "
+             + "| critic Q [min, max] | critic TD error | best of N: expected gain / its spread over members / agreement "
              + "| gather s | critic s | distill s | eval s (N = 1 / best of N) |",
              "|---" * (13 if ablation else 12) + "|"]
     steps = 0
@@ -362,7 +362,7 @@ def _write_table(out: Path, rows: list[dict]) -> None:
 def _selection_cell(selection: dict | None) -> str:
     if not selection:
         return ""
-    return (f"{selection['gain']:.3f} / {selection['member_spread']:.3f} / "
+    return (f"{selection['gain']:.3f} / {selection['gain_spread']:.3f} / "
             f"{100 * selection['member_agreement']:.0f} % (chance {100 / selection['candidates']:.0f} %)")
 
 

@@ -108,21 +108,25 @@ def selection_statistics(planner: BestOfNPlanner, values: torch.Tensor) -> dict[
     - ``gain``: the chosen candidate's score minus candidate 0's, what the critic expects to win;
     - ``candidate_range``: the best candidate's score minus the worst's;
     - ``member_spread``: the ensemble's highest value of a candidate minus its lowest, over the candidates:
-      how much the members disagree on one chunk;
+      how much the members disagree on one chunk's value (what the pessimistic minimum acts on);
+    - ``gain_spread``: the members' highest gain of the chosen candidate over candidate 0 minus their lowest:
+      how much they disagree on the advantage itself (a value offset shared by a member's candidates cancels);
     - ``member_agreement``: the share of members whose own best candidate is the chosen one (``1 / n`` by
       chance; 1 when every member ranks the same chunk first).
 
-    A ``gain`` below the ``member_spread`` is a choice within the critic's own disagreement.
+    A ``gain`` below the ``gain_spread`` is a choice within the critic's own disagreement.
     """
     check_shape("selection_statistics values", values, ("M", planner.n, "E"))
     values = values.float()
     scores = planner.score(values)
     choice = planner.choose(scores)
     chosen = scores.gather(-1, choice[:, None])[:, 0]
+    member_gains = values[torch.arange(len(choice)), choice] - values[:, 0]  # [M, E]
     members_best = values.argmax(-2)  # [M, E]
     return {"observations": values.shape[0], "candidates": values.shape[1], "members": values.shape[2],
             "changed": (choice != 0).float().mean().item(),
             "gain": (chosen - scores[:, 0]).mean().item(),
             "candidate_range": (scores.amax(-1) - scores.amin(-1)).mean().item(),
             "member_spread": (values.amax(-1) - values.amin(-1)).mean().item(),
+            "gain_spread": (member_gains.amax(-1) - member_gains.amin(-1)).mean().item(),
             "member_agreement": (members_best == choice[:, None]).float().mean().item()}

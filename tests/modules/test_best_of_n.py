@@ -131,6 +131,7 @@ def test_selection_statistics_by_hand(make_model):
                                    "gain": (1.0 + 0.0) / 2,             # 2 - 1, then 3 - 3
                                    "candidate_range": (2.0 + 2.0) / 2,  # 2 - 0, 3 - 1
                                    "member_spread": ((0.5 + 2 + 5) / 3 + (0 + 0 + 0.5) / 3) / 2,
+                                   "gain_spread": ((4 - 1.5) - (2 - 1) + 0) / 2,  # members' gains 1 and 2.5, then 0 and 0
                                    "member_agreement": (1 / 2 + 2 / 2) / 2})
     anchored = BestOfNPlanner(planner.sampler, planner.critic, n=3, margin=1.5)  # 2 - 1 is not above 1.5
     assert selection_statistics(anchored, values)["changed"] == 0.0
