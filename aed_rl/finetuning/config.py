@@ -165,7 +165,7 @@ class CriticConfig:
         checkpoint_every: critic steps between its checkpoints (resume within a round).
         selection_observations: observations of the critic's data (demonstrations and rollouts, as its batches
             mix them) on which each round's best-of-``N`` choice is inspected
-            (:func:`~aed_rl.modules.best_of_n.selection_statistics`: what the critic expects to gain against
+            (:func:`~aed_rl.modules.selection_statistics`: what the critic expects to gain against
             how much its members disagree), kept in the round's record; 0: none.
     """
 

@@ -19,7 +19,9 @@ Round ``r``:
 4. **evaluate**: the fixed episodes at ``N = 1`` (``eval``: the deployed policy) and at best of ``N``
    (``eval-best-of-n``), paired with every other round's.
 
-With ``noise_actor.evaluate``, every round also trains the DSRL ablation on its critic, a SAC actor over the
+Every round's best-of-``N`` choice is then inspected on its critic's data (``"selection"`` in ``round.json``:
+:func:`~aed_rl.modules.selection_statistics`, what the critic expects to gain against how much its members
+disagree). With ``noise_actor.evaluate``, every round also trains the DSRL ablation on its critic, a SAC actor over the
 frozen policy's initial noise (``noise-actor``, :mod:`~aed_rl.finetuning.noise_space`), and evaluates it on
 the same episodes (``eval-noise-actor``). The run's table (``rounds.md``, ``rounds.json``) and plot
 (``rounds.png``: success against env steps) are rewritten after every round.
@@ -283,7 +285,7 @@ def _windows(run: _Run, r: int) -> ReplayBuffer:
 
 
 def _selection(run: _Run, r: int) -> dict:
-    """:func:`~aed_rl.modules.best_of_n.selection_statistics` of round ``r``'s weights and critic on
+    """:func:`~aed_rl.modules.selection_statistics` of round ``r``'s weights and critic on
     ``critic.selection_observations`` observations of :func:`_windows` (seeded: the same figures on a rerun)."""
     planner = _best_of_n(run, r, 0.0)(load_policy(run.policy(r)))
     windows, wanted, values = _windows(run, r), run.cfg.critic.selection_observations, []
