@@ -6,6 +6,8 @@
 - :mod:`~aed_rl.analysis.window_sampling`: exact MT window distributions (App. H.3);
 - :mod:`~aed_rl.analysis.composition`: direct vs composed transition predictions (App. G.1, Theorem 1);
 - :mod:`~aed_rl.analysis.end_states`: where a policy's Meta-World episodes end, against the goal;
+- :mod:`~aed_rl.analysis.lookahead_selection`: what best of N can gain among the policy's own chunks,
+  the simulator as the judge, and how a critic ranks the same candidates;
 - :mod:`~aed_rl.analysis.checkpoint_windows`: a checkpoint with its training windows;
 - :mod:`~aed_rl.analysis.report`: all of them as ``aed-rl analyze``;
 - :mod:`~aed_rl.analysis.significance`: two evaluations compared, episode by episode where they

@@ -48,6 +48,7 @@ from aed_rl.finetuning.config import FinetuneConfig
 from aed_rl.finetuning.critic_training import (
     CRITIC_NAME,
     CriticMismatch,
+    acting_critic,
     critic_layout,
     critic_loss,
     load_critic,
@@ -116,9 +117,7 @@ class _Run:
 
     def acting_critic(self, r: int) -> ChunkCritic:
         """Round ``r``'s critic, as it acts."""
-        loss = critic_loss(self.layout, self.cfg.critic.expectile)
-        loss.load_state_dict(load_critic(self.critic(r), self.layout)["model"])
-        return loss.critic.eval()
+        return acting_critic(self.critic(r), self.layout)
 
 
 def _start(cfg: FinetuneConfig, train_cfg: TrainConfig, demos: DemonstrationDataset, tasks: list[str],

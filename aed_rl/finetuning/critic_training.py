@@ -22,7 +22,8 @@ from aed_rl.modules import ChunkCritic, ObservationValue
 from aed_rl.objectives import ChunkCriticLoss
 from aed_rl.trainers import PreparedStages, get_rng_state, load_checkpoint, save_checkpoint, set_rng_state
 
-__all__ = ["CRITIC_NAME", "CriticMismatch", "critic_layout", "critic_loss", "load_critic", "train_critic"]
+__all__ = ["CRITIC_NAME", "CriticMismatch", "acting_critic", "critic_layout", "critic_loss", "load_critic",
+           "train_critic"]
 
 #: A round's critic checkpoint (its ``model``: the loss module's state, critic, target critic and value).
 CRITIC_NAME = "critic.pt"
@@ -56,8 +57,9 @@ def critic_loss(layout: dict[str, int], expectile: float, seed: int | None = Non
                                expectile=expectile)
 
 
-def load_critic(path: str | Path, layout: dict[str, int]) -> dict:
-    """The critic checkpoint at ``path`` (``weights_only``), checked against the run's ``layout``.
+def load_critic(path: str | Path, layout: dict[str, int] | None) -> dict:
+    """The critic checkpoint at ``path`` (``weights_only``), checked against the run's ``layout`` (``None``:
+    whatever layout it was saved with).
 
     Raises:
         CheckpointError: not a checkpoint (corrupted, truncated, foreign).
@@ -67,11 +69,20 @@ def load_critic(path: str | Path, layout: dict[str, int]) -> dict:
     saved = state.get("layout")
     if not isinstance(saved, dict):
         raise CriticMismatch(f"{path}: not a chunk critic's checkpoint (no 'layout')")
+    layout = saved if layout is None else layout
     differ = sorted(k for k in set(saved) | set(layout) if saved.get(k) != layout.get(k))
     if differ:
         raise CriticMismatch(f"{path}: a critic of another observation layout: "
                              + ", ".join(f"{k} {saved.get(k)} (this run: {layout.get(k)})" for k in differ))
     return state
+
+
+def acting_critic(path: str | Path, layout: dict[str, int] | None = None) -> ChunkCritic:
+    """The critic saved at ``path``, in eval mode, as best of N acts with it (:func:`load_critic`'s checks)."""
+    state = load_critic(path, layout)
+    loss = critic_loss(state["layout"], expectile=0.5)  # the expectile shapes training only
+    loss.load_state_dict(state["model"])
+    return loss.critic.eval()
 
 
 def train_critic(loss: ChunkCriticLoss, buffer: ReplayBuffer, path: Path, *, layout: dict[str, int],

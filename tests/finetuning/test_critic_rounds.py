@@ -139,6 +139,25 @@ def test_at_n_1_the_best_of_n_evaluation_is_the_policys_own_run_once(checkpoint,
     assert "| 1 | " in (out / "rounds.md").read_text()
 
 
+def test_the_lookahead_example_records_how_a_rounds_critic_ranks_the_candidates(checkpoint, dense_run, tmp_path,
+                                                                                   capsys):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "examples" / "experiments" / "lookahead_selection.py"
+    spec = importlib.util.spec_from_file_location("example_lookahead_selection", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    critic = dense_run[0] / "round-0" / "critic" / "critic.pt"
+    module.main([str(checkpoint), str(tmp_path / "look"), "--critic", str(critic), "--tasks", "reach-v3",
+                 "--episodes", "2", "--n", "3", "--max-steps", "24", "--no-progress"])
+    assert "by a one-chunk lookahead" in capsys.readouterr().out
+    stats = json.loads((tmp_path / "look" / "lookahead.json").read_text())
+    assert stats["decisions"] >= 2 and stats["candidates"] == 3
+    assert 0.0 <= stats["critic_hits"] <= 1.0 and stats["gain"] >= stats["critic_gain"]  # the oracle's is the best
+    assert stats["rank_correlation"] is None or -1.0 <= stats["rank_correlation"] <= 1.0
+
+
 def test_zero_rounds_is_round_0_alone_the_same_as_a_longer_runs(checkpoint, dense_run, tmp_path):
     # round 0 is reproducible: the same critic bit for bit, so the dense run's evaluations (copied) are read back
     out = tmp_path / "zero"

@@ -1,0 +1,195 @@
+"""How much choosing among the flow policy's own chunks can gain, judged by the simulator itself.
+
+Best of N (:class:`~aed_rl.modules.BestOfNPlanner`) can only be as good as the best of the ``N`` chunks the
+policy samples, and its critic's ranking of them. :class:`LookaheadPlanner` replaces the critic by the
+simulator: at each replanning it samples the same ``N`` candidates, saves the simulator
+(:meth:`~aed_rl.collectors.MetaWorldEnv.save_state`), runs each candidate's executed steps from there without
+rendering, scores it by the env's reward summed over those steps, restores the simulator and executes the
+best. That one-chunk oracle's success rate is what selection among these candidates gains with a perfect
+view of the next chunk; given a critic, every decision also records how the critic ranks the same candidates
+against their true returns (Spearman's rank correlation, and the true return of the critic's pick).
+
+:func:`lookahead_evaluation` runs it on :func:`~aed_rl.collectors.evaluate`'s episodes (sequentially: one
+env, ``envs=1``), so the result is an evaluation directory that ``aed-rl compare`` pairs with any other
+evaluation of the same seed, plus ``lookahead.json`` with the decisions' statistics.
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED, evaluate
+from aed_rl.collectors.registry import make_env
+from aed_rl.files import write_text_atomic
+from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
+from aed_rl.modules import ChunkCritic, FlowMatchingSampler
+from aed_rl.modules._checks import check_positive_int
+from aed_rl.modules.sampler_planner import SamplerPlanner
+
+__all__ = ["LookaheadPlanner", "LOOKAHEAD_NAME", "lookahead_evaluation", "lookahead_summary"]
+
+#: The decisions' statistics, written beside the evaluation's results.
+LOOKAHEAD_NAME = "lookahead.json"
+
+
+class LookaheadPlanner(SamplerPlanner):
+    """A chunk planner that executes, of ``n`` chunks sampled from ``sampler``, the one whose executed steps
+    collect the most reward in the simulator (one observation per call: a sequential env).
+
+    Args:
+        sampler: the flow policy's sampler.
+
+    Keyword Args:
+        n: candidates per replanning (candidate 0 is the chunk ``n = 1`` would run).
+        steps: the actions of a chunk that run (the policy's ``execute_steps``): what each candidate is
+            scored on.
+        action_low, action_high: ``[d_f]``, the policy's bounds of the normalised actions (a chunk in
+            ``[-1, 1]`` maps to the env's actions as the policy maps it).
+        critic: optional; its ranking of the same candidates is recorded (not acted on).
+        reduction: how the critic's ensemble values become a score, as :class:`~aed_rl.modules.BestOfNPlanner`'s.
+
+    Attributes:
+        env: the unbatched env the policy acts in (set it before each episode; it must have ``save_state``
+            and ``load_state``, as :class:`~aed_rl.collectors.MetaWorldEnv` has).
+        decisions: one dict per replanning: ``task``, ``returns [n]`` (the candidates' summed rewards),
+            ``choice``, and with a critic ``scores [n]``.
+    """
+
+    def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int, action_low: torch.Tensor,
+                 action_high: torch.Tensor, critic: ChunkCritic | None = None, reduction: str = "min") -> None:
+        super().__init__(sampler)
+        check_positive_int("LookaheadPlanner", "n", n)
+        if not 1 <= steps <= sampler.horizon:
+            raise ValueError(f"LookaheadPlanner: steps={steps} must lie in [1, horizon={sampler.horizon}]")
+        if critic is not None and (critic.action_dim != sampler.action_dim or critic.chunk_steps != steps):
+            raise ValueError(f"LookaheadPlanner: the critic scores {critic.chunk_steps} actions of "
+                             f"{critic.action_dim} dimensions; the policy executes {steps} of {sampler.action_dim}")
+        if reduction not in ("min", "mean"):
+            raise ValueError(f"LookaheadPlanner: reduction={reduction!r}; expected 'min' or 'mean'")
+        self.n, self.steps, self.critic, self.reduction = n, steps, critic, reduction
+        self.register_buffer("action_low", action_low.detach().float().clone())
+        self.register_buffer("action_high", action_high.detach().float().clone())
+        self.env = None
+        self.decisions: list[dict] = []
+
+    def returns(self, chunks: torch.Tensor) -> torch.Tensor:
+        """``float64 [n]``: the reward each of ``chunks [n, H, d_f]`` (normalised) collects over its first
+        ``steps`` actions from the env's current state (fewer where the episode ends); the env is left as
+        it was."""
+        env = self.env
+        if env is None:
+            raise ValueError("LookaheadPlanner: no env to look ahead in; set planner.env to the episode's env")
+        if not (hasattr(env, "save_state") and hasattr(env, "load_state")):
+            raise ValueError(f"LookaheadPlanner: {type(env).__name__} cannot save and restore its simulator "
+                             "state (save_state/load_state); the lookahead needs it")
+        actions = self.action_low + (chunks[:, : self.steps].float() + 1) / 2 * (self.action_high - self.action_low)
+        saved = env.save_state()
+        totals = torch.zeros(len(chunks), dtype=torch.float64)
+        try:
+            for i, chunk in enumerate(actions):
+                env.load_state(saved)
+                for action in chunk:
+                    out = env.step(TensorDict({ACTION_KEY: action, FRAME_REQUEST_KEY: torch.tensor(False)})).get("next")
+                    totals[i] += float(out.get("reward"))
+                    if out.get("done").any():
+                        break
+        finally:
+            env.load_state(saved)
+        return totals
+
+    @torch.inference_mode()
+    def sample(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The executed chunk ``[1, H, d_f]`` (normalised) of the one observation in ``tensordict``."""
+        batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
+        if batch != 1:
+            raise ValueError(f"LookaheadPlanner: {batch} observations at once; it looks ahead in one env "
+                             "(evaluate sequentially, envs=1)")
+        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)  # [1, n, H, d_f]
+        returns = self.returns(candidates[0])
+        choice = int(returns.argmax())
+        decision = {"task": getattr(self.env, "task", ""), "returns": returns.tolist(), "choice": choice}
+        if self.critic is not None:
+            values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
+            scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
+            decision["scores"] = scores.tolist()
+        self.decisions.append(decision)
+        return candidates[:, choice]
+
+
+def _rank_correlation(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman's rho of ``a`` and ``b`` (NaN where either is constant)."""
+    from scipy.stats import spearmanr
+
+    if len(set(a)) < 2 or len(set(b)) < 2:
+        return math.nan
+    return float(spearmanr(a, b).statistic)
+
+
+def _mean(values: list[float]) -> float | None:
+    values = [v for v in values if not math.isnan(v)]
+    return sum(values) / len(values) if values else None
+
+
+def lookahead_summary(decisions: Sequence[dict]) -> dict:
+    """Means over ``decisions`` (:attr:`LookaheadPlanner.decisions`), in the env's reward units per chunk:
+
+    - ``changed``: the share where the oracle's choice is not candidate 0 (what ``N = 1`` runs);
+    - ``gain``: the best candidate's return minus candidate 0's; ``candidate_range``: best minus worst;
+    - with a critic: ``critic_gain``, the true return of the critic's choice minus candidate 0's;
+      ``critic_hits``, the share where the critic chose the oracle's candidate (``1 / n`` by chance);
+      ``rank_correlation``, Spearman's rho of the critic's scores and the returns (over the decisions
+      where neither is constant; ``rank_defined`` counts them).
+    """
+    rows = []
+    for d in decisions:
+        returns = d["returns"]
+        row = {"changed": float(d["choice"] != 0), "gain": returns[d["choice"]] - returns[0],
+               "candidate_range": max(returns) - min(returns)}
+        if "scores" in d:
+            pick = max(range(len(d["scores"])), key=d["scores"].__getitem__)
+            row |= {"critic_gain": returns[pick] - returns[0], "critic_hits": float(pick == d["choice"]),
+                    "rank_correlation": _rank_correlation(d["scores"], returns)}
+        rows.append(row)
+    out = {"decisions": len(rows), "candidates": len(decisions[0]["returns"]) if decisions else 0}
+    for key in ("changed", "gain", "candidate_range", "critic_gain", "critic_hits", "rank_correlation"):
+        if rows and key in rows[0]:
+            out[key] = _mean([r[key] for r in rows])
+    if rows and "rank_correlation" in rows[0]:
+        out["rank_defined"] = sum(not math.isnan(r["rank_correlation"]) for r in rows)
+    return out
+
+
+def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, out_dir: str | Path, *, n: int = 16,
+                         critic: ChunkCritic | None = None, seed: int = 0, task_set_seed: int = EVAL_TASK_SET_SEED,
+                         max_steps: int | None = None, progress: bool = True,
+                         policy_settings: dict | None = None) -> dict:
+    """Evaluate ``policy`` (an :class:`~aed_rl.modules.AEDPolicy` or ``ChunkPolicy`` from
+    :func:`~aed_rl.trainers.load_policy`) with a :class:`LookaheadPlanner` of ``n`` candidates over its own
+    planner, on the episodes :func:`~aed_rl.collectors.evaluate` runs for ``seed`` (one env, ``envs=1``).
+
+    Writes the evaluation into ``out_dir`` (which must hold no earlier episodes: the decisions' statistics
+    cover one uninterrupted run) and :data:`LOOKAHEAD_NAME` there: :func:`lookahead_summary` of all decisions
+    and of each task's. Returns the evaluation's summary with ``"lookahead"`` added.
+    """
+    planner = LookaheadPlanner(policy.planner, n=n, steps=policy.execute_steps, action_low=policy.action_low,
+                               action_high=policy.action_high, critic=critic)
+    policy.planner = planner
+
+    def env_factory(task: str, **kwargs):
+        planner.env = make_env(task, **kwargs)  # one env at a time in this process (workers=1, envs=1)
+        return planner.env
+
+    summary = evaluate(policy, list(tasks), episodes_per_task, out_dir=out_dir, seed=seed, task_set_seed=task_set_seed,
+                       max_steps=max_steps, workers=1, envs=1, progress=progress, env_factory=env_factory,
+                       env_kwargs={"image_size": policy.image_size},
+                       policy_settings={"planner": "lookahead", "n": n, **(policy_settings or {})})
+    tasks_seen = list(dict.fromkeys(d["task"] for d in planner.decisions))
+    stats = {**lookahead_summary(planner.decisions),
+             "tasks": {t: lookahead_summary([d for d in planner.decisions if d["task"] == t]) for t in tasks_seen}}
+    write_text_atomic(Path(out_dir) / LOOKAHEAD_NAME, json.dumps(stats, indent=1))
+    return {**summary, "lookahead": stats}
