@@ -40,6 +40,7 @@ import torch
 from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
+from aed_rl.analysis.significance import format_percent
 from aed_rl.collectors.labelled_rollouts import labelled_rollouts
 from aed_rl.data import ChunkTransitionSampler, DemonstrationDataset, transition_buffer
 from aed_rl.devices import resolve_device
@@ -345,9 +346,9 @@ def _write_table(out: Path, rows: list[dict]) -> None:
         steps += data.get("env_steps", 0)
         rollout = f"{data['successes']}/{data['episodes']}" if data else ""
         q = f"[{critic['q_min']:.2f}, {critic['q_max']:.2f}]" if "q_min" in critic else "given"
-        cells = [str(row["round"]), str(steps), rollout, f"{100 * row['eval']['success']:.1f} %",
-                 f"{100 * row['eval_best_of_n']['success']:.1f} %",
-                 *([f"{100 * row['eval_noise_actor']['eval']['success']:.1f} %" if "eval_noise_actor" in row else ""]
+        cells = [str(row["round"]), str(steps), rollout, format_percent(row["eval"]["success"]),
+                 format_percent(row["eval_best_of_n"]["success"]),
+                 *([format_percent(row["eval_noise_actor"]["eval"]["success"]) if "eval_noise_actor" in row else ""]
                    if ablation else []), q,
                  f"{critic['td_error']:.3f}" if "td_error" in critic else "", _selection_cell(row.get("selection")),
                  f"{data['seconds']:.0f}" if data else "", f"{critic.get('seconds', 0.0):.0f}",

@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from aed_rl.analysis.significance import format_percent
 from aed_rl.collectors import collect_demonstrations
 from aed_rl.collectors.labelled_rollouts import LabelledEpisode, labelled_rollouts
 from aed_rl.data import DemonstrationDataset
@@ -215,7 +216,7 @@ def _write_table(out: Path, rows: list[dict], final: dict | None = None) -> None
              "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         data, trained = row.get("data", {}), row.get("train", {})
-        cells = [str(row["round"]), f"{100 * row['eval']['success']:.1f} %"]
+        cells = [str(row["round"]), format_percent(row["eval"]["success"])]
         if data:
             cells += [f"{data['disagreement']:.3f}" if "disagreement" in data else "", str(data.get("labels", "")),
                       f"{data.get('learner_steps', 0)} / {data.get('expert_steps', data['expert_env_steps'])}",
