@@ -57,7 +57,9 @@ class LookaheadPlanner(SamplerPlanner):
         env: the unbatched env the policy acts in (set it before each episode; it must have ``save_state``
             and ``load_state``, as :class:`~aed_rl.collectors.MetaWorldEnv` has).
         decisions: one dict per replanning: ``task``, ``returns [n]`` (the candidates' summed rewards),
-            ``choice``, and with a critic ``scores [n]``.
+            ``choice``, ``spread`` (how far apart the candidates' executed actions are: their standard
+            deviation over the candidates, normalised units, averaged over steps and dimensions), and with a
+            critic ``scores [n]``.
     """
 
     def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int, action_low: torch.Tensor,
@@ -112,7 +114,9 @@ class LookaheadPlanner(SamplerPlanner):
         candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)  # [1, n, H, d_f]
         returns = self.returns(candidates[0])
         choice = int(returns.argmax())
-        decision = {"task": getattr(self.env, "task", ""), "returns": returns.tolist(), "choice": choice}
+        executed = candidates[0, :, : self.steps]  # [n, steps, d_f]
+        decision = {"task": getattr(self.env, "task", ""), "returns": returns.tolist(), "choice": choice,
+                    "spread": float(executed.std(0, unbiased=False).mean()) if self.n > 1 else 0.0}
         if self.critic is not None:
             values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
             scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
@@ -140,6 +144,7 @@ def lookahead_summary(decisions: Sequence[dict]) -> dict:
 
     - ``changed``: the share where the oracle's choice is not candidate 0 (what ``N = 1`` runs);
     - ``gain``: the best candidate's return minus candidate 0's; ``candidate_range``: best minus worst;
+    - ``action_spread``: the decisions' ``spread`` (the candidates' actions apart, in ``[-1, 1]`` units);
     - with a critic: ``critic_gain``, the true return of the critic's choice minus candidate 0's;
       ``critic_hits``, the share where the critic chose the oracle's candidate (``1 / n`` by chance);
       ``rank_correlation``, Spearman's rho of the critic's scores and the returns (over the decisions
@@ -149,14 +154,15 @@ def lookahead_summary(decisions: Sequence[dict]) -> dict:
     for d in decisions:
         returns = d["returns"]
         row = {"changed": float(d["choice"] != 0), "gain": returns[d["choice"]] - returns[0],
-               "candidate_range": max(returns) - min(returns)}
+               "candidate_range": max(returns) - min(returns), "action_spread": d["spread"]}
         if "scores" in d:
             pick = max(range(len(d["scores"])), key=d["scores"].__getitem__)
             row |= {"critic_gain": returns[pick] - returns[0], "critic_hits": float(pick == d["choice"]),
                     "rank_correlation": _rank_correlation(d["scores"], returns)}
         rows.append(row)
     out = {"decisions": len(rows), "candidates": len(decisions[0]["returns"]) if decisions else 0}
-    for key in ("changed", "gain", "candidate_range", "critic_gain", "critic_hits", "rank_correlation"):
+    for key in ("changed", "gain", "candidate_range", "action_spread", "critic_gain", "critic_hits",
+                "rank_correlation"):
         if rows and key in rows[0]:
             out[key] = _mean([r[key] for r in rows])
     if rows and "rank_correlation" in rows[0]:

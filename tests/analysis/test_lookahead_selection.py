@@ -16,15 +16,15 @@ def _planner(policy, **kwargs):
 
 
 def test_the_summary_of_two_hand_made_decisions():
-    decisions = [{"task": "a", "returns": [1.0, 3.0, 2.0], "choice": 1, "scores": [0.1, 0.0, 0.5]},
-                 {"task": "a", "returns": [5.0, 5.0, 5.0], "choice": 0, "scores": [1.0, 2.0, 3.0]}]
+    decisions = [{"task": "a", "returns": [1.0, 3.0, 2.0], "choice": 1, "spread": 0.25, "scores": [0.1, 0.0, 0.5]},
+                 {"task": "a", "returns": [5.0, 5.0, 5.0], "choice": 0, "spread": 0.75, "scores": [1.0, 2.0, 3.0]}]
     s = lookahead_summary(decisions)
     # the critic picks candidate 2 both times: true gains 2 - 1 and 5 - 5; it never picks the oracle's
     # ranks of the first scores (2, 1, 3) against the returns' (1, 3, 2): rho = 1 - 6 * 6 / (3 * 8) = -0.5
     assert s == {"decisions": 2, "candidates": 3, "changed": 0.5, "gain": 1.0, "candidate_range": 1.0,
-                 "critic_gain": 0.5, "critic_hits": 0.0, "rank_correlation": pytest.approx(-0.5), "rank_defined": 1}
+                 "action_spread": 0.5, "critic_gain": 0.5, "critic_hits": 0.0, "rank_correlation": pytest.approx(-0.5), "rank_defined": 1}
     assert lookahead_summary([{k: v for k, v in d.items() if k != "scores"} for d in decisions]).keys() == {
-        "decisions", "candidates", "changed", "gain", "candidate_range"}
+        "decisions", "candidates", "changed", "gain", "candidate_range", "action_spread"}
 
 
 def test_bad_input_is_refused_naming_what_is_wrong(runs):
@@ -67,6 +67,7 @@ def test_the_executed_candidate_is_the_one_with_most_reward_and_the_episode_gets
     assert any(len(set(d["returns"])) == 3 for d in planner.decisions)  # the candidates differ
     for i, d in enumerate(planner.decisions):
         assert d["task"] == "reach-v3" and d["choice"] == max(range(3), key=d["returns"].__getitem__)
+        assert d["spread"] > 0
         # the lookahead restored the simulator bit for bit: the chosen chunk earns what it was scored
         assert float(rewards[i * steps:(i + 1) * steps].sum()) == pytest.approx(d["returns"][d["choice"]], abs=1e-4)
 
