@@ -29,6 +29,7 @@ from aed_rl.files import write_text_atomic
 from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
 from aed_rl.modules import ChunkCritic, FlowMatchingSampler
 from aed_rl.modules._checks import check_positive_int
+from aed_rl.modules.best_of_n import ENSEMBLE_REDUCTIONS, sample_candidates
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
 __all__ = ["LookaheadPlanner", "LOOKAHEAD_NAME", "lookahead_evaluation", "lookahead_summary"]
@@ -52,6 +53,8 @@ class LookaheadPlanner(SamplerPlanner):
             ``[-1, 1]`` maps to the env's actions as the policy maps it).
         critic: optional; its ranking of the same candidates is recorded (not acted on).
         reduction: how the critic's ensemble values become a score, as :class:`~aed_rl.modules.BestOfNPlanner`'s.
+        noise_scale: the candidates' initial noise scale but candidate 0's
+            (:func:`~aed_rl.modules.best_of_n.sample_candidates`).
 
     Attributes:
         env: the unbatched env the policy acts in (set it before each episode; it must have ``save_state``
@@ -63,7 +66,8 @@ class LookaheadPlanner(SamplerPlanner):
     """
 
     def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int, action_low: torch.Tensor,
-                 action_high: torch.Tensor, critic: ChunkCritic | None = None, reduction: str = "min") -> None:
+                 action_high: torch.Tensor, critic: ChunkCritic | None = None, reduction: str = "min",
+                 noise_scale: float = 1.0) -> None:
         super().__init__(sampler)
         check_positive_int("LookaheadPlanner", "n", n)
         if not 1 <= steps <= sampler.horizon:
@@ -71,9 +75,12 @@ class LookaheadPlanner(SamplerPlanner):
         if critic is not None and (critic.action_dim != sampler.action_dim or critic.chunk_steps != steps):
             raise ValueError(f"LookaheadPlanner: the critic scores {critic.chunk_steps} actions of "
                              f"{critic.action_dim} dimensions; the policy executes {steps} of {sampler.action_dim}")
-        if reduction not in ("min", "mean"):
-            raise ValueError(f"LookaheadPlanner: reduction={reduction!r}; expected 'min' or 'mean'")
+        if reduction not in ENSEMBLE_REDUCTIONS:
+            raise ValueError(f"LookaheadPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
+        if not noise_scale > 0:
+            raise ValueError(f"LookaheadPlanner: noise_scale must be > 0, got {noise_scale!r}")
         self.n, self.steps, self.critic, self.reduction = n, steps, critic, reduction
+        self.noise_scale = float(noise_scale)
         self.register_buffer("action_low", action_low.detach().float().clone())
         self.register_buffer("action_high", action_high.detach().float().clone())
         self.env = None
@@ -111,7 +118,7 @@ class LookaheadPlanner(SamplerPlanner):
         if batch != 1:
             raise ValueError(f"LookaheadPlanner: {batch} observations at once; it looks ahead in one env "
                              "(evaluate sequentially, envs=1)")
-        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)  # [1, n, H, d_f]
+        candidates = sample_candidates(self.sampler, tensordict, self.n, self.noise_scale)  # [1, n, H, d_f]
         returns = self.returns(candidates[0])
         choice = int(returns.argmax())
         executed = candidates[0, :, : self.steps]  # [n, steps, d_f]
@@ -171,11 +178,12 @@ def lookahead_summary(decisions: Sequence[dict]) -> dict:
 
 
 def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, out_dir: str | Path, *, n: int = 16,
-                         critic: ChunkCritic | None = None, seed: int = 0, task_set_seed: int = EVAL_TASK_SET_SEED,
+                         noise_scale: float = 1.0, critic: ChunkCritic | None = None, seed: int = 0, task_set_seed: int = EVAL_TASK_SET_SEED,
                          max_steps: int | None = None, progress: bool = True,
                          policy_settings: dict | None = None) -> dict:
     """Evaluate ``policy`` (an :class:`~aed_rl.modules.AEDPolicy` or ``ChunkPolicy`` from
-    :func:`~aed_rl.trainers.load_policy`) with a :class:`LookaheadPlanner` of ``n`` candidates over its own
+    :func:`~aed_rl.trainers.load_policy`) with a :class:`LookaheadPlanner` of ``n`` candidates (``noise_scale``)
+    over its own
     planner, on the episodes :func:`~aed_rl.collectors.evaluate` runs for ``seed`` (one env, ``envs=1``).
 
     Writes the evaluation into ``out_dir`` (which must hold no earlier episodes: the decisions' statistics
@@ -183,7 +191,7 @@ def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, o
     and of each task's. Returns the evaluation's summary with ``"lookahead"`` added.
     """
     planner = LookaheadPlanner(policy.planner, n=n, steps=policy.execute_steps, action_low=policy.action_low,
-                               action_high=policy.action_high, critic=critic)
+                               action_high=policy.action_high, critic=critic, noise_scale=noise_scale)
     policy.planner = planner
 
     def env_factory(task: str, **kwargs):
@@ -193,7 +201,8 @@ def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, o
     summary = evaluate(policy, list(tasks), episodes_per_task, out_dir=out_dir, seed=seed, task_set_seed=task_set_seed,
                        max_steps=max_steps, workers=1, envs=1, progress=progress, env_factory=env_factory,
                        env_kwargs={"image_size": policy.image_size},
-                       policy_settings={"planner": "lookahead", "n": n, **(policy_settings or {})})
+                       policy_settings={"planner": "lookahead", "n": n, **({"noise_scale": noise_scale} if noise_scale != 1
+                                                                          else {}), **(policy_settings or {})})
     tasks_seen = list(dict.fromkeys(d["task"] for d in planner.decisions))
     stats = {**lookahead_summary(planner.decisions),
              "tasks": {t: lookahead_summary([d for d in planner.decisions if d["task"] == t]) for t in tasks_seen}}

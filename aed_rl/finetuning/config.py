@@ -155,7 +155,9 @@ class CriticConfig:
             best-of-N evaluation is then the ``N = 1`` one). temperature: the rollouts'
             softmax over the critic's scores (0: the best; evaluation always takes the best). margin: above 0,
             the chosen chunk runs only where the critic scores it more than ``margin`` above the policy's own
-            chunk (:class:`~aed_rl.modules.BestOfNPlanner`), in the rollouts and the evaluations.
+            chunk (:class:`~aed_rl.modules.BestOfNPlanner`), in the rollouts and the evaluations. noise_scale: the
+            initial noise of the candidates but the policy's own is drawn this much wider (1: the policy's own
+            samples; above, more varied chunks for a policy whose noises map to nearly one chunk).
         distill_every: train the policy on its own rollouts (PA-RL) after every this many rounds (0: never;
             the weights then stay the starting checkpoint's).
         distill_solved_only: distill only the rollouts' solved episodes (filtered behaviour cloning of the
@@ -185,6 +187,7 @@ class CriticConfig:
     n: int = 16
     temperature: float = 0.0
     margin: float = 0.0
+    noise_scale: float = 1.0
     distill_every: int = 1
     distill_solved_only: bool = False
     checkpoint: str = ""
@@ -200,7 +203,7 @@ class CriticConfig:
         if not 0 < self.expectile < 1:
             raise ValueError(f"CriticConfig: expectile={self.expectile} must lie in (0, 1)")
         positive("CriticConfig", reward_scale=self.reward_scale, ensemble=self.ensemble, hidden=self.hidden, steps=self.steps, lr=self.lr,
-                 batch_size=self.batch_size, tau=self.tau, n=self.n)
+                 batch_size=self.batch_size, tau=self.tau, n=self.n, noise_scale=self.noise_scale)
         fraction("CriticConfig", online_fraction=self.online_fraction, tau=self.tau)
         non_negative("CriticConfig", temperature=self.temperature, margin=self.margin, distill_every=self.distill_every,
                      checkpoint_every=self.checkpoint_every, selection_observations=self.selection_observations)

@@ -227,7 +227,8 @@ def _train_critic(run: _Run, r: int, buffer) -> dict:
 def _best_of_n(run: _Run, r: int, temperature: float):
     """A :class:`~aed_rl.modules.BestOfNPlanner` factory over a policy's own planner, round ``r``'s critic."""
     critic, cc = run.acting_critic(r), run.cfg.critic
-    return lambda policy: BestOfNPlanner(policy.planner, critic, n=cc.n, temperature=temperature, margin=cc.margin)
+    return lambda policy: BestOfNPlanner(policy.planner, critic, n=cc.n, temperature=temperature, margin=cc.margin,
+                                         noise_scale=cc.noise_scale)
 
 
 def _evaluations(run: _Run, r: int) -> dict:
@@ -238,11 +239,14 @@ def _evaluations(run: _Run, r: int) -> dict:
         # the same weights on the same episodes: round r-1's episodes, read back by the resumed evaluation
         shutil.copytree(run.out / f"round-{r - 1}" / "eval", directory / "eval")
     plain = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval")
-    if run.cfg.critic.n == 1:
+    cc = run.cfg.critic
+    if cc.n == 1:
         return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": plain}
-    settings = {"critic_sha256": sha256(run.critic(r)), "best_of_n": run.cfg.critic.n}
-    if run.cfg.critic.margin:
-        settings["margin"] = run.cfg.critic.margin
+    settings = {"critic_sha256": sha256(run.critic(r)), "best_of_n": cc.n}
+    if cc.margin:  # named only where set: the settings of earlier runs stay as they were
+        settings["margin"] = cc.margin
+    if cc.noise_scale != 1:
+        settings["noise_scale"] = cc.noise_scale
     best = evaluate_round(run.cfg, checkpoint, run.tasks, directory / "eval-best-of-n", planner=_best_of_n(run, r, 0.0),
                           planner_settings=settings)
     return {"policy": str(checkpoint), "eval": plain, "eval_best_of_n": best}

@@ -15,11 +15,27 @@ from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
-__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "selection_statistics"]
+__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "sample_candidates", "selection_statistics"]
 
 #: How the critic's ensemble values of one chunk become its score: the pessimistic minimum (clipped
 #: double-Q) or the mean.
 ENSEMBLE_REDUCTIONS = ("min", "mean")
+
+
+def sample_candidates(sampler: FlowMatchingSampler, tensordict: TensorDictBase, n: int,
+                      noise_scale: float = 1.0) -> torch.Tensor:
+    """``n`` chunks of each observation, as executed (clamped to ``[-1, 1]``) ``[B, n, H, d_f]``, in one
+    :meth:`~aed_rl.modules.FlowMatchingSampler.sample_many` call. Candidate 0 starts from ``N(0, I)`` noise
+    (the chunk ``n = 1`` samples); the others from ``N(0, noise_scale^2 I)``: above 1, wider than the policy's
+    own samples, for a policy whose noises all map to nearly one chunk. Under a deterministic exploration
+    type every candidate starts from zero noise."""
+    if noise_scale == 1.0 or deterministic_sampling():
+        return sampler.sample_many(tensordict, n).clamp(-1.0, 1.0)
+    batch = tensordict.batch_size[0] if tensordict.batch_dims else 1
+    noise = torch.randn(batch, n, sampler.horizon, sampler.action_dim, device=sampler.taus.device,
+                        dtype=sampler.model.param_dtype)
+    noise[:, 1:] *= noise_scale
+    return sampler.sample_many(tensordict, n, noise=noise).clamp(-1.0, 1.0)
 
 
 class BestOfNPlanner(SamplerPlanner):
@@ -39,6 +55,7 @@ class BestOfNPlanner(SamplerPlanner):
         margin: above 0, an anchor on the policy's own chunk: the chosen candidate runs only where its score
             beats candidate 0's (the sampler's chunk from the first noise, what ``n = 1`` would run) by more
             than ``margin``, else candidate 0 runs. A critic's errors then cost a chunk only where it is sure.
+        noise_scale: the candidates' initial noise scale but candidate 0's (:func:`sample_candidates`).
 
     Attributes:
         last_scores: ``[B, n]``, the scores of the last call's candidates (``None`` before a call or at
@@ -46,13 +63,15 @@ class BestOfNPlanner(SamplerPlanner):
     """
 
     def __init__(self, sampler: FlowMatchingSampler, critic: ChunkCritic, *, n: int = 16, temperature: float = 0.0,
-                 reduction: str = "min", margin: float = 0.0) -> None:
+                 reduction: str = "min", margin: float = 0.0, noise_scale: float = 1.0) -> None:
         super().__init__(sampler)
         check_positive_int("BestOfNPlanner", "n", n)
         if not temperature >= 0:
             raise ValueError(f"BestOfNPlanner: temperature must be >= 0, got {temperature!r}")
         if not margin >= 0:
             raise ValueError(f"BestOfNPlanner: margin must be >= 0, got {margin!r}")
+        if not noise_scale > 0:
+            raise ValueError(f"BestOfNPlanner: noise_scale must be > 0, got {noise_scale!r}")
         if reduction not in ENSEMBLE_REDUCTIONS:
             raise ValueError(f"BestOfNPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
         if critic.action_dim != sampler.action_dim or critic.chunk_steps > sampler.horizon:
@@ -60,6 +79,7 @@ class BestOfNPlanner(SamplerPlanner):
                              f"dimensions, the sampler's chunks are {sampler.horizon} x {sampler.action_dim}")
         self.critic = critic
         self.n, self.temperature, self.reduction, self.margin = n, float(temperature), reduction, float(margin)
+        self.noise_scale = float(noise_scale)
         self.last_scores: torch.Tensor | None = None
         self.last_choice: torch.Tensor | None = None
 
@@ -83,7 +103,7 @@ class BestOfNPlanner(SamplerPlanner):
     def candidates(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``n`` chunks of each observation, as executed (clamped) ``[B, n, H, d_f]``, and the critic's
         ensemble values of each ``[B, n, E]``."""
-        candidates = self.sampler.sample_many(tensordict, self.n).clamp(-1.0, 1.0)
+        candidates = sample_candidates(self.sampler, tensordict, self.n, self.noise_scale)
         return candidates, self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)
 
     @torch.inference_mode()

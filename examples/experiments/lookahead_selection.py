@@ -4,7 +4,7 @@ steps run from the saved simulator state, and the one collecting the most reward
 round's critic it also records how that critic ranks the same candidates against their true returns.
 
     python examples/experiments/lookahead_selection.py CHECKPOINT OUT_DIR [--critic ROUND/critic/critic.pt] \
-        [--tasks mt10] [--episodes 20] [--n 16] [--max-steps 250] [--seed 0]
+        [--tasks mt10] [--episodes 20] [--n 16] [--noise-scale 1] [--max-steps 250] [--seed 0]
 
 OUT_DIR is an evaluation directory (pair it with another evaluation of the same seed: `aed-rl compare`)
 with `lookahead.json`, the decisions' statistics. It must be new: a killed run starts over.
@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", default="mt10")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task")
     parser.add_argument("--n", type=int, default=16, help="candidates per replanning")
+    parser.add_argument("--noise-scale", type=float, default=1.0,
+                        help="initial noise scale of the candidates but the policy's own (candidate 0)")
     parser.add_argument("--max-steps", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
     parser.add_argument("--no-progress", action="store_true")
@@ -38,7 +40,7 @@ def main(argv: list[str] | None = None) -> None:
     policy = load_policy(args.checkpoint)
     critic = acting_critic(args.critic) if args.critic else None
     result = lookahead_evaluation(policy, resolve_tasks(args.tasks), args.episodes, args.out_dir, n=args.n,
-                                  critic=critic, seed=args.seed, max_steps=args.max_steps,
+                                  noise_scale=args.noise_scale, critic=critic, seed=args.seed, max_steps=args.max_steps,
                                   progress=not args.no_progress)
     print(f"success {100 * result['mean_success_rate']:.1f} % (best of {args.n} by a one-chunk lookahead)")
     print(json.dumps({k: v for k, v in result["lookahead"].items() if k != "tasks"}, indent=1))

@@ -7,6 +7,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from aed_rl import keys as K
 from aed_rl.modules import BestOfNPlanner, ChunkCritic, FlowMatchingSampler, selection_statistics
+from aed_rl.modules.best_of_n import sample_candidates
 
 # the tiny model of tests/modules/conftest.py: 4-D actions, H = 8, R = 6 latent tokens of 8 channels, 5-D state
 CRITIC = dict(latent_tokens=6, latent_channels=8, state_dim=5, text_tokens=3, text_dim=12, action_dim=4)
@@ -113,11 +114,34 @@ def test_one_candidate_is_the_samplers_own_chunk_and_bad_settings_are_refused(ma
     torch.manual_seed(3)
     torch.testing.assert_close(one, sampler.sample(td))
     for changes, message in ((dict(n=0), "n must be a positive int"), (dict(temperature=-1.0), "temperature"),
-                             (dict(reduction="max"), "reduction='max'")):
+                             (dict(reduction="max"), "reduction='max'"), (dict(noise_scale=0.0), "noise_scale")):
         with pytest.raises(ValueError, match=message):
             BestOfNPlanner(sampler, critic, **changes)
     with pytest.raises(ValueError, match="the critic scores 9 actions of 4 dimensions, the sampler's chunks are 8 x 4"):
         BestOfNPlanner(sampler, _critic(chunk_steps=9))
+
+
+def test_wider_candidates_start_from_scaled_noise_but_the_policys_own(make_model, make_batch):
+    model, td = make_model(), make_batch(batch=2)
+    sampler = FlowMatchingSampler(model, steps=2)
+    torch.manual_seed(5)
+    noise = torch.randn(2, 4, 8, 4)
+    torch.manual_seed(5)
+    own = sample_candidates(sampler, td, 4)
+    torch.testing.assert_close(own, sampler.sample_many(td, 4, noise=noise).clamp(-1, 1))  # scale 1: N(0, I)
+    torch.manual_seed(5)
+    wide = sample_candidates(sampler, td, 4, noise_scale=3.0)
+    scaled = noise.clone()
+    scaled[:, 1:] *= 3.0
+    torch.testing.assert_close(wide, sampler.sample_many(td, 4, noise=scaled).clamp(-1, 1))
+    torch.testing.assert_close(wide[:, 0], own[:, 0])  # candidate 0 is what n = 1 samples either way
+    assert not torch.allclose(wide[:, 1:], own[:, 1:])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        same = sample_candidates(sampler, td, 4, noise_scale=3.0)
+    torch.testing.assert_close(same, same[:, :1].expand_as(same))  # zero noise for every candidate
+    planner = BestOfNPlanner(sampler, _critic(chunk_steps=8), n=4, noise_scale=3.0)
+    torch.manual_seed(5)
+    torch.testing.assert_close(planner.candidates(td)[0], wide)
 
 
 def test_selection_statistics_by_hand(make_model):
