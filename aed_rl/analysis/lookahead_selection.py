@@ -120,10 +120,10 @@ class LookaheadPlanner(SamplerPlanner):
                              "(evaluate sequentially, envs=1)")
         candidates = sample_candidates(self.sampler, tensordict, self.n, self.noise_scale)  # [1, n, H, d_f]
         returns = self.returns(candidates[0])
-        choice = int(returns.argmax())
+        choice = int(returns.argmax())  # the first of equal ones: the policy's own chunk where none is better
         executed = candidates[0, :, : self.steps]  # [n, steps, d_f]
         decision = {"task": getattr(self.env, "task", ""), "returns": returns.tolist(), "choice": choice,
-                    "spread": float(executed.std(0, unbiased=False).mean()) if self.n > 1 else 0.0}
+                    "spread": float(executed.std(0, unbiased=False).mean())}
         if self.critic is not None:
             values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
             scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
