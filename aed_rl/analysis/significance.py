@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 from scipy.stats import binomtest
 
 __all__ = ["EvaluationComparison", "two_proportion_z_test", "mcnemar_exact_p", "compare_evaluations",
-           "compare_runs", "load_episode_records", "format_p", "format_percent"]
+           "compare_runs", "common_episodes", "load_episode_records", "format_p", "format_percent"]
 
 
 def two_proportion_z_test(successes_a: int, episodes_a: int, successes_b: int, episodes_b: int) -> tuple[float, float]:
@@ -125,6 +125,18 @@ def compare_evaluations(records_a: Sequence[Mapping], records_b: Sequence[Mappin
     only_b = sum(b[k] and not a[k] for k in a)
     return EvaluationComparison(successes, episodes, z, p, paired=True, only_a=only_a, only_b=only_b,
                                 p_paired=mcnemar_exact_p(only_a, only_b))
+
+
+def common_episodes(records_a: Sequence[Mapping], records_b: Sequence[Mapping]) -> tuple[list[Mapping], list[Mapping]]:
+    """The records of the episodes both evaluations ran (same ``task``, ``episode`` and ``seed``), each side in
+    its own order: an evaluation of 10 episodes a task paired with the first 10 of one of 20."""
+    def key(record: Mapping) -> tuple:
+        return record["task"], record["episode"], record["seed"]
+
+    shared = {key(r) for r in records_a} & {key(r) for r in records_b}
+    if not shared:
+        raise ValueError("common_episodes: the two evaluations share no episode (task, index and seed)")
+    return [r for r in records_a if key(r) in shared], [r for r in records_b if key(r) in shared]
 
 
 def compare_runs(runs_a: Sequence[Sequence[Mapping]], runs_b: Sequence[Sequence[Mapping]]) -> EvaluationComparison:

@@ -78,3 +78,25 @@ def test_compare_command_reads_two_evaluations(tmp_path, capsys):
     assert "difference a - b: +66.7 points" in out and "2 vs 2 runs, 6 episodes each" in out
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     assert "missing not found: not a finished evaluation" in capsys.readouterr().err
+
+
+def test_common_episodes_pair_a_shorter_evaluation_with_the_first_episodes_of_a_longer_one(tmp_path, capsys):
+    from aed_rl.analysis.significance import common_episodes
+
+    short, long = _records([1, 0, 1]), _records([0, 0, 1, 1, 1, 1])
+    a, b = common_episodes(short, long)
+    assert a == short and b == long[:3]
+    paired = compare_evaluations(a, b)
+    assert paired.paired and (paired.only_a, paired.only_b) == (1, 0)
+    with pytest.raises(ValueError, match="share no episode"):
+        common_episodes(short, _records([1, 0, 1], seed_offset=1))
+    for name, records in (("short", short), ("long", long)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps({"records": records}))
+    assert main(["compare", str(tmp_path / "short"), str(tmp_path / "long")]) == 0
+    assert "not paired" in capsys.readouterr().out
+    assert main(["compare", "--common", str(tmp_path / "short"), str(tmp_path / "long")]) == 0
+    out = capsys.readouterr().out
+    assert "| 66.7 % (2) | 3 |" in out and "| 33.3 % (1) | 3 |" in out and "1 solved by a alone, 0 by b alone" in out
+    assert main(["compare", "--common", f"{tmp_path / 'short'},{tmp_path / 'short'}", str(tmp_path / "long")]) == 2
+    assert "--common pairs evaluation i of a with evaluation i of b: 2 against 1" in capsys.readouterr().err
