@@ -6,8 +6,9 @@ simulator: at each replanning it samples the same ``N`` candidates, saves the si
 (:meth:`~aed_rl.collectors.MetaWorldEnv.save_state`), runs each candidate's executed steps from there without
 rendering, scores it by the env's reward summed over those steps, restores the simulator and executes the
 best. That one-chunk oracle's success rate is what selection among these candidates gains with a perfect
-view of the next chunk; given a critic, every decision also records how the critic ranks the same candidates
-against their true returns (Spearman's rank correlation, and the true return of the critic's pick).
+view of the next chunk. Given critics, every decision also records how each ranks the same candidates against
+their true returns (Spearman's rank correlation, and the true return of its pick). The critics do not act and
+draw no random numbers, so runs with other critics replay the same decisions.
 
 :func:`lookahead_evaluation` runs it on :func:`~aed_rl.collectors.evaluate`'s episodes (sequentially: one
 env, ``envs=1``), so the result is an evaluation directory that ``aed-rl compare`` pairs with any other
@@ -17,11 +18,12 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 
 from aed_rl.collectors.evaluation import EVAL_TASK_SET_SEED, evaluate
 from aed_rl.collectors.registry import make_env
@@ -51,8 +53,8 @@ class LookaheadPlanner(SamplerPlanner):
             scored on.
         action_low, action_high: ``[d_f]``, the policy's bounds of the normalised actions (a chunk in
             ``[-1, 1]`` maps to the env's actions as the policy maps it).
-        critic: optional; its ranking of the same candidates is recorded (not acted on).
-        reduction: how the critic's ensemble values become a score, as :class:`~aed_rl.modules.BestOfNPlanner`'s.
+        critics: named critics whose ranking of the same candidates is recorded (not acted on).
+        reduction: how a critic's ensemble values become a score, as :class:`~aed_rl.modules.BestOfNPlanner`'s.
         noise_scale: the candidates' initial noise scale but candidate 0's
             (:func:`~aed_rl.modules.best_of_n.sample_candidates`).
 
@@ -61,25 +63,27 @@ class LookaheadPlanner(SamplerPlanner):
             and ``load_state``, as :class:`~aed_rl.collectors.MetaWorldEnv` has).
         decisions: one dict per replanning: ``task``, ``returns [n]`` (the candidates' summed rewards),
             ``choice``, ``spread`` (how far apart the candidates' executed actions are: their standard
-            deviation over the candidates, normalised units, averaged over steps and dimensions), and with a
-            critic ``scores [n]``.
+            deviation over the candidates, normalised units, averaged over steps and dimensions), and
+            ``scores``: ``{critic name: [n]}``.
     """
 
     def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int, action_low: torch.Tensor,
-                 action_high: torch.Tensor, critic: ChunkCritic | None = None, reduction: str = "min",
+                 action_high: torch.Tensor, critics: Mapping[str, ChunkCritic] | None = None, reduction: str = "min",
                  noise_scale: float = 1.0) -> None:
         super().__init__(sampler)
         check_positive_int("LookaheadPlanner", "n", n)
         if not 1 <= steps <= sampler.horizon:
             raise ValueError(f"LookaheadPlanner: steps={steps} must lie in [1, horizon={sampler.horizon}]")
-        if critic is not None and (critic.action_dim != sampler.action_dim or critic.chunk_steps != steps):
-            raise ValueError(f"LookaheadPlanner: the critic scores {critic.chunk_steps} actions of "
-                             f"{critic.action_dim} dimensions; the policy executes {steps} of {sampler.action_dim}")
+        critics = dict(critics or {})
+        for name, critic in critics.items():
+            if critic.action_dim != sampler.action_dim or critic.chunk_steps != steps:
+                raise ValueError(f"LookaheadPlanner: critic {name!r} scores {critic.chunk_steps} actions of "
+                                 f"{critic.action_dim} dimensions; the policy executes {steps} of {sampler.action_dim}")
         if reduction not in ENSEMBLE_REDUCTIONS:
             raise ValueError(f"LookaheadPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
         if not noise_scale > 0:
             raise ValueError(f"LookaheadPlanner: noise_scale must be > 0, got {noise_scale!r}")
-        self.n, self.steps, self.critic, self.reduction = n, steps, critic, reduction
+        self.n, self.steps, self.critics, self.reduction = n, steps, nn.ModuleDict(critics), reduction
         self.noise_scale = float(noise_scale)
         self.register_buffer("action_low", action_low.detach().float().clone())
         self.register_buffer("action_high", action_high.detach().float().clone())
@@ -124,10 +128,11 @@ class LookaheadPlanner(SamplerPlanner):
         executed = candidates[0, :, : self.steps]  # [n, steps, d_f]
         decision = {"task": getattr(self.env, "task", ""), "returns": returns.tolist(), "choice": choice,
                     "spread": float(executed.std(0, unbiased=False).mean())}
-        if self.critic is not None:
-            values = self.critic.value(self.critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
-            scores = values.amin(-1) if self.reduction == "min" else values.mean(-1)
-            decision["scores"] = scores.tolist()
+        if self.critics:
+            decision["scores"] = {}
+            for name, critic in self.critics.items():
+                values = critic.value(critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
+                decision["scores"][name] = (values.amin(-1) if self.reduction == "min" else values.mean(-1)).tolist()
         self.decisions.append(decision)
         return candidates[:, choice]
 
@@ -152,57 +157,55 @@ def lookahead_summary(decisions: Sequence[dict]) -> dict:
     - ``changed``: the share where the oracle's choice is not candidate 0 (what ``N = 1`` runs);
     - ``gain``: the best candidate's return minus candidate 0's; ``candidate_range``: best minus worst;
     - ``action_spread``: the decisions' ``spread`` (the candidates' actions apart, in ``[-1, 1]`` units);
-    - with a critic: ``critic_gain``, the true return of the critic's choice minus candidate 0's;
-      ``critic_hits``, the share where the critic chose the oracle's candidate (``1 / n`` by chance);
-      ``rank_correlation``, Spearman's rho of the critic's scores and the returns (over the decisions
-      where neither is constant; ``rank_defined`` counts them).
+    - ``critics``: for each critic, ``gain``, the true return of its choice minus candidate 0's; ``hits``,
+      the share where it chose the oracle's candidate (``1 / n`` by chance); ``rank_correlation``,
+      Spearman's rho of its scores and the returns (over the decisions where neither is constant;
+      ``rank_defined`` counts them).
     """
-    rows = []
-    for d in decisions:
-        returns = d["returns"]
-        row = {"changed": float(d["choice"] != 0), "gain": returns[d["choice"]] - returns[0],
-               "candidate_range": max(returns) - min(returns), "action_spread": d["spread"]}
-        if "scores" in d:
-            pick = max(range(len(d["scores"])), key=d["scores"].__getitem__)
-            row |= {"critic_gain": returns[pick] - returns[0], "critic_hits": float(pick == d["choice"]),
-                    "rank_correlation": _rank_correlation(d["scores"], returns)}
-        rows.append(row)
-    out = {"decisions": len(rows), "candidates": len(decisions[0]["returns"]) if decisions else 0}
-    for key in ("changed", "gain", "candidate_range", "action_spread", "critic_gain", "critic_hits",
-                "rank_correlation"):
-        if rows and key in rows[0]:
-            out[key] = _mean([r[key] for r in rows])
-    if rows and "rank_correlation" in rows[0]:
-        out["rank_defined"] = sum(not math.isnan(r["rank_correlation"]) for r in rows)
+    out = {"decisions": len(decisions), "candidates": len(decisions[0]["returns"]) if decisions else 0}
+    if not decisions:
+        return out
+    out |= {"changed": _mean([float(d["choice"] != 0) for d in decisions]),
+            "gain": _mean([d["returns"][d["choice"]] - d["returns"][0] for d in decisions]),
+            "candidate_range": _mean([max(d["returns"]) - min(d["returns"]) for d in decisions]),
+            "action_spread": _mean([d["spread"] for d in decisions])}
+    critics = {}
+    for name in decisions[0].get("scores", {}):
+        picks = [max(range(len(d["returns"])), key=d["scores"][name].__getitem__) for d in decisions]
+        rho = [_rank_correlation(d["scores"][name], d["returns"]) for d in decisions]
+        critics[name] = {"gain": _mean([d["returns"][k] - d["returns"][0] for d, k in zip(decisions, picks)]),
+                         "hits": _mean([float(k == d["choice"]) for d, k in zip(decisions, picks)]),
+                         "rank_correlation": _mean(rho), "rank_defined": sum(not math.isnan(r) for r in rho)}
+    if critics:
+        out["critics"] = critics
     return out
 
 
 def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, out_dir: str | Path, *, n: int = 16,
-                         noise_scale: float = 1.0, critic: ChunkCritic | None = None, seed: int = 0, task_set_seed: int = EVAL_TASK_SET_SEED,
-                         max_steps: int | None = None, progress: bool = True,
-                         policy_settings: dict | None = None) -> dict:
+                         noise_scale: float = 1.0, critics: Mapping[str, ChunkCritic] | None = None, seed: int = 0,
+                         task_set_seed: int = EVAL_TASK_SET_SEED, max_steps: int | None = None,
+                         progress: bool = True) -> dict:
     """Evaluate ``policy`` (an :class:`~aed_rl.modules.AEDPolicy` or ``ChunkPolicy`` from
-    :func:`~aed_rl.trainers.load_policy`) with a :class:`LookaheadPlanner` of ``n`` candidates (``noise_scale``)
-    over its own
-    planner, on the episodes :func:`~aed_rl.collectors.evaluate` runs for ``seed`` (one env, ``envs=1``).
+    :func:`~aed_rl.trainers.load_policy`) with a :class:`LookaheadPlanner` of ``n`` candidates (``noise_scale``,
+    ``critics``) over its own planner, on the episodes :func:`~aed_rl.collectors.evaluate` runs for ``seed``
+    (one env, ``envs=1``).
 
     Writes the evaluation into ``out_dir`` (which must hold no earlier episodes: the decisions' statistics
     cover one uninterrupted run) and :data:`LOOKAHEAD_NAME` there: :func:`lookahead_summary` of all decisions
     and of each task's. Returns the evaluation's summary with ``"lookahead"`` added.
     """
     planner = LookaheadPlanner(policy.planner, n=n, steps=policy.execute_steps, action_low=policy.action_low,
-                               action_high=policy.action_high, critic=critic, noise_scale=noise_scale)
+                               action_high=policy.action_high, critics=critics, noise_scale=noise_scale)
     policy.planner = planner
 
     def env_factory(task: str, **kwargs):
         planner.env = make_env(task, **kwargs)  # one env at a time in this process (workers=1, envs=1)
         return planner.env
 
+    settings = {"planner": "lookahead", "n": n} | ({"noise_scale": noise_scale} if noise_scale != 1 else {})
     summary = evaluate(policy, list(tasks), episodes_per_task, out_dir=out_dir, seed=seed, task_set_seed=task_set_seed,
                        max_steps=max_steps, workers=1, envs=1, progress=progress, env_factory=env_factory,
-                       env_kwargs={"image_size": policy.image_size},
-                       policy_settings={"planner": "lookahead", "n": n, **({"noise_scale": noise_scale} if noise_scale != 1
-                                                                          else {}), **(policy_settings or {})})
+                       env_kwargs={"image_size": policy.image_size}, policy_settings=settings)
     tasks_seen = list(dict.fromkeys(d["task"] for d in planner.decisions))
     stats = {**lookahead_summary(planner.decisions),
              "tasks": {t: lookahead_summary([d for d in planner.decisions if d["task"] == t]) for t in tasks_seen}}

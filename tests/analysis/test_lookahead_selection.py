@@ -16,15 +16,20 @@ def _planner(policy, **kwargs):
 
 
 def test_the_summary_of_two_hand_made_decisions():
-    decisions = [{"task": "a", "returns": [1.0, 3.0, 2.0], "choice": 1, "spread": 0.25, "scores": [0.1, 0.0, 0.5]},
-                 {"task": "a", "returns": [5.0, 5.0, 5.0], "choice": 0, "spread": 0.75, "scores": [1.0, 2.0, 3.0]}]
+    decisions = [{"task": "a", "returns": [1.0, 3.0, 2.0], "choice": 1, "spread": 0.25,
+                  "scores": {"q": [0.1, 0.0, 0.5], "good": [0.0, 2.0, 1.0]}},
+                 {"task": "a", "returns": [5.0, 5.0, 5.0], "choice": 0, "spread": 0.75,
+                  "scores": {"q": [1.0, 2.0, 3.0], "good": [1.0, 0.0, 0.0]}}]
     s = lookahead_summary(decisions)
-    # the critic picks candidate 2 both times: true gains 2 - 1 and 5 - 5; it never picks the oracle's
-    # ranks of the first scores (2, 1, 3) against the returns' (1, 3, 2): rho = 1 - 6 * 6 / (3 * 8) = -0.5
-    assert s == {"decisions": 2, "candidates": 3, "changed": 0.5, "gain": 1.0, "candidate_range": 1.0,
-                 "action_spread": 0.5, "critic_gain": 0.5, "critic_hits": 0.0, "rank_correlation": pytest.approx(-0.5), "rank_defined": 1}
-    assert lookahead_summary([{k: v for k, v in d.items() if k != "scores"} for d in decisions]).keys() == {
-        "decisions", "candidates", "changed", "gain", "candidate_range", "action_spread"}
+    assert {k: v for k, v in s.items() if k != "critics"} == {
+        "decisions": 2, "candidates": 3, "changed": 0.5, "gain": 1.0, "candidate_range": 1.0, "action_spread": 0.5}
+    # q picks candidate 2 both times: true gains 2 - 1 and 5 - 5; it never picks the oracle's. The ranks of
+    # its first scores (2, 1, 3) against the returns' (1, 3, 2): rho = 1 - 6 * 6 / (3 * 8) = -0.5; the second
+    # decision's returns are all equal, so it has no rank correlation
+    assert s["critics"]["q"] == {"gain": 0.5, "hits": 0.0, "rank_correlation": pytest.approx(-0.5), "rank_defined": 1}
+    assert s["critics"]["good"] == {"gain": 1.0, "hits": 1.0, "rank_correlation": pytest.approx(1.0), "rank_defined": 1}
+    assert "critics" not in lookahead_summary([{k: v for k, v in d.items() if k != "scores"} for d in decisions])
+    assert lookahead_summary([]) == {"decisions": 0, "candidates": 0}
 
 
 def test_bad_input_is_refused_naming_what_is_wrong(runs):
@@ -44,8 +49,8 @@ def test_bad_input_is_refused_naming_what_is_wrong(runs):
         _planner(policy, steps=99)
     critic = ChunkCritic(latent_tokens=2, latent_channels=8, state_dim=7, text_tokens=3, text_dim=16,
                          action_dim=policy.action_dim, chunk_steps=policy.execute_steps + 1, hidden=8)
-    with pytest.raises(ValueError, match="the critic scores"):
-        _planner(policy, critic=critic)
+    with pytest.raises(ValueError, match="critic 'q' scores"):
+        _planner(policy, critics={"q": critic})
 
 
 @pytest.mark.render

@@ -148,14 +148,22 @@ def test_the_lookahead_example_records_how_a_rounds_critic_ranks_the_candidates(
     spec = importlib.util.spec_from_file_location("example_lookahead_selection", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    critic = dense_run[0] / "round-0" / "critic" / "critic.pt"
-    module.main([str(checkpoint), str(tmp_path / "look"), "--critic", str(critic), "--tasks", "reach-v3",
-                 "--episodes", "2", "--n", "3", "--max-steps", "24", "--no-progress"])
+    critics = [f"r{r}={dense_run[0] / f'round-{r}' / 'critic' / 'critic.pt'}" for r in (0, 1)]
+    args = [str(checkpoint), str(tmp_path / "look"), "--tasks", "reach-v3", "--episodes", "2", "--n", "3",
+            "--max-steps", "24", "--no-progress"]
+    module.main([*args, "--critic", critics[0], "--critic", critics[1]])
     assert "by a one-chunk lookahead" in capsys.readouterr().out
     stats = json.loads((tmp_path / "look" / "lookahead.json").read_text())
-    assert stats["decisions"] >= 2 and stats["candidates"] == 3
-    assert 0.0 <= stats["critic_hits"] <= 1.0 and stats["gain"] >= stats["critic_gain"]  # the oracle's is the best
-    assert stats["rank_correlation"] is None or -1.0 <= stats["rank_correlation"] <= 1.0
+    assert stats["decisions"] >= 2 and stats["candidates"] == 3 and set(stats["critics"]) == {"r0", "r1"}
+    for critic in stats["critics"].values():
+        assert 0.0 <= critic["hits"] <= 1.0 and stats["gain"] >= critic["gain"]  # the oracle's pick is the best
+        assert critic["rank_correlation"] is None or -1.0 <= critic["rank_correlation"] <= 1.0
+    # the critics only watch: one of them alone replays the same decisions
+    module.main([*args[:1], str(tmp_path / "alone"), *args[2:], "--critic", critics[1]])
+    alone = json.loads((tmp_path / "alone" / "lookahead.json").read_text())
+    assert alone["critics"]["r1"] == stats["critics"]["r1"] and alone["gain"] == stats["gain"]
+    with pytest.raises(SystemExit):
+        module.main([*args[:1], str(tmp_path / "bad"), *args[2:], "--critic", "no-name"])
 
 
 def test_zero_rounds_is_round_0_alone_the_same_as_a_longer_runs(checkpoint, dense_run, tmp_path):
