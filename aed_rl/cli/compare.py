@@ -15,6 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--common", action="store_true",
                         help="compare on the episodes both sides ran (same task, index and seed), e.g. a shorter "
                              "evaluation against the first episodes of a longer one of the same seed")
+    parser.add_argument("--by-task", action="store_true", help="also a table of each task's successes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,8 +34,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"aed-rl compare: {err}", file=sys.stderr)
         return 2
     print(comparison.markdown((args.a, args.b)), end="")
+    if args.by_task:
+        print(_by_task(runs_a, runs_b), end="")
     try:
         print(f"difference a - b: {seed_bootstrap(runs_a, runs_b).line()}")
     except ValueError as err:  # runs on other episodes: the rates and the z-test above still hold
         print(f"no bootstrap over seeds and episodes: {err}")
     return 0
+
+
+def _by_task(runs_a: list[list[dict]], runs_b: list[list[dict]]) -> str:
+    """Markdown: each task's successes on both sides (pooled over the runs), and where the episodes pair, how
+    many each solved alone."""
+    from aed_rl.analysis.significance import compare_runs
+
+    tasks = list(dict.fromkeys(r["task"] for records in runs_a + runs_b for r in records))
+    lines = ["\n| task | a | b | a alone / b alone |", "|---|---|---|---|"]
+    for task in tasks:
+        mine = [[[r for r in records if r["task"] == task] for records in runs] for runs in (runs_a, runs_b)]
+        if not all(any(side) for side in mine):
+            continue  # a task one side did not run
+        c = compare_runs(*mine)
+        lines.append(f"| {task} | {c.successes[0]}/{c.episodes[0]} | {c.successes[1]}/{c.episodes[1]} | "
+                     + (f"{c.only_a} / {c.only_b} |" if c.paired else "not paired |"))
+    return "\n".join(lines) + "\n"

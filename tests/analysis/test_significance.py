@@ -100,3 +100,17 @@ def test_common_episodes_pair_a_shorter_evaluation_with_the_first_episodes_of_a_
     assert "| 66.7 % (2) | 3 |" in out and "| 33.3 % (1) | 3 |" in out and "1 solved by a alone, 0 by b alone" in out
     assert main(["compare", "--common", f"{tmp_path / 'short'},{tmp_path / 'short'}", str(tmp_path / "long")]) == 2
     assert "--common pairs evaluation i of a with evaluation i of b: 2 against 1" in capsys.readouterr().err
+
+
+def test_the_compare_command_breaks_the_episodes_down_by_task(tmp_path, capsys):
+    def records(task, outcomes):
+        return [dict(r, task=task) for r in _records(outcomes)]
+
+    sides = {"a": records("reach-v3", [1, 1, 0]) + records("push-v3", [0, 0, 1]),
+             "b": records("reach-v3", [1, 0, 0]) + records("push-v3", [1, 1, 1])}
+    for name, recs in sides.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps({"records": recs}))
+    assert main(["compare", "--by-task", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "| reach-v3 | 2/3 | 1/3 | 1 / 0 |" in out and "| push-v3 | 1/3 | 3/3 | 0 / 2 |" in out
