@@ -31,7 +31,7 @@ from aed_rl.files import write_text_atomic
 from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
 from aed_rl.modules import ChunkCritic, FlowMatchingSampler
 from aed_rl.modules._checks import check_positive_int
-from aed_rl.modules.best_of_n import ENSEMBLE_REDUCTIONS, sample_candidates
+from aed_rl.modules.best_of_n import ENSEMBLE_REDUCTIONS, ensemble_score, sample_candidates
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
 __all__ = ["LookaheadPlanner", "LOOKAHEAD_NAME", "lookahead_evaluation", "lookahead_summary"]
@@ -132,7 +132,7 @@ class LookaheadPlanner(SamplerPlanner):
             decision["scores"] = {}
             for name, critic in self.critics.items():
                 values = critic.value(critic.read_observation(tensordict)[:, None], candidates)[0]  # [n, E]
-                decision["scores"][name] = (values.amin(-1) if self.reduction == "min" else values.mean(-1)).tolist()
+                decision["scores"][name] = ensemble_score(values, self.reduction).tolist()
         self.decisions.append(decision)
         return candidates[:, choice]
 

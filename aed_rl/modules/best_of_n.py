@@ -15,11 +15,17 @@ from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
-__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "sample_candidates", "selection_statistics"]
+__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "ensemble_score", "sample_candidates", "selection_statistics"]
 
 #: How the critic's ensemble values of one chunk become its score: the pessimistic minimum (clipped
 #: double-Q) or the mean.
 ENSEMBLE_REDUCTIONS = ("min", "mean")
+
+
+def ensemble_score(values: torch.Tensor, reduction: str = "min") -> torch.Tensor:
+    """``[*B, n]``: the candidates' scores from a critic's ensemble ``values [*B, n, E]`` (one of
+    :data:`ENSEMBLE_REDUCTIONS`)."""
+    return values.amin(-1) if reduction == "min" else values.mean(-1)
 
 
 def sample_candidates(sampler: FlowMatchingSampler, tensordict: TensorDictBase, n: int,
@@ -85,7 +91,7 @@ class BestOfNPlanner(SamplerPlanner):
 
     def score(self, values: torch.Tensor) -> torch.Tensor:
         """``[*B, n]``: the candidates' scores from the critic's ensemble ``values [*B, n, E]``."""
-        return values.amin(-1) if self.reduction == "min" else values.mean(-1)
+        return ensemble_score(values, self.reduction)
 
     def choose(self, scores: torch.Tensor, *, explore: bool = False) -> torch.Tensor:
         """``long [B]``: the candidate each observation executes, from ``scores [B, n]`` (the softmax draw
