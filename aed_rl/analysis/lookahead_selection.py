@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -31,7 +31,7 @@ from aed_rl.files import write_text_atomic
 from aed_rl.keys import ACTION_KEY, FRAME_REQUEST_KEY
 from aed_rl.modules import ChunkCritic, FlowMatchingSampler
 from aed_rl.modules._checks import check_positive_int
-from aed_rl.modules.best_of_n import ENSEMBLE_REDUCTIONS, ensemble_score, sample_candidates
+from aed_rl.modules.best_of_n import check_selection, ensemble_score, sample_candidates
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
 __all__ = ["LookaheadPlanner", "LOOKAHEAD_NAME", "lookahead_evaluation", "lookahead_summary"]
@@ -51,8 +51,8 @@ class LookaheadPlanner(SamplerPlanner):
         n: candidates per replanning (candidate 0 is the chunk ``n = 1`` would run).
         steps: the actions of a chunk that run (the policy's ``execute_steps``): what each candidate is
             scored on.
-        action_low, action_high: ``[d_f]``, the policy's bounds of the normalised actions (a chunk in
-            ``[-1, 1]`` maps to the env's actions as the policy maps it).
+        env_actions: normalised actions ``[..., d_f]`` -> the env's, as the policy maps them (its
+            :meth:`~aed_rl.modules.ChunkPolicy.env_actions`).
         critics: named critics whose ranking of the same candidates is recorded (not acted on).
         reduction: how a critic's ensemble values become a score, as :class:`~aed_rl.modules.BestOfNPlanner`'s.
         noise_scale: the candidates' initial noise scale but candidate 0's
@@ -67,9 +67,9 @@ class LookaheadPlanner(SamplerPlanner):
             ``scores``: ``{critic name: [n]}``.
     """
 
-    def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int, action_low: torch.Tensor,
-                 action_high: torch.Tensor, critics: Mapping[str, ChunkCritic] | None = None, reduction: str = "min",
-                 noise_scale: float = 1.0) -> None:
+    def __init__(self, sampler: FlowMatchingSampler, *, n: int, steps: int,
+                 env_actions: Callable[[torch.Tensor], torch.Tensor], critics: Mapping[str, ChunkCritic] | None = None,
+                 reduction: str = "min", noise_scale: float = 1.0) -> None:
         super().__init__(sampler)
         check_positive_int("LookaheadPlanner", "n", n)
         if not 1 <= steps <= sampler.horizon:
@@ -79,14 +79,10 @@ class LookaheadPlanner(SamplerPlanner):
             if critic.action_dim != sampler.action_dim or critic.chunk_steps != steps:
                 raise ValueError(f"LookaheadPlanner: critic {name!r} scores {critic.chunk_steps} actions of "
                                  f"{critic.action_dim} dimensions; the policy executes {steps} of {sampler.action_dim}")
-        if reduction not in ENSEMBLE_REDUCTIONS:
-            raise ValueError(f"LookaheadPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
-        if not noise_scale > 0:
-            raise ValueError(f"LookaheadPlanner: noise_scale must be > 0, got {noise_scale!r}")
+        check_selection("LookaheadPlanner", reduction, noise_scale)
         self.n, self.steps, self.critics, self.reduction = n, steps, nn.ModuleDict(critics), reduction
         self.noise_scale = float(noise_scale)
-        self.register_buffer("action_low", action_low.detach().float().clone())
-        self.register_buffer("action_high", action_high.detach().float().clone())
+        self.env_actions = env_actions
         self.env = None
         self.decisions: list[dict] = []
 
@@ -100,7 +96,7 @@ class LookaheadPlanner(SamplerPlanner):
         if not (hasattr(env, "save_state") and hasattr(env, "load_state")):
             raise ValueError(f"LookaheadPlanner: {type(env).__name__} cannot save and restore its simulator "
                              "state (save_state/load_state); the lookahead needs it")
-        actions = self.action_low + (chunks[:, : self.steps].float() + 1) / 2 * (self.action_high - self.action_low)
+        actions = self.env_actions(chunks[:, : self.steps].float())
         saved = env.save_state()
         totals = torch.zeros(len(chunks), dtype=torch.float64)
         try:
@@ -194,8 +190,8 @@ def lookahead_evaluation(policy, tasks: Sequence[str], episodes_per_task: int, o
     cover one uninterrupted run) and :data:`LOOKAHEAD_NAME` there: :func:`lookahead_summary` of all decisions
     and of each task's. Returns the evaluation's summary with ``"lookahead"`` added.
     """
-    planner = LookaheadPlanner(policy.planner, n=n, steps=policy.execute_steps, action_low=policy.action_low,
-                               action_high=policy.action_high, critics=critics, noise_scale=noise_scale)
+    planner = LookaheadPlanner(policy.planner, n=n, steps=policy.execute_steps, env_actions=policy.env_actions,
+                               critics=critics, noise_scale=noise_scale)
     policy.planner = planner
 
     def env_factory(task: str, **kwargs):

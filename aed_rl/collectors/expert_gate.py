@@ -83,14 +83,6 @@ class ExpertGate(TensorDictModuleBase):
         self._learner_chunk = self._expert_chunk = self._expert_valid = self._acted = self._idle = None
         self._last_state = self._stalled = None
 
-    def _env_units(self, normalised: torch.Tensor) -> torch.Tensor:
-        low, high = self.learner.action_low.cpu(), self.learner.action_high.cpu()
-        return low + (normalised + 1) / 2 * (high - low)
-
-    def _normalised(self, action: torch.Tensor) -> torch.Tensor:
-        low, high = self.learner.action_low.cpu(), self.learner.action_high.cpu()
-        return (action - low) / (high - low) * 2 - 1
-
     def _fresh(self, batch: int, horizon: int, action_dim: int) -> None:
         self._learner_chunk = torch.zeros(batch, horizon, action_dim)
         self._expert_chunk = torch.zeros(batch, horizon, action_dim)
@@ -131,7 +123,7 @@ class ExpertGate(TensorDictModuleBase):
         expert_valid = torch.zeros(len(rows), horizon, dtype=torch.bool)
         m = min(horizon, label.shape[1])
         expert[:, :m], expert_valid[:, :m] = label[:, :m], valid[:, :m]
-        learner = self._env_units(plan)
+        learner = self.learner.env_actions(plan)
         distance = torch.linalg.vector_norm(learner - expert, dim=-1)  # [n, H]
         covered = expert_valid[:, :n]
         disagreement = (distance[:, :n] * covered).sum(-1) / covered.sum(-1).clamp_min(1)
@@ -149,7 +141,7 @@ class ExpertGate(TensorDictModuleBase):
         # the expert's chunk, its last action repeated past the end of its episode
         last = (expert_valid.sum(-1) - 1).clamp_min(0)
         filled = torch.where(expert_valid[..., None], expert, expert[torch.arange(len(rows)), last][:, None])
-        return torch.where(takeover[:, None, None], self._normalised(filled), plan).to(device)
+        return torch.where(takeover[:, None, None], self.learner.normalised_actions(filled), plan).to(device)
 
     def _stall(self, td: TensorDictBase, rows: torch.Tensor, batch: int) -> torch.Tensor:
         """``bool [n]``: the replanning envs whose state moved less than ``stall_distance`` over each of the

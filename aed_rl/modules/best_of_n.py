@@ -15,7 +15,7 @@ from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
-__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "ensemble_score", "sample_candidates", "selection_statistics"]
+__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "check_selection", "ensemble_score", "sample_candidates", "selection_statistics"]
 
 #: How the critic's ensemble values of one chunk become its score: the pessimistic minimum (clipped
 #: double-Q) or the mean.
@@ -26,6 +26,15 @@ def ensemble_score(values: torch.Tensor, reduction: str = "min") -> torch.Tensor
     """``[*B, n]``: the candidates' scores from a critic's ensemble ``values [*B, n, E]`` (one of
     :data:`ENSEMBLE_REDUCTIONS`)."""
     return values.amin(-1) if reduction == "min" else values.mean(-1)
+
+
+def check_selection(owner: str, reduction: str, noise_scale: float) -> None:
+    """Refuses a ``reduction`` outside :data:`ENSEMBLE_REDUCTIONS` or a ``noise_scale`` that is not above 0,
+    naming ``owner`` (the planner being built)."""
+    if reduction not in ENSEMBLE_REDUCTIONS:
+        raise ValueError(f"{owner}: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
+    if not noise_scale > 0:
+        raise ValueError(f"{owner}: noise_scale must be > 0, got {noise_scale!r}")
 
 
 def sample_candidates(sampler: FlowMatchingSampler, tensordict: TensorDictBase, n: int,
@@ -76,10 +85,7 @@ class BestOfNPlanner(SamplerPlanner):
             raise ValueError(f"BestOfNPlanner: temperature must be >= 0, got {temperature!r}")
         if not margin >= 0:
             raise ValueError(f"BestOfNPlanner: margin must be >= 0, got {margin!r}")
-        if not noise_scale > 0:
-            raise ValueError(f"BestOfNPlanner: noise_scale must be > 0, got {noise_scale!r}")
-        if reduction not in ENSEMBLE_REDUCTIONS:
-            raise ValueError(f"BestOfNPlanner: reduction={reduction!r}; expected one of {ENSEMBLE_REDUCTIONS}")
+        check_selection("BestOfNPlanner", reduction, noise_scale)
         if critic.action_dim != sampler.action_dim or critic.chunk_steps > sampler.horizon:
             raise ValueError(f"BestOfNPlanner: the critic scores {critic.chunk_steps} actions of {critic.action_dim} "
                              f"dimensions, the sampler's chunks are {sampler.horizon} x {sampler.action_dim}")

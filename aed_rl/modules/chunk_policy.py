@@ -175,6 +175,17 @@ class ChunkPolicy(TensorDictModuleBase):
         """Called with this step's normalised actions ``[B, d_f]`` before they are written."""
 
     # -- helpers ------------------------------------------------------------------------------
+    def env_actions(self, normalised: torch.Tensor) -> torch.Tensor:
+        """``[..., d_f]``: actions in the policy's ``[-1, 1]`` as the env takes them (the data's min–max
+        scaling between ``action_low`` and ``action_high`` undone), on ``normalised``'s device."""
+        low, high = self.action_low.to(normalised.device), self.action_high.to(normalised.device)
+        return low + (normalised + 1) / 2 * (high - low)
+
+    def normalised_actions(self, action: torch.Tensor) -> torch.Tensor:
+        """``[..., d_f]``: the inverse of :meth:`env_actions`."""
+        low, high = self.action_low.to(action.device), self.action_high.to(action.device)
+        return (action - low) / (high - low) * 2 - 1
+
     def reads_frame(self, t: torch.Tensor) -> torch.Tensor:
         """``bool``: whether the policy will read the frame of episode step ``t`` (``long``, any shape).
 
@@ -279,7 +290,7 @@ class ChunkPolicy(TensorDictModuleBase):
         self._cursor += 1
         self._t += 1
         self._executed(normalised, tensordict)
-        action = self.action_low + (normalised + 1) / 2 * (self.action_high - self.action_low)
+        action = self.env_actions(normalised)
         shape = tensordict.batch_size
         tensordict.set(self.action_key, action.reshape(*shape, -1).to(tensordict.device or CPU))
         tensordict.set(K.PLAN_STEP_KEY, (self._cursor - 1).reshape(shape))

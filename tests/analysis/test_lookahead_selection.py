@@ -11,8 +11,8 @@ from aed_rl.modules import ChunkCritic
 
 
 def _planner(policy, **kwargs):
-    return LookaheadPlanner(policy.planner, **({"n": 3, "steps": policy.execute_steps, "action_low": policy.action_low,
-                                                "action_high": policy.action_high} | kwargs))
+    return LookaheadPlanner(policy.planner, **({"n": 3, "steps": policy.execute_steps,
+                                                "env_actions": policy.env_actions} | kwargs))
 
 
 def test_the_summary_of_two_hand_made_decisions():

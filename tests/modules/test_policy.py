@@ -153,6 +153,14 @@ def test_unbatched_env_and_precomputed_instruction_embedding():
     assert out["action"].shape == (D_F,) and out[K.PLAN_STEP_KEY].shape == ()
 
 
+def test_env_actions_undo_the_min_max_scaling_and_normalised_actions_invert_it():
+    policy = _make_policy()
+    # LOW = (-2, -1, 0, -1), HIGH = (2, 1, 1, 1): -1 is the low bound, 1 the high one, 0 the middle
+    normalised = torch.tensor([[-1.0, 1.0, 0.0, 0.5]])
+    assert torch.allclose(policy.env_actions(normalised), torch.tensor([[-2.0, 1.0, 0.5, 0.5]]))
+    assert torch.allclose(policy.normalised_actions(policy.env_actions(normalised)), normalised)
+
+
 def test_bad_construction():
     policy = _make_policy()
     with pytest.raises(ValueError, match="tokenizer is required"):
