@@ -29,7 +29,7 @@ _LAZY = {"CheckpointWindows": "checkpoint_windows", "load_checkpoint_windows": "
          "history_reliance": "history_reliance", "input_reliance": "history_reliance", "run_analyses": "report",
          "compare_evaluations": "significance", "compare_runs": "significance", "mcnemar_exact_p": "significance",
          "two_proportion_z_test": "significance", "seed_bootstrap": "bootstrap",
-         "SeedBootstrap": "bootstrap"}
+         "SeedBootstrap": "bootstrap", "seed_pairs": "seed_pairs", "SeedPairs": "seed_pairs"}
 
 
 def __getattr__(name: str):
@@ -51,5 +51,5 @@ __all__ = [
     "history_reliance", "input_reliance", "run_analyses",
     "TaskResult", "summarize", "wilson_interval", "write_results",
     "compare_evaluations", "compare_runs", "mcnemar_exact_p", "two_proportion_z_test",
-    "SeedBootstrap", "seed_bootstrap",
+    "SeedBootstrap", "seed_bootstrap", "SeedPairs", "seed_pairs",
 ]

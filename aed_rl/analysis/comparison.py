@@ -10,11 +10,13 @@ show beside it. Every variant is also tested against the first one that has
 been evaluated, on the seeds both have evaluated (:mod:`aed_rl.analysis.significance`): the
 z-test, and the exact McNemar test where the two ran the same episodes; and there, the difference of
 the means with an interval that resamples the seeds as well as the episodes
-(:mod:`aed_rl.analysis.bootstrap`), which the other two leave out.
+(:mod:`aed_rl.analysis.bootstrap`), which the other two leave out; with two seeds or more, the t interval of
+the per-seed differences, seed s against seed s (:mod:`aed_rl.analysis.seed_pairs`).
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aed_rl.analysis.bootstrap import seed_bootstrap
+from aed_rl.analysis.seed_pairs import seed_pairs
 from aed_rl.analysis.significance import compare_runs, format_p, format_percent
 from aed_rl.collectors.success import TaskResult, summarize
 
@@ -122,9 +125,15 @@ def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome], name: 
             bootstrap = {"difference": b.difference, "ci95": list(b.ci95), "draws": b.draws}
         except ValueError:  # the seeds evaluated other episodes from one another: no joint episode draw
             pass
+    pairs = None
+    if len(seeds) >= 2:
+        sp = seed_pairs(runs, reference_runs)
+        pairs = {"differences": list(sp.differences), "difference": sp.difference, "ci95": list(sp.ci95),
+                 "p": None if math.isnan(sp.p) else sp.p}  # None: every seed differs by the same
     return {"reference": name, "seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
             "p_unpaired": c.p_unpaired, "paired": c.paired, "only_variant": c.only_a, "only_reference": c.only_b,
-            "p_paired": c.p_paired, "bootstrap": bootstrap}
+            "p_paired": c.p_paired, "bootstrap": bootstrap,
+            "seed_pairs": pairs}
 
 
 def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) -> dict:
@@ -190,8 +199,9 @@ def _markdown(results: Mapping) -> str:
         reference = next(iter(tested.values()))["reference"]
         lines += ["", f"## Against {reference} (same seeds; paired: the same episodes)", "",
                   f"| variant | seeds | success vs {reference} | z-test p | solved by it alone / by {reference} alone "
-                  "| exact McNemar p | difference, 95 % CI over seeds and episodes (points) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| exact McNemar p | difference, 95 % CI over seeds and episodes (points) "
+                  "| paired by seed: t 95 % CI (points), p |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, t in tested.items():
             rates = [_percent(s / n) for s, n in zip(t["successes"], t["episodes"])]
             paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
@@ -199,8 +209,11 @@ def _markdown(results: Mapping) -> str:
             b = t.get("bootstrap")  # results.json written before the bootstrap have none
             spread = "-" if b is None else (f"{100 * b['difference']:+.1f} [{100 * b['ci95'][0]:+.1f}, "
                                             f"{100 * b['ci95'][1]:+.1f}]")
+            sp = t.get("seed_pairs")  # one seed, or results.json written before the pairing: none
+            by_seed = "-" if sp is None else (f"{100 * sp['ci95'][0]:+.1f} to {100 * sp['ci95'][1]:+.1f}, "
+                                              f"p = {'-' if sp['p'] is None else format_p(sp['p'])}")
             lines.append(f"| {name} | {', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | "
-                         f"{format_p(t['p_unpaired'])} | {paired} | {spread} |")
+                         f"{format_p(t['p_unpaired'])} | {paired} | {spread} | {by_seed} |")
     lines += ["", "## Runs", "", "| variant | seed | status | steps | train time | eval time | success | run |",
               "|---|---|---|---|---|---|---|---|"]
     for v in variants.values():

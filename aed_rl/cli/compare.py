@@ -1,5 +1,6 @@
-"""Compare two evaluations' success rates: exact McNemar on paired episodes, a two-proportion z-test, and the
-difference with an interval that resamples the evaluations (training seeds) as well as the episodes."""
+"""Compare two evaluations' success rates: exact McNemar on paired episodes, a two-proportion z-test, the
+difference with an interval that resamples the evaluations (training seeds) as well as the episodes, and with
+several seeds a side, the t interval of the per-seed differences (evaluation i of a against evaluation i of b)."""
 from __future__ import annotations
 
 import argparse
@@ -11,7 +12,7 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("a", help="an evaluation directory (with results.json) or its results.json; "
                                   "comma-separated ones are pooled (e.g. one per training seed)")
-    parser.add_argument("b", help="the evaluation(s) to compare with, in the same order")
+    parser.add_argument("b", help="the evaluation(s) to compare with, one per seed in a's order")
     parser.add_argument("--common", action="store_true",
                         help="compare on the episodes both sides ran (same task, index and seed), e.g. a shorter "
                              "evaluation against the first episodes of a longer one of the same seed")
@@ -20,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from aed_rl.analysis.bootstrap import seed_bootstrap
+    from aed_rl.analysis.seed_pairs import seed_pairs
     from aed_rl.analysis.significance import common_episodes, compare_runs, load_episode_records
 
     try:
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"difference a - b: {seed_bootstrap(runs_a, runs_b).line()}")
     except ValueError as err:  # runs on other episodes: the rates and the z-test above still hold
         print(f"no bootstrap over seeds and episodes: {err}")
+    if len(runs_a) == len(runs_b) >= 2:
+        print(f"paired by seed (evaluation i of a with evaluation i of b): {seed_pairs(runs_a, runs_b).line()}")
     return 0
 
 

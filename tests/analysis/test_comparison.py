@@ -1,4 +1,5 @@
 import json
+import math
 
 import pytest
 
@@ -67,9 +68,25 @@ def test_every_variant_is_tested_against_the_first_on_the_seeds_both_evaluated(t
     md = write_comparison({"experiment": "x", "variants": variants}, tmp_path)[1].read_text()
     assert "## Against full (same seeds; paired: the same episodes)" in md
     assert aed["bootstrap"] == {"difference": 1.0, "ci95": [1.0, 1.0], "draws": 10_000}  # no draw can differ
-    assert "| aed | 0 | 100.0 % vs 0.0 % | 5.3e-04 | 6 / 0 | 0.031 | +100.0 [+100.0, +100.0] |" in md
+    assert aed["seed_pairs"] is None  # one seed in common
+    assert "| aed | 0 | 100.0 % vs 0.0 % | 5.3e-04 | 6 / 0 | 0.031 | +100.0 [+100.0, +100.0] | - |" in md
     against = md.split("## Against")[1].split("## Runs")[0]
-    assert "| other | 0 | 100.0 % vs 0.0 % | 5.3e-04 | not paired | - | - |" in against and "| late |" not in against
+    assert "| other | 0 | 100.0 % vs 0.0 % | 5.3e-04 | not paired | - | - | - |" in against and "| late |" not in against
     # a first variant that has not been evaluated yet leaves the reference to the next one
     variants = compare_variants([RunOutcome("todo", 0, "not started"), *outcomes[:2]], ["todo", "full", "aed"])
     assert "vs_reference" not in variants["full"] and variants["aed"]["vs_reference"]["reference"] == "full"
+
+
+def test_two_seeds_in_common_get_the_t_interval_of_their_differences(tmp_path):
+    outcomes = [RunOutcome("full", s, "evaluated", evaluation=_evaluated([False] * 6, seed=s)) for s in (0, 1)]
+    outcomes += [RunOutcome("aed", 0, "evaluated", evaluation=_evaluated([True] * 4 + [False] * 2)),
+                 RunOutcome("aed", 1, "evaluated", evaluation=_evaluated([True] * 6, seed=1))]
+    pairs = compare_variants(outcomes, ["full", "aed"])["aed"]["vs_reference"]["seed_pairs"]
+    # d = 2/3 and 1: mean 5/6, standard error 1/6, so t = 5 with 1 degree of freedom (a Cauchy distribution:
+    # p = 1 - 2 atan(5) / pi), and the half width t(0.975, 1) = 12.706 standard errors
+    assert pairs["differences"] == pytest.approx([2 / 3, 1.0]) and pairs["difference"] == pytest.approx(5 / 6)
+    assert pairs["p"] == pytest.approx(1 - 2 * math.atan(5) / math.pi)
+    assert pairs["ci95"] == pytest.approx([5 / 6 - 12.7062 / 6, 5 / 6 + 12.7062 / 6], abs=1e-4)
+    md = write_comparison({"experiment": "x", "variants": compare_variants(outcomes, ["full", "aed"])},
+                          tmp_path)[1].read_text()
+    assert "| -128.4 to +295.1, p = 0.126 |" in md

@@ -69,6 +69,7 @@ def test_compare_command_reads_two_evaluations(tmp_path, capsys):
         (tmp_path / name / "results.json").write_text(json.dumps({"records": _records(outcomes)}))
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b" / "results.json")]) == 0
     out = capsys.readouterr().out
+    assert "paired by seed" not in out  # one seed a side
     assert "| 66.7 % (4) | 6 |" in out and "4 solved by a alone, 0 by b alone" in out
     assert f"McNemar p = {2 * 0.5 ** 4:.3f}" in out
     # two runs a side (e.g. two training seeds), pooled; run i of a pairs with run i of b
@@ -76,6 +77,9 @@ def test_compare_command_reads_two_evaluations(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "8 solved by a alone, 0 by b alone" in out
     assert "difference a - b: +66.7 points" in out and "2 vs 2 runs, 6 episodes each" in out
+    # both seeds differ by 4 of 6: a point, and no t-test
+    assert ("paired by seed (evaluation i of a with evaluation i of b): +66.7 points, 95 % CI [+66.7, +66.7], "
+            "paired t-test p = nan (2 seeds paired: +66.7, +66.7)") in out
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     assert "missing not found: not a finished evaluation" in capsys.readouterr().err
 
