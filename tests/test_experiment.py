@@ -88,6 +88,21 @@ def test_experiment_runs_end_to_end_and_a_second_invocation_runs_nothing(out, ca
     assert again["variants"]["full"]["mean_success_rate"] == results["variants"]["full"]["mean_success_rate"]
 
 
+@pytest.mark.render
+def test_a_shorter_evaluation_of_a_run_takes_the_episodes_a_longer_one_ran(out, caplog):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
+    ex.run_experiment(spec, out, progress=False)
+    checkpoint = Path(json.loads((out / "tiny_e2e" / "results.json").read_text())
+                      ["variants"]["full"]["runs"][0]["run_dir"]) / "checkpoint.pt"
+    longer, shorter = (ex.EvalSpec(tasks=("reacher-easy",), episodes_per_task=n, max_steps=5) for n in (3, 2))
+    whole = pipeline.evaluate_checkpoint(checkpoint, longer, checkpoint.parent / f"eval-{longer.key()}", progress=False)
+    with caplog.at_level("INFO", logger="aed_rl.collectors.evaluation"):
+        part = pipeline.evaluate_checkpoint(checkpoint, shorter, checkpoint.parent / f"eval-{shorter.key()}",
+                                            progress=False)
+    assert f"2 episodes taken from {checkpoint.parent / f'eval-{longer.key()}'}" in caplog.text
+    assert part["records"] == whole["records"][:2]
+
+
 def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_test(out, tmp_path, capsys):
     spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
     results = ex.run_experiment(spec, out, progress=False)  # the runs of the test above, read back

@@ -8,6 +8,10 @@ episode is seeded on its own (``evaluation_seed``), so a resumed evaluation
 gives the results an uninterrupted one would. A line cut short by a kill
 does not parse and is dropped: its episode simply runs again. The file also
 shows a long evaluation's progress: ``wc -l D/episodes.jsonl``.
+
+For the same reason a sequential evaluation (``envs=1``) of fewer episodes,
+or fewer tasks, than one already logged for the same policy runs nothing new:
+its episodes are the first ones of the longer log (:meth:`EpisodeLog.covered_by`).
 """
 from __future__ import annotations
 
@@ -21,6 +25,14 @@ __all__ = ["EPISODE_LOG_NAME", "EpisodeLog"]
 
 #: The log's file name inside ``evaluate``'s ``out_dir``.
 EPISODE_LOG_NAME = "episodes.jsonl"
+
+
+#: The settings in which one evaluation may differ from another that covers it (:meth:`EpisodeLog.covered_by`).
+_MAY_DIFFER = ("tasks", "episodes_per_task", "video_episodes")
+
+
+def _fixed(settings: Mapping) -> dict:
+    return {k: v for k, v in settings.items() if k not in _MAY_DIFFER}
 
 
 class EpisodeLog:
@@ -54,6 +66,36 @@ class EpisodeLog:
     def held(self) -> int:
         """How many finished episodes the log holds, under whatever settings (0 when there is no log)."""
         return len(self._read()[1])
+
+    def covered_by(self, sources: Sequence[str | Path]) -> tuple[list[dict], float, Path | None]:
+        """``(records, seconds, source)``: this evaluation's episodes as the first log among ``sources`` that
+        covers it ran them (``([], 0.0, None)`` when none does).
+
+        Args:
+            sources: evaluation directories (or their logs) *of the same policy*: the caller vouches for that.
+
+        A log covers this one when both ran sequentially (no ``envs`` in the settings), under the same
+        settings but for at least as many episodes of each task and at least these tasks, and this
+        evaluation records no videos. Each episode is seeded on its own, the env and the policy's noise, so
+        the first ``episodes_per_task`` episodes of each task there are the episodes this evaluation would
+        run. ``seconds`` is the source's wall time in proportion to the env steps taken from it.
+        """
+        ours = self.settings
+        if "envs" in ours or ours.get("video_episodes"):
+            return [], 0.0, None
+        for source in sources:
+            source = Path(source)
+            log = EpisodeLog(source / EPISODE_LOG_NAME if source.is_dir() else source, {})
+            theirs, records, seconds = log._read()
+            if (theirs is None or _fixed(theirs) != _fixed(ours)  # other settings, or batched (envs)
+                    or theirs["episodes_per_task"] < ours["episodes_per_task"]
+                    or not set(ours["tasks"]) <= set(theirs["tasks"])):
+                continue
+            taken = [r for r in records if r["task"] in ours["tasks"] and r["episode"] < ours["episodes_per_task"]]
+            steps = sum(r.get("length") or 0 for r in records)
+            share = sum(r.get("length") or 0 for r in taken) / steps if steps else 0.0
+            return taken, seconds * share, log.path
+        return [], 0.0, None
 
     def _read(self) -> tuple[dict | None, list[dict], float]:
         """``(settings, records, seconds)`` as logged; ``(None, [], 0.0)`` without a whole first line."""

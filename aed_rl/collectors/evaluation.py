@@ -32,6 +32,7 @@ evaluation into one ``out_dir`` is refused while the first runs.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 import warnings
@@ -63,6 +64,8 @@ from aed_rl.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, SUCCESS_KEY
 
 __all__ = ["evaluate", "evaluation_env", "evaluation_seed", "run_episode", "EpisodeRecord", "EVAL_TASK_SET_SEED",
            "FiniteActionCheck", "PolicyMismatch"]
+
+logger = logging.getLogger(__name__)
 
 #: Meta-World variation set used for evaluation (collection uses set 0).
 EVAL_TASK_SET_SEED = 1
@@ -294,6 +297,7 @@ def evaluate(
     policy_settings: Mapping | None = None,
     env_factory: Callable[..., EnvBase] = make_env,
     device: str | torch.device | None = None,
+    reuse: Sequence[str | Path] = (),
 ) -> dict:
     """Roll ``policy`` out on every task and report success with 95 % Wilson intervals.
 
@@ -334,6 +338,11 @@ def evaluate(
             :func:`~aed_rl.collectors.make_env`); its envs must write ``("next", SUCCESS_KEY)``.
         device: where an ``nn.Module`` policy runs (:func:`~aed_rl.devices.resolve_device`), moved there in
             this process or in each worker (send it on the CPU); ``None``: where it is. The envs stay on the CPU.
+        reuse: earlier evaluation directories *of this same policy*. A new evaluation (nothing logged in
+            ``out_dir`` yet) takes its episodes from the first that covers it (a sequential one under the same
+            settings with at least these tasks and episodes:
+            :meth:`~aed_rl.collectors.episode_log.EpisodeLog.covered_by`), logs them as its own and runs
+            only the rest.
 
     Returns:
         :func:`~aed_rl.collectors.success.summarize`'s dict (``tasks``, ``mean_success_rate``,
@@ -383,6 +392,10 @@ def evaluate(
                 raise ValueError(f"{log.path} holds {earlier} episodes of an earlier evaluation: resume it "
                                  "(--resume, resume=True) or evaluate into another out dir (--out)")
         logged, earlier_seconds = log.load() if resume else ([], 0.0)
+        if log is not None and not logged and reuse:
+            logged, earlier_seconds, source = log.covered_by(reuse)
+            if source is not None:
+                logger.info("evaluate: %d episodes taken from %s, which ran them", len(logged), source)
         if envs > 1:  # a task's episodes share batches, so its episodes depend on one another
             logged = _whole_tasks(logged, episodes_per_task)
         if log is not None:

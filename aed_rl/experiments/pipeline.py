@@ -80,7 +80,9 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
     (:func:`~aed_rl.trainers.run_logging.log_evaluation`).
 
     Resumes from the episodes ``out_dir/episodes.jsonl`` logged: ``out_dir`` is the run's, keyed by
-    what it learnt and how it is evaluated, so its episodes are this checkpoint's."""
+    what it learnt and how it is evaluated, so its episodes are this checkpoint's. For the same reason a new
+    evaluation takes the episodes that another evaluation beside the checkpoint (``eval-*``) already ran
+    (``evaluate(reuse=...)``): 20 episodes a task after 50 run nothing."""
     import torch
 
     from aed_rl.collectors import evaluate
@@ -97,7 +99,8 @@ def evaluate_checkpoint(checkpoint: str | Path, spec: EvalSpec, out_dir: str | P
         policy = load_policy(checkpoint, state=state)
         summary = evaluate(policy, list(spec.tasks), spec.episodes_per_task, out_dir=out_dir, seed=spec.seed,
                            max_steps=spec.max_steps, workers=spec.workers, envs=spec.envs, progress=progress,
-                           resume=True, env_kwargs={"image_size": policy.image_size}, device=device)
+                           resume=True, env_kwargs={"image_size": policy.image_size}, device=device,
+                           reuse=sorted(p for p in Path(checkpoint).parent.glob("eval-*") if p != Path(out_dir)))
     finally:
         torch.set_num_threads(threads)
     if fresh:

@@ -249,6 +249,44 @@ class TestEvaluate:
                                                                           for r in whole["records"]]
         assert len(log.read_text().splitlines()) == 1 + 6
 
+    def test_a_shorter_sequential_evaluation_takes_its_episodes_from_a_longer_one(self, tmp_path):
+        # the policy's noise sets each episode's length: the first 3 episodes of a 5-episode evaluation are
+        # exactly those a 3-episode one runs, so the shorter one runs nothing
+        args = dict(policy=_RandomPolicy(), tasks="point_mass-easy", env_kwargs=SMALL, max_steps=30, envs=1,
+                    progress=False)
+        longer = evaluate(**args, episodes_per_task=5, out_dir=tmp_path / "longer", env_factory=_coin_env)
+        fresh = evaluate(**args, episodes_per_task=3, out_dir=tmp_path / "fresh", env_factory=_coin_env)
+        fields = ("task", "episode", "seed", "success", "length")
+        assert len({r["length"] for r in fresh["records"]}) > 1
+        assert [{k: r[k] for k in fields} for r in fresh["records"]] == [{k: r[k] for k in fields}
+                                                                        for r in longer["records"][:3]]
+        built = []
+
+        def counting(task, **kwargs):
+            built.append(task)
+            return _coin_env(task, **kwargs)
+
+        reused = evaluate(**args, episodes_per_task=3, out_dir=tmp_path / "reused", env_factory=counting,
+                          reuse=[tmp_path / "missing", tmp_path / "longer"])
+        assert built == [] and reused["records"] == fresh["records"]
+        # its wall time: the source's, as logged, in proportion to the env steps taken from it
+        logged = max(json.loads(line)["seconds"] for line in
+                     (tmp_path / "longer" / EPISODE_LOG_NAME).read_text().splitlines()[1:])
+        share = logged * sum(r["length"] for r in fresh["records"]) / longer["env_steps"]
+        assert share <= reused["seconds"] < share + 0.5
+        assert len((tmp_path / "reused" / EPISODE_LOG_NAME).read_text().splitlines()) == 1 + 3  # logged as its own
+        # a longer one than the source runs the rest; other settings or a batched source are not taken
+        more = evaluate(**args, episodes_per_task=7, out_dir=tmp_path / "more", env_factory=counting,
+                        reuse=[tmp_path / "longer"])
+        assert built == ["point_mass-easy"] and more["records"][:5] == longer["records"]
+        assert [{k: r[k] for k in fields} for r in more["records"]] == [
+            {k: r[k] for k in fields} for r in evaluate(**args, episodes_per_task=7, env_factory=_coin_env)["records"]]
+        for other in (dict(max_steps=29), dict(envs=2)):
+            built.clear()
+            evaluate(**(args | other), episodes_per_task=2, out_dir=tmp_path / f"other{len(other)}{other}",
+                     env_factory=counting, reuse=[tmp_path / "longer"])
+            assert built, other
+
     def test_a_second_evaluation_into_a_busy_out_dir_is_refused(self, tmp_path):
         from aed_rl.files import DirectoryBusy, exclusive_directory
 
