@@ -210,6 +210,29 @@ def test_eval_resume_finishes_an_interrupted_evaluation_of_the_same_checkpoint_o
     assert "logged under other settings (policy_settings differ)" in capsys.readouterr().err
 
 
+def test_eval_reuse_takes_the_episodes_of_a_longer_evaluation_of_the_same_checkpoint_only(checkpoint, tmp_path,
+                                                                                             caplog):
+    import torch
+
+    args = ["--tasks", "reach-v3", "--max-steps", "3", "--envs", "1", "--no-progress"]
+    assert main(["eval", str(checkpoint), *args, "--episodes", "3", "--out", str(tmp_path / "long")]) == 0
+    whole = json.loads((tmp_path / "long" / "results.json").read_text())["records"]
+    with caplog.at_level("INFO", logger="aed_rl.collectors.evaluation"):
+        assert main(["eval", str(checkpoint), *args, "--episodes", "2", "--out", str(tmp_path / "short"),
+                     "--reuse", str(tmp_path / "long")]) == 0
+    assert f"2 episodes taken from {tmp_path / 'long' / 'episodes.jsonl'}" in caplog.text
+    assert json.loads((tmp_path / "short" / "results.json").read_text())["records"] == whole[:2]
+
+    state = torch.load(checkpoint, weights_only=True)
+    state["step"] += 1  # another checkpoint (the same weights, another hash): its evaluation runs its own episodes
+    torch.save(state, tmp_path / "other.pt")
+    caplog.clear()
+    with caplog.at_level("INFO", logger="aed_rl.collectors.evaluation"):
+        assert main(["eval", str(tmp_path / "other.pt"), *args, "--episodes", "2", "--out", str(tmp_path / "other"),
+                     "--reuse", str(tmp_path / "long")]) == 0
+    assert "taken from" not in caplog.text
+
+
 @pytest.mark.parametrize("flag, value, least", [
     ("--threads", "0", 1), ("--episodes", "0", 1), ("--max-steps", "0", 1), ("--videos", "-1", 0),
     ("--workers", "0", 1), ("--seed", "-1", 0), ("--task-set-seed", "-1", 0), ("--euler-steps", "0", 1),

@@ -33,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="finish the interrupted evaluation in --out (same checkpoint and settings): its "
                              "finished episodes are kept, not rerun; without it, an --out holding episodes is refused")
+    parser.add_argument("--reuse", action="append", default=[], metavar="DIR",
+                        help="an earlier evaluation of this checkpoint (repeatable): a new sequential evaluation "
+                             "(--envs 1) takes the episodes it ran under the same settings (its log names the "
+                             "checkpoint's SHA-256: another checkpoint's are never taken)")
     parser.add_argument("--videos", type=int_at_least(0), default=None,
                         help="videos of the first N episodes of each task (0)")
     parser.add_argument("--seed", type=int_at_least(0), default=None, help="evaluation seed (0)")
@@ -93,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         policy_settings["checkpoint_sha256"] = hashlib.file_digest(f, "sha256").hexdigest()
     summary = evaluate(policy, tasks, cfg.episodes, out_dir=out, seed=cfg.seed, task_set_seed=cfg.task_set_seed,
              max_steps=cfg.max_steps, video_episodes=cfg.videos, workers=cfg.workers, envs=cfg.envs,
-             progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings,
+             progress=not args.no_progress, resume=args.resume, policy_settings=policy_settings, reuse=args.reuse,
              env_kwargs={"image_size": policy.image_size},  # load_policy records it
              device=args.device)
     log_evaluation(args.checkpoint, summary, state)  # to the tracker the run trained with
