@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aed_rl.analysis.significance import format_points
+
 __all__ = ["SeedBootstrap", "seed_bootstrap"]
 
 
@@ -48,8 +50,8 @@ class SeedBootstrap:
         """One line in points, e.g. ``+3.0 points, 95 % CI [-4.5, +10.0] (seeds and episodes resampled: 3 vs 3
         runs, 200 episodes each, 10000 draws)``."""
         low, high = self.ci95
-        return (f"{100 * self.difference:+.1f} points, 95 % CI [{100 * low:+.1f}, {100 * high:+.1f}] (seeds and "
-                f"episodes resampled: {self.runs[0]} vs {self.runs[1]} runs, {self.episodes} episodes each, "
+        return (f"{format_points(self.difference)} points, 95 % CI [{format_points(low)}, {format_points(high)}] "
+                f"(seeds and episodes resampled: {self.runs[0]} vs {self.runs[1]} runs, {self.episodes} episodes each, "
                 f"{self.draws} draws)")
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from aed_rl.analysis.bootstrap import seed_bootstrap
 from aed_rl.analysis.seed_pairs import seed_pairs
-from aed_rl.analysis.significance import compare_runs, format_p, format_percent
+from aed_rl.analysis.significance import compare_runs, format_p, format_percent, format_points
 from aed_rl.collectors.success import TaskResult, summarize
 
 __all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
@@ -207,10 +207,10 @@ def _markdown(results: Mapping) -> str:
             paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
                       else "not paired | -")
             b = t.get("bootstrap")  # results.json written before the bootstrap have none
-            spread = "-" if b is None else (f"{100 * b['difference']:+.1f} [{100 * b['ci95'][0]:+.1f}, "
-                                            f"{100 * b['ci95'][1]:+.1f}]")
+            spread = "-" if b is None else (f"{format_points(b['difference'])} [{format_points(b['ci95'][0])}, "
+                                            f"{format_points(b['ci95'][1])}]")
             sp = t.get("seed_pairs")  # one seed, or results.json written before the pairing: none
-            by_seed = "-" if sp is None else (f"{100 * sp['ci95'][0]:+.1f} to {100 * sp['ci95'][1]:+.1f}, "
+            by_seed = "-" if sp is None else (f"{format_points(sp['ci95'][0])} to {format_points(sp['ci95'][1])}, "
                                               f"p = {'-' if sp['p'] is None else format_p(sp['p'])}")
             lines.append(f"| {name} | {', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | "
                          f"{format_p(t['p_unpaired'])} | {paired} | {spread} | {by_seed} |")

@@ -22,6 +22,8 @@ from fractions import Fraction
 
 from scipy.stats import t as student_t
 
+from aed_rl.analysis.significance import format_points
+
 __all__ = ["SeedPairs", "seed_pairs"]
 
 
@@ -45,9 +47,9 @@ class SeedPairs:
         """One line in points, e.g. ``+3.2 points, 95 % CI [+1.9, +4.5], paired t-test p = 0.009 (3 seeds
         paired: +3.6, +3.4, +2.6)``."""
         low, high = self.ci95
-        each = ", ".join(f"{100 * d:+.1f}" for d in self.differences)
-        return (f"{100 * self.difference:+.1f} points, 95 % CI [{100 * low:+.1f}, {100 * high:+.1f}], paired t-test "
-                f"p = {self.p:.2g} ({len(self.differences)} seeds paired: {each})")
+        each = ", ".join(map(format_points, self.differences))
+        return (f"{format_points(self.difference)} points, 95 % CI [{format_points(low)}, {format_points(high)}], "
+                f"paired t-test p = {self.p:.2g} ({len(self.differences)} seeds paired: {each})")
 
 
 def _rate(records: Sequence[Mapping], side: str, i: int) -> Fraction:
