@@ -94,8 +94,14 @@ class EvaluationComparison:
 def format_percent(rate: float, digits: int = 1) -> str:
     """``rate`` in per cent, rounded half up: 251 / 400 is "62.8 %" whether it comes as ``0.6275`` or as a
     mean of per-task rates that sums to ``0.62749999...`` (binary floats otherwise round the two apart)."""
-    exact = Decimal(repr(float(round(100 * rate, 9))))  # float: a numpy scalar's repr names its type
-    return f"{exact.quantize(Decimal(1).scaleb(-digits), rounding=ROUND_HALF_UP)} %"
+    return f"{_half_up(100 * rate, digits)} %"
+
+
+def _half_up(value: float, digits: int) -> Decimal:
+    """``value`` to ``digits`` decimals, halves away from zero, read from its shortest repr (so that 62.75 and
+    62.749999999 round alike)."""
+    exact = Decimal(repr(float(round(value, 9))))  # float: a numpy scalar's repr names its type
+    return exact.quantize(Decimal(1).scaleb(-digits), rounding=ROUND_HALF_UP)
 
 
 def format_points(difference: float) -> str:
@@ -106,7 +112,7 @@ def format_points(difference: float) -> str:
         >>> format_points(-0.0275), format_points(0.1 - 0.0725), format_points(0.0)
         ('-2.8', '+2.8', '+0.0')
     """
-    exact = Decimal(repr(float(round(100 * difference, 9)))).quantize(Decimal("0.1"), rounding=ROUND_HALF_UP)
+    exact = _half_up(100 * difference, 1)
     return f"{exact if exact else Decimal('0.0'):+}"
 
 

@@ -15,7 +15,8 @@ from aed_rl.modules.chunk_critic import ChunkCritic
 from aed_rl.modules.sampler import FlowMatchingSampler, deterministic_sampling
 from aed_rl.modules.sampler_planner import SamplerPlanner
 
-__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "check_selection", "ensemble_score", "sample_candidates", "selection_statistics"]
+__all__ = ["BestOfNPlanner", "ENSEMBLE_REDUCTIONS", "check_selection", "ensemble_score", "sample_candidates",
+           "selection_statistics"]
 
 #: How the critic's ensemble values of one chunk become its score: the pessimistic minimum (clipped
 #: double-Q) or the mean.
