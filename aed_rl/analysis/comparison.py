@@ -127,9 +127,12 @@ def _against(runs: Sequence[RunOutcome], reference: Sequence[RunOutcome], name: 
             pass
     pairs = None
     if len(seeds) >= 2:
-        sp = seed_pairs(runs, reference_runs)
-        pairs = {"differences": list(sp.differences), "difference": sp.difference, "ci95": list(sp.ci95),
-                 "p": None if math.isnan(sp.p) else sp.p}  # None: every seed differs by the same
+        try:
+            sp = seed_pairs(runs, reference_runs)
+            pairs = {"differences": list(sp.differences), "difference": sp.difference, "ci95": list(sp.ci95),
+                     "p": None if math.isnan(sp.p) else sp.p}  # None: every seed differs by the same
+        except ValueError:  # a seed's two runs ran other tasks: their rates do not pair
+            pass
     return {"reference": name, "seeds": seeds, "successes": list(c.successes), "episodes": list(c.episodes), "z": c.z,
             "p_unpaired": c.p_unpaired, "paired": c.paired, "only_variant": c.only_a, "only_reference": c.only_b,
             "p_paired": c.p_paired, "bootstrap": bootstrap,

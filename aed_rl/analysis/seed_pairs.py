@@ -53,7 +53,8 @@ class SeedPairs:
 
 
 def _rate(records: Sequence[Mapping], side: str, i: int) -> Fraction:
-    """Exact, so that equal differences are equal (their spread then exactly 0)."""
+    """Exact, so that equal differences are equal and their spread exactly 0 (in floats, the mean of three
+    equal differences can miss them by 1e-17, which would make a t-test p of 1e-32)."""
     if not records:
         raise ValueError(f"seed_pairs: run {i} of variant {side} has no episode records")
     try:
@@ -70,7 +71,8 @@ def seed_pairs(runs_a: Sequence[Sequence[Mapping]], runs_b: Sequence[Sequence[Ma
             (``success``); at least two seeds.
 
     Raises:
-        ValueError: fewer than two seeds, other numbers of runs on the two sides, or a run without records.
+        ValueError: fewer than two seeds, other numbers of runs on the two sides, a run without records, or
+            a pair of runs on other tasks.
 
     Examples:
         >>> def run(solved, of=10):
@@ -84,12 +86,19 @@ def seed_pairs(runs_a: Sequence[Sequence[Mapping]], runs_b: Sequence[Sequence[Ma
                          f"{len(runs_b)}")
     if len(runs_a) < 2:
         raise ValueError(f"seed_pairs: a t interval needs at least 2 paired seeds, got {len(runs_a)}")
-    differences = tuple(float(_rate(a, "a", i) - _rate(b, "b", i)) for i, (a, b) in enumerate(zip(runs_a, runs_b)))
-    n = len(differences)
-    mean = sum(differences) / n
-    sd = math.sqrt(sum((d - mean) ** 2 for d in differences) / (n - 1))
-    if sd == 0:
+    exact = [_rate(a, "a", i) - _rate(b, "b", i) for i, (a, b) in enumerate(zip(runs_a, runs_b))]
+    for i, (a, b) in enumerate(zip(runs_a, runs_b)):
+        tasks_a, tasks_b = ({r.get("task") for r in run} for run in (a, b))
+        if tasks_a != tasks_b:
+            raise ValueError(f"seed_pairs: run {i} of a ran tasks {sorted(map(str, tasks_a))} and run {i} of b "
+                             f"{sorted(map(str, tasks_b))}: their rates do not pair")
+    n = len(exact)
+    mean = sum(exact) / n
+    variance = sum((d - mean) ** 2 for d in exact) / (n - 1)  # in fractions: exactly 0 when every d_s is equal
+    differences, mean = tuple(map(float, exact)), float(mean)
+    if variance == 0:
         return SeedPairs(differences, mean, (mean, mean), math.nan)
-    half = student_t.ppf(0.975, n - 1) * sd / math.sqrt(n)
-    p = 2 * student_t.sf(abs(mean) / (sd / math.sqrt(n)), n - 1)
+    se = math.sqrt(variance) / math.sqrt(n)
+    half = float(student_t.ppf(0.975, n - 1)) * se
+    p = 2 * student_t.sf(abs(mean) / se, n - 1)
     return SeedPairs(differences, mean, (mean - half, mean + half), float(p))

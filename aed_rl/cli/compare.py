@@ -43,7 +43,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:  # runs on other episodes: the rates and the z-test above still hold
         print(f"no bootstrap over seeds and episodes: {err}")
     if len(runs_a) == len(runs_b) >= 2:
-        print(f"paired by seed (evaluation i of a with evaluation i of b): {seed_pairs(runs_a, runs_b).line()}")
+        try:
+            print(f"paired by seed (evaluation i of a with evaluation i of b): {seed_pairs(runs_a, runs_b).line()}")
+        except ValueError as err:
+            print(f"not paired by seed: {err}")
     return 0
 
 

@@ -9,9 +9,9 @@ gives the results an uninterrupted one would. A line cut short by a kill
 does not parse and is dropped: its episode simply runs again. The file also
 shows a long evaluation's progress: ``wc -l D/episodes.jsonl``.
 
-For the same reason a sequential evaluation (``envs=1``) of fewer episodes,
-or fewer tasks, than one already logged for the same policy runs nothing new:
-its episodes are the first ones of the longer log (:meth:`EpisodeLog.covered_by`).
+For the same reason a sequential evaluation (``envs=1``) runs none of the
+episodes that another one of the same policy, under the same settings, already
+logged: episode ``e`` of a task is the same in both (:meth:`EpisodeLog.covered_by`).
 """
 from __future__ import annotations
 
@@ -68,52 +68,58 @@ class EpisodeLog:
         return len(self._read()[1])
 
     def covered_by(self, sources: Sequence[str | Path]) -> tuple[list[dict], float, Path | None]:
-        """``(records, seconds, source)``: this evaluation's episodes as the first log among ``sources`` that
-        covers it ran them (``([], 0.0, None)`` when none does).
+        """``(records, seconds, source)``: the episodes of this evaluation that one of ``sources`` already ran,
+        from the log among them that holds the most (``([], 0.0, None)`` when none holds any).
 
         Args:
             sources: evaluation directories (or their logs) *of the same policy*: the caller vouches for that.
 
-        A log covers this one when both ran sequentially (no ``envs`` in the settings), under the same
-        settings but for at least as many episodes of each task and at least these tasks, and this
-        evaluation records no videos. Each episode is seeded on its own, the env and the policy's noise, so
-        the first ``episodes_per_task`` episodes of each task there are the episodes this evaluation would
-        run. ``seconds`` is the source's wall time in proportion to the env steps taken from it.
+        A log may give its episodes when both evaluations ran sequentially (no ``envs`` in the settings) under
+        the same settings but for the tasks, the episodes per task and the videos, and this one records no
+        videos. Each episode is seeded on its own, the env and the policy's noise, so episode ``e`` of a task
+        there is the episode ``e`` this evaluation would run: a log of more episodes or tasks gives all of
+        them, a shorter or unfinished one the first few (the caller runs the rest). The records are taken
+        without their videos. ``seconds`` is the source's wall time in proportion to the env steps taken.
         """
         ours = self.settings
         if "envs" in ours or ours.get("video_episodes"):
             return [], 0.0, None
+        best: tuple[list[dict], float, Path | None] = ([], 0.0, None)
         for source in sources:
             source = Path(source)
             log = EpisodeLog(source / EPISODE_LOG_NAME if source.is_dir() else source, {})
             theirs, records, seconds = log._read()
-            if (theirs is None or _fixed(theirs) != _fixed(ours)  # other settings, or batched (envs)
-                    or theirs["episodes_per_task"] < ours["episodes_per_task"]
-                    or not set(ours["tasks"]) <= set(theirs["tasks"])):
+            if theirs is None or _fixed(theirs) != _fixed(ours):  # other settings, or batched (envs)
                 continue
-            taken = [r for r in records if r["task"] in ours["tasks"] and r["episode"] < ours["episodes_per_task"]]
-            steps = sum(r.get("length") or 0 for r in records)
-            share = sum(r.get("length") or 0 for r in taken) / steps if steps else 0.0
-            return taken, seconds * share, log.path
-        return [], 0.0, None
+            taken = list({(r["task"], r["episode"]): dict(r, video=None) for r in records
+                          if r["task"] in ours["tasks"] and r["episode"] < ours["episodes_per_task"]}.values())
+            if len(taken) > len(best[0]):
+                steps = sum(r.get("length") or 0 for r in records)
+                share = sum(r.get("length") or 0 for r in taken) / steps if steps else 0.0
+                best = taken, seconds * share, log.path
+        return best
 
     def _read(self) -> tuple[dict | None, list[dict], float]:
-        """``(settings, records, seconds)`` as logged; ``(None, [], 0.0)`` without a whole first line."""
-        lines = self.path.read_text().splitlines() if self.path.exists() else []
+        """``(settings, records, seconds)`` as logged; ``(None, [], 0.0)`` without a whole first line. A line
+        that is not a whole entry (cut short by a kill, or corrupt) is skipped."""
+        lines = self.path.read_text(errors="replace").splitlines() if self.path.exists() else []
         try:
             logged = json.loads(lines[0])["settings"] if lines else None
         except (json.JSONDecodeError, KeyError, TypeError):
             logged = None
-        if logged is None:  # no log, or cut short before its first line was whole
+        if not isinstance(logged, dict):  # no log, or cut short before its first line was whole
             return None, [], 0.0
         records, seconds = [], 0.0
         for line in lines[1:]:
             try:
                 entry = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # the last line, written when the evaluation was killed
-            records.append(entry["record"])
-            seconds = max(seconds, entry["seconds"])
+                record, at = entry["record"], float(entry["seconds"])
+            except (KeyError, TypeError, ValueError):  # JSONDecodeError is a ValueError
+                continue  # the last line, cut short when the evaluation was killed
+            if not isinstance(record, dict) or not {"task", "episode", "success"} <= record.keys():
+                continue  # corrupt
+            records.append(record)
+            seconds = max(seconds, at)
         return logged, records, seconds
 
     def start(self, records: Sequence[dict] = (), seconds: float = 0.0) -> None:

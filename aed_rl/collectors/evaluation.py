@@ -339,8 +339,8 @@ def evaluate(
         device: where an ``nn.Module`` policy runs (:func:`~aed_rl.devices.resolve_device`), moved there in
             this process or in each worker (send it on the CPU); ``None``: where it is. The envs stay on the CPU.
         reuse: earlier evaluation directories *of this same policy*. A new evaluation (nothing logged in
-            ``out_dir`` yet) takes its episodes from the first that covers it (a sequential one under the same
-            settings with at least these tasks and episodes:
+            ``out_dir`` yet) takes those of its episodes that one of them ran (a sequential one under the same
+            settings but for the tasks, episodes and videos; the one that holds the most:
             :meth:`~aed_rl.collectors.episode_log.EpisodeLog.covered_by`), logs them as its own and runs
             only the rest.
 

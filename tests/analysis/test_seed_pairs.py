@@ -28,6 +28,9 @@ def test_three_seeds_by_hand():
 def test_the_same_difference_on_every_seed_is_a_point():
     pairs = seed_pairs([_run(8), _run(12)], [_run(6), _run(10)])
     assert pairs.difference == pytest.approx(0.1) and pairs.ci95 == pytest.approx((0.1, 0.1)) and math.isnan(pairs.p)
+    # in floats the mean of three differences of 0.1 is 0.10000000000000002, their sd 1e-17, and p 1e-32
+    pairs = seed_pairs([_run(7, 10), _run(8, 10), _run(9, 10)], [_run(6, 10), _run(7, 10), _run(8, 10)])
+    assert pairs.ci95[0] == pairs.ci95[1] and math.isnan(pairs.p)
 
 
 def test_seeds_that_lift_both_variants_are_no_spread_once_paired():
@@ -47,5 +50,7 @@ def test_bad_input_is_refused_by_name():
         seed_pairs([_run(1)], [_run(2)])
     with pytest.raises(ValueError, match="run 1 of variant b has no episode records"):
         seed_pairs([_run(1), _run(2)], [_run(1), []])
+    with pytest.raises(ValueError, match=r"run 1 of a ran tasks \['reach-v3'\] and run 1 of b \['push-v3'\]"):
+        seed_pairs([_run(1), _run(2)], [_run(1), _run(2, task="push-v3")])
     with pytest.raises(ValueError, match="lacks 'success'"):
         seed_pairs([_run(1), [{"task": "reach-v3"}]], [_run(1), _run(2)])
