@@ -1,5 +1,6 @@
 """aed-rl experiment: a tiny experiment over a real dm_control collection, end to end, and the shipped files."""
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -123,6 +124,15 @@ def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_
         assert rebuilt["variants"][name]["mean_success_rate"] == variant["mean_success_rate"]
     a, b = (next(p.glob("eval-*")) for p in exported)
     assert main(["compare", str(a), str(b)]) == 0  # the paired test from the exported logs alone
+    # exported again: into itself, nothing to do; from runs whose checkpoints (and records) are gone, the
+    # records already exported stay
+    assert main(["experiment", str(out / "tiny_e2e.toml"), "--out", str(dest), "--export", str(dest)]) == 0
+    bare = tmp_path / "bare"
+    shutil.copytree(dest / "runs", bare / "runs")
+    for record in bare.glob("runs/*/training.json"):
+        record.unlink()
+    assert main(["experiment", str(out / "tiny_e2e.toml"), "--out", str(bare), "--export", str(dest)]) == 0
+    assert all(json.loads(p.joinpath("training.json").read_text())["step"] == 2 for p in exported)
 
 
 @pytest.mark.render
@@ -280,6 +290,27 @@ def test_an_interrupted_dataset_is_redone_but_a_running_collection_is_left_alone
         assert (path / "steps" / "partial.memmap").exists()
     assert ex.collect_dataset(spec, tmp_path, progress=False) == path  # interrupted: redone
     assert not (path / "steps" / "partial.memmap").exists() and (path / "manifest.json").exists()
+
+
+def test_a_collection_finished_between_the_check_and_the_lock_is_kept(tmp_path, monkeypatch):
+    import contextlib
+
+    from aed_rl.files import exclusive_directory
+
+    spec = ex.DatasetSpec(tasks=("reacher-easy",), episodes_per_task=1, image_size=16, max_steps=200)
+    path = tmp_path / f"data-{spec.key()}"
+    (path / "cache").mkdir(parents=True)
+    (path / "cache" / "vae").write_bytes(b"trained")
+
+    @contextlib.contextmanager
+    def finished_meanwhile(directory, what):  # the other collection writes its manifest, then lets go
+        (path / "manifest.json").write_text("{}")
+        with exclusive_directory(directory, what):
+            yield directory
+
+    monkeypatch.setattr(pipeline, "exclusive_directory", finished_meanwhile)
+    assert ex.collect_dataset(spec, tmp_path, progress=False) == path
+    assert (path / "cache" / "vae").read_bytes() == b"trained" and (path / "manifest.json").read_text() == "{}"
 
 
 def test_an_experiment_names_its_base_config_by_relative_path_absolute_path_or_shipped_name(tmp_path):

@@ -33,19 +33,25 @@ KEPT = ("run.json", "config.toml", "eval-*/episodes.jsonl", "eval-*/results.json
 
 def export_runs(spec: ExperimentSpec, out: str | Path, dest: str | Path, *, overrides: Sequence[str] = ()) -> list[Path]:
     """Copy the evaluated runs of ``spec`` under ``out`` (with ``overrides``, as they ran) to ``dest/runs/``;
-    returns the run directories written. A run not evaluated yet is skipped."""
+    returns the run directories written. A run not evaluated yet is skipped, and so is one whose directory is
+    already the destination (``dest`` = ``out``)."""
     written = []
     for run in plan_runs(spec, Path(out), overrides=overrides, progress=False):
         if run.cfg is None or not run.eval_dir.joinpath("results.json").exists():
             continue
         source = Path(run.cfg.run_dir)
         target = Path(dest) / "runs" / source.name
+        if target.resolve() == source.resolve():  # exported into where it ran: already there
+            continue
         for pattern in KEPT:
             for path in sorted(source.glob(pattern)):
                 copy = target / path.relative_to(source)
                 copy.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(path, copy)
-        step, seconds = checkpoint_step(source / CHECKPOINT_NAME)
-        write_text_atomic(target / TRAINING_NAME, json.dumps({"step": step, "train_seconds": seconds}, indent=1))
+        # where the checkpoint was deleted (and no export record is beside it) the step is unknown: an
+        # earlier export's record stays
+        if (source / CHECKPOINT_NAME).exists() or (source / TRAINING_NAME).exists():
+            step, seconds = checkpoint_step(source / CHECKPOINT_NAME)
+            write_text_atomic(target / TRAINING_NAME, json.dumps({"step": step, "train_seconds": seconds}, indent=1))
         written.append(target)
     return written

@@ -29,6 +29,9 @@ def collect_dataset(spec: DatasetSpec, root: str | Path, *, progress: bool = Tru
         return path
     if path.exists():  # an interrupted collection (the writer refuses it), unless one is still running there
         with exclusive_directory(path, "aed-rl collect"):
+            if (path / MANIFEST_NAME).exists():  # finished by another process between the check and the lock
+                log.info("dataset %s exists: reused", path)
+                return path
             for entry in path.iterdir():
                 if entry.name != LOCK_NAME:
                     shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
