@@ -104,6 +104,23 @@ def test_a_shorter_evaluation_of_a_run_takes_the_episodes_a_longer_one_ran(out, 
     assert part["records"] == whole["records"][:2]
 
 
+@pytest.mark.render
+def test_another_seed_runs_alone_and_the_report_keeps_the_files_seeds(out, calls):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
+    ex.run_experiment(spec, out, progress=False)  # seed 0, the file's
+    trained, evaluated = len(calls["train"]), calls["evaluate"]
+    assert main(["experiment", str(out / "tiny_e2e.toml"), "--out", str(out), "--seeds", "1", "--only", "full",
+                 "--no-progress"]) == 0
+    assert (len(calls["train"]) - trained, calls["evaluate"] - evaluated) == (1, 1)  # full's seed 1 alone
+    saved = json.loads((out / "tiny_e2e" / "results.json").read_text())
+    assert [(r["seed"], r["status"]) for r in saved["variants"]["full"]["runs"]] == [(0, "evaluated"), (1, "evaluated")]
+    assert [(r["seed"], r["status"]) for r in saved["variants"]["-MT"]["runs"]] == [(0, "evaluated"),
+                                                                                   (1, "not started")]
+    assert saved["settings"]["seeds"] == "0, 1"
+    with pytest.raises(ex.ExperimentError, match=r"seeds \[5\] are not among its seeds \[0\]"):
+        ex.run_experiment(spec, out, seeds=[5], progress=False)
+
+
 def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_test(out, tmp_path, capsys):
     spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
     results = ex.run_experiment(spec, out, progress=False)  # the runs of the test above, read back

@@ -44,8 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", action="append", default=[], metavar="VARIANT",
                         help="train/evaluate only this variant (repeatable; write --only=-MT for names that "
                              "start with '-'); the report still covers every variant")
-    parser.add_argument("--seeds", type=_seed_list, default=None, help="seeds instead of the file's, e.g. 0,1")
-    parser.add_argument("--steps", type=int, default=None, help="optimiser steps per run (= optim.steps=N)")
+    parser.add_argument("--seeds", type=_seed_list, default=None,
+                        help="train/evaluate only these seeds, e.g. 0,1 (the file's or others); the report covers "
+                             "the file's seeds and these")
+    parser.add_argument("--steps", type=int_at_least(1), default=None,
+                        help="optimiser steps per run (= optim.steps=N)")
     parser.add_argument("--report", action="store_true", help="aggregate what has finished; run nothing")
     parser.add_argument("--export", metavar="DEST", default=None,
                         help="run nothing; copy what the report reads of every evaluated run (settings, per-episode "
@@ -102,15 +105,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         spec = load_experiment(args.name)
         launcher = None if args.report or args.export else _launcher(args, spec.name)  # refused before anything runs
-        if args.seeds:
-            spec = dataclasses.replace(spec, seeds=args.seeds)
+        if args.seeds:  # the report keeps the file's seeds: one seed's run does not replace their table
+            spec = dataclasses.replace(spec, seeds=tuple(dict.fromkeys((*spec.seeds, *args.seeds))))
         overrides = [*args.overrides, *([f"optim.steps={args.steps}"] if args.steps else [])]
         if args.export:
             for path in export_runs(spec, args.out, args.export, overrides=overrides):
                 print(path)
             return 0
-        results = run_experiment(spec, args.out, only=args.only, overrides=overrides, report_only=args.report,
-                                 progress=not args.no_progress, launcher=launcher, device=args.device)
+        results = run_experiment(spec, args.out, only=args.only, seeds=args.seeds or (), overrides=overrides,
+                                 report_only=args.report, progress=not args.no_progress, launcher=launcher,
+                                 device=args.device)
     except ExperimentError as err:
         print(f"aed-rl experiment: {err}", file=sys.stderr)
         return 2

@@ -219,7 +219,7 @@ def report_dir(spec: ExperimentSpec, out: str | Path, overrides: Sequence[str] =
 
 
 def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, only: Sequence[str] = (),
-                   overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True,
+                   seeds: Sequence[int] = (), overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True,
                    launcher: LocalLauncher | SubmititLauncher | None = None, device: str | None = None) -> dict:
     """Train, evaluate and compare every run of ``spec`` that is not done yet; returns the results dict.
 
@@ -229,6 +229,7 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
 
     Keyword Args:
         only: train and evaluate only these variants (the report still covers all of them).
+        seeds: train and evaluate only these of ``spec.seeds`` (the report still covers all of them).
         overrides: ``key=value`` overrides of every run, applied last (``optim.steps=500``,
             ``data.episodes_per_task=2``, ``eval.episodes_per_task=2``).
         report_only: run nothing; aggregate what has finished.
@@ -250,12 +251,15 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
     if unknown:
         raise ExperimentError(f"experiment {spec.name!r}: unknown variant(s) {unknown}; "
                               f"variants: {list(spec.variants)}")
+    if not set(seeds) <= set(spec.seeds):
+        raise ExperimentError(f"experiment {spec.name!r}: seeds {sorted(set(seeds) - set(spec.seeds))} are not "
+                              f"among its seeds {list(spec.seeds)}")
     runs = plan_runs(spec, out, overrides=overrides, progress=progress)
     if device is not None:
         runs = [r if r.cfg is None else dataclasses.replace(
             r, cfg=r.cfg.replace(device=device), finetune_overrides=(*r.finetune_overrides, f"device={device}"))
             for r in runs]
-    todo = [r for r in runs if not only or r.variant in only]
+    todo = [r for r in runs if (not only or r.variant in only) and (not seeds or r.seed in seeds)]
     failures = {}
     if not report_only:
         invalid = [f"{r.variant} (seed {r.seed}): {r.error}" for r in todo if r.error]
