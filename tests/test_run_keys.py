@@ -35,3 +35,26 @@ def test_the_run_keys_of_experiment_variants_are_unchanged(tmp_path, experiment,
     runs = plan_runs(load_experiment(CONFIGS / "experiments" / f"{experiment}.toml"), tmp_path, progress=False)
     (run,) = [r for r in runs if r.variant == variant and r.seed == 0]
     assert Path(run.cfg.run_dir).name == VARIANT_KEYS[experiment, variant]
+
+
+def test_a_command_line_profile_is_a_base_the_variants_still_vary(tmp_path):
+    # the reference profile sets the dictionary's encoding and the interval sampler, which design_ablations'
+    # variants vary: after the variants' overrides it made four of them one run; before them, each differs
+    runs = plan_runs(load_experiment("design_ablations"), tmp_path, overrides=["profile=reference"], progress=False)
+    by_variant = {r.variant: r for r in runs if r.seed == 0}
+    assert len({r.cfg.run_dir for r in by_variant.values()}) == len(by_variant)
+    assert by_variant["MLP"].cfg.model["action_encoding"] == "mlp"
+    assert by_variant["Full"].cfg.model["action_encoding"] == "tokens_projected"
+    # data_scale's variants set nothing of the profile: the keys its runs have under either order
+    keys = {r.variant: Path(r.cfg.run_dir).name for r in plan_runs(load_experiment("data_scale"), tmp_path,
+                                                                     overrides=["profile=reference"], progress=False)
+            if r.seed == 0}
+    assert keys["Full, 10 demos"] == "0d621072a36ae39f" and keys["-MT-VC-AED, 10 demos"] == "fb4e4020656314fa"
+
+
+def test_variants_that_are_one_run_are_refused(tmp_path):
+    from aed_rl.experiments import ExperimentError
+
+    with pytest.raises(ExperimentError, match=r"variants 'Full' and '-MT' are one run .* under the overrides "
+                                              r"\['ablation=-MT'\]"):
+        plan_runs(load_experiment("ablation"), tmp_path, overrides=["ablation=-MT"], progress=False)

@@ -80,7 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     slurm.add_argument("--slurm-gpus", type=int_at_least(0), default=None, metavar="N",
                        help="GPUs per job (default 0; with one, training runs on it)")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="overrides of every run: training config keys, data.* and eval.*")
+                        help="overrides of every run: training config keys, data.* and eval.*, after the "
+                             "variants' own (profile=NAME: before them, a base the variants vary)")
 
 
 def _launcher(args: argparse.Namespace, name: str):

@@ -6,9 +6,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from aed_rl.experiments.spec import DatasetSpec, EvalSpec, ExperimentSpec, resolve_tasks
+from aed_rl.experiments.spec import DatasetSpec, EvalSpec, ExperimentError, ExperimentSpec, resolve_tasks
 from aed_rl.trainers.configuration import RUNTIME_FIELDS, TrainConfig
-from aed_rl.trainers.overrides import apply_overrides, config_to_dict, load_config
+from aed_rl.trainers.overrides import PROFILE_KEY, apply_overrides, config_to_dict, load_config
 from aed_rl.trainers.stage_cache import fingerprint
 from aed_rl.trainers.trainer import CHECKPOINT_NAME
 
@@ -80,15 +80,23 @@ def run_key(cfg: TrainConfig, data: DatasetSpec) -> str:
 
 def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, overrides: Sequence[str] = (),
               progress: bool = True) -> list[PlannedRun]:
-    """Every ``(variant, seed)`` of ``spec``, seed by seed: file overrides, then the variant's, then ``overrides``.
+    """Every ``(variant, seed)`` of ``spec``, seed by seed: file overrides, then the ``profile=`` ones of
+    ``overrides`` (a base the variants vary, as in the file), then the variant's, then the rest of ``overrides``.
 
     A variant whose config does not build keeps the error in ``error`` instead of a ``cfg``.
+
+    Raises:
+        ExperimentError: two variants that are one run (the same config, data, evaluation and fine-tuning), as
+            where a command-line override replaces what the variants set: the report would test it against
+            itself.
     """
     out = Path(out)
-    runs = []
+    profiles = [o for o in overrides if o.split("=", 1)[0].strip() == PROFILE_KEY]
+    rest = [o for o in overrides if o not in profiles]
+    runs, seen = [], {}
     for seed in spec.seeds:
         for variant, variant_overrides in spec.variants.items():
-            train_ov, data_ov, eval_ov, finetune_ov = _route([*spec.overrides, *variant_overrides, *overrides])
+            train_ov, data_ov, eval_ov, finetune_ov = _route([*spec.overrides, *profiles, *variant_overrides, *rest])
             run = PlannedRun(variant, seed, spec.data, spec.eval,
                              finetune_overrides=(*spec.finetune_overrides, *finetune_ov))
             try:
@@ -100,5 +108,11 @@ def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, ove
                 run.cfg = cfg.replace(dataset=str(data_dir), run_dir=str(out / "runs" / run_key(cfg, run.data)))
             except (TypeError, ValueError) as err:
                 run.error = f"{type(err).__name__}: {err}"
+            else:
+                same = seen.setdefault((seed, run.eval_dir, run.finetune_overrides), variant)
+                if same != variant:
+                    raise ExperimentError(f"experiment {spec.name!r}: variants {same!r} and {variant!r} are one run "
+                                          f"({run.cfg.run_dir}, seed {seed}) under the overrides {list(overrides)}: "
+                                          "one of them replaces what the variants set")
             runs.append(run)
     return runs

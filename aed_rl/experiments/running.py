@@ -231,7 +231,8 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
         only: train and evaluate only these variants (the report still covers all of them).
         seeds: train and evaluate only these of ``spec.seeds`` (the report still covers all of them).
         overrides: ``key=value`` overrides of every run, applied last (``optim.steps=500``,
-            ``data.episodes_per_task=2``, ``eval.episodes_per_task=2``).
+            ``data.episodes_per_task=2``, ``eval.episodes_per_task=2``) but for ``profile=NAME``, applied
+            before the variants' own (:func:`~aed_rl.experiments.planning.plan_runs`).
         report_only: run nothing; aggregate what has finished.
         progress: progress bars.
         launcher: ``None`` runs the runs one after another in this process, and the first error stops the
