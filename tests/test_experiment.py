@@ -121,6 +121,17 @@ def test_another_seed_runs_alone_and_the_report_keeps_the_files_seeds(out, calls
         ex.run_experiment(spec, out, seeds=[5], progress=False)
 
 
+def test_the_report_states_each_variants_own_data_and_evaluation(tmp_path):
+    spec = ex.load_experiment(_make_experiment(tmp_path, "sizes", 'full = []\n"more" = ["data.episodes_per_task=3"]\n'
+                                                                   '"longer" = ["eval.max_steps=9"]'))
+    settings = ex.run_experiment(spec, tmp_path, report_only=True, progress=False)["settings"]
+    assert settings["data"] == ("reacher-easy, reacher-hard: 2 scripted demonstrations attempted per task (successful "
+                                "ones kept), 16 px views, collection seed 0 (full / longer); reacher-easy, "
+                                "reacher-hard: 3 scripted demonstrations attempted per task (successful ones kept), "
+                                "16 px views, collection seed 0 (more)")
+    assert settings["evaluation"].endswith("at most 9 steps, evaluation seed 0 (longer)")
+
+
 def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_test(out, tmp_path, capsys):
     spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
     results = ex.run_experiment(spec, out, progress=False)  # the runs of the test above, read back

@@ -187,21 +187,35 @@ def _shown(path: str) -> str:
     return path if relative.startswith("..") else relative
 
 
+def _per_variant(runs: Sequence[PlannedRun], describe) -> str:
+    """``describe(run)`` of the planned runs: once where every variant has the same, else each with its variants."""
+    variants: dict[str, list[str]] = {}
+    for run in runs:
+        names = variants.setdefault(describe(run), [])
+        if run.variant not in names:
+            names.append(run.variant)
+    if len(variants) == 1:
+        return next(iter(variants))
+    return "; ".join(f"{text} ({' / '.join(names)})" for text, names in variants.items())
+
+
 def _settings(spec: ExperimentSpec, runs: Sequence[PlannedRun], overrides: Sequence[str]) -> dict:
-    """The experiment's settings as short lines for the report."""
-    cfgs = [r.cfg for r in runs if r.cfg is not None]
-    data, ev = spec.data, next((r.eval for r in runs if r.cfg is not None), spec.eval)
-    steps = sorted({c.optim.steps for c in cfgs})
-    batches = sorted({c.optim.batch_size for c in cfgs})
+    """The experiment's settings as short lines for the report, as the runs have them (variants may set
+    their own ``data.`` and ``eval.`` keys)."""
+    planned = [r for r in runs if r.cfg is not None]
+    steps = sorted({r.cfg.optim.steps for r in planned})
+    batches = sorted({r.cfg.optim.batch_size for r in planned})
     return {
-        "data": f"{', '.join(data.tasks)}: {data.episodes_per_task} scripted demonstrations attempted per task "
-                f"(successful ones kept), {data.image_size} px views, collection seed {data.seed}",
+        "data": _per_variant(planned, lambda r: (
+            f"{', '.join(r.data.tasks)}: {r.data.episodes_per_task} scripted demonstrations attempted per task "
+            f"(successful ones kept), {r.data.image_size} px views, collection seed {r.data.seed}")),
         "training": f"`{_shown(spec.config)}`, then {list(spec.overrides)}, the variant's overrides and "
                     f"{list(overrides)}",
         "budget": f"{'/'.join(map(str, steps))} optimiser steps per run at batch {'/'.join(map(str, batches))}"
                   " (wall time per run below)",
-        "evaluation": f"{ev.episodes_per_task} episodes per task on {', '.join(ev.tasks)} (unseen variations), "
-                      f"at most {ev.max_steps or 'the env default'} steps, evaluation seed {ev.seed}",
+        "evaluation": _per_variant(planned, lambda r: (
+            f"{r.eval.episodes_per_task} episodes per task on {', '.join(r.eval.tasks)} (unseen variations), "
+            f"at most {r.eval.max_steps or 'the env default'} steps, evaluation seed {r.eval.seed}")),
         "seeds": ", ".join(map(str, spec.seeds)),
         "variants": "; ".join(f"{name}: {' '.join(o) or '(base)'}" for name, o in spec.variants.items()),
     }
