@@ -41,12 +41,13 @@ class DiskFull(OSError):
 
 
 @contextmanager
-def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
+def exclusive_directory(path: str | os.PathLike, what: str, *, wait: bool = False) -> Iterator[Path]:
     """Hold an exclusive lock on directory ``path`` (created if absent) while the block runs.
 
     Args:
         path: the directory a run writes into.
         what: what writes there, for the message (``"aed-rl train"``).
+        wait: wait for another holder to let go instead of raising (for a short write, e.g. a report's files).
 
     Raises:
         DirectoryBusy: another process holds the lock; the message names it and its pid.
@@ -76,7 +77,7 @@ def exclusive_directory(path: str | os.PathLike, what: str) -> Iterator[Path]:
     fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
             raise DirectoryBusy(f"{path} is in use by another {what} (pid {holder}); wait for it to finish "

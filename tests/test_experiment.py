@@ -132,6 +132,22 @@ def test_the_report_states_each_variants_own_data_and_evaluation(tmp_path):
     assert settings["evaluation"].endswith("at most 9 steps, evaluation seed 0 (longer)")
 
 
+def test_a_report_waits_while_another_process_writes_it(tmp_path):
+    import threading
+
+    from aed_rl.files import exclusive_directory
+
+    spec = ex.load_experiment(_make_experiment(tmp_path, "waits"))
+    done = threading.Event()
+    report = threading.Thread(target=lambda: (ex.run_experiment(spec, tmp_path, report_only=True, progress=False),
+                                              done.set()))
+    with exclusive_directory(tmp_path / "waits", "experiment report"):  # the other one, writing its files
+        report.start()
+        assert not done.wait(1.0) and not (tmp_path / "waits" / "results.json").exists()
+    report.join(60)
+    assert done.is_set() and (tmp_path / "waits" / "results.json").exists()
+
+
 def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_test(out, tmp_path, capsys):
     spec = ex.load_experiment(_make_experiment(out, "tiny_e2e"))
     results = ex.run_experiment(spec, out, progress=False)  # the runs of the test above, read back

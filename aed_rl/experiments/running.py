@@ -27,7 +27,7 @@ from aed_rl.experiments.pipeline import (
 )
 from aed_rl.experiments.planning import PlannedRun, plan_runs
 from aed_rl.experiments.spec import ExperimentError, ExperimentSpec
-from aed_rl.files import write_text_atomic
+from aed_rl.files import exclusive_directory, write_text_atomic
 from aed_rl.logs import LOGGER_NAME, configure_logging
 from aed_rl.trainers.overrides import config_to_dict
 from aed_rl.trainers.stage_cache import fingerprint
@@ -290,17 +290,21 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
                 log.info("== [%d/%d] %s: %s, seed %d -> %s (%.0f s so far)", i, len(todo), spec.name, run.variant,
                          run.seed, run.cfg.run_dir, time.perf_counter() - start)
                 _execute(run, out, progress, spec.finetune)
-    variants = compare_variants([_outcome(r, failures.get((r.variant, r.seed))) for r in runs], list(spec.variants))
-    for name, v in variants.items():
-        v["overrides"] = spec.variants[name]
-    results = {"experiment": spec.name, "description": spec.description,
-               "settings": _settings(spec, runs, overrides), "variants": variants}
-    if spec.finetune:
-        results["finetune"] = _finetune_rows(spec, runs)
-    paths = write_comparison(results, report_dir(spec, out, overrides))
-    if spec.finetune:
-        paths += (write_text_atomic(report_dir(spec, out, overrides) / "finetune.md",
-                                    _finetune_markdown(results["finetune"])),)
+    directory = report_dir(spec, out, overrides)
+    # another process of this experiment (other variants, beside this one) may finish now too: one at a time,
+    # each reads every run's results and writes the report's files, so they are all of one view
+    with exclusive_directory(directory, "experiment report", wait=True):
+        variants = compare_variants([_outcome(r, failures.get((r.variant, r.seed))) for r in runs],
+                                    list(spec.variants))
+        for name, v in variants.items():
+            v["overrides"] = spec.variants[name]
+        results = {"experiment": spec.name, "description": spec.description,
+                   "settings": _settings(spec, runs, overrides), "variants": variants}
+        if spec.finetune:
+            results["finetune"] = _finetune_rows(spec, runs)
+        paths = write_comparison(results, directory)
+        if spec.finetune:
+            paths += (write_text_atomic(directory / "finetune.md", _finetune_markdown(results["finetune"])),)
     for (variant, seed), error in failures.items():
         log.warning("failed: %s, seed %d: %s", variant, seed, error)
     log.info("results: %s", ", ".join(map(str, paths)))
