@@ -180,6 +180,24 @@ def test_exported_runs_hold_no_checkpoint_and_rebuild_the_report_and_the_paired_
 
 
 @pytest.mark.render
+def test_a_run_trained_again_sets_the_old_checkpoints_evaluations_aside(out, calls):
+    spec = ex.load_experiment(_make_experiment(out, "tiny_again", 'full = ["optim.steps=3"]'))
+    first = ex.run_experiment(spec, out, progress=False)["variants"]["full"]["runs"][0]
+    run_dir = Path(first["run_dir"])
+    (old,) = run_dir.glob("eval-*")
+    (run_dir / "checkpoint.pt").unlink()  # lost, or an exported run copied back without it
+    assert ex.run_experiment(spec, out, progress=False)["variants"]["full"]["runs"][0]["status"] == "evaluated"
+    # another evaluation of the run needs the checkpoint: trained again, the old one's evaluation goes aside
+    # (else the new one would take its first episode from it)
+    again = ex.run_experiment(spec, out, overrides=["eval.episodes_per_task=2"],
+                              progress=False)["variants"]["full"]["runs"][0]
+    assert calls == {"train": [False, False], "evaluate": 2}
+    (stale,) = run_dir.glob("stale-*-eval-*")
+    assert stale.name.endswith(old.name) and (stale / "results.json").exists() and not old.exists()
+    assert again["status"] == "evaluated" and again["train_seconds"] != first["train_seconds"]
+
+
+@pytest.mark.render
 def test_a_killed_run_resumes_where_it_stopped(out, calls, monkeypatch):
     spec = ex.load_experiment(_make_experiment(out, "tiny_killed"))
     budget = ["optim.steps=4", "checkpoint_every=2"]

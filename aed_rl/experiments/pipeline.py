@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import time
 from pathlib import Path
 
 from aed_rl.experiments.spec import DatasetSpec, EvalSpec
@@ -62,7 +63,11 @@ def checkpoint_step(checkpoint: Path) -> tuple[int, float | None]:
 
 
 def train_to_budget(cfg: TrainConfig) -> Path:
-    """Train ``cfg`` to ``cfg.optim.steps``: skip a finished run, resume a checkpointed one; the checkpoint."""
+    """Train ``cfg`` to ``cfg.optim.steps``: skip a finished run, resume a checkpointed one; the checkpoint.
+
+    Before it trains, the evaluations and fine-tunings beside the checkpoint (``eval-*``, ``finetune-*``, as
+    where a deleted checkpoint is trained again, or an exported run copied back) are of another checkpoint:
+    they are renamed ``stale-<time>-<name>``, so that nothing reports or reuses them as this one's."""
     checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
     step, _ = checkpoint_step(checkpoint)
     if step >= cfg.optim.steps:
@@ -70,6 +75,11 @@ def train_to_budget(cfg: TrainConfig) -> Path:
         return checkpoint
     if step:
         log.info("resuming %s at step %d/%d", checkpoint, step, cfg.optim.steps)
+    moved = time.strftime("%Y%m%dT%H%M%S")
+    for path in sorted([*checkpoint.parent.glob("eval-*"), *checkpoint.parent.glob("finetune-*")]):
+        aside = path.with_name(f"stale-{moved}-{path.name}")
+        log.warning("%s is another checkpoint's, and this one is trained now: moved to %s", path, aside.name)
+        path.rename(aside)
     result = train(cfg, resume=checkpoint.exists())
     log.info("trained %d steps, final loss %.4f, %.0f samples/s", result.steps, result.losses[-1],
              result.samples_per_second)
