@@ -198,6 +198,22 @@ def test_a_run_trained_again_sets_the_old_checkpoints_evaluations_aside(out, cal
 
 
 @pytest.mark.render
+def test_a_finished_checkpoint_trained_with_other_settings_is_refused(out):
+    from aed_rl.trainers import RunRefused, save_checkpoint
+
+    spec = ex.load_experiment(_make_experiment(out, "tiny_changed", 'full = ["optim.steps=1"]'))
+    (run,) = ex.plan_runs(spec, out, progress=False)[:1]
+    ex.collect_dataset(run.data, out, progress=False)
+    checkpoint = pipeline.train_to_budget(run.cfg)
+    assert pipeline.train_to_budget(run.cfg) == checkpoint  # finished: reused
+    state = load_checkpoint(checkpoint)  # as if the default of history_dropout had changed since it trained
+    state["config"]["history_dropout"] = 0.25
+    save_checkpoint(checkpoint, **state)
+    with pytest.raises(RunRefused, match=r"trained with history_dropout=0.25 \(this run: 0.0\); delete it"):
+        pipeline.train_to_budget(run.cfg)
+
+
+@pytest.mark.render
 def test_a_killed_run_resumes_where_it_stopped(out, calls, monkeypatch):
     spec = ex.load_experiment(_make_experiment(out, "tiny_killed"))
     budget = ["optim.steps=4", "checkpoint_every=2"]

@@ -12,7 +12,7 @@ from aed_rl.files import LOCK_NAME, exclusive_directory
 from aed_rl.trainers.checkpoint import load_checkpoint
 from aed_rl.trainers.configuration import TrainConfig
 from aed_rl.trainers.overrides import load_config
-from aed_rl.trainers.trainer import CHECKPOINT_NAME, train
+from aed_rl.trainers.trainer import CHECKPOINT_NAME, RunRefused, train, trained_otherwise
 
 __all__ = ["collect_dataset", "checkpoint_step", "train_to_budget", "evaluate_checkpoint", "finetune_checkpoint"]
 
@@ -63,14 +63,18 @@ def checkpoint_step(checkpoint: Path) -> tuple[int, float | None]:
 
 
 def train_to_budget(cfg: TrainConfig) -> Path:
-    """Train ``cfg`` to ``cfg.optim.steps``: skip a finished run, resume a checkpointed one; the checkpoint.
+    """Train ``cfg`` to ``cfg.optim.steps``: skip a finished run (refused if it was trained with other settings),
+    resume a checkpointed one; the checkpoint.
 
     Before it trains, the evaluations and fine-tunings beside the checkpoint (``eval-*``, ``finetune-*``, as
     where a deleted checkpoint is trained again, or an exported run copied back) are of another checkpoint:
     they are renamed ``stale-<time>-<name>``, so that nothing reports or reuses them as this one's."""
     checkpoint = Path(cfg.run_dir) / CHECKPOINT_NAME
-    step, _ = checkpoint_step(checkpoint)
+    state = load_checkpoint(checkpoint) if checkpoint.exists() else None  # an exported run's record is no checkpoint
+    step = int(state["step"]) if state else 0
     if step >= cfg.optim.steps:
+        if listed := trained_otherwise(state, cfg):  # the same run key, but a default has changed since
+            raise RunRefused(f"{checkpoint} was trained with {listed}; delete it to train this run again")
         log.info("%s is trained (%d steps): reused", checkpoint, step)
         return checkpoint
     if step:

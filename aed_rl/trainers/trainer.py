@@ -80,7 +80,7 @@ from aed_rl.trainers.training_buffer import (
     state_normalizer,
 )
 
-__all__ = ["train", "train_step", "TrainResult", "RunRefused", "NonFiniteLoss", "CHECKPOINT_NAME"]
+__all__ = ["train", "train_step", "trained_otherwise", "TrainResult", "RunRefused", "NonFiniteLoss", "CHECKPOINT_NAME"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 #: What a checkpoint needs besides the weights to resume a run.
@@ -392,6 +392,18 @@ def _check_batch_memory(cfg: TrainConfig, sampler: WindowSampler) -> None:
                          f"{available / 1e9:.3g} GB of memory available; lower it")
 
 
+def trained_otherwise(state: dict, cfg: TrainConfig) -> str:
+    """How the checkpoint ``state``'s settings differ from ``cfg``'s in what a run learns (all but
+    :data:`RUNTIME_FIELDS` and ``optim.steps``), e.g. ``"history_dropout=0.0 (this run: 0.5)"``; ``""`` where
+    they do not."""
+    saved_config = {**state["config"], "model": {RENAMED_FIELDS.get(k, k): v for k, v in state["config"].get(
+        "model", {}).items()}}  # a run from before a ModelConfig field was renamed resumes under the new name
+    differences = {key: values for key, values in config_differences(
+        saved_config, config_to_dict(cfg), config_to_dict(TrainConfig())).items()
+        if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
+    return ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
+
+
 def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     """The checkpoint at ``path``, refused when it was trained with other settings: only
     :data:`RUNTIME_FIELDS` and ``optim.steps`` may change (a longer run continues the cosine schedule
@@ -405,13 +417,7 @@ def _resumable_state(path: Path, cfg: TrainConfig, info: DistInfo) -> dict:
     missing = [key for key in RESUME_KEYS if key not in state]
     if missing:
         raise CheckpointError(f"resume: {path} lacks {missing}: not the checkpoint of a training run")
-    saved_config = {**state["config"], "model": {RENAMED_FIELDS.get(k, k): v for k, v in state["config"].get(
-        "model", {}).items()}}  # a run from before a ModelConfig field was renamed resumes under the new name
-    differences = {key: values for key, values in config_differences(
-        saved_config, config_to_dict(cfg), config_to_dict(TrainConfig())).items()
-        if key.split(".")[0] not in RUNTIME_FIELDS and key != "optim.steps"}
-    if differences:
-        listed = ", ".join(f"{key}={saved!r} (this run: {now!r})" for key, (saved, now) in differences.items())
+    if listed := trained_otherwise(state, cfg):
         raise RunRefused(f"resume: {path} was trained with {listed}; resume it with its own settings "
                          f"or choose another run_dir")
     saved = state.get("world_size", 1)
