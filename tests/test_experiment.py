@@ -407,6 +407,24 @@ def test_an_experiment_names_its_base_config_by_relative_path_absolute_path_or_s
         ex.load_experiment(path)
 
 
+def test_the_fine_tuning_table_says_when_two_evaluations_do_not_pair():
+    import dataclasses
+
+    from aed_rl.analysis.significance import compare_evaluations
+
+    def records(solved, of):
+        return [{"task": "reach-v3", "episode": e, "seed": e, "success": e < solved} for e in range(of)]
+
+    paired = dataclasses.asdict(compare_evaluations(records(2, 4), records(3, 4)))
+    other = dataclasses.asdict(compare_evaluations(records(2, 4), records(5, 8)))  # 8 episodes against 4
+    table = running._finetune_markdown([
+        {"variant": "full", "seed": 0, "finetune": "dagger", "success": [0.5, 0.75], "vs_start": paired},
+        {"variant": "full", "seed": 0, "finetune": "more_demos", "success": [0.5, 0.625], "vs_start": other,
+         "vs": {"finetune": "dagger", **other}}])
+    assert "| 50.0 → 75.0 % | +1 / −0 episodes, p = 1.000 |  |" in table
+    assert table.count("not paired (other episodes): 5/8 against 2/4, z-test p = ") == 2
+
+
 @pytest.mark.slow
 @pytest.mark.render
 def test_an_experiment_fine_tunes_each_run_with_dagger_then_its_control_and_compares_them(tmp_path):

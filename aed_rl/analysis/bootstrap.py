@@ -67,6 +67,9 @@ def _success_matrix(runs: Sequence[Sequence[Mapping]], side: str) -> tuple[list[
             raise ValueError(f"seed_bootstrap: an episode record of run {i} of variant {side} lacks {err}") from None
         if not outcome:
             raise ValueError(f"seed_bootstrap: run {i} of variant {side} has no episode records")
+        if len(outcome) != len(records):
+            raise ValueError(f"seed_bootstrap: run {i} of variant {side} holds {len(records) - len(outcome)} "
+                             "repeated episode(s) (the same task, index and seed)")
         if keys is None:
             keys = sorted(outcome)
         elif sorted(outcome) != keys:

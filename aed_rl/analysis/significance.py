@@ -134,6 +134,9 @@ def compare_evaluations(records_a: Sequence[Mapping], records_b: Sequence[Mappin
                              for r in records})
         except KeyError as err:
             raise ValueError(f"compare_evaluations: an episode record of evaluation {name} lacks {err}") from None
+        if len(outcomes[-1]) != len(records):
+            raise ValueError(f"compare_evaluations: evaluation {name} holds {len(records) - len(outcomes[-1])} "
+                             "repeated episode(s) (the same run, task, index and seed)")
     a, b = outcomes
     successes, episodes = (sum(a.values()), sum(b.values())), (len(a), len(b))
     z, p = two_proportion_z_test(successes[0], episodes[0], successes[1], episodes[1])

@@ -339,6 +339,10 @@ def _finetune_rows(spec: ExperimentSpec, runs: Sequence[PlannedRun]) -> list[dic
 
 
 def _finetune_markdown(rows: Sequence[dict]) -> str:
+    def unpaired(c: dict) -> str:  # the two evaluations ran other episodes (their own episodes_per_task)
+        return f"not paired (other episodes): {c['successes'][1]}/{c['episodes'][1]} against " \
+               f"{c['successes'][0]}/{c['episodes'][0]}, z-test p = {format_p(c['p_unpaired'])}"
+
     lines = ["# Fine-tuning", "", "| variant | seed | fine-tuning | success by round | last vs round 0 "
              "(paired) | against |", "|---|---|---|---|---|---|"]
     for row in rows:
@@ -347,9 +351,10 @@ def _finetune_markdown(rows: Sequence[dict]) -> str:
         if "vs" in row:
             vs = row["vs"]
             against = (f"{row['finetune']} solves {vs['only_b']} episodes {vs['finetune']} does not, "
-                       f"{vs['only_a']} the other way; McNemar p = {format_p(vs['p_paired'])}")
+                       f"{vs['only_a']} the other way; McNemar p = {format_p(vs['p_paired'])}") if vs["paired"] \
+                else unpaired(vs)
+        from_start = (f"+{start['only_b']} / −{start['only_a']} episodes, p = {format_p(start['p_paired'])}"
+                      if start["paired"] else unpaired(start))
         lines.append(f"| {row['variant']} | {row['seed']} | {row['finetune']} | "
-                     f"{' → '.join(f'{100 * s:.1f}' for s in row['success'])} % | "
-                     f"+{start['only_b']} / −{start['only_a']} episodes, p = {format_p(start['p_paired'])} | "
-                     f"{against} |")
+                     f"{' → '.join(f'{100 * s:.1f}' for s in row['success'])} % | {from_start} | {against} |")
     return "\n".join(lines) + "\n"

@@ -64,6 +64,8 @@ def test_runs_that_do_not_pair_or_lack_records_are_refused_naming_the_run():
         seed_bootstrap([run, run[:2]], [run])
     with pytest.raises(ValueError, match="the two variants evaluated other episodes"):
         seed_bootstrap([run], [_run([1, 0, 1], task="push-v3")])
+    with pytest.raises(ValueError, match=r"run 0 of variant b holds 1 repeated episode\(s\)"):
+        seed_bootstrap([run], [run + run[:1]])
     with pytest.raises(ValueError, match="variant b has no evaluated run"):
         seed_bootstrap([run], [])
     with pytest.raises(ValueError, match="run 0 of variant a lacks 'success'"):

@@ -51,6 +51,9 @@ def test_same_episodes_pair_up_and_different_ones_do_not():
     assert other_seeds.p_unpaired == pytest.approx(paired.p_unpaired)
     with pytest.raises(ValueError, match="evaluation b lacks 'seed'"):
         compare_evaluations(a, [{"task": "reach-v3", "episode": 0, "success": True}])
+    # an episode logged twice (with another outcome) would be counted once, the last: refused
+    with pytest.raises(ValueError, match=r"evaluation a holds 3 repeated episode\(s\)"):
+        compare_evaluations(a + [dict(r, success=not r["success"]) for r in a[:3]], b)
 
 
 def test_pooled_runs_pair_run_by_run():
