@@ -233,8 +233,9 @@ def report_dir(spec: ExperimentSpec, out: str | Path, overrides: Sequence[str] =
 
 
 def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, only: Sequence[str] = (),
-                   seeds: Sequence[int] = (), overrides: Sequence[str] = (), report_only: bool = False, progress: bool = True,
-                   launcher: LocalLauncher | SubmititLauncher | None = None, device: str | None = None) -> dict:
+                   seeds: Sequence[int] = (), overrides: Sequence[str] = (), report_only: bool = False,
+                   progress: bool = True, launcher: LocalLauncher | SubmititLauncher | None = None,
+                   device: str | None = None) -> dict:
     """Train, evaluate and compare every run of ``spec`` that is not done yet; returns the results dict.
 
     Args:
