@@ -121,6 +121,22 @@ def test_another_seed_runs_alone_and_the_report_keeps_the_files_seeds(out, calls
         ex.run_experiment(spec, out, seeds=[5], progress=False)
 
 
+@pytest.mark.render
+def test_the_pairs_an_experiment_names_are_tested_in_its_report(out):
+    path = _make_experiment(out, "tiny_pairs")
+    path.write_text(path.read_text().replace("seeds = [0]", 'seeds = [0]\npairs = [["-MT", "full"], ["full", "-MT"]]'))
+    results = ex.run_experiment(ex.load_experiment(path), out, progress=False)
+    (a, b) = results["pairs"]  # the tiny_e2e runs: the same keys
+    against = results["variants"]["-MT"]["vs_reference"]
+    assert (a["variant"], a["reference"]) == ("-MT", "full") and a["successes"] == against["successes"]
+    assert (b["variant"], b["reference"]) == ("full", "-MT") and b["successes"] == a["successes"][::-1]
+    report = (out / "tiny_pairs" / "results.md").read_text()
+    assert "## Pairs (a against b" in report and "| -MT | full | 0 |" in report and "| full | -MT | 0 |" in report
+    path.write_text(path.read_text().replace('["full", "-MT"]', '["full", "-MT-VC"]'))
+    with pytest.raises(ex.ExperimentError, match=r"pairs name unknown variant\(s\) \['-MT-VC'\]"):
+        ex.load_experiment(path)
+
+
 def test_the_report_states_each_variants_own_data_and_evaluation(tmp_path):
     spec = ex.load_experiment(_make_experiment(tmp_path, "sizes", 'full = []\n"more" = ["data.episodes_per_task=3"]\n'
                                                                    '"longer" = ["eval.max_steps=9"]'))

@@ -55,6 +55,11 @@ def test_a_command_line_profile_is_a_base_the_variants_still_vary(tmp_path):
 def test_variants_that_are_one_run_are_refused(tmp_path):
     from aed_rl.experiments import ExperimentError
 
-    with pytest.raises(ExperimentError, match=r"variants 'Full' and '-MT' are one run .* under the overrides "
-                                              r"\['ablation=-MT'\]"):
+    with pytest.raises(ExperimentError, match=r"variants 'Full' and '-MT' are one run .*: under the overrides "
+                                              r"\['ablation=-MT'\], which replace what the variants set"):
         plan_runs(load_experiment("ablation"), tmp_path, overrides=["ablation=-MT"], progress=False)
+    same = tmp_path / "same.toml"
+    same.write_text('config = "tiny"\nseeds = [0]\n[variants]\na = ["optim.lr=0.001"]\nb = ["optim.lr=1e-3"]\n')
+    with pytest.raises(ExperimentError, match="variants 'a' and 'b' are one run .*: their overrides come to the "
+                                              "same config"):
+        plan_runs(load_experiment(same), tmp_path, progress=False)

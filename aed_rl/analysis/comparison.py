@@ -11,7 +11,8 @@ been evaluated, on the seeds both have evaluated (:mod:`aed_rl.analysis.signific
 z-test, and the exact McNemar test where the two ran the same episodes; and there, the difference of
 the means with an interval that resamples the seeds as well as the episodes
 (:mod:`aed_rl.analysis.bootstrap`), which the other two leave out; with two seeds or more, the t interval of
-the per-seed differences, seed s against seed s (:mod:`aed_rl.analysis.seed_pairs`).
+the per-seed differences, seed s against seed s (:mod:`aed_rl.analysis.seed_pairs`). The same tests run on
+any other pairs of variants an experiment names (:func:`compare_pairs`).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from aed_rl.analysis.seed_pairs import seed_pairs
 from aed_rl.analysis.significance import compare_runs, format_p, format_percent, format_points
 from aed_rl.collectors.success import TaskResult, summarize
 
-__all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "write_comparison"]
+__all__ = ["RunOutcome", "pool_evaluations", "compare_variants", "compare_pairs", "write_comparison"]
 
 #: How far a run got: trained and evaluated, trained only, checkpointed part-way, untouched, unbuildable, or
 #: failed in this sitting (an experiment's launcher reports the error; the others go on).
@@ -156,6 +157,16 @@ def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) ->
     return out
 
 
+def compare_pairs(outcomes: Sequence[RunOutcome], pairs: Sequence[tuple[str, str]]) -> list[dict]:
+    """Per ``(a, b)`` of ``pairs``: variant a's runs tested against b's, as ``vs_reference`` tests a variant
+    against the first (``{"variant": a, "reference": b, ...}``; only the two names without a seed that both
+    have evaluated)."""
+    def runs(variant):
+        return [o for o in outcomes if o.variant == variant]
+
+    return [{"variant": a, **(_against(runs(a), runs(b), b) or {"reference": b})} for a, b in pairs]
+
+
 def _percent(rate: float | None, digits: int = 1) -> str:
     return "-" if rate is None else format_percent(rate, digits)
 
@@ -202,21 +213,15 @@ def _markdown(results: Mapping) -> str:
         reference = next(iter(tested.values()))["reference"]
         lines += ["", f"## Against {reference} (same seeds; paired: the same episodes)", "",
                   f"| variant | seeds | success vs {reference} | z-test p | solved by it alone / by {reference} alone "
-                  "| exact McNemar p | difference, 95 % CI over seeds and episodes (points) "
-                  "| paired by seed: t 95 % CI (points), p |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for name, t in tested.items():
-            rates = [_percent(s / n) for s, n in zip(t["successes"], t["episodes"])]
-            paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
-                      else "not paired | -")
-            b = t.get("bootstrap")  # results.json written before the bootstrap have none
-            spread = "-" if b is None else (f"{format_points(b['difference'])} [{format_points(b['ci95'][0])}, "
-                                            f"{format_points(b['ci95'][1])}]")
-            sp = t.get("seed_pairs")  # one seed, or results.json written before the pairing: none
-            by_seed = "-" if sp is None else (f"{format_points(sp['ci95'][0])} to {format_points(sp['ci95'][1])}, "
-                                              f"p = {'-' if sp['p'] is None else format_p(sp['p'])}")
-            lines.append(f"| {name} | {', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | "
-                         f"{format_p(t['p_unpaired'])} | {paired} | {spread} | {by_seed} |")
+                  f"| {_TEST_COLUMNS}", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {name} | {_test_cells(t)} |" for name, t in tested.items()]
+    if results.get("pairs"):
+        lines += ["", "## Pairs (a against b, same seeds; paired: the same episodes)", "",
+                  f"| a | b | seeds | success a vs b | z-test p | solved by a alone / by b alone | {_TEST_COLUMNS}",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {t['variant']} | {t['reference']} | "
+                  + (_test_cells(t) if "seeds" in t else "no seed both have evaluated | | | | | |") + " |"
+                  for t in results["pairs"]]
     lines += ["", "## Runs", "", "| variant | seed | status | steps | train time | eval time | success | run |",
               "|---|---|---|---|---|---|---|---|"]
     for v in variants.values():
@@ -227,6 +232,25 @@ def _markdown(results: Mapping) -> str:
                          f"{_duration(r['eval_seconds'])} | {_percent(r['mean_success_rate'])} | "
                          f"{f'`{d}`' if (d := r['run_dir']) else '-'} |")
     return "\n".join(lines) + "\n"
+
+
+_TEST_COLUMNS = ("exact McNemar p | difference, 95 % CI over seeds and episodes (points) "
+                 "| paired by seed: t 95 % CI (points), p |")
+
+
+def _test_cells(t: Mapping) -> str:
+    """One test of :func:`_against` as the cells from its seeds to its paired-by-seed interval."""
+    rates = [_percent(s / n) for s, n in zip(t["successes"], t["episodes"])]
+    paired = (f"{t['only_variant']} / {t['only_reference']} | {format_p(t['p_paired'])}" if t["paired"]
+              else "not paired | -")
+    b = t.get("bootstrap")  # results.json written before the bootstrap have none
+    spread = "-" if b is None else (f"{format_points(b['difference'])} [{format_points(b['ci95'][0])}, "
+                                    f"{format_points(b['ci95'][1])}]")
+    sp = t.get("seed_pairs")  # one seed, or results.json written before the pairing: none
+    by_seed = "-" if sp is None else (f"{format_points(sp['ci95'][0])} to {format_points(sp['ci95'][1])}, "
+                                      f"p = {'-' if sp['p'] is None else format_p(sp['p'])}")
+    return (f"{', '.join(map(str, t['seeds']))} | {rates[0]} vs {rates[1]} | {format_p(t['p_unpaired'])} | "
+            f"{paired} | {spread} | {by_seed}")
 
 
 def _plot(results: Mapping, path: Path) -> None:

@@ -7,7 +7,8 @@ evaluation (:class:`EvalSpec`) and ``[variants]``: name -> a list of
 ``key=value`` overrides. An override whose key starts with ``data.`` changes
 the variant's dataset (``data.tasks=["reach-v3"]``), one with ``eval.`` its
 evaluation, any other its :class:`~aed_rl.trainers.TrainConfig`
-(``ablation=-MT``, ``model.injection=cross_attention``, ``optim.steps=100``).
+(``ablation=-MT``, ``model.injection=cross_attention``, ``optim.steps=100``). The report tests every
+variant against the first, and the ``pairs`` the file names (``[["Full", "-AED"], ...]``) against each other.
 
 :func:`run_experiment` works through the runs seed by seed (every variant's
 seed 0 first, so a budget cut short still compares all variants):

@@ -111,8 +111,9 @@ def plan_runs(spec: ExperimentSpec, out: str | Path = "runs/experiments", *, ove
             else:
                 same = seen.setdefault((seed, run.eval_dir, run.finetune_overrides), variant)
                 if same != variant:
+                    why = (f"under the overrides {list(overrides)}, which replace what the variants set" if overrides
+                           else "their overrides come to the same config")
                     raise ExperimentError(f"experiment {spec.name!r}: variants {same!r} and {variant!r} are one run "
-                                          f"({run.cfg.run_dir}, seed {seed}) under the overrides {list(overrides)}: "
-                                          "one of them replaces what the variants set")
+                                          f"({run.cfg.run_dir}, seed {seed}): {why}")
             runs.append(run)
     return runs

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from aed_rl.analysis.comparison import RunOutcome, compare_variants, write_comparison
+from aed_rl.analysis.comparison import RunOutcome, compare_pairs, compare_variants, write_comparison
 from aed_rl.analysis.significance import compare_evaluations, format_p, load_episode_records
 from aed_rl.collectors.episode_log import EPISODE_LOG_NAME
 from aed_rl.devices import resolve_device
@@ -295,12 +295,14 @@ def run_experiment(spec: ExperimentSpec, out: str | Path = "runs/experiments", *
     # another process of this experiment (other variants, beside this one) may finish now too: one at a time,
     # each reads every run's results and writes the report's files, so they are all of one view
     with exclusive_directory(directory, "experiment report", wait=True):
-        variants = compare_variants([_outcome(r, failures.get((r.variant, r.seed))) for r in runs],
-                                    list(spec.variants))
+        outcomes = [_outcome(r, failures.get((r.variant, r.seed))) for r in runs]
+        variants = compare_variants(outcomes, list(spec.variants))
         for name, v in variants.items():
             v["overrides"] = spec.variants[name]
         results = {"experiment": spec.name, "description": spec.description,
                    "settings": _settings(spec, runs, overrides), "variants": variants}
+        if spec.pairs:
+            results["pairs"] = compare_pairs(outcomes, spec.pairs)
         if spec.finetune:
             results["finetune"] = _finetune_rows(spec, runs)
         paths = write_comparison(results, directory)

@@ -118,12 +118,19 @@ class ExperimentSpec:
     variants: dict = field(default_factory=dict)
     finetune: tuple[str, ...] = ()
     finetune_overrides: tuple[str, ...] = ()
+    #: ``[[a, b], ...]``: the variants the report also tests against each other, a against b, besides every
+    #: variant against the first (the questions an experiment asks, e.g. Full against -AED at each data size).
+    pairs: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         for name, overrides in self.variants.items():
             if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
                 raise ExperimentError(f"experiment {self.name!r}: variant {name!r} must be a list of "
                                       f"'key=value' strings, got {overrides!r}")
+        unknown = [name for pair in self.pairs for name in pair if name not in self.variants]
+        if unknown:
+            raise ExperimentError(f"experiment {self.name!r}: pairs name unknown variant(s) {unknown}; "
+                                  f"variants: {list(self.variants)}")
 
 
 def load_experiment(name: str | Path) -> ExperimentSpec:
