@@ -36,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"aed-rl compare: {err}", file=sys.stderr)
         return 2
     print(comparison.markdown((args.a, args.b)), end="")
+    if differing := _differing_settings([*args.a.split(","), *args.b.split(",")]):
+        print(f"note: the evaluations ran under other settings ({differing}): episodes that pair share their "
+              "index and seed, not their set-up, so the paired tests compare like with unlike")
     if args.by_task:
         print(_by_task(runs_a, runs_b), end="")
     try:
@@ -48,6 +51,29 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as err:
             print(f"not paired by seed: {err}")
     return 0
+
+
+#: The evaluation settings that make an episode what it is, besides its task, index and seed.
+_EPISODE_SETTINGS = ("seed", "task_set_seed", "max_steps", "env_kwargs", "envs")
+
+
+def _differing_settings(paths: list[str]) -> str:
+    """``"task_set_seed: 0, 1"`` for each of :data:`_EPISODE_SETTINGS` the evaluations at ``paths`` do not share
+    (``""`` when they share all, or where a results.json holds no settings)."""
+    import json
+    from pathlib import Path
+
+    values: dict[str, list] = {key: [] for key in _EPISODE_SETTINGS}
+    for path in paths:
+        results = Path(path) / "results.json" if Path(path).is_dir() else Path(path)
+        settings = json.loads(results.read_text()).get("settings")
+        if not settings:
+            continue
+        for key in _EPISODE_SETTINGS:
+            value = settings.get(key, 1 if key == "envs" else None)  # sequential before envs was recorded
+            if value not in values[key]:
+                values[key].append(value)
+    return "; ".join(f"{key}: {', '.join(map(str, seen))}" for key, seen in values.items() if len(seen) > 1)
 
 
 def _by_task(runs_a: list[list[dict]], runs_b: list[list[dict]]) -> str:

@@ -85,6 +85,17 @@ def test_compare_command_reads_two_evaluations(tmp_path, capsys):
             "paired t-test p = nan (2 seeds paired: +66.7, +66.7)") in out
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     assert "missing not found: not a finished evaluation" in capsys.readouterr().err
+    # the same indices and seeds on other goal variations: the note says the pairs are not the same episodes
+    settings = {"seed": 0, "task_set_seed": 1, "max_steps": 250, "env_kwargs": {"image_size": 64}}
+    for name, task_set_seed in (("a", 1), ("b", 0)):
+        results = tmp_path / name / "results.json"
+        results.write_text(json.dumps({**json.loads(results.read_text()),
+                                       "settings": {**settings, "task_set_seed": task_set_seed}}))
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    assert "note: the evaluations ran under other settings (task_set_seed: 1, 0)" in capsys.readouterr().out
+    results.write_text(json.dumps({**json.loads(results.read_text()), "settings": {**settings, "envs": 1}}))
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    assert "note:" not in capsys.readouterr().out  # envs=1 is what a log without it ran
 
 
 def test_common_episodes_pair_a_shorter_evaluation_with_the_first_episodes_of_a_longer_one(tmp_path, capsys):
