@@ -159,8 +159,8 @@ def compare_variants(outcomes: Sequence[RunOutcome], variants: Sequence[str]) ->
 
 def compare_pairs(outcomes: Sequence[RunOutcome], pairs: Sequence[tuple[str, str]]) -> list[dict]:
     """Per ``(a, b)`` of ``pairs``: variant a's runs tested against b's, as ``vs_reference`` tests a variant
-    against the first (``{"variant": a, "reference": b, ...}``; only the two names without a seed that both
-    have evaluated)."""
+    against the first: ``{"variant": a, "reference": b, ...}``, the names alone where no seed of both is
+    evaluated."""
     def runs(variant):
         return [o for o in outcomes if o.variant == variant]
 
