@@ -55,6 +55,8 @@ def _wandb_records(path: Path):
             pos += block - pos % block
             continue
         _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        if pos + 7 + length > len(data):  # still being written (the test polls the file): the rest comes later
+            return
         body, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
         parts = body if kind in (1, 2) else parts + body
         if kind in (1, 4):
